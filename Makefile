@@ -1,0 +1,37 @@
+# Two entry points for a fresh machine: `make demo` and `make test`. Both create .venv with
+# Python 3.12 (lerobot needs it) and install the project into it when that is missing or stale.
+PYTHON ?= $(shell command -v python3.12 || echo python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# openpi-client pins numpy<2, which lerobot cannot use; its code runs on numpy 2, so it is
+# installed without its pins for the compatibility tests (only websockets and msgpack are needed).
+OPENPI_CLIENT := openpi-client==0.1.2
+
+.PHONY: install demo test bench tiny clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[server,dev]"
+	$(BIN)/python -m pip install --quiet --no-deps $(OPENPI_CLIENT)
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	HF_HUB_OFFLINE=1 $(BIN)/cofact-demo
+
+test: $(STAMP)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	HF_HUB_OFFLINE=1 $(BIN)/python bench/bench_model.py
+
+# Rebuild the bundled tiny checkpoint (random weights, seed 0).
+tiny: $(STAMP)
+	rm -rf server/cofact_server/checkpoints/tiny
+	HF_HUB_OFFLINE=1 $(BIN)/cofact-make-tiny --out server/cofact_server/checkpoints/tiny
+
+clean:
+	rm -rf $(VENV)

@@ -1,0 +1,60 @@
+"""`cofact-demo`: in-process inference of a checkpoint (default: the bundled tiny one),
+printing one action chunk per intervention mode for the same observation and noise."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from cofact_server.checkpoint import default_device, load_policy
+from cofact_server.model import CofactPI05
+from cofact_server.params import CofactParams
+
+DEMO_MODES = {
+    "none (plain pi0.5)": CofactParams(mode="none", gamma=0.0, beta=0.0),
+    "ccr": CofactParams(mode="none", gamma=0.0, beta=0.15),
+    "opg": CofactParams(mode="opg", gamma=2.0, beta=0.0),
+    "opg+ccr (CofactVLA)": CofactParams(mode="opg", gamma=2.0, beta=0.15),
+    "cfg": CofactParams(mode="cfg", gamma=2.0, beta=0.0),
+}
+
+
+def synthetic_observation(engine: CofactPI05, task: str, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    obs = {key: rng.integers(0, 256, (*engine.config.image_features[key].shape[1:], 3), dtype=np.uint8)
+           for key in engine.image_keys}
+    obs["observation.state"] = rng.uniform(-1, 1, engine.state_dim).astype(np.float32)
+    obs["task"] = task
+    return obs
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--ckpt", default=None, help="checkpoint directory (default: the bundled tiny checkpoint)")
+    parser.add_argument("--device", default=default_device())
+    parser.add_argument("--task", default="put the red cube on the plate")
+    parser.add_argument("--seed", type=int, default=7, help="noise and observation seed")
+    parser.add_argument("--json", action="store_true", help="print the chunks as JSON")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    engine = CofactPI05(load_policy(args.ckpt, device=args.device))
+    obs = synthetic_observation(engine, args.task, args.seed)
+    print(f"checkpoint: {engine.loaded.path}  device: {engine.device}  task: {args.task!r}  "
+          f"CCR layers: {list(engine.ccr.layers)}")
+    results = {}
+    np.set_printoptions(precision=3, suppress=True, linewidth=120)
+    for name, params in DEMO_MODES.items():
+        chunk = engine.predict([obs], [CofactParams(params.mode, params.gamma, params.beta, seed=args.seed)])[0]
+        results[name] = chunk.tolist()
+        if not args.json:
+            print(f"\n{name}: mode={params.mode} gamma={params.gamma} beta={params.beta}  "
+                  f"chunk {chunk.shape[0]}x{chunk.shape[1]}, first 3 actions:\n{chunk[:3]}")
+    if args.json:
+        print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""Action-level interventions: combine factual and counterfactual velocities per sample.
+
+Pure tensor code, no model knowledge. Velocities are [N, H, D_pad]; only the first
+`action_dim` dimensions are real (pi0.5 pads actions to 32), the rest never enter a statistic.
+Every combination below is written as v_cond + gamma * direction, except CFG, so that
+gamma = 0 returns the factual velocity for opg/add/sub (and gamma = 1 does for cfg).
+"""
+
+from __future__ import annotations
+
+import torch
+
+# Mode codes used inside a batch; the public names live in cofact_server.params.
+MODE_NONE, MODE_OPG, MODE_CFG, MODE_ADD, MODE_SUB = 0, 1, 2, 3, 4
+
+# Below this squared norm (per element of the real action block) v_uncond carries no
+# direction: projecting onto it would divide noise by noise, so v_proj is taken as zero.
+DEGENERATE_SQNORM = 1e-12
+
+
+def _flat_real(v: torch.Tensor, action_dim: int) -> torch.Tensor:
+    return v[..., :action_dim].reshape(v.shape[0], -1)
+
+
+def orthogonal_component(v_cond: torch.Tensor, v_uncond: torch.Tensor, action_dim: int,
+                         eps: float = 1e-6) -> torch.Tensor:
+    """v_perp = v_cond - <v_cond, v_uncond> / (||v_uncond||^2 + eps) * v_uncond, per sample.
+
+    Inner products run over horizon x real action dims in float32. Padded dims of the
+    result are zero. When ||v_uncond|| is ~0 the projection is defined as zero (v_perp = v_cond).
+    """
+    c = _flat_real(v_cond, action_dim).float()
+    u = _flat_real(v_uncond, action_dim).float()
+    sq = (u * u).sum(dim=1)
+    coef = (c * u).sum(dim=1) / (sq + eps)
+    degenerate = sq <= DEGENERATE_SQNORM * u.shape[1]
+    coef = torch.where(degenerate, torch.zeros_like(coef), coef)
+    perp = c - coef[:, None] * u
+    out = torch.zeros_like(v_cond, dtype=torch.float32)
+    out[..., :action_dim] = perp.reshape(v_cond.shape[0], v_cond.shape[1], action_dim)
+    return out
+
+
+def opg_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor,
+                 action_dim: int, eps: float = 1e-6) -> torch.Tensor:
+    """Orthogonal Projection Guidance: v_cond + gamma * v_perp (gamma is [N])."""
+    perp = orthogonal_component(v_cond, v_uncond, action_dim, eps)
+    return (v_cond.float() + gamma.float()[:, None, None] * perp).to(v_cond.dtype)
+
+
+def cfg_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """Scalar extrapolation (the paper's CAG/CFG baseline): v_uncond + gamma (v_cond - v_uncond)."""
+    g = gamma.float()[:, None, None]
+    return (v_uncond.float() + g * (v_cond.float() - v_uncond.float())).to(v_cond.dtype)
+
+
+def add_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """Table-3 'Add' baseline: v_cond + gamma * v_uncond (amplifies the visual prior)."""
+    return (v_cond.float() + gamma.float()[:, None, None] * v_uncond.float()).to(v_cond.dtype)
+
+
+def sub_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """Table-3 'Sub' baseline: v_cond - gamma * v_uncond (removes the whole prior, collinear part included)."""
+    return (v_cond.float() - gamma.float()[:, None, None] * v_uncond.float()).to(v_cond.dtype)
+
+
+def guided_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, mode: torch.Tensor,
+                    gamma: torch.Tensor, action_dim: int, eps: float = 1e-6) -> torch.Tensor:
+    """Per-sample dispatch over a mixed batch; mode is an int tensor [N] of MODE_* codes.
+
+    Each sample's result depends only on its own rows, so a request's output is the same
+    whichever requests share its batch. Padded action dims keep v_cond's values.
+    """
+    combine = {
+        MODE_OPG: lambda c, u, g: opg_velocity(c, u, g, action_dim, eps),
+        MODE_CFG: cfg_velocity,
+        MODE_ADD: add_velocity,
+        MODE_SUB: sub_velocity,
+    }
+    out = v_cond.clone()
+    for code, fn in combine.items():
+        idx = (mode == code).nonzero(as_tuple=True)[0]
+        if idx.numel():
+            out[idx] = fn(v_cond[idx], v_uncond[idx], gamma[idx])
+    return out

@@ -1,0 +1,44 @@
+"""Which prompt tokens are the task: the span the counterfactual branch masks out.
+
+pi0.5 writes each prompt as "Task: {task}, State: {digits};\nAction: " (lerobot's
+Pi05PrepareStateTokenizerProcessorStep). The counterfactual keeps everything but {task}, so the
+state digits and the prompt scaffold still condition it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+TASK_PREFIX = "Task: "
+STATE_MARKER = ", State: "
+
+
+class PromptFormatError(ValueError):
+    pass
+
+
+def task_char_span(prompt: str) -> tuple[int, int]:
+    if not prompt.startswith(TASK_PREFIX):
+        raise PromptFormatError(f"prompt does not start with {TASK_PREFIX!r}: {prompt[:40]!r}")
+    end = prompt.rfind(STATE_MARKER)
+    if end < 0:
+        raise PromptFormatError(f"prompt has no {STATE_MARKER!r} marker: {prompt[:60]!r}")
+    return len(TASK_PREFIX), end
+
+
+def task_token_mask(tokenizer, prompts: list[str], max_length: int,
+                    expected_ids: torch.Tensor | None = None) -> torch.Tensor:
+    """[B, max_length] bool: True where a token lies inside the prompt's task span.
+
+    Tokenises exactly as lerobot's TokenizerProcessorStep does (right padding to max_length,
+    truncation) and, given the ids that step produced, checks that they agree.
+    """
+    enc = tokenizer(prompts, max_length=max_length, truncation=True, padding="max_length",
+                    padding_side="right", return_offsets_mapping=True, return_tensors="pt")
+    if expected_ids is not None and not torch.equal(enc["input_ids"], expected_ids.cpu()):
+        raise PromptFormatError("task-span tokenisation disagrees with the preprocessor's tokens")
+    offsets = enc["offset_mapping"]  # [B, L, 2] character spans; (0, 0) for special/pad tokens
+    spans = torch.tensor([task_char_span(p) for p in prompts])
+    start, end = offsets[..., 0], offsets[..., 1]
+    inside = (start >= spans[:, None, 0]) & (end <= spans[:, None, 1]) & (end > start)
+    return inside & enc["attention_mask"].bool()
