@@ -54,16 +54,28 @@ def covariance_bias_basis(delta: torch.Tensor, top_k: int = 16, eps: float = 1e-
         raise ValueError(f"unknown CCR solver {solver!r}; expected one of {SOLVERS}")
     d = delta.shape[-1]
     k = min(top_k, d)
-    eye = torch.eye(d, dtype=delta.dtype, device=delta.device)
-    shifted = delta + torch.linalg.matrix_norm(delta, ord="fro")[..., None, None] * eye
+    block = min(d, k + max(4, k // 2))  # oversampling speeds convergence to lambda_k / lambda_(block+1)
     gen = torch.Generator(device="cpu").manual_seed(0)
-    start = torch.randn(d, k, generator=gen, dtype=delta.dtype).to(delta.device)
-    q = start.expand(*delta.shape[:-2], d, k)
+    radius = _spectral_radius(delta, gen)
+    # Shifting by the spectral radius maps every eigenvalue to [0, 2 rho] in order, so the dominant
+    # subspace of the shifted matrix is the most positive one of delta.
+    shifted = delta + radius[..., None] * torch.eye(d, dtype=delta.dtype, device=delta.device)
+    start = torch.randn(d, block, generator=gen, dtype=delta.dtype).to(delta.device)
+    q = start.expand(*delta.shape[:-2], d, block)
     for _ in range(iters):
         q = torch.linalg.qr(shifted @ q).Q
     ritz_vals, ritz_vecs = torch.linalg.eigh(q.transpose(-1, -2) @ delta @ q)
-    scale = torch.linalg.matrix_norm(delta, ord=2)[..., None]
-    return _select_positive(ritz_vals, q @ ritz_vecs, k, eps, scale)
+    return _select_positive(ritz_vals, q @ ritz_vecs, k, eps, radius)
+
+
+def _spectral_radius(delta: torch.Tensor, gen: torch.Generator, iters: int = 12) -> torch.Tensor:
+    """Power-iteration estimate of max|lambda| per matrix ([..., 1])."""
+    x = torch.randn(delta.shape[-1], 1, generator=gen, dtype=delta.dtype).to(delta.device)
+    x = x.expand(*delta.shape[:-2], -1, 1)
+    for _ in range(iters):
+        x = delta @ x
+        x = x / x.norm(dim=-2, keepdim=True).clamp_min(1e-30)
+    return (delta @ x).norm(dim=-2)
 
 
 def remove_bias(features: torch.Tensor, basis: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,7 @@ match; load_policy instead refuses to return anything it did not fully load.
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import logging
@@ -26,6 +27,7 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError
+from safetensors import safe_open
 from safetensors.torch import load_file
 
 from cofact_server.lerobot_policy import CofactPI05Config, CofactPI05Policy
@@ -110,13 +112,36 @@ def build_policy(config: PI05Config) -> PI05Policy:
     return cls(config)
 
 
-def _load_weights(policy: PI05Policy, weights_file: Path) -> None:
+def _read_weights(weights_file: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
     if not weights_file.is_file():
         raise CheckpointError(f"{weights_file.parent}: model.safetensors is missing; refusing to run a randomly initialised model")
     try:
-        state = load_file(str(weights_file))
+        if device == "meta":  # shapes only, from the header
+            with safe_open(str(weights_file), "pt") as f:
+                return {k: torch.empty(f.get_slice(k).get_shape(), device="meta") for k in f.keys()}
+        return load_file(str(weights_file))
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{weights_file}: cannot be read as safetensors ({exc})") from exc
+
+
+def _verify_shapes(config: PI05Config, weights_file: Path) -> None:
+    """Check the file's tensor names and shapes against a shapes-only (meta) build of the model,
+    before spending the time and memory of building the real one."""
+    meta_config = copy.deepcopy(config)
+    meta_config.device = "meta"
+    with torch.device("meta"):
+        meta_policy = build_policy(meta_config)
+    _check_state(meta_policy, _read_weights(weights_file, device="meta"), weights_file, check_missing=False)
+
+
+def _load_weights(policy: PI05Policy, weights_file: Path) -> None:
+    state = _read_weights(weights_file)
+    state = _check_state(policy, state, weights_file, check_missing=True)
+    policy.load_state_dict(state, strict=False)
+
+
+def _check_state(policy: PI05Policy, state: dict[str, torch.Tensor], weights_file: Path,
+                 check_missing: bool) -> dict[str, torch.Tensor]:
     # lerobot's own key migration for older pi0.5 checkpoints (it warns on every vision key), then its "model." prefix.
     logging.disable(logging.WARNING)
     try:
@@ -130,11 +155,12 @@ def _load_weights(policy: PI05Policy, weights_file: Path) -> None:
     if mismatched:
         raise CheckpointError(f"{weights_file}: {len(mismatched)} tensor(s) do not match the configured model, "
                               f"e.g. {mismatched[:3]}; were the model dimensions in config.json changed?")
-    missing, unexpected = policy.load_state_dict(state, strict=False)
-    missing = [k for k in missing if not _is_tied_alias(policy, k, state)]
+    unexpected = [k for k in state if k not in expected]
+    missing = [k for k in expected if k not in state and not _is_tied_alias(policy, k, state)] if check_missing else []
     if missing or unexpected:
         raise CheckpointError(f"{weights_file}: {len(missing)} missing and {len(unexpected)} unexpected tensor(s), "
                               f"e.g. missing {missing[:3]}, unexpected {unexpected[:3]}")
+    return state
 
 
 def _is_tied_alias(policy: PI05Policy, key: str, state: dict[str, torch.Tensor]) -> bool:
@@ -155,6 +181,7 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     config = _read_config(path)
     config.device = device
     config.dtype = dtype or default_dtype(device)
+    _verify_shapes(config, path / "model.safetensors")
     policy = build_policy(config)
     _load_weights(policy, path / "model.safetensors")
     policy.to(device).eval()
