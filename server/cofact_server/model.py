@@ -21,7 +21,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d, resize_with_pad_torch
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from transformers import DynamicCache
 
@@ -111,7 +111,7 @@ class CofactPI05:
         """
         batch: dict[str, Any] = {}
         for key in self.image_keys:
-            batch[key] = torch.stack([_image_tensor(o[key]) for o in observations])
+            batch[key] = torch.stack([_image_tensor(o[key], self.config.image_resolution) for o in observations])
         batch[OBS_STATE] = torch.stack([torch.as_tensor(np.asarray(o[OBS_STATE], dtype=np.float32))
                                         for o in observations])
         batch["task"] = [str(o["task"]) for o in observations]
@@ -245,11 +245,18 @@ def _select_rows(cache: DynamicCache, rows: list[int]) -> DynamicCache:
     return DynamicCache(tuple((layer.keys[idx], layer.values[idx]) for layer in cache.layers))
 
 
-def _image_tensor(image: Any) -> torch.Tensor:
-    """[3, H, W] float32 in [0, 1] from a uint8 [H, W, 3] array or a float [3, H, W] tensor/array."""
-    t = torch.as_tensor(np.asarray(image))
+def _image_tensor(image: Any, resolution: tuple[int, int]) -> torch.Tensor:
+    """[3, H, W] float32 in [0, 1] from a uint8 [H, W, 3] array or a float [3, H, W] tensor/array.
+
+    Resized with padding to the model's resolution here, one image at a time (exactly what lerobot
+    does to a whole batch), so requests with different camera sizes can share a batch.
+    """
+    t = torch.as_tensor(np.array(image, copy=True))
     if t.dtype == torch.uint8:
         t = t.float() / 255.0
     if t.ndim == 3 and t.shape[-1] == 3 and t.shape[0] != 3:
         t = t.permute(2, 0, 1)
-    return t.float().contiguous()
+    t = t.float().contiguous()
+    if tuple(t.shape[1:]) != tuple(resolution):
+        t = resize_with_pad_torch(t[None], *resolution)[0]
+    return t

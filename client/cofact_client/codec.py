@@ -1,0 +1,72 @@
+"""msgpack with numpy arrays, byte-compatible with openpi's `msgpack_numpy` (the openpi wire format).
+
+An ndarray travels as {b"__ndarray__": True, b"data": bytes, b"dtype": dtype.str, b"shape": shape},
+a numpy scalar as {b"__npgeneric__": True, b"data": item, b"dtype": dtype.str}. Object, void and
+complex dtypes are refused in both directions: nothing here can carry pickle.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+_REFUSED_KINDS = ("V", "O", "c")
+
+
+class DecodeError(ValueError):
+    pass
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
+        raise ValueError(f"unsupported dtype {obj.dtype} (object/void/complex arrays are not sent)")
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _unpack_hook(obj: dict) -> Any:
+    if b"__ndarray__" in obj:
+        dtype = _dtype(obj.get(b"dtype"))
+        shape = obj.get(b"shape")
+        data = obj.get(b"data")
+        if not isinstance(data, bytes) or not isinstance(shape, (list, tuple)):
+            raise DecodeError("malformed ndarray: data must be bytes and shape a list")
+        if any(not isinstance(s, int) or s < 0 for s in shape):
+            raise DecodeError(f"malformed ndarray shape {shape}")
+        expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if expected != len(data):
+            raise DecodeError(f"ndarray of shape {tuple(shape)} and dtype {dtype.str} needs {expected} bytes, got {len(data)}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if b"__npgeneric__" in obj:
+        return _dtype(obj.get(b"dtype")).type(obj[b"data"])
+    return obj
+
+
+def _dtype(text: Any) -> np.dtype:
+    try:
+        dtype = np.dtype(text)
+    except TypeError as exc:
+        raise DecodeError(f"unknown dtype {text!r}") from exc
+    if dtype.kind in _REFUSED_KINDS:
+        raise DecodeError(f"refused dtype {dtype} (object/void/complex arrays are not accepted)")
+    return dtype
+
+
+def packb(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_pack_default)
+
+
+def unpackb(data: bytes) -> Any:
+    """Decode one frame; raises DecodeError on anything that is not valid msgpack-numpy."""
+    try:
+        return msgpack.unpackb(data, object_hook=_unpack_hook, strict_map_key=False)
+    except DecodeError:
+        raise
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise DecodeError(f"undecodable msgpack frame ({type(exc).__name__}: {exc})") from exc

@@ -1,0 +1,162 @@
+"""DynamicBatcher: one queue for every connection and transport, one model worker.
+
+A batch closes when it holds max_batch requests or when its oldest request has waited
+max_wait (Triton's max_queue_delay). The model runs in a single worker thread, so the event
+loop keeps serving connections while a batch computes, and the next batch fills meanwhile.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from cofact_server.metrics import ServerMetrics
+from cofact_server.params import CofactParams
+from cofact_server.schema import RequestError
+
+RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
+
+
+@dataclass
+class InferResult:
+    actions: np.ndarray
+    queue_s: float
+    compute_s: float
+    batch_size: int
+
+
+@dataclass
+class _Pending:
+    observation: dict[str, Any]
+    params: CofactParams
+    future: asyncio.Future
+    enqueued: float = field(default_factory=time.perf_counter)
+
+
+class DynamicBatcher:
+    def __init__(self, run_batch: RunBatch, max_batch: int = 16, max_wait_s: float = 0.005,
+                 max_queue: int = 256, metrics: ServerMetrics | None = None):
+        if max_batch < 1:
+            raise ValueError("max_batch must be >= 1")
+        self.run_batch = run_batch
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.max_queue = max_queue
+        self.metrics = metrics or ServerMetrics()
+        self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
+        self._task: asyncio.Task | None = None
+        self._accepting = True
+        self._inflight = 0
+        self._idle = asyncio.Event()
+        self._idle.set()
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._loop(), name="dynamic-batcher")
+
+    @property
+    def queued(self) -> int:
+        return self._queue.qsize()
+
+    @property
+    def inflight(self) -> int:
+        return self._inflight
+
+    async def run_in_worker(self, fn: Callable[[], Any]) -> Any:
+        """Run fn on the model worker thread (for warm-up)."""
+        return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
+
+    async def submit(self, observation: dict[str, Any], params: CofactParams,
+                     timeout_s: float | None = None) -> InferResult:
+        """Queue one request and wait for its own result.
+
+        Raises RequestError with code RESOURCE_EXHAUSTED (queue full), UNAVAILABLE (shutting
+        down) or DEADLINE_EXCEEDED (no result within timeout_s; the request is dropped unrun if
+        it had not reached the model yet).
+        """
+        if not self._accepting:
+            raise RequestError("the server is shutting down", code="UNAVAILABLE")
+        if self._queue.qsize() >= self.max_queue:
+            raise RequestError(f"overloaded: {self._queue.qsize()} requests already queued", code="RESOURCE_EXHAUSTED")
+        pending = _Pending(observation, params, asyncio.get_running_loop().create_future())
+        self._inflight += 1
+        self._idle.clear()
+        self.metrics.inflight.set(self._inflight)
+        self._queue.put_nowait(pending)
+        self.metrics.queued.set(self._queue.qsize())
+        try:
+            return await asyncio.wait_for(pending.future, timeout_s)
+        except asyncio.TimeoutError:
+            raise RequestError(f"no result within the request timeout of {timeout_s:.3g} s",
+                               code="DEADLINE_EXCEEDED") from None
+        finally:
+            self._inflight -= 1
+            self.metrics.inflight.set(self._inflight)
+            if self._inflight == 0:
+                self._idle.set()
+
+    async def _next_batch(self) -> list[_Pending]:
+        batch = [await self._queue.get()]
+        deadline = batch[0].enqueued + self.max_wait_s
+        while len(batch) < self.max_batch:
+            try:
+                batch.append(self._queue.get_nowait())
+                continue
+            except asyncio.QueueEmpty:
+                pass
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                break
+            try:
+                batch.append(await asyncio.wait_for(self._queue.get(), remaining))
+            except asyncio.TimeoutError:
+                break
+        return batch
+
+    async def _loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            batch = await self._next_batch()
+            self.metrics.queued.set(self._queue.qsize())
+            live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
+            if not live:
+                continue
+            start = time.perf_counter()
+            try:
+                results = await loop.run_in_executor(self._executor, self.run_batch,
+                                                     [p.observation for p in live], [p.params for p in live])
+            except Exception as exc:  # the worker isolates per-request failures; this is a worker bug
+                results = [exc] * len(live)
+            compute = time.perf_counter() - start
+            self.metrics.compute_duration.observe(compute)
+            self.metrics.batch_size.observe(len(live))
+            for p, result in zip(live, results):
+                self.metrics.queue_duration.observe(start - p.enqueued)
+                if p.future.done():
+                    continue
+                if isinstance(result, BaseException):
+                    p.future.set_exception(RequestError(f"inference failed: {result}", code="INTERNAL"))
+                else:
+                    p.future.set_result(InferResult(result, start - p.enqueued, compute, len(live)))
+
+    async def drain(self, timeout_s: float = 30.0) -> None:
+        """Stop accepting, then wait until everything accepted has been answered."""
+        self._accepting = False
+        try:
+            await asyncio.wait_for(self._idle.wait(), timeout_s)
+        except asyncio.TimeoutError:
+            pass
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+        self._executor.shutdown(wait=True)

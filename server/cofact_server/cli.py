@@ -1,0 +1,70 @@
+"""`cofact-serve`: the batched CofactVLA inference server."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+
+from cofact_server.params import MODE_CODES, CofactParams, InvalidParams
+from cofact_server.service import Limits
+
+API_KEY_ENV = "COFACT_API_KEY"
+
+
+def _default_device() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cofact-serve", description=__doc__)
+    p.add_argument("--ckpt", default=None, help="pi0.5 checkpoint directory (default: the bundled tiny checkpoint)")
+    p.add_argument("--device", default=None, help="cuda when available, else cpu")
+    p.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
+                   help="bfloat16 on CUDA, float32 on CPU by default")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000, help="websocket (openpi protocol) + HTTP port")
+    p.add_argument("--grpc-port", type=int, default=50051, help="gRPC port (0: any free port, -1: off)")
+    p.add_argument("--max-batch", type=int, default=16, help="requests per model batch (1: serial, like openpi)")
+    p.add_argument("--max-wait-ms", type=float, default=5.0, help="longest wait of a batch's oldest request")
+    p.add_argument("--mode", default="opg", choices=sorted(MODE_CODES), help="default action-level mode")
+    p.add_argument("--gamma", type=float, default=2.0, help="default guidance scale")
+    p.add_argument("--beta", type=float, default=0.15, help="default CCR strength (0: off)")
+    p.add_argument("--api-key", default=os.environ.get(API_KEY_ENV),
+                   help=f"require this key on every transport (default: ${API_KEY_ENV})")
+    p.add_argument("--max-message-mb", type=float, default=8.0, help="largest accepted request")
+    p.add_argument("--max-queue", type=int, default=256, help="queued requests before answering 'overloaded'")
+    p.add_argument("--request-timeout-s", type=float, default=30.0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--ccr-solver", default=None, choices=["eigh", "subspace"])
+    p.add_argument("--key-map", default=None,
+                   help='JSON map of wire keys to checkpoint features, e.g. \'{"observation/image": "observation.images.base_0_rgb"}\'')
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        defaults = CofactParams(mode=args.mode, gamma=args.gamma, beta=args.beta)
+    except InvalidParams as exc:
+        raise SystemExit(f"cofact-serve: {exc}") from exc
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from cofact_server.server import ServeConfig, serve
+
+    cfg = ServeConfig(
+        ckpt=args.ckpt, device=args.device or _default_device(), dtype=args.dtype, host=args.host, port=args.port,
+        grpc_port=args.grpc_port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, defaults=defaults,
+        api_key=args.api_key, threads=args.threads, ccr_solver=args.ccr_solver,
+        wire_keys=json.loads(args.key_map) if args.key_map else None,
+        limits=Limits(int(args.max_message_mb * 1024 * 1024), args.max_queue, args.request_timeout_s))
+    asyncio.run(serve(cfg))
+
+
+if __name__ == "__main__":
+    main()

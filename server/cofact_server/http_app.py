@@ -1,0 +1,97 @@
+"""FastAPI app on one port: the openpi-compatible websocket at "/" plus HTTP health, readiness,
+Prometheus metrics and metadata (all readable with curl)."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from cofact_client.codec import DecodeError, packb, unpackb
+from cofact_server.schema import RequestError
+from cofact_server.service import CofactService
+
+log = logging.getLogger(__name__)
+
+# Close codes: 1008 policy violation (auth), 1013 try again later (not ready / shutting down).
+WS_UNAUTHORIZED, WS_TRY_LATER = 1008, 1013
+
+
+def create_app(service: CofactService) -> FastAPI:
+    app = FastAPI(title="cofact-serve", docs_url=None, redoc_url=None)
+
+    @app.get("/healthz")
+    async def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz")
+    async def readyz():
+        if service.ready:
+            return {"status": "ready", "queued": service.batcher.queued}
+        return JSONResponse({"status": "not ready"}, status_code=503)
+
+    @app.get("/metrics")
+    async def metrics():
+        return Response(service.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/v1/metadata")
+    async def metadata(request: Request):
+        if not service.authorized(request.headers.get("authorization") or request.headers.get("x-api-key")):
+            return JSONResponse({"error": "missing or wrong api key"}, status_code=401)
+        if not service.ready:
+            return JSONResponse({"error": "the model is not ready yet"}, status_code=503)
+        return service.metadata
+
+    @app.websocket("/")
+    async def websocket_policy(ws: WebSocket):
+        await serve_websocket(service, ws)
+
+    return app
+
+
+async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
+    """openpi's protocol: metadata frame, then one msgpack reply per msgpack request; an error
+    is a text frame to this client only, and the session stays open."""
+    if not service.authorized(ws.headers.get("authorization")):
+        service.fail("ws", "UNAUTHENTICATED")
+        await ws.close(code=WS_UNAUTHORIZED, reason="UNAUTHENTICATED: missing or wrong api key")
+        return
+    if not service.ready:
+        await ws.close(code=WS_TRY_LATER, reason="UNAVAILABLE: the model is not ready yet")
+        return
+    await ws.accept()
+    try:
+        await ws.send_bytes(packb(service.metadata))
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            reply = await _answer(service, message)
+            if isinstance(reply, str):
+                await ws.send_text(reply)
+            else:
+                await ws.send_bytes(reply)
+    except (WebSocketDisconnect, RuntimeError):  # the client left; its pending result is dropped
+        return
+
+
+async def _answer(service: CofactService, message: dict) -> bytes | str:
+    """The reply frame for one received frame: msgpack bytes, or an error text "<CODE>: <message>"."""
+    data = message.get("bytes")
+    try:
+        if data is None:
+            raise RequestError("expected a binary msgpack frame, got a text frame")
+        service.check_size(len(data))
+        try:
+            observation = unpackb(data)
+        except DecodeError as exc:
+            raise RequestError(str(exc)) from exc
+    except RequestError as exc:
+        service.fail("ws", exc.code)
+        return f"{exc.code}: {exc}"
+    try:
+        return packb(await service.infer(observation, "ws"))
+    except RequestError as exc:  # counted by the service
+        return f"{exc.code}: {exc}"

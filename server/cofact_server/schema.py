@@ -1,0 +1,120 @@
+"""Checking one decoded request against what the checkpoint needs, before it is queued.
+
+Every problem is a RequestError naming the field; nothing here touches the model, so a bad
+request costs its sender an error and nobody else anything.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from cofact_server.params import CofactParams, InvalidParams
+
+PROMPT_KEY = "prompt"
+COFACT_KEY = "cofact"
+MAX_PROMPT_CHARS = 2000
+MAX_IMAGE_SIDE = 4096
+
+
+class RequestError(ValueError):
+    """A request that cannot be served as sent. `code` is the gRPC status name it maps to."""
+
+    def __init__(self, message: str, code: str = "INVALID_ARGUMENT"):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """What a request must carry: wire keys mapped onto the checkpoint's input features."""
+
+    image_keys: dict[str, str]  # wire key -> image feature key
+    state_key: tuple[str, str]  # (wire key, feature key)
+    state_dim: int
+
+    @property
+    def wire_keys(self) -> dict[str, str]:
+        return {**self.image_keys, self.state_key[0]: self.state_key[1]}
+
+    @classmethod
+    def for_checkpoint(cls, image_features: list[str], state_dim: int,
+                       wire_keys: Mapping[str, str] | None = None) -> "InputSpec":
+        """Default mapping: openpi's LIBERO keys onto the checkpoint's first two cameras and its state."""
+        if not wire_keys:
+            names = ["observation/image", "observation/wrist_image"] + [f"observation/image_{i}" for i in
+                                                                          range(2, len(image_features))]
+            wire_keys = {**dict(zip(names, image_features)), "observation/state": "observation.state"}
+        images = {w: f for w, f in wire_keys.items() if f in image_features}
+        missing = set(image_features) - set(images.values())
+        if missing:
+            raise ValueError(f"the wire key mapping leaves image features {sorted(missing)} unfed")
+        states = [(w, f) for w, f in wire_keys.items() if f == "observation.state"]
+        if len(states) != 1:
+            raise ValueError("the wire key mapping must name exactly one key for observation.state")
+        return cls(images, states[0], state_dim)
+
+
+def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[dict[str, Any], CofactParams]:
+    """-> (an observation keyed by feature names plus "task", the request's CofactParams)."""
+    if not isinstance(obs, Mapping):
+        raise RequestError(f"the request must be a map of observation keys, got {type(obs).__name__}")
+    out: dict[str, Any] = {}
+    for wire, feature in spec.image_keys.items():
+        out[feature] = _image(wire, obs.get(wire))
+    wire, feature = spec.state_key
+    out[feature] = _state(wire, obs.get(wire), spec.state_dim)
+    out["task"] = _prompt(obs.get(PROMPT_KEY))
+    overrides = obs.get(COFACT_KEY)
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise RequestError(f"{COFACT_KEY}: expected a map of mode/gamma/beta/seed, got {type(overrides).__name__}")
+    try:
+        params = defaults.updated(overrides)
+    except (InvalidParams, TypeError) as exc:
+        raise RequestError(str(exc)) from exc
+    return out, params
+
+
+def _image(key: str, value: Any) -> np.ndarray:
+    if value is None:
+        raise RequestError(f"{key}: missing (an image, uint8 [H, W, 3])")
+    if not isinstance(value, np.ndarray):
+        raise RequestError(f"{key}: expected an ndarray image, got {type(value).__name__}")
+    if value.ndim != 3 or 3 not in (value.shape[0], value.shape[-1]):
+        raise RequestError(f"{key}: expected shape [H, W, 3] or [3, H, W], got {list(value.shape)}")
+    side = value.shape[:2] if value.shape[-1] == 3 else value.shape[1:]
+    if min(side) < 8 or max(side) > MAX_IMAGE_SIDE:
+        raise RequestError(f"{key}: image sides must be between 8 and {MAX_IMAGE_SIDE}, got {list(side)}")
+    if value.dtype == np.uint8:
+        return value
+    if value.dtype in (np.float32, np.float64):
+        if not np.isfinite(value).all() or value.min() < 0.0 or value.max() > 1.0:
+            raise RequestError(f"{key}: float images must be finite and in [0, 1]")
+        return value
+    raise RequestError(f"{key}: expected dtype uint8 (or float32 in [0, 1]), got {value.dtype}")
+
+
+def _state(key: str, value: Any, dim: int) -> np.ndarray:
+    if value is None:
+        raise RequestError(f"{key}: missing (the robot state, {dim} floats)")
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "fiu":
+        raise RequestError(f"{key}: expected numbers, got dtype {arr.dtype}")
+    if arr.shape != (dim,):
+        raise RequestError(f"{key}: expected shape [{dim}], got {list(arr.shape)}")
+    arr = arr.astype(np.float32)
+    if not np.isfinite(arr).all():
+        raise RequestError(f"{key}: contains NaN or inf")
+    return arr
+
+
+def _prompt(value: Any) -> str:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", errors="replace")
+    if not isinstance(value, str) or not value.strip():
+        raise RequestError(f"{PROMPT_KEY}: missing or empty (the language instruction)")
+    if len(value) > MAX_PROMPT_CHARS:
+        raise RequestError(f"{PROMPT_KEY}: longer than {MAX_PROMPT_CHARS} characters")
+    return value

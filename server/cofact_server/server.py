@@ -1,0 +1,132 @@
+"""Assembling and running cofact-serve: load the checkpoint, start the batcher and both
+transports on one event loop, drain on SIGTERM."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass, field
+
+import torch
+import uvicorn
+
+from cofact_server.batcher import DynamicBatcher
+from cofact_server.checkpoint import load_policy
+from cofact_server.grpc_transport import create_grpc_server
+from cofact_server.http_app import create_app
+from cofact_server.lerobot_policy import CofactPI05Config
+from cofact_server.metrics import ServerMetrics
+from cofact_server.model import CCRSettings, CofactPI05
+from cofact_server.params import CofactParams
+from cofact_server.schema import InputSpec
+from cofact_server.service import CofactService, Limits
+from cofact_server.worker import PolicyWorker
+
+log = logging.getLogger("cofact_server")
+
+
+@dataclass
+class ServeConfig:
+    ckpt: str | None = None
+    device: str = "cpu"
+    dtype: str | None = None
+    host: str = "127.0.0.1"
+    port: int = 8000
+    grpc_port: int = 50051  # 0 picks a free port; -1 disables gRPC
+    max_batch: int = 16
+    max_wait_ms: float = 5.0
+    defaults: CofactParams = field(default_factory=CofactParams)
+    api_key: str | None = None
+    limits: Limits = field(default_factory=Limits)
+    threads: int | None = None
+    ccr_solver: str | None = None
+    wire_keys: dict[str, str] | None = None
+    drain_timeout_s: float = 30.0
+
+
+def build_worker(cfg: ServeConfig) -> PolicyWorker:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype)
+    engine = CofactPI05(loaded)
+    if cfg.ccr_solver:
+        engine.ccr = CCRSettings(engine.ccr.layers, engine.ccr.top_k, engine.ccr.eps, cfg.ccr_solver)
+    pc = loaded.policy.config
+    wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
+    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys)
+    return PolicyWorker(engine, spec, cfg.defaults)
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn that, on the first SIGINT/SIGTERM, drains the batcher before it stops."""
+
+    def __init__(self, config: uvicorn.Config, loop: asyncio.AbstractEventLoop, on_first_exit):
+        super().__init__(config)
+        self._loop = loop
+        self._on_first_exit = on_first_exit
+        self._draining = False
+
+    def handle_exit(self, sig, frame) -> None:
+        if self._draining or not self.started:  # a second signal, or one during start-up: stop now
+            return super().handle_exit(sig, frame)
+        self._draining = True
+        self._loop.call_soon_threadsafe(self._on_first_exit)
+
+
+async def serve(cfg: ServeConfig) -> None:
+    metrics = ServerMetrics()
+    # The service exists before the model does, so /healthz and /readyz answer while it loads.
+    service = CofactService(None, None, cfg.defaults, {}, metrics, cfg.limits, cfg.api_key)  # type: ignore[arg-type]
+    app = create_app(service)
+    # websockets' own frame limit sits above ours, so an oversized frame still gets a clear error frame.
+    ucfg = uvicorn.Config(app, host=cfg.host, port=cfg.port, log_level="warning", ws="websockets-sansio",
+                          ws_max_size=4 * cfg.limits.max_message_bytes, lifespan="off",
+                          timeout_graceful_shutdown=5)
+    grpc_server, grpc_port = (None, None)
+    if cfg.grpc_port >= 0:
+        grpc_server, grpc_port = create_grpc_server(service, cfg.host, cfg.grpc_port)
+        await grpc_server.start()
+    loop = asyncio.get_running_loop()
+    drained = asyncio.Event()
+
+    async def drain_then_exit() -> None:
+        log.warning("shutting down: no new requests, finishing %d in flight",
+                    service.batcher.inflight if service.batcher else 0)
+        if service.batcher is not None:
+            await service.batcher.drain(cfg.drain_timeout_s)
+        service.ready = False
+        metrics.ready.set(0)
+        if grpc_server is not None:
+            await grpc_server.stop(grace=2.0)
+        web.should_exit = True
+        drained.set()
+
+    web = _Uvicorn(ucfg, loop, lambda: loop.create_task(drain_then_exit()))
+    web_task = loop.create_task(web.serve())
+    while not web.started and not web_task.done():
+        await asyncio.sleep(0.02)
+    if web_task.done():
+        await web_task  # surfaces the bind error
+        return
+
+    worker = await loop.run_in_executor(None, build_worker, cfg)
+    batcher = DynamicBatcher(worker.run_batch, cfg.max_batch, cfg.max_wait_ms / 1e3, cfg.limits.max_queue, metrics)
+    service.batcher, service.spec, service.metadata = batcher, worker.spec, worker.metadata()
+    warm_s = await batcher.run_in_worker(worker.warmup)  # on the thread that will run every batch
+    batcher.start()
+    metrics.model_info.info({"checkpoint": str(worker.engine.loaded.path), "policy_type": worker.engine.config.type,
+                             "device": str(worker.engine.device),
+                             "dtype": str(next(worker.engine.policy.parameters()).dtype)})
+    service.ready = True
+    metrics.ready.set(1)
+    d = cfg.defaults
+    grpc_where = f"grpc on {cfg.host}:{grpc_port}" if grpc_server is not None else "grpc off"
+    log.warning("cofact-serve ready: %s (%s, %s, %s; warm-up %.2f s) | ws+http on http://%s:%d | %s | "
+                "max_batch=%d max_wait_ms=%g | defaults mode=%s gamma=%g beta=%g | api key %s",
+                worker.engine.loaded.path, worker.engine.config.type, worker.engine.device,
+                next(worker.engine.policy.parameters()).dtype, warm_s, cfg.host, cfg.port, grpc_where,
+                cfg.max_batch, cfg.max_wait_ms, d.mode, d.gamma, d.beta, "required" if cfg.api_key else "not required")
+    await web_task
+    if not drained.is_set() and grpc_server is not None:
+        await grpc_server.stop(grace=1.0)
+    await batcher.close()
