@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # installed without its pins for the compatibility tests (only websockets and msgpack are needed).
 OPENPI_CLIENT := openpi-client==0.1.2
 
-.PHONY: install demo test bench tiny clean
+.PHONY: install demo test bench protos tiny clean
 
 install: $(STAMP)
 
@@ -27,6 +27,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/bench_model.py
+
+# Regenerate the committed gRPC stubs from protos/ (a test checks they match).
+protos: $(STAMP)
+	$(BIN)/python -m grpc_tools.protoc -Iprotos --python_out=client --grpc_python_out=client --pyi_out=client protos/cofact/v1/policy.proto
 
 # Rebuild the bundled tiny checkpoint (random weights, seed 0).
 tiny: $(STAMP)

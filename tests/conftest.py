@@ -46,3 +46,119 @@ def observations(tiny_engine):
 @pytest.fixture(scope="session")
 def make_observations():
     return random_observations
+
+
+# ------------------------------------------------------------------ a real cofact-serve on loopback
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from dataclasses import dataclass
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class RunningServer:
+    proc: subprocess.Popen
+    port: int
+    grpc_port: int
+    log_path: str
+
+    def url(self, path: str) -> str:
+        return f"http://127.0.0.1:{self.port}{path}"
+
+    def get(self, path: str, headers: dict | None = None) -> tuple[int, str]:
+        req = urllib.request.Request(self.url(path), headers=headers or {})
+        try:
+            with urllib.request.urlopen(req, timeout=5) as r:
+                return r.status, r.read().decode()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read().decode()
+
+    def metric(self, name: str) -> float:
+        """Sum of all samples of a metric line prefix in /metrics."""
+        _, text = self.get("/metrics")
+        return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+                   if line.startswith(name) and not line.startswith("#"))
+
+    def log(self) -> str:
+        with open(self.log_path) as f:
+            return f.read()
+
+    def stop(self, sig=signal.SIGTERM, timeout=30) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                return self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                return self.proc.wait()
+        return self.proc.returncode
+
+
+def start_server(tmp_path, *args, port=None, wait=True) -> RunningServer:
+    port = port or free_port()
+    grpc_port = free_port()
+    log_path = str(tmp_path / f"serve-{port}.log")
+    cmd = [sys.executable, "-m", "cofact_server.cli", "--port", str(port), "--grpc-port", str(grpc_port),
+           "--threads", "1", "--device", "cpu", *args]
+    proc = subprocess.Popen(cmd, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
+    server = RunningServer(proc, port, grpc_port, log_path)
+    if wait:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"cofact-serve exited with {proc.returncode}:\n{server.log()}")
+            try:
+                if server.get("/readyz")[0] == 200:
+                    return server
+            except OSError:
+                pass
+            time.sleep(0.2)
+        server.stop(signal.SIGKILL)
+        raise RuntimeError(f"cofact-serve not ready in 90 s:\n{server.log()}")
+    return server
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory):
+    s = start_server(tmp_path_factory.mktemp("server"), "--max-message-mb", "1")
+    yield s
+    s.stop()
+
+
+def libero_observation(seed=0, prompt="put the red cube on the plate"):
+    rng = np.random.default_rng(seed)
+    return {"observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+            "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+            "observation/state": rng.uniform(-1, 1, 8).astype(np.float32),
+            "prompt": prompt}
+
+
+@pytest.fixture(scope="session")
+def make_libero_observation():
+    return libero_observation
+
+
+def as_engine_observation(obs):
+    """The same observation keyed the way the in-process engine takes it."""
+    return {"observation.images.image": obs["observation/image"],
+            "observation.images.wrist_image": obs["observation/wrist_image"],
+            "observation.state": obs["observation/state"], "task": obs["prompt"]}
+
+
+@pytest.fixture(scope="session")
+def to_engine_observation():
+    return as_engine_observation
+
+
+@pytest.fixture(scope="session")
+def launch_server():
+    return start_server

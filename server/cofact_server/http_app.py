@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from cofact_client.codec import DecodeError, packb, unpackb
@@ -14,9 +14,6 @@ from cofact_server.schema import RequestError
 from cofact_server.service import CofactService
 
 log = logging.getLogger(__name__)
-
-# Close codes: 1008 policy violation (auth), 1013 try again later (not ready / shutting down).
-WS_UNAUTHORIZED, WS_TRY_LATER = 1008, 1013
 
 
 def create_app(service: CofactService) -> FastAPI:
@@ -56,10 +53,10 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     is a text frame to this client only, and the session stays open."""
     if not service.authorized(ws.headers.get("authorization")):
         service.fail("ws", "UNAUTHENTICATED")
-        await ws.close(code=WS_UNAUTHORIZED, reason="UNAUTHENTICATED: missing or wrong api key")
+        await _deny(ws, 401, "UNAUTHENTICATED: missing or wrong api key")
         return
     if not service.ready:
-        await ws.close(code=WS_TRY_LATER, reason="UNAVAILABLE: the model is not ready yet")
+        await _deny(ws, 503, "UNAVAILABLE: the model is not ready yet")
         return
     await ws.accept()
     try:
@@ -75,6 +72,14 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
                 await ws.send_bytes(reply)
     except (WebSocketDisconnect, RuntimeError):  # the client left; its pending result is dropped
         return
+
+
+async def _deny(ws: WebSocket, status: int, text: str) -> None:
+    """Refuse the handshake with an HTTP status and a body saying why (plain 403 where unsupported)."""
+    try:
+        await ws.send_denial_response(PlainTextResponse(text, status_code=status))
+    except RuntimeError:
+        await ws.close(code=1008 if status == 401 else 1013, reason=text)
 
 
 async def _answer(service: CofactService, message: dict) -> bytes | str:

@@ -1,0 +1,112 @@
+"""Policy over websocket, speaking openpi's remote-policy protocol (works against openpi servers too)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import websockets.sync.client
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
+
+from cofact_client import codec
+from cofact_client.errors import (
+    ServerUnavailableError,
+    TimeoutError_,
+    UnauthenticatedError,
+    error_from_text,
+)
+
+log = logging.getLogger(__name__)
+
+
+def with_cofact(obs: dict[str, Any], cofact: dict[str, Any]) -> dict[str, Any]:
+    """The observation with per-call CofactVLA overrides merged under its "cofact" key."""
+    overrides = {k: v for k, v in cofact.items() if v is not None}
+    if not overrides:
+        return obs
+    return {**obs, "cofact": {**(obs.get("cofact") or {}), **overrides}}
+
+
+class WebsocketPolicy:
+    def __init__(self, host: str = "127.0.0.1", port: int | None = 8000, api_key: str | None = None,
+                 connect_timeout_s: float = 60.0, recv_timeout_s: float = 30.0, reconnect: bool = True):
+        self._uri = host if host.startswith("ws") else f"ws://{host}"
+        if port is not None:
+            self._uri += f":{port}"
+        self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._connect_timeout_s = connect_timeout_s
+        self._recv_timeout_s = recv_timeout_s
+        self._reconnect = reconnect
+        self._ws: websockets.sync.client.ClientConnection | None = None
+        self._metadata: dict[str, Any] = {}
+        self._connect()
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return self._metadata
+
+    def _connect(self) -> None:
+        """Connect, waiting for the server with exponential backoff up to connect_timeout_s."""
+        deadline = time.monotonic() + self._connect_timeout_s
+        delay, last = 0.05, None
+        while True:
+            try:
+                ws = websockets.sync.client.connect(self._uri, compression=None, max_size=None,
+                                                    additional_headers=self._headers, legacy=True,
+                                                    open_timeout=max(1.0, min(10.0, deadline - time.monotonic())))
+                self._metadata = codec.unpackb(ws.recv(timeout=self._recv_timeout_s))
+                self._ws = ws
+                return
+            except InvalidStatus as exc:
+                if exc.response.status_code == 401:
+                    raise UnauthenticatedError(f"{self._uri}: missing or wrong api key") from exc
+                last = exc
+            except (OSError, InvalidHandshake, ConnectionClosed, TimeoutError) as exc:
+                last = exc
+            if time.monotonic() + delay > deadline:
+                raise ServerUnavailableError(f"no policy server at {self._uri} within {self._connect_timeout_s:g} s "
+                                             f"(last error: {last})")
+            log.info("waiting for %s (%s)", self._uri, last)
+            time.sleep(delay)
+            delay = min(delay * 2, 2.0)
+
+    def infer(self, obs: dict[str, Any], **cofact: Any) -> dict[str, Any]:
+        data = codec.packb(with_cofact(obs, cofact))
+        for attempt in (0, 1):
+            if self._ws is None:
+                self._connect()
+            try:
+                self._ws.send(data)
+                reply = self._ws.recv(timeout=self._recv_timeout_s)
+            except TimeoutError:
+                # a late reply must never be read as the answer to the next request
+                self._drop()
+                raise TimeoutError_(f"no reply from {self._uri} within {self._recv_timeout_s:g} s; session closed") from None
+            except ConnectionClosed as exc:
+                self._drop()
+                if not self._reconnect or attempt:
+                    raise ServerUnavailableError(f"connection to {self._uri} closed ({exc})") from exc
+                log.warning("connection to %s dropped (%s); reconnecting", self._uri, exc)
+                continue
+            if isinstance(reply, str):
+                raise error_from_text(reply)
+            return codec.unpackb(reply)
+        raise AssertionError("unreachable")
+
+    def _drop(self) -> None:
+        if self._ws is not None:
+            try:
+                self._ws.close()
+            except Exception:  # noqa: BLE001  (closing a broken socket)
+                pass
+        self._ws = None
+
+    def close(self) -> None:
+        self._drop()
+
+    def __enter__(self) -> "WebsocketPolicy":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,123 @@
+"""DynamicBatcher scheduling on its own (the run function stands in for the policy worker)."""
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cofact_server.batcher import DynamicBatcher
+from cofact_server.params import CofactParams
+from cofact_server.schema import RequestError
+
+
+def echo_run(delay=0.0, calls=None):
+    def run(observations, params):
+        if calls is not None:
+            calls.append(len(observations))
+        time.sleep(delay)
+        return [np.full((2, 2), o["x"], np.float32) for o in observations]
+    return run
+
+
+def test_concurrent_requests_share_batches_and_get_their_own_results():
+    calls = []
+
+    async def main():
+        b = DynamicBatcher(echo_run(0.05, calls), max_batch=8, max_wait_s=0.02)
+        b.start()
+        results = await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(20)))
+        await b.close()
+        return results
+
+    results = asyncio.run(main())
+    assert [float(r.actions[0, 0]) for r in results] == list(range(20))
+    assert max(calls) == 8 and sum(calls) == 20 and len(calls) <= 4
+
+
+def test_max_batch_one_is_serial():
+    calls = []
+
+    async def main():
+        b = DynamicBatcher(echo_run(0.0, calls), max_batch=1, max_wait_s=0.05)
+        b.start()
+        await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(5)))
+        await b.close()
+
+    asyncio.run(main())
+    assert calls == [1] * 5
+
+
+def test_full_queue_answers_overloaded_at_once():
+    release = threading.Event()
+
+    def blocked(observations, params):
+        release.wait(10)
+        return [np.zeros(1)] * len(observations)
+
+    async def main():
+        b = DynamicBatcher(blocked, max_batch=1, max_wait_s=0.0, max_queue=2)
+        b.start()
+        first = asyncio.ensure_future(b.submit({"x": 0}, CofactParams()))
+        await asyncio.sleep(0.05)  # first is computing
+        queued = [asyncio.ensure_future(b.submit({"x": i}, CofactParams())) for i in (1, 2)]
+        await asyncio.sleep(0.01)
+        t0 = time.perf_counter()
+        with pytest.raises(RequestError) as err:
+            await b.submit({"x": 3}, CofactParams())
+        assert err.value.code == "RESOURCE_EXHAUSTED" and time.perf_counter() - t0 < 0.05
+        release.set()
+        await asyncio.gather(first, *queued)
+        await b.close()
+
+    asyncio.run(main())
+
+
+def test_timed_out_request_is_dropped_before_it_reaches_the_model():
+    calls = []
+
+    async def main():
+        b = DynamicBatcher(echo_run(0.2, calls), max_batch=1, max_wait_s=0.0)
+        b.start()
+        first = asyncio.ensure_future(b.submit({"x": 0}, CofactParams()))
+        await asyncio.sleep(0.02)
+        with pytest.raises(RequestError) as err:
+            await b.submit({"x": 1}, CofactParams(), timeout_s=0.05)
+        assert err.value.code == "DEADLINE_EXCEEDED"
+        await first
+        await asyncio.sleep(0.3)
+        await b.close()
+
+    asyncio.run(main())
+    assert calls == [1]  # the timed-out request never ran
+
+
+def test_one_bad_request_fails_alone():
+    from cofact_server.worker import PolicyWorker
+
+    class Engine:
+        def predict(self, observations, params):
+            if any(o["x"] < 0 for o in observations):
+                raise ValueError("negative x")
+            return np.stack([np.full((2, 2), o["x"], np.float32) for o in observations])
+
+    worker = PolicyWorker(Engine(), spec=None, defaults=CofactParams())
+    out = worker.run_batch([{"x": 1}, {"x": -1}, {"x": 2}], [CofactParams()] * 3)
+    assert float(out[0][0, 0]) == 1 and isinstance(out[1], ValueError) and float(out[2][0, 0]) == 2
+
+
+def test_drain_stops_accepting_and_waits_for_in_flight():
+    async def main():
+        b = DynamicBatcher(echo_run(0.1), max_batch=2, max_wait_s=0.0)
+        b.start()
+        pending = [asyncio.ensure_future(b.submit({"x": i}, CofactParams())) for i in range(3)]
+        await asyncio.sleep(0.01)
+        await b.drain(5)
+        assert all(p.done() and not p.exception() for p in pending)
+        with pytest.raises(RequestError) as err:
+            await b.submit({"x": 9}, CofactParams())
+        assert err.value.code == "UNAVAILABLE"
+        await b.close()
+
+    asyncio.run(main())
