@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams, InvalidParams
 
 
@@ -16,13 +17,15 @@ def batch2(tiny_engine, make_observations):
     return tiny_engine.prepare(make_observations(tiny_engine, 2, seed=3))
 
 
-def test_mode_none_equals_stock_pi05(tiny_engine, batch2):
+@pytest.mark.parametrize("attention, tolerance", [("eager", 0.0), ("sdpa", 1e-5)])
+def test_mode_none_equals_stock_pi05(tiny_engine, batch2, attention, tolerance):
     params = [p("none", 0.0, 0.0, seed=5), p("none", 0.0, 0.0, seed=6)]
     noise = tiny_engine.noise_for(params)
     stock = tiny_engine.model.sample_actions(batch2.images, batch2.image_masks, batch2.tokens, batch2.token_masks,
                                              noise=noise)
-    ours = tiny_engine.sample_actions(batch2, params)
-    assert (stock - ours).abs().max() <= 1e-6
+    engine = CofactPI05(tiny_engine.loaded, prefix_attention=attention)
+    ours = engine.sample_actions(batch2, params)
+    assert (stock - ours).abs().max() <= tolerance  # eager is lerobot's own path: bit-identical
 
 
 def test_counterfactual_rows_equal_stock_run_with_task_masked(tiny_engine, batch2):

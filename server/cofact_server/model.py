@@ -33,6 +33,10 @@ from cofact_server.prompt_mask import task_token_mask
 
 log = logging.getLogger(__name__)
 
+# lerobot runs the prefix with eager attention; SDPA gives the same result (to ~1e-6 in float32) at a
+# fraction of the memory traffic, which is what makes batching pay off. "eager" stays available.
+PREFIX_ATTENTION = ("sdpa", "eager")
+
 
 @dataclass
 class CCRSettings:
@@ -72,7 +76,11 @@ class StepTimings:
 
 
 class CofactPI05:
-    def __init__(self, loaded: LoadedPolicy, ccr_settings: CCRSettings | None = None):
+    def __init__(self, loaded: LoadedPolicy, ccr_settings: CCRSettings | None = None,
+                 prefix_attention: str = "sdpa"):
+        if prefix_attention not in PREFIX_ATTENTION:
+            raise ValueError(f"prefix_attention must be one of {PREFIX_ATTENTION}, got {prefix_attention!r}")
+        self.prefix_attention = prefix_attention
         self.loaded = loaded
         self.policy = loaded.policy
         self.model = loaded.policy.model
@@ -184,7 +192,7 @@ class CofactPI05:
             att_masks = torch.cat([att_masks, att_masks[idx]])
         att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
         position_ids = torch.cumsum(pad_masks, dim=1) - 1
-        self.model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
+        self.model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = self.prefix_attention  # noqa: SLF001
         _, cache = self.model.paligemma_with_expert.forward(
             attention_mask=att_4d, position_ids=position_ids, past_key_values=None,
             inputs_embeds=[embs, None], use_cache=True)
