@@ -7,6 +7,9 @@ STAMP := $(VENV)/.installed
 # openpi-client pins numpy<2, which lerobot cannot use; its code runs on numpy 2, so it is
 # installed without its pins for the compatibility tests (only websockets and msgpack are needed).
 OPENPI_CLIENT := openpi-client==0.1.2
+# hf-libero's declared dependencies are training-only (wandb, robomimic, ...); the environments
+# need only what the project's libero extra lists.
+LIBERO := hf-libero==0.1.4
 
 .PHONY: install demo test bench protos tiny clean
 
@@ -15,8 +18,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[server,dev]"
-	$(BIN)/python -m pip install --quiet --no-deps $(OPENPI_CLIENT)
+	$(BIN)/python -m pip install --quiet -e ".[server,libero,dev]"
+	$(BIN)/python -m pip install --quiet --no-deps $(OPENPI_CLIENT) $(LIBERO)
 	@touch $(STAMP)
 
 demo: $(STAMP)

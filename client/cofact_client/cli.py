@@ -1,0 +1,26 @@
+"""`cofact-client`: the client-side commands. Each subcommand imports its heavy dependencies
+(robosuite, the robot SDKs) only when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="cofact-client", description=__doc__)
+    parser.add_argument("--log-level", default="WARNING")
+    sub = parser.add_subparsers(dest="command", required=True)
+    libero = sub.add_parser("libero", help="evaluate on LIBERO (robosuite, headless)")
+    from cofact_sim import libero_cli  # argument definitions only; the simulator loads in run()
+
+    libero_cli.add_arguments(libero)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper())
+    if args.command == "libero":
+        sys.exit(libero_cli.run(args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Simulator clients of cofact-serve (LIBERO on robosuite)."""
