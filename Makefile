@@ -11,7 +11,7 @@ OPENPI_CLIENT := openpi-client==0.1.2
 # need only what the project's libero extra lists.
 LIBERO := hf-libero==0.1.4
 
-.PHONY: install demo test bench protos tiny clean
+.PHONY: install demo demo-model test bench protos tiny clean
 
 install: $(STAMP)
 
@@ -22,7 +22,12 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/python -m pip install --quiet --no-deps $(OPENPI_CLIENT) $(LIBERO)
 	@touch $(STAMP)
 
+# cofact-serve on the bundled tiny checkpoint + one short LIBERO-goal episode through cofact-client.
 demo: $(STAMP)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m cofact_sim.demo
+
+# In-process inference of the bundled checkpoint: one action chunk per intervention mode.
+demo-model: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/cofact-demo
 
 test: $(STAMP)

@@ -1,0 +1,189 @@
+"""LIBERO client: openpi's conventions, perturbations, and the real CLI end to end against the real server."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from openpi_client import image_tools as openpi_image_tools
+
+from cofact_sim import libero_env as le
+from cofact_sim.perturbations import (
+    CATEGORIES,
+    PerturbationSpec,
+    apply_to_image,
+    apply_to_prompt,
+    apply_to_scene,
+    episode_rng,
+)
+
+
+# ------------------------------------------------------------------ conventions (openpi examples/libero)
+def test_suite_constants_follow_openpi():
+    assert le.MAX_STEPS == {"spatial": 220, "object": 280, "goal": 300, "10": 520, "90": 400}
+    assert le.NUM_WAIT_STEPS == 10 and le.WAIT_ACTION == [0, 0, 0, 0, 0, 0, -1]
+    assert (le.RENDER_SIZE, le.MODEL_IMAGE_SIZE, le.DEFAULT_SEED) == (256, 224, 7)
+    from cofact_sim.libero_cli import add_arguments
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args([])
+    assert (args.replan_steps, args.seed, args.episodes, args.suite) == (5, 7, 50, "goal")
+
+
+def test_images_are_rotated_180_and_resized_with_pad_like_openpi():
+    rng = np.random.default_rng(0)
+    agent = rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    wrist = rng.integers(0, 256, (256, 200, 3), dtype=np.uint8)  # non-square: padding matters
+    a, w = le.camera_images({"agentview_image": agent, "robot0_eye_in_hand_image": wrist})
+    ref_a = openpi_image_tools.resize_with_pad(np.ascontiguousarray(agent[::-1, ::-1]), 224, 224)
+    ref_w = openpi_image_tools.resize_with_pad(np.ascontiguousarray(wrist[::-1, ::-1]), 224, 224)
+    np.testing.assert_array_equal(a, ref_a)
+    np.testing.assert_array_equal(w, ref_w)
+    assert a.shape == (224, 224, 3) and a.dtype == np.uint8
+
+
+def test_state_is_eef_pos_axis_angle_and_gripper():
+    half = np.sqrt(0.5)
+    obs = {"robot0_eef_pos": np.array([0.1, 0.2, 0.3]), "robot0_eef_quat": np.array([half, 0, 0, half]),
+           "robot0_gripper_qpos": np.array([0.04, -0.04])}
+    state = le.robot_state(obs)
+    assert state.shape == (8,) and state.dtype == np.float32
+    np.testing.assert_allclose(state, [0.1, 0.2, 0.3, np.pi / 2, 0, 0, 0.04, -0.04], atol=1e-6)
+    np.testing.assert_allclose(le.quat_to_axis_angle(np.array([0, 0, 0, 1.0])), 0.0)
+
+
+# ------------------------------------------------------------------ perturbations
+@pytest.fixture(scope="module")
+def goal_env():
+    task = le.load_suite("goal")[0]
+    env = le.make_env(task)
+    yield env, task
+    env.close()
+
+
+def scene_state(env):
+    m, d = env.env.sim.model, env.env.sim.data
+    return {name: np.array(getattr(m, name)).copy() for name in
+            ("cam_pos", "cam_quat", "cam_fovy", "light_diffuse", "light_dir", "mat_texid", "mat_rgba")} | \
+        {"qpos": np.array(d.qpos).copy()}
+
+
+SCENE_FIELDS = {"camera": {"cam_pos", "cam_quat", "cam_fovy"}, "light": {"light_diffuse", "light_dir"},
+                "background": {"mat_texid", "mat_rgba"}, "robot": {"qpos"}, "layout": {"qpos"}}
+
+
+@pytest.mark.parametrize("category", sorted(SCENE_FIELDS))
+def test_scene_perturbation_changes_only_its_part_deterministically(goal_env, category):
+    env, task = goal_env
+    spec = PerturbationSpec(category, 1.0)
+
+    def perturbed(seed):
+        env.reset()
+        env.set_init_state(task.init_states[0])
+        before = scene_state(env)
+        apply_to_scene(env, spec, episode_rng(seed, 0, 0, spec))
+        return before, scene_state(env)
+
+    before, after = perturbed(7)
+    changed = {k for k in before if not np.array_equal(before[k], after[k])}
+    assert changed and changed <= SCENE_FIELDS[category]
+    if category in ("robot", "layout"):
+        moved = np.nonzero(~np.isclose(before["qpos"], after["qpos"]))[0]
+        robot_idx = set(np.asarray(env.env.robots[0]._ref_joint_pos_indexes).tolist())
+        assert (set(moved.tolist()) <= robot_idx) == (category == "robot")
+    _, again = perturbed(7)
+    assert all(np.array_equal(after[k], again[k]) for k in after)  # same seed, same scene
+    _, other = perturbed(8)
+    assert any(not np.array_equal(after[k], other[k]) for k in SCENE_FIELDS[category])
+
+
+def test_noise_changes_pixels_deterministically_and_only_for_noise():
+    img = np.full((224, 224, 3), 128, np.uint8)
+    spec = PerturbationSpec("noise", 0.5)
+    a = apply_to_image(img, spec, episode_rng(7, 0, 0, spec))
+    b = apply_to_image(img, spec, episode_rng(7, 0, 0, spec))
+    assert a.shape == img.shape and np.abs(a.astype(int) - 128).mean() > 1
+    np.testing.assert_array_equal(a, b)
+    light = PerturbationSpec("light", 1.0)
+    assert apply_to_image(img, light, episode_rng(7, 0, 0, light)) is img
+
+
+def test_language_paraphrases_deterministically_and_only_for_language():
+    text = "put the bowl on the plate"
+    spec = PerturbationSpec("language", 1.0)
+    outs = {apply_to_prompt(text, spec, episode_rng(7, 0, e, spec)) for e in range(8)}
+    assert text not in outs and len(outs) > 1
+    assert apply_to_prompt(text, spec, episode_rng(7, 0, 3, spec)) == apply_to_prompt(text, spec, episode_rng(7, 0, 3, spec))
+    cam = PerturbationSpec("camera", 1.0)
+    assert apply_to_prompt(text, cam, episode_rng(7, 0, 0, cam)) == text
+
+
+def test_perturb_spec_parsing():
+    assert [s.category for s in PerturbationSpec.parse("all")] == list(CATEGORIES)
+    assert PerturbationSpec.parse("light:0.5") == [PerturbationSpec("light", 0.5)]
+    with pytest.raises(ValueError, match="unknown category"):
+        PerturbationSpec.parse("wind")
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        PerturbationSpec.parse("camera:3")
+
+
+# ------------------------------------------------------------------ the CLI end to end
+def libero_cmd(server, out, *extra):
+    return [sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "goal", "--tasks", "0",
+            "--port", str(server.port), "--out", str(out), "--max-steps", "15", "--wait-s", "30", *extra]
+
+
+def test_cli_runs_an_episode_and_writes_log_summary_plot_video(server, tmp_path):
+    out = tmp_path / "run"
+    done = subprocess.run(libero_cmd(server, out, "--episodes", "1", "--video-dir", str(tmp_path / "videos"),
+                                     "--mode", "opg", "--gamma", "2.0", "--beta", "0.15"),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    for key in ("task", "episode", "success", "steps", "wall_s", "mode", "gamma", "beta", "perturbation", "seed",
+                "status", "prompt", "policy_s", "render_s"):
+        assert key in record
+    assert record["status"] in ("success", "failure") and record["steps"] == 15
+    assert record["prompt"] == "open the middle drawer of the cabinet"  # the env's own instruction
+    assert (record["mode"], record["gamma"], record["beta"], record["seed"]) == ("opg", 2.0, 0.15, 7)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["conditions"]["none"]["episodes"] == 1
+    assert (out / "success_per_task.png").stat().st_size > 1000
+    assert (tmp_path / "videos" / "goal_task00_ep000_none.mp4").stat().st_size > 1000
+    assert "avg" in done.stdout
+
+
+def test_rerun_resumes_after_a_kill_without_repeating_or_losing(server, tmp_path):
+    out = tmp_path / "resume"
+    log = out / "episodes.jsonl"
+    proc = subprocess.Popen(libero_cmd(server, out, "--episodes", "2"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not (log.exists() and log.read_text().count("\n") >= 1):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["episode"] for r in first] == [0]
+    done = subprocess.run(libero_cmd(server, out, "--episodes", "2"), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "1 already in" in done.stdout
+    episodes = sorted(json.loads(line)["episode"] for line in log.read_text().splitlines())
+    assert episodes == [0, 1]
+
+
+def test_unreachable_server_is_a_clear_error(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--port", str(port), "--wait-s", "1",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "cannot reach the policy server" in done.stderr
