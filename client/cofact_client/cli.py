@@ -16,10 +16,16 @@ def main(argv: list[str] | None = None) -> None:
     from cofact_sim import libero_cli  # argument definitions only; the simulator loads in run()
 
     libero_cli.add_arguments(libero)
+    piper = sub.add_parser("piper", help="drive an AgileX PiPer with two RealSense cameras")
+    from cofact_piper import piper_cli
+
+    piper_cli.add_arguments(piper)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper())
     if args.command == "libero":
         sys.exit(libero_cli.run(args))
+    if args.command == "piper":
+        sys.exit(piper_cli.run(args))
 
 
 if __name__ == "__main__":

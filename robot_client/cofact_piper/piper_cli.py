@@ -1,0 +1,166 @@
+"""`cofact-client piper`: run a served policy on an AgileX PiPer with two RealSense cameras."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default=None, help="I, II, III, IV or A-1 .. A-9 (see --list-tasks)")
+    p.add_argument("--instruction", default=None, help="free-text instruction instead of a task id")
+    p.add_argument("--list-tasks", action="store_true")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--transport", default="ws", choices=["ws", "grpc"])
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--can", default="can0", help="CAN interface of the arm")
+    p.add_argument("--virtual-can", action="store_true", help="use python-can's virtual bus (a simulated arm)")
+    p.add_argument("--top-camera", default=None, help="RealSense serial of the overhead camera")
+    p.add_argument("--wrist-camera", default=None, help="RealSense serial of the wrist camera")
+    p.add_argument("--camera-playback", nargs=2, default=None, metavar=("TOP.npz", "WRIST.npz"),
+                   help="play recorded frames instead of live cameras")
+    p.add_argument("--hz", type=float, default=10.0)
+    p.add_argument("--replan-steps", type=int, default=5)
+    p.add_argument("--max-steps", type=int, default=600)
+    p.add_argument("--action-space", default=None, choices=["joint", "eef"],
+                   help="what the checkpoint's actions mean (default: the server's metadata, else joint)")
+    p.add_argument("--mode", default=None)
+    p.add_argument("--gamma", type=float, default=None)
+    p.add_argument("--beta", type=float, default=None)
+    p.add_argument("--max-joint-speed", type=float, default=0.5, help="rad/s")
+    p.add_argument("--max-gripper-speed", type=float, default=0.05, help="m/s")
+    p.add_argument("--enable-timeout-s", type=float, default=5.0)
+    p.add_argument("--no-home", action="store_true", help="start from where the arm is")
+    p.add_argument("--dry-run", action="store_true", help="run everything, send no motion command")
+    p.add_argument("--estop-key", default=None, help="a key that, typed + Enter, sends the emergency stop")
+    p.add_argument("--record", default=None, help="write steps.jsonl and report.json here")
+    p.add_argument("--wait-s", type=float, default=30.0, help="how long to wait for the server at start")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cofact_piper.tasks import HOME_POSE, instruction_for, task_table
+
+    if args.list_tasks:
+        print(task_table())
+        return 0
+    try:
+        instruction = instruction_for(args.task, args.instruction)
+    except ValueError as exc:
+        print(f"cofact-client piper: {exc}", file=sys.stderr)
+        return 2
+    from cofact_client import PolicyError, connect
+    from cofact_piper.arm import ArmError
+    from cofact_piper.cameras import CameraError, RecordedCamera, open_cameras
+    from cofact_piper.control_loop import ControlLoop, LoopConfig
+    from cofact_piper.piper_arm import PiperArm
+    from cofact_piper.safety import SafetyFilter, SafetyLimits
+
+    try:
+        policy = connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
+    except PolicyError as exc:
+        print(f"cofact-client piper: cannot reach the policy server: {exc}", file=sys.stderr)
+        return 2
+    meta = policy.metadata
+    action_space = args.action_space or meta.get("action_space") or "joint"
+    if action_space != "joint":
+        print("cofact-client piper: only the joint action space is driven by this client; the eef space needs "
+              "an inverse-kinematics step the PiPer SDK does not provide", file=sys.stderr)
+        return 2
+    if meta.get("action_dim", 7) < 7:
+        print(f"cofact-client piper: the checkpoint's actions have {meta.get('action_dim')} dims; "
+              "joint control needs 6 joints + gripper", file=sys.stderr)
+        return 2
+    keys = {v: k for k, v in meta.get("observation_keys", {}).items()}
+    cfg = LoopConfig(
+        instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
+        dry_run=args.dry_run, image_size=int(meta.get("image_resolution", [224])[0]),
+        state_dim=int(meta.get("state_dim", 7)),
+        cofact={k: v for k, v in (("mode", args.mode), ("gamma", args.gamma), ("beta", args.beta)) if v is not None})
+    if keys:  # wire keys: the server's first two cameras and its state
+        images = [w for w in meta["observation_keys"] if w not in ("prompt",) and "state" not in w]
+        cfg.wire_keys = {"top": images[0], "wrist": images[1], "state": keys.get("observation.state",
+                                                                                  "observation/state")}
+    try:
+        if args.camera_playback:
+            top, wrist = RecordedCamera(args.camera_playback[0], "top"), RecordedCamera(args.camera_playback[1], "wrist")
+        else:
+            top, wrist = open_cameras(args.top_camera, args.wrist_camera)
+    except CameraError as exc:
+        print(f"cofact-client piper: {exc}", file=sys.stderr)
+        return 2
+
+    arm = PiperArm(args.can, virtual=args.virtual_can)
+    limits = SafetyLimits(max_joint_speed=args.max_joint_speed, max_gripper_speed=args.max_gripper_speed)
+    record_dir = Path(args.record) if args.record else None
+    steps_file = None
+    if record_dir:
+        record_dir.mkdir(parents=True, exist_ok=True)
+        steps_file = (record_dir / "steps.jsonl").open("a")
+    loop = ControlLoop(arm, top, wrist, policy, cfg, SafetyFilter(limits),
+                       recorder=(lambda r: steps_file.write(json.dumps(r) + "\n")) if steps_file else None)
+    estopped = threading.Event()
+
+    def stop(signum, frame):  # stop motion and hold; never de-power
+        loop.stop_requested.set()
+
+    def estop(signum=None, frame=None):
+        estopped.set()
+        loop.stop_requested.set()
+        arm.emergency_stop()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, estop)
+    if args.estop_key:
+        def watch_stdin():
+            for line in sys.stdin:
+                if line.strip() == args.estop_key:
+                    estop()
+                    return
+        threading.Thread(target=watch_stdin, daemon=True).start()
+    try:
+        arm.connect()
+        deadline = time.monotonic() + args.enable_timeout_s
+        while not loop.feedback_fresh(arm.state(), time.monotonic()):
+            if time.monotonic() > deadline:
+                raise ArmError(f"no feedback from the arm on {args.can} within {args.enable_timeout_s:g} s")
+            time.sleep(0.02)
+        state = arm.state()
+        if state.error_code:
+            raise ArmError(f"the arm reports error status {state.error_code:#x}; clear it before starting")
+        if not args.dry_run:
+            arm.enable(args.enable_timeout_s)
+        if not args.no_home:
+            loop.move_to(np.array(HOME_POSE[0]), HOME_POSE[1])
+        print(f"running {instruction!r} at {args.hz:g} Hz for up to {args.max_steps} steps"
+              f"{' (dry run: no motion commands)' if args.dry_run else ''}; Ctrl-C holds and stops", flush=True)
+        report = loop.run()
+    except ArmError as exc:
+        print(f"cofact-client piper: {exc}", file=sys.stderr)
+        return 3
+    finally:
+        if not estopped.is_set() and not args.dry_run:
+            try:
+                arm.hold()  # stopping = holding position, not cutting power
+            except ArmError:
+                pass
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if steps_file:
+            steps_file.close()
+        arm.close()
+        policy.close()
+    if estopped.is_set():
+        report.stopped_by = "emergency stop"
+    summary = {**vars(report), "instruction": instruction, "dry_run": args.dry_run}
+    print(json.dumps(summary, indent=2))
+    if record_dir:
+        (record_dir / "report.json").write_text(json.dumps(summary, indent=2))
+    return 0
