@@ -107,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
     loop = ControlLoop(arm, top, wrist, policy, cfg, SafetyFilter(limits),
                        recorder=(lambda r: steps_file.write(json.dumps(r) + "\n")) if steps_file else None)
     estopped = threading.Event()
+    moving = threading.Event()  # set once the arm is enabled: from then on, stopping means holding
 
     def stop(signum, frame):  # stop motion and hold; never de-power
         loop.stop_requested.set()
@@ -137,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
             raise ArmError(f"the arm reports error status {state.error_code:#x}; clear it before starting")
         if not args.dry_run:
             arm.enable(args.enable_timeout_s)
+            moving.set()
         if not args.no_home:
             loop.move_to(np.array(HOME_POSE[0]), HOME_POSE[1])
         print(f"running {instruction!r} at {args.hz:g} Hz for up to {args.max_steps} steps"
@@ -146,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"cofact-client piper: {exc}", file=sys.stderr)
         return 3
     finally:
-        if not estopped.is_set() and not args.dry_run:
+        if moving.is_set() and not estopped.is_set():
             try:
                 arm.hold()  # stopping = holding position, not cutting power
             except ArmError:

@@ -1,0 +1,160 @@
+"""cofact-client piper against the real server (tiny checkpoint), the real piper-sdk talking to a fake
+arm on python-can's virtual bus, and recorded camera frames."""
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from cofact_piper import piper_cli
+from cofact_piper.arm import JOINT_LIMITS
+from cofact_piper.cameras import RecordedCamera
+from cofact_piper.control_loop import ControlLoop, LoopConfig
+from cofact_piper.fake_piper import FakePiper
+from cofact_piper.piper_arm import PiperArm
+from cofact_piper.safety import SafetyFilter, SafetyLimits
+
+
+@pytest.fixture
+def channel():
+    return f"vcan-{uuid.uuid4().hex[:8]}"  # the SDK keeps one instance per CAN name
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    d = tmp_path_factory.mktemp("frames")
+    rng = np.random.default_rng(0)
+    for name in ("top", "wrist"):
+        np.savez(d / f"{name}.npz", frames=rng.integers(0, 256, (4, 480, 640, 3), dtype=np.uint8))
+    return d
+
+
+def cli_args(server, channel, recordings, *extra):
+    p = argparse.ArgumentParser()
+    piper_cli.add_arguments(p)
+    return p.parse_args(["--task", "IV", "--port", str(server.port), "--can", channel, "--virtual-can",
+                         "--camera-playback", str(recordings / "top.npz"), str(recordings / "wrist.npz"), *extra])
+
+
+def within_limits(targets, limits=SafetyLimits(), dt=0.1):
+    joints = np.array([j for _, j in targets])
+    assert (joints >= JOINT_LIMITS[:, 0] - 1e-3).all() and (joints <= JOINT_LIMITS[:, 1] + 1e-3).all()
+    steps = np.abs(np.diff(joints, axis=0)).max() if len(joints) > 1 else 0.0
+    assert steps <= limits.max_joint_speed * dt + 2e-3  # + the SDK's 0.001-degree rounding
+
+
+def test_fifty_steps_at_10hz_reach_the_arm_inside_the_limits(server, channel, recordings, tmp_path, capsys):
+    with FakePiper(channel) as fake:
+        code = piper_cli.run(cli_args(server, channel, recordings, "--max-steps", "50", "--record", str(tmp_path)))
+    assert code == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["steps"] == 50 and report["chunks"] >= 5 and report["commands_sent"] >= 40
+    assert report["instruction"] == "pick the red cube into the yellow plate"
+    assert len(fake.joint_targets) >= 40 and fake.enabled and fake.disable_count == 0
+    within_limits(fake.joint_targets)
+    steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+    assert len(steps) >= 40 and all(len(s["command"]) == 6 for s in steps)
+    assert "missed_deadlines" in capsys.readouterr().out
+
+
+def test_dry_run_sends_no_motion_frame(server, channel, recordings):
+    with FakePiper(channel) as fake:
+        code = piper_cli.run(cli_args(server, channel, recordings, "--max-steps", "20", "--dry-run"))
+    assert code == 0
+    assert fake.motion_frames == 0 and not fake.joint_targets and fake.disable_count == 0
+
+
+def test_refuses_to_start_when_the_arm_reports_an_error(server, channel, recordings, capsys):
+    with FakePiper(channel, error_code=0x05) as fake:
+        code = piper_cli.run(cli_args(server, channel, recordings, "--max-steps", "5"))
+    assert code == 3 and "error status" in capsys.readouterr().err
+    assert not fake.joint_targets
+
+
+def test_sigint_stops_motion_and_holds_without_depowering(server, channel, recordings, capsys):
+    with FakePiper(channel) as fake:
+        timer = threading.Timer(2.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+        timer.start()
+        code = piper_cli.run(cli_args(server, channel, recordings, "--max-steps", "600", "--no-home"))
+        timer.join()
+        time.sleep(0.1)
+        last_t, last = fake.joint_targets[-1]
+    assert code == 0
+    assert '"stopped_by": "signal"' in capsys.readouterr().out
+    np.testing.assert_allclose(last, fake.joints, atol=0.02)  # the last command: hold where it is
+    assert fake.disable_count == 0 and not fake.estopped
+
+
+def make_loop(arm, server_port, **cfg):
+    from cofact_client.websocket_policy import WebsocketPolicy
+
+    policy = WebsocketPolicy("127.0.0.1", server_port, connect_timeout_s=2.0, recv_timeout_s=5.0)
+    frames = np.random.default_rng(1).integers(0, 256, (2, 240, 320, 3), dtype=np.uint8)
+    return ControlLoop(arm, RecordedCamera(frames), RecordedCamera(frames), policy,
+                       LoopConfig(instruction="pick the red cube into the yellow plate", state_dim=8, **cfg),
+                       SafetyFilter()), policy
+
+
+def test_watchdog_holds_when_the_server_dies(tmp_path, launch_server, channel):
+    srv = launch_server(tmp_path)
+    with FakePiper(channel) as fake:
+        arm = PiperArm(channel, virtual=True)
+        arm.connect()
+        arm.enable(5.0)
+        loop, policy = make_loop(arm, srv.port, max_steps=60, action_deadline_s=0.6)
+        worker = threading.Thread(target=loop.run)
+        worker.start()
+        time.sleep(2.0)
+        assert loop.report.chunks >= 2
+        srv.stop(signal.SIGKILL)
+        killed = time.monotonic()
+        time.sleep(2.0)
+        # held within the action deadline plus one control period, then nothing more was sent
+        recent = [t for t, _ in fake.joint_targets if t > killed]
+        assert not recent or max(recent) <= killed + 0.6 + 0.2
+        np.testing.assert_allclose(fake.joint_targets[-1][1], fake.joints, atol=0.02)
+        loop.stop_requested.set()
+        worker.join(10)
+        policy.close()
+        arm.close()
+    assert loop.report.held_for_stale_actions > 0
+
+
+def test_stale_feedback_stops_commands_until_fresh_again(server, channel):
+    with FakePiper(channel) as fake:
+        arm = PiperArm(channel, virtual=True)
+        arm.connect()
+        arm.enable(5.0)
+        loop, policy = make_loop(arm, server.port, max_steps=80)
+        worker = threading.Thread(target=loop.run)
+        worker.start()
+        time.sleep(1.5)
+        fake.pause_feedback(True)
+        paused = time.monotonic()
+        time.sleep(1.5)
+        during = [t for t, _ in fake.joint_targets if paused + 0.25 + 0.15 < t]
+        fake.pause_feedback(False)
+        time.sleep(1.5)
+        resumed = [t for t, _ in fake.joint_targets if t > paused + 1.6]
+        loop.stop_requested.set()
+        worker.join(10)
+        policy.close()
+        arm.close()
+    assert not during  # nothing sent on stale feedback
+    assert resumed  # commands resume once feedback is fresh
+    assert loop.report.held_for_stale_feedback > 0
+
+
+def test_piper_client_imports_no_torch_and_no_lerobot():
+    code = ("import sys, cofact_piper.piper_cli, cofact_piper.control_loop, cofact_piper.piper_arm, "
+            "cofact_piper.cameras, cofact_piper.safety, cofact_piper.fake_piper; "
+            "bad = [m for m in ('torch', 'lerobot', 'transformers') if m in sys.modules]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
