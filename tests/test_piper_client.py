@@ -158,3 +158,14 @@ def test_piper_client_imports_no_torch_and_no_lerobot():
             "cofact_piper.cameras, cofact_piper.safety, cofact_piper.fake_piper; "
             "bad = [m for m in ('torch', 'lerobot', 'transformers') if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_emergency_stop_signal_sends_the_sdk_estop(server, channel, recordings, capsys):
+    with FakePiper(channel) as fake:
+        timer = threading.Timer(2.0, lambda: os.kill(os.getpid(), signal.SIGUSR1))
+        timer.start()
+        code = piper_cli.run(cli_args(server, channel, recordings, "--max-steps", "600", "--no-home"))
+        timer.join()
+        time.sleep(0.1)
+        assert fake.estopped and fake.disable_count == 0
+    assert code == 0 and '"stopped_by": "emergency stop"' in capsys.readouterr().out
