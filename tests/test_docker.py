@@ -1,0 +1,73 @@
+"""The Docker files cannot be built here (no engine): check what can be checked without building."""
+
+import re
+import shlex
+import tomllib
+from pathlib import Path
+
+import pytest
+import yaml
+
+
+from cofact_server.cli import API_KEY_ENV, parser as serve_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKERFILES = ["docker/server.Dockerfile", "docker/client.Dockerfile"]
+
+
+def instructions(path):
+    text = (ROOT / path).read_text().replace("\\\n", " ")
+    return [(m.group(1).upper(), m.group(2).strip()) for m in re.finditer(r"^\s*([A-Za-z]+)\s+(.*)$", text, re.M)
+            if not m.group(0).lstrip().startswith("#")]
+
+
+def console_scripts():
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+
+
+@pytest.mark.parametrize("path", DOCKERFILES)
+def test_every_copied_path_exists(path):
+    copies = [args.split()[:-1] for op, args in instructions(path) if op == "COPY"]
+    assert copies
+    for sources in copies:
+        for src in sources:
+            assert (ROOT / src).exists(), f"{path}: COPY {src} does not exist"
+
+
+@pytest.mark.parametrize("path", DOCKERFILES)
+def test_entrypoint_is_a_console_script(path):
+    (entry,) = [json_args for op, json_args in instructions(path) if op == "ENTRYPOINT"]
+    program = yaml.safe_load(entry)[0]
+    assert program in console_scripts()
+
+
+def test_server_image_ports_and_health_match_the_cli_defaults():
+    ops = instructions("docker/server.Dockerfile")
+    defaults = serve_parser().parse_args([])
+    exposed = {int(p) for op, args in ops if op == "EXPOSE" for p in args.split()}
+    assert exposed == {defaults.port, defaults.grpc_port}
+    entry = yaml.safe_load(next(a for op, a in ops if op == "ENTRYPOINT"))
+    assert entry[entry.index("--port") + 1] == str(defaults.port)
+    assert entry[entry.index("--grpc-port") + 1] == str(defaults.grpc_port)
+    (health,) = [a for op, a in ops if op == "HEALTHCHECK"]
+    assert f"127.0.0.1:{defaults.port}/healthz" in health
+
+
+def test_client_image_renders_headless():
+    env = " ".join(a for op, a in instructions("docker/client.Dockerfile") if op == "ENV")
+    assert "MUJOCO_GL=egl" in env
+
+
+def test_compose_wires_clients_to_the_server():
+    compose = yaml.safe_load((ROOT / "docker/compose.yaml").read_text())
+    server, client = compose["services"]["server"], compose["services"]["libero"]
+    for svc in (server, client):
+        assert (ROOT / "docker" / svc["build"]["context"] / svc["build"]["dockerfile"]).exists()
+    defaults = serve_parser().parse_args([])
+    assert {p.split(":")[1] for p in server["ports"]} == {str(defaults.port), str(defaults.grpc_port)}
+    assert API_KEY_ENV in server["environment"]  # the variable cofact-serve reads
+    cmd = client["command"]
+    assert cmd[0] == "libero" and cmd[cmd.index("--host") + 1] == "server"
+    assert cmd[cmd.index("--port") + 1] == str(defaults.port)
+    assert client["depends_on"]["server"]["condition"] == "service_healthy"
+    assert "/healthz" in " ".join(server["healthcheck"]["test"])
