@@ -29,6 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video-dir", default=None, help="write an MP4 per episode here")
     p.add_argument("--out", default="out/libero", help="episode log, summary.json and plot go here")
     p.add_argument("--wait-s", type=float, default=60.0, help="how long to wait for the server at start")
+    p.add_argument("--ray", action="store_true", help="run episodes as Ray tasks (--workers: most in flight; "
+                   "default: the cluster's CPUs)")
+    p.add_argument("--ray-address", default=None, help='Ray cluster to join ("auto" for a running one); '
+                   "default: start a local instance")
 
 
 def parse_tasks(text: str, n_tasks: int) -> list[int]:
@@ -50,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from cofact_client import ServerUnavailableError, UnauthenticatedError, connect
     from cofact_sim import libero_env as le
     from cofact_sim.episode_log import EpisodeLog, episode_key, summary_table, write_summary
-    from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs
+    from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray
     from cofact_sim.perturbations import PerturbationSpec
 
     try:
@@ -78,9 +82,10 @@ def run(args: argparse.Namespace) -> int:
     todo = [j for j in jobs if (j.condition, j.task_id, j.episode) not in done]
     (Path(args.out) / "run.json").write_text(json.dumps({"argv": sys.argv[1:], "server": server_meta,
                                                          "config": {**vars(args)}}, indent=2, default=str))
+    where = "Ray" if args.ray else f"{args.workers} worker(s)"
     print(f"LIBERO-{args.suite}: {len(jobs)} episodes ({len(task_ids)} tasks x {args.episodes} x "
           f"{len(conditions)} condition(s)), {len(jobs) - len(todo)} already in {log.path}, {len(todo)} to run "
-          f"on {args.workers} worker(s)", flush=True)
+          f"on {where}", flush=True)
     successes = sum(1 for r in log.records() if r["status"] == "success")
     finished = len(jobs) - len(todo)
     bar = tqdm(total=len(jobs), initial=finished, unit="ep", dynamic_ncols=True)
@@ -98,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        run_jobs(cfg, todo, args.workers, on_record)
+        if args.ray:
+            run_jobs_on_ray(cfg, todo, args.workers if args.workers > 1 else None, on_record, args.ray_address)
+        else:
+            run_jobs(cfg, todo, args.workers, on_record)
     except KeyboardInterrupt:
         bar.close()
         print(f"\ninterrupted: {finished} of {len(jobs)} episodes are in {log.path}; rerun the same command to "
