@@ -72,12 +72,12 @@ class DynamicBatcher:
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
 
     async def submit(self, observation: dict[str, Any], params: CofactParams,
-                     timeout_s: float | None = None) -> InferResult:
+                     timeout_s: float | None = None, session: str | None = None) -> InferResult:
         """Queue one request and wait for its own result.
 
         Raises RequestError with code RESOURCE_EXHAUSTED (queue full), UNAVAILABLE (shutting
         down) or DEADLINE_EXCEEDED (no result within timeout_s; the request is dropped unrun if
-        it had not reached the model yet).
+        it had not reached the model yet). `session` matters only to multi-replica backends.
         """
         if not self._accepting:
             raise RequestError("the server is shutting down", code="UNAVAILABLE")
@@ -151,6 +151,15 @@ class DynamicBatcher:
             await asyncio.wait_for(self._idle.wait(), timeout_s)
         except asyncio.TimeoutError:
             pass
+
+    async def replica_status(self) -> dict[str, dict[str, Any]]:
+        return {}  # one process, no replicas
+
+    async def replica_metrics(self) -> dict[str, bytes]:
+        return {}
+
+    def end_session(self, session: str) -> None:
+        pass
 
     async def close(self) -> None:
         if self._task is not None:

@@ -43,6 +43,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--ccr-solver", default=None, choices=["eigh", "subspace"])
     p.add_argument("--key-map", default=None,
                    help='JSON map of wire keys to checkpoint features, e.g. \'{"observation/image": "observation.images.base_0_rgb"}\'')
+    p.add_argument("--ray", action="store_true", help="serve through Ray Serve replicas (same endpoints here)")
+    p.add_argument("--ray-address", default=None, help='Ray cluster ("auto": a running one; default: start one)')
+    p.add_argument("--replicas", type=int, default=1, help="Ray Serve replicas (the maximum with --autoscale)")
+    p.add_argument("--num-gpus-per-replica", type=float, default=None,
+                   help="GPUs per replica, fractions allowed (default: 1 with --device cuda, else 0)")
+    p.add_argument("--num-cpus-per-replica", type=float, default=1.0)
+    p.add_argument("--autoscale", action="store_true",
+                   help="scale 1..--replicas on ongoing requests (target: one full batch per replica)")
     p.add_argument("--log-level", default="WARNING")
     return p
 
@@ -57,8 +65,12 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from cofact_server.server import ServeConfig, serve
 
+    device = args.device or _default_device()
+    gpus = args.num_gpus_per_replica if args.num_gpus_per_replica is not None else float(device.startswith("cuda"))
     cfg = ServeConfig(
-        ckpt=args.ckpt, device=args.device or _default_device(), dtype=args.dtype, host=args.host, port=args.port,
+        ray=args.ray, ray_address=args.ray_address, replicas=args.replicas, ray_num_gpus=gpus,
+        ray_num_cpus=args.num_cpus_per_replica, ray_autoscale=args.autoscale,
+        ckpt=args.ckpt, device=device, dtype=args.dtype, host=args.host, port=args.port,
         grpc_port=args.grpc_port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, defaults=defaults,
         api_key=args.api_key, threads=args.threads, ccr_solver=args.ccr_solver,
         wire_keys=json.loads(args.key_map) if args.key_map else None,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import uuid
 from typing import Any, AsyncIterator
 
 import grpc
@@ -42,15 +43,15 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             self.service.fail("grpc", "UNAUTHENTICATED")
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong api key")
 
-    async def _infer_one(self, request: policy_pb2.InferRequest,
-                         context: grpc.aio.ServicerContext) -> policy_pb2.InferResponse:
+    async def _infer_one(self, request: policy_pb2.InferRequest, context: grpc.aio.ServicerContext,
+                         session: str | None = None) -> policy_pb2.InferResponse:
         try:
             try:
                 observation = request_to_observation(request)
             except RequestError as exc:
                 self.service.fail("grpc", exc.code)
                 raise
-            reply = await self.service.infer(observation, "grpc")
+            reply = await self.service.infer(observation, "grpc", session)
         except RequestError as exc:
             await context.abort(grpc.StatusCode[exc.code], str(exc))
         timing = reply["server_timing"]
@@ -68,8 +69,12 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
 
     async def StreamInfer(self, request_iterator, context) -> AsyncIterator[policy_pb2.InferResponse]:  # noqa: N802
         await self._check(context)
-        async for request in request_iterator:
-            yield await self._infer_one(request, context)
+        session = uuid.uuid4().hex  # one stream, one replica
+        try:
+            async for request in request_iterator:
+                yield await self._infer_one(request, context, session)
+        finally:
+            self.service.batcher.end_session(session)
 
     async def GetMetadata(self, request, context):  # noqa: N802
         await self._check(context)

@@ -4,6 +4,7 @@ Prometheus metrics and metadata (all readable with curl)."""
 from __future__ import annotations
 
 import logging
+import uuid
 
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
@@ -26,12 +27,13 @@ def create_app(service: CofactService) -> FastAPI:
     @app.get("/readyz")
     async def readyz():
         if service.ready:
-            return {"status": "ready", "queued": service.batcher.queued}
+            replicas = await service.batcher.replica_status()
+            return {"status": "ready", "queued": service.batcher.queued, **({"replicas": replicas} if replicas else {})}
         return JSONResponse({"status": "not ready"}, status_code=503)
 
     @app.get("/metrics")
     async def metrics():
-        return Response(service.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+        return Response(await service.metrics_text(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/v1/metadata")
     async def metadata(request: Request):
@@ -59,19 +61,22 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
         await _deny(ws, 503, "UNAVAILABLE: the model is not ready yet")
         return
     await ws.accept()
+    session = uuid.uuid4().hex  # keeps this connection on one replica of a multi-replica backend
     try:
         await ws.send_bytes(packb(service.metadata))
         while True:
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 return
-            reply = await _answer(service, message)
+            reply = await _answer(service, message, session)
             if isinstance(reply, str):
                 await ws.send_text(reply)
             else:
                 await ws.send_bytes(reply)
     except (WebSocketDisconnect, RuntimeError):  # the client left; its pending result is dropped
         return
+    finally:
+        service.batcher.end_session(session)
 
 
 async def _deny(ws: WebSocket, status: int, text: str) -> None:
@@ -82,7 +87,7 @@ async def _deny(ws: WebSocket, status: int, text: str) -> None:
         await ws.close(code=1008 if status == 401 else 1013, reason=text)
 
 
-async def _answer(service: CofactService, message: dict) -> bytes | str:
+async def _answer(service: CofactService, message: dict, session: str) -> bytes | str:
     """The reply frame for one received frame: msgpack bytes, or an error text "<CODE>: <message>"."""
     data = message.get("bytes")
     try:
@@ -97,6 +102,6 @@ async def _answer(service: CofactService, message: dict) -> bytes | str:
         service.fail("ws", exc.code)
         return f"{exc.code}: {exc}"
     try:
-        return packb(await service.infer(observation, "ws"))
+        return packb(await service.infer(observation, "ws", session))
     except RequestError as exc:  # counted by the service
         return f"{exc.code}: {exc}"

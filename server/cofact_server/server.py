@@ -42,6 +42,13 @@ class ServeConfig:
     ccr_solver: str | None = None
     wire_keys: dict[str, str] | None = None
     drain_timeout_s: float = 30.0
+    # Ray Serve: replicas of the worker + batcher, this process keeps the transports
+    ray: bool = False
+    ray_address: str | None = None
+    replicas: int = 1
+    ray_num_gpus: float = 0.0
+    ray_num_cpus: float = 1.0
+    ray_autoscale: bool = False
 
 
 def build_worker(cfg: ServeConfig) -> PolicyWorker:
@@ -109,23 +116,31 @@ async def serve(cfg: ServeConfig) -> None:
         await web_task  # surfaces the bind error
         return
 
-    worker = await loop.run_in_executor(None, build_worker, cfg)
-    batcher = DynamicBatcher(worker.run_batch, cfg.max_batch, cfg.max_wait_ms / 1e3, cfg.limits.max_queue, metrics)
-    service.batcher, service.spec, service.metadata = batcher, worker.spec, worker.metadata()
-    warm_s = await batcher.run_in_worker(worker.warmup)  # on the thread that will run every batch
-    batcher.start()
-    metrics.model_info.info({"checkpoint": str(worker.engine.loaded.path), "policy_type": worker.engine.config.type,
-                             "device": str(worker.engine.device),
-                             "dtype": str(next(worker.engine.policy.parameters()).dtype)})
+    t0 = loop.time()
+    if cfg.ray:
+        from cofact_server.ray_serve import start_ray_backend
+
+        batcher, spec, metadata = await loop.run_in_executor(None, start_ray_backend, cfg)
+        where = f"{cfg.replicas} Ray Serve replica(s){' (autoscaling)' if cfg.ray_autoscale else ''}"
+    else:
+        worker = await loop.run_in_executor(None, build_worker, cfg)
+        batcher = DynamicBatcher(worker.run_batch, cfg.max_batch, cfg.max_wait_ms / 1e3, cfg.limits.max_queue, metrics)
+        spec, metadata = worker.spec, worker.metadata()
+        await batcher.run_in_worker(worker.warmup)  # on the thread that will run every batch
+        batcher.start()
+        where = "in process"
+    service.batcher, service.spec, service.metadata = batcher, spec, metadata
+    metrics.model_info.info({"checkpoint": metadata["checkpoint"], "policy_type": metadata["policy_type"],
+                             "device": metadata["device"], "backend": where})
     service.ready = True
     metrics.ready.set(1)
     d = cfg.defaults
     grpc_where = f"grpc on {cfg.host}:{grpc_port}" if grpc_server is not None else "grpc off"
-    log.warning("cofact-serve ready: %s (%s, %s, %s; warm-up %.2f s) | ws+http on http://%s:%d | %s | "
+    log.warning("cofact-serve ready: %s (%s on %s, %s; loaded and warmed in %.1f s) | ws+http on http://%s:%d | %s | "
                 "max_batch=%d max_wait_ms=%g | defaults mode=%s gamma=%g beta=%g | api key %s",
-                worker.engine.loaded.path, worker.engine.config.type, worker.engine.device,
-                next(worker.engine.policy.parameters()).dtype, warm_s, cfg.host, cfg.port, grpc_where,
-                cfg.max_batch, cfg.max_wait_ms, d.mode, d.gamma, d.beta, "required" if cfg.api_key else "not required")
+                metadata["checkpoint"], metadata["policy_type"], metadata["device"], where, loop.time() - t0,
+                cfg.host, cfg.port, grpc_where, cfg.max_batch, cfg.max_wait_ms, d.mode, d.gamma, d.beta,
+                "required" if cfg.api_key else "not required")
     await web_task
     if not drained.is_set() and grpc_server is not None:
         await grpc_server.stop(grace=1.0)

@@ -49,14 +49,14 @@ class CofactService:
             raise RequestError(f"message of {n_bytes} bytes exceeds the limit of {self.limits.max_message_bytes} bytes",
                                code="RESOURCE_EXHAUSTED")
 
-    async def infer(self, observation: Any, transport: str) -> dict[str, Any]:
+    async def infer(self, observation: Any, transport: str, session: str | None = None) -> dict[str, Any]:
         """Serve one request: its reply, or a RequestError (already counted in the metrics)."""
         start = time.perf_counter()
         try:
             if not self.ready:
                 raise RequestError("the model is not ready yet", code="UNAVAILABLE")
             features, params = parse_request(self.spec, observation, self.defaults)
-            result = await self.batcher.submit(features, params, self.limits.request_timeout_s)
+            result = await self.batcher.submit(features, params, self.limits.request_timeout_s, session=session)
         except RequestError as exc:
             self.fail(transport, exc.code)
             raise
@@ -69,6 +69,16 @@ class CofactService:
                               "total_ms": total * 1e3, "batch_size": result.batch_size},
             "cofact": {"mode": params.mode, "gamma": params.gamma, "beta": params.beta, "seed": params.seed},
         }
+
+    async def metrics_text(self) -> bytes:
+        """This process's metrics plus, on a multi-replica backend, each replica's."""
+        front = self.metrics.render()
+        replicas = await self.batcher.replica_metrics() if self.batcher is not None else {}
+        if not replicas:
+            return front
+        from cofact_server.ray_serve import merge_metrics
+
+        return merge_metrics(front, replicas)
 
     def fail(self, transport: str, reason: str) -> None:
         self.metrics.request_failure.labels(transport, reason).inc()

@@ -60,4 +60,5 @@ class PolicyWorker:
             "ccr_layers": list(self.engine.ccr.layers),
             "modes": ["none", "opg", "cfg", "add", "sub"],
             "device": str(self.engine.device),
+            "dtype": str(next(self.engine.policy.parameters()).dtype),
         }

@@ -1,0 +1,215 @@
+"""cofact-serve on Ray Serve: the same policy worker and DynamicBatcher in every replica, the same
+websocket/gRPC/HTTP front in the cofact-serve process, so clients cannot tell the difference.
+
+- Unary requests are spread over the replicas by Serve's router; a websocket or StreamInfer
+  session is pinned to one replica through Serve's model multiplexing (the session id is the
+  "model id"), so its requests keep landing where its first one did.
+- A request whose replica dies is retried by the front on another replica (a new pin for its
+  session): clients see at most a slower answer.
+- Replicas post their Prometheus text and readiness to one named actor every second; the front's
+  /metrics merges them (label replica="<id>") and /readyz lists the replicas.
+Ray moves requests between the front and the replicas with its own serialisation, inside the
+cluster; what crosses the network to clients is still only msgpack and protobuf.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+import uuid
+from dataclasses import asdict
+from typing import Any
+
+import ray
+from ray import serve
+
+from cofact_server.batcher import DynamicBatcher, InferResult
+from cofact_server.metrics import ServerMetrics
+from cofact_server.params import CofactParams
+from cofact_server.schema import RequestError
+
+BOARD_NAME, NAMESPACE = "cofact-metrics-board", "cofact"
+APP_NAME = "cofact"
+RETRIES_ON_REPLICA_FAILURE = 3
+
+
+@ray.remote(num_cpus=0)
+class MetricsBoard:
+    """What each replica last said about itself: readiness and its Prometheus text."""
+
+    def __init__(self) -> None:
+        self.replicas: dict[str, dict[str, Any]] = {}
+
+    def post(self, replica: str, ready: bool, text: bytes) -> None:
+        self.replicas[replica] = {"ready": ready, "text": text, "time": time.time()}
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        return self.replicas
+
+
+@serve.deployment(name="PolicyReplica")
+class PolicyReplica:
+    async def __init__(self, cfg) -> None:  # Serve runs it on the replica's event loop
+        from cofact_server.server import build_worker
+
+        self.worker = build_worker(cfg)
+        self.metrics = ServerMetrics()
+        self.replica_id = serve.get_replica_context().replica_id.unique_id
+        self.batcher = DynamicBatcher(self.worker.run_batch, cfg.max_batch, cfg.max_wait_ms / 1e3,
+                                      cfg.limits.max_queue, self.metrics)
+        await self.batcher.run_in_worker(self.worker.warmup)
+        self.batcher.start()
+        self.metrics.ready.set(1)
+        self.board = ray.get_actor(BOARD_NAME, namespace=NAMESPACE)
+        self._reporter = asyncio.get_running_loop().create_task(self._report())
+
+    async def _report(self) -> None:
+        while True:
+            self.board.post.remote(self.replica_id, True, self.metrics.render())
+            await asyncio.sleep(1.0)
+
+    def describe(self) -> tuple[Any, dict[str, Any]]:
+        return self.worker.spec, self.worker.metadata()
+
+    @serve.multiplexed(max_num_models_per_replica=4096)
+    async def pin(self, session: str) -> str:
+        return session  # nothing to load: the pin only steers the router
+
+    async def infer(self, features: dict[str, Any], params: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+        session = serve.get_multiplexed_model_id()
+        if session:
+            await self.pin(session)
+        result = await self.batcher.submit(features, CofactParams(**params), timeout_s)
+        return {"actions": result.actions, "queue_s": result.queue_s, "compute_s": result.compute_s,
+                "batch_size": result.batch_size, "replica": self.replica_id}
+
+
+class RayServeBackend:
+    """Stands where the local DynamicBatcher stands in CofactService."""
+
+    def __init__(self, handle, board, replicas: int, owns_cluster: bool):
+        self.handle, self.board, self.replicas = handle, board, replicas
+        self.owns_cluster = owns_cluster  # started a local Ray instance: stop it on close
+        self._inflight = 0
+        self._accepting = True
+        self._sessions: dict[str, str] = {}
+
+    @property
+    def queued(self) -> int:
+        return 0  # queues live in the replicas (see cofact_queued_requests per replica)
+
+    @property
+    def inflight(self) -> int:
+        return self._inflight
+
+    async def submit(self, features: dict[str, Any], params: CofactParams, timeout_s: float | None = None,
+                     session: str | None = None) -> InferResult:
+        if not self._accepting:
+            raise RequestError("the server is shutting down", code="UNAVAILABLE")
+        self._inflight += 1
+        try:
+            for attempt in range(RETRIES_ON_REPLICA_FAILURE + 1):
+                handle = self.handle
+                if session is not None:
+                    pin = self._sessions.setdefault(session, uuid.uuid4().hex)
+                    handle = handle.options(multiplexed_model_id=pin)
+                try:
+                    out = await asyncio.wait_for(handle.infer.remote(features, asdict(params), timeout_s), timeout_s)
+                    return InferResult(out["actions"], out["queue_s"], out["compute_s"], out["batch_size"])
+                except asyncio.TimeoutError:
+                    raise RequestError(f"no result within the request timeout of {timeout_s:.3g} s",
+                                       code="DEADLINE_EXCEEDED") from None
+                except RequestError:
+                    raise
+                except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,
+                        serve.exceptions.BackPressureError) as exc:  # a replica died: try another
+                    if session is not None:
+                        self._sessions[session] = uuid.uuid4().hex
+                    if attempt == RETRIES_ON_REPLICA_FAILURE:
+                        raise RequestError(f"no replica could serve the request ({exc})", code="UNAVAILABLE") from exc
+                    await asyncio.sleep(0.2 * (attempt + 1))
+                except ray.exceptions.RayTaskError as exc:
+                    cause = exc.as_instanceof_cause()
+                    if isinstance(cause, RequestError):
+                        raise RequestError(str(cause), code=cause.code) from None
+                    raise RequestError(f"inference failed: {cause}", code="INTERNAL") from exc
+        finally:
+            self._inflight -= 1
+        raise AssertionError("unreachable")
+
+    def end_session(self, session: str) -> None:
+        self._sessions.pop(session, None)
+
+    async def drain(self, timeout_s: float = 30.0) -> None:
+        self._accepting = False
+        deadline = time.monotonic() + timeout_s
+        while self._inflight and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+
+    async def replica_status(self) -> dict[str, dict[str, Any]]:
+        snap = await self.board.snapshot.remote()
+        now = time.time()
+        return {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2)}
+                for rid, s in snap.items()}
+
+    async def replica_metrics(self) -> dict[str, bytes]:
+        snap = await self.board.snapshot.remote()
+        now = time.time()
+        return {rid: s["text"] for rid, s in snap.items() if now - s["time"] < 30.0}
+
+    async def close(self) -> None:
+        serve.delete(APP_NAME)
+        if self.owns_cluster:
+            serve.shutdown()
+            ray.shutdown()
+
+
+def start_ray_backend(cfg) -> tuple[RayServeBackend, Any, dict[str, Any]]:
+    """Join (or start) Ray, deploy the replicas, wait until each has loaded and warmed its model."""
+    ray.init(address=cfg.ray_address, namespace=NAMESPACE, include_dashboard=False, log_to_driver=False,
+             ignore_reinit_error=True)
+    board = MetricsBoard.options(name=BOARD_NAME, namespace=NAMESPACE, get_if_exists=True).remote()
+    options: dict[str, Any] = {"ray_actor_options": {"num_gpus": cfg.ray_num_gpus, "num_cpus": cfg.ray_num_cpus},
+                               "max_ongoing_requests": max(2 * cfg.max_batch, 8), "health_check_period_s": 2.0}
+    if cfg.ray_autoscale:
+        # Scale on requests waiting or running per replica: one full batch each is the target.
+        options["autoscaling_config"] = {"min_replicas": 1, "max_replicas": cfg.replicas,
+                                         "target_ongoing_requests": cfg.max_batch, "upscale_delay_s": 5,
+                                         "downscale_delay_s": 60}
+    else:
+        options["num_replicas"] = cfg.replicas
+    handle = serve.run(PolicyReplica.options(**options).bind(cfg), name=APP_NAME, route_prefix=None)  # waits for all
+    spec, metadata = handle.describe.remote().result(timeout_s=60)
+    metadata = {**metadata, "replicas": cfg.replicas, "backend": "ray-serve"}
+    return RayServeBackend(handle, board, cfg.replicas, owns_cluster=cfg.ray_address is None), spec, metadata
+
+
+def merge_metrics(front: bytes, replicas: dict[str, bytes]) -> bytes:
+    """One Prometheus exposition: the front's samples, then each replica's with replica="<id>"."""
+    families: dict[str, list[str]] = {}
+    headers: dict[str, list[str]] = {}
+    for source, text in [(None, front), *replicas.items()]:
+        family = None
+        for line in text.decode().splitlines():
+            if line.startswith("# HELP ") or line.startswith("# TYPE "):
+                family = line.split()[2]
+                if line.startswith("# TYPE ") or family not in headers:
+                    headers.setdefault(family, [])
+                    if line not in headers[family]:
+                        headers[family].append(line)
+                families.setdefault(family, [])
+                continue
+            if not line or family is None:
+                continue
+            if source is not None:
+                name, brace, rest = line.partition("{")
+                if brace:
+                    line = f'{name}{{replica="{source}",{rest}'
+                else:
+                    name, _, value = line.partition(" ")
+                    line = f'{name}{{replica="{source}"}} {value}'
+            families[family].append(line)
+    out = []
+    for family, samples in families.items():
+        out += headers.get(family, []) + samples
+    return ("\n".join(out) + "\n").encode()
