@@ -21,18 +21,23 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_serve import Server  # noqa: E402  (same directory)
 
-from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs  # noqa: E402
+from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray  # noqa: E402
 
 
-def measure(port: int, workers: int, episodes: int, max_steps: int, suite: str) -> dict:
+def measure(port: int, workers: int, episodes: int, max_steps: int, suite: str, on_ray: bool = False) -> dict:
     cfg = RunConfig(suite=suite, port=port, max_steps=max_steps)
     jobs = [EpisodeJob(task_id=i % 2, episode=i // 2, perturbation=None) for i in range(episodes)]
     jobs.sort(key=lambda j: j.task_id)
     records: list[dict] = []
     t0 = time.perf_counter()
-    run_jobs(cfg, jobs, workers, lambda r: (records.append(r), print(f"    episode {len(records)}/{episodes} "
-                                                                     f"({r['status']}, {r.get('wall_s', 0):.1f} s)",
-                                                                     flush=True)))
+    def on_record(r: dict) -> None:
+        records.append(r)
+        print(f"    episode {len(records)}/{episodes} ({r['status']}, {r.get('wall_s', 0):.1f} s)", flush=True)
+
+    if on_ray:
+        run_jobs_on_ray(cfg, jobs, workers, on_record)
+    else:
+        run_jobs(cfg, jobs, workers, on_record)
     wall = time.perf_counter() - t0
     errors = [r for r in records if r["status"] == "error"]
     if errors:
@@ -55,6 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ckpt", default=None)
     p.add_argument("--threads", type=int, default=1, help="server torch threads")
     p.add_argument("--max-wait-ms", type=float, default=5.0)
+    p.add_argument("--ray", action="store_true", help="run the episodes as Ray tasks (a local Ray instance)")
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     args = p.parse_args(argv)
     server = Server(16, args)
@@ -62,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         for workers in (1, 2):
             print(f"  {workers} worker(s): {args.episodes} episodes of {args.max_steps} steps", flush=True)
-            rows.append(measure(server.port, workers, args.episodes, args.max_steps, args.suite))
+            rows.append(measure(server.port, workers, args.episodes, args.max_steps, args.suite, args.ray))
     finally:
         server.stop()
     print(f"\n{'workers':>7} | {'env steps/s':>11} | {'episodes/h':>10} | {'render':>6} | {'policy':>6} | {'rest':>6}")
@@ -72,7 +78,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"2 workers / 1 worker: {rows[1]['env_steps_per_s'] / rows[0]['env_steps_per_s']:.2f}x env steps/s "
           f"(episode wall time includes env creation and reset; server on {args.device}, {args.threads} thread(s))")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_libero.json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=2, default=str))
+    name = "bench_libero_ray" if args.ray else "bench_libero"
+    (args.out / f"{name}.json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=2, default=str))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,8 +95,8 @@ def main(argv: list[str] | None = None) -> None:
     ax.set_xlabel("share of episode wall time")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(args.out / "bench_libero.png", dpi=120)
-    print(f"wrote {args.out / 'bench_libero.json'} and bench_libero.png")
+    fig.savefig(args.out / f"{name}.png", dpi=120)
+    print(f"wrote {args.out / name}.json and {name}.png ({'Ray tasks' if args.ray else 'worker processes'})")
 
 
 if __name__ == "__main__":

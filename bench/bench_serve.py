@@ -46,13 +46,15 @@ def observation(seed: int) -> dict:
 
 
 class Server:
-    def __init__(self, max_batch: int, args):
+    def __init__(self, max_batch: int, args, replicas: int | None = None):
         self.port, self.grpc_port = free_port(), free_port()
         cmd = [sys.executable, "-m", "cofact_server.cli", "--port", str(self.port), "--grpc-port",
                str(self.grpc_port), "--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms),
                "--device", args.device, "--threads", str(args.threads), "--max-queue", "1024"]
         if args.ckpt:
             cmd += ["--ckpt", args.ckpt]
+        if replicas:
+            cmd += ["--ray", "--replicas", str(replicas), "--num-cpus-per-replica", "0.5"]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
@@ -158,8 +160,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=6.0, help="measured seconds per point")
     parser.add_argument("--max-wait-ms", type=float, default=5.0)
     parser.add_argument("--overhead-repeats", type=int, default=15)
+    parser.add_argument("--ray-replicas", action="store_true",
+                        help="instead: 2 Ray Serve replicas against 1 (both --max-batch 16) at --clients")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     args = parser.parse_args(argv)
+    if args.ray_replicas:
+        return compare_replicas(args)
     counts = [int(c) for c in args.clients.split(",")]
     print(f"cofact-serve load test: device {args.device}, server torch threads {args.threads}, "
           f"{args.seconds:g} s per point, clients {counts}", flush=True)
@@ -193,6 +199,25 @@ def main(argv: list[str] | None = None) -> None:
                                                            "results": results, "overhead": overhead}, indent=2))
     _plot(results, args.out / "bench_serve.png", args)
     print(f"wrote {args.out / 'bench_serve.json'} and bench_serve.png")
+
+
+def compare_replicas(args) -> None:
+    counts = [int(c) for c in args.clients.split(",")] if args.clients != "1,4,8,16" else [8]
+    print(f"Ray Serve replicas: device {args.device}, {args.threads} torch thread(s) per replica, clients {counts}")
+    rows = {}
+    for replicas in (1, 2):
+        server = Server(16, args, replicas=replicas)
+        try:
+            rows[replicas] = [load(server.port, n, args.seconds) for n in counts]
+        finally:
+            server.stop()
+        for row in rows[replicas]:
+            print(f"  {replicas} replica(s) | {row['clients']:>2} clients | {row['throughput_rps']:6.2f} req/s | "
+                  f"p50 {row['p50_ms']:7.1f} ms | p99 {row['p99_ms']:7.1f} ms | mean batch {row['mean_batch']:.2f}")
+    for one, two in zip(rows[1], rows[2]):
+        print(f"{one['clients']} clients: 2 replicas / 1 replica = {two['throughput_rps'] / one['throughput_rps']:.2f}x")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_serve_ray.json").write_text(json.dumps({"rows": rows, "device": args.device}, indent=2))
 
 
 def _plot(results, path: Path, args) -> None:
