@@ -13,14 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import socket
 import statistics
 import subprocess
-import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -29,12 +25,7 @@ import numpy as np
 
 from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.websocket_policy import WebsocketPolicy
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from cofact_server.launch import start_server
 
 
 def observation(seed: int) -> dict:
@@ -45,32 +36,15 @@ def observation(seed: int) -> dict:
             "prompt": "put the red cube on the plate"}
 
 
-class Server:
-    def __init__(self, max_batch: int, args, replicas: int | None = None):
-        self.port, self.grpc_port = free_port(), free_port()
-        cmd = [sys.executable, "-m", "cofact_server.cli", "--port", str(self.port), "--grpc-port",
-               str(self.grpc_port), "--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms),
-               "--device", args.device, "--threads", str(args.threads), "--max-queue", "1024"]
-        if args.ckpt:
-            cmd += ["--ckpt", args.ckpt]
-        if replicas:
-            cmd += ["--ray", "--replicas", str(replicas), "--num-cpus-per-replica", "0.5"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"cofact-serve failed: {self.proc.stderr.read()}")
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/readyz", timeout=2) as r:
-                    if r.status == 200:
-                        return
-            except OSError:
-                time.sleep(0.3)
-        raise RuntimeError("cofact-serve did not become ready")
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(60)
+def Server(max_batch: int, args, replicas: int | None = None):  # noqa: N802  (reads like the class it returns)
+    """A cofact-serve child process for this benchmark, ready."""
+    extra = ["--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms), "--device", args.device,
+             "--threads", str(args.threads), "--max-queue", "1024"]
+    if args.ckpt:
+        extra += ["--ckpt", args.ckpt]
+    if replicas:
+        extra += ["--ray", "--replicas", str(replicas), "--num-cpus-per-replica", "0.5"]
+    return start_server(*extra, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
 
 
 def load(port: int, clients: int, seconds: float, warmup_s: float = 1.0) -> dict:

@@ -50,7 +50,6 @@ def make_observations():
 
 # ------------------------------------------------------------------ a real cofact-serve on loopback
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -58,10 +57,7 @@ import urllib.request
 from dataclasses import dataclass
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from cofact_server.launch import free_port  # noqa: E402
 
 
 @dataclass
