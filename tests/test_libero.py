@@ -187,3 +187,22 @@ def test_unreachable_server_is_a_clear_error(tmp_path):
     done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--port", str(port), "--wait-s", "1",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "cannot reach the policy server" in done.stderr
+
+
+def test_episode_whose_server_call_fails_is_recorded_as_an_error(tmp_path, launch_server):
+    srv = launch_server(tmp_path)
+    out = tmp_path / "err"
+    log = out / "episodes.jsonl"
+    proc = subprocess.Popen(libero_cmd(srv, out, "--episodes", "2", "--wait-s", "3"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not (log.exists() and log.read_text().count("\n") >= 1):
+        time.sleep(0.2)
+    srv.stop(signal.SIGKILL)  # the server is gone for the second episode
+    output, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, output[-2000:]
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["status"] for r in records][0] in ("success", "failure")
+    assert records[1]["status"] == "error" and "ServerUnavailable" in records[1]["error"]
+    summary = json.loads((out / "summary.json").read_text())["conditions"]["none"]
+    assert summary["errors"] == 1 and summary["episodes"] == 1  # an error is neither success nor failure
