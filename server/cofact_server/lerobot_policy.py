@@ -104,8 +104,6 @@ class CofactPI05Config(PI05Config):
     ccr_top_k: int = 16
     ccr_eps: float = 1e-3
     ccr_solver: str = "eigh"
-    # Probability of training a sample with its task masked, so the counterfactual branch is in distribution.
-    language_dropout: float = 0.0
     # Observation keys of the openpi wire format -> this checkpoint's input features.
     wire_keys: dict[str, str] = field(default_factory=dict)
 
