@@ -102,13 +102,17 @@ def transport_overhead(server: Server, args, repeats: int) -> dict:
                  "observation.state": obs["observation/state"], "task": obs["prompt"]}
     params = [CofactParams(seed=0)]
 
-    def median_of(fn) -> float:
+    wire = {"ws": [], "grpc": []}  # per call: round trip minus the server's own time for it
+
+    def median_of(fn, transport: str | None = None) -> float:
         fn()
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fn()
+            reply = fn()
             ts.append(time.perf_counter() - t0)
+            if transport:
+                wire[transport].append(ts[-1] - reply["server_timing"]["total_ms"] / 1e3)
         return statistics.median(ts)
 
     # interleave so that drift in machine load hits all three alike
@@ -116,13 +120,14 @@ def transport_overhead(server: Server, args, repeats: int) -> dict:
     with WebsocketPolicy("127.0.0.1", server.port) as ws, GrpcPolicy("127.0.0.1", server.grpc_port) as gp:
         for _ in range(3):
             local.append(median_of(lambda: engine.predict([local_obs], params)))
-            ws_rtt.append(median_of(lambda: ws.infer(obs, seed=0)))
-            grpc_rtt.append(median_of(lambda: gp.infer(obs, seed=0)))
+            ws_rtt.append(median_of(lambda: ws.infer(obs, seed=0), "ws"))
+            grpc_rtt.append(median_of(lambda: gp.infer(obs, seed=0), "grpc"))
     m = statistics.median(local)
     return {"in_process_ms": m * 1e3, "ws_rtt_ms": statistics.median(ws_rtt) * 1e3,
             "grpc_rtt_ms": statistics.median(grpc_rtt) * 1e3,
             "ws_overhead_ms": (statistics.median(ws_rtt) - m) * 1e3,
-            "grpc_overhead_ms": (statistics.median(grpc_rtt) - m) * 1e3}
+            "grpc_overhead_ms": (statistics.median(grpc_rtt) - m) * 1e3,
+            "ws_wire_ms": statistics.median(wire["ws"]) * 1e3, "grpc_wire_ms": statistics.median(wire["grpc"]) * 1e3}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -167,7 +172,9 @@ def main(argv: list[str] | None = None) -> None:
               f"{b['mean_batch']:10.2f}")
     print(f"\ntransport overhead at batch 1 (median): in-process model call {overhead['in_process_ms']:.1f} ms, "
           f"websocket round trip {overhead['ws_rtt_ms']:.1f} ms (+{overhead['ws_overhead_ms']:.1f} ms), "
-          f"gRPC round trip {overhead['grpc_rtt_ms']:.1f} ms (+{overhead['grpc_overhead_ms']:.1f} ms)")
+          f"gRPC round trip {overhead['grpc_rtt_ms']:.1f} ms (+{overhead['grpc_overhead_ms']:.1f} ms)\n"
+          f"per call, round trip minus the server's own time (codec + wire): websocket {overhead['ws_wire_ms']:.2f} ms, "
+          f"gRPC {overhead['grpc_wire_ms']:.2f} ms")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_serve.json").write_text(json.dumps({"device": args.device, "threads": args.threads,
                                                            "results": results, "overhead": overhead}, indent=2))
