@@ -1,7 +1,6 @@
 """The Docker files cannot be built here (no engine): check what can be checked without building."""
 
 import re
-import shlex
 import tomllib
 from pathlib import Path
 

@@ -4,8 +4,6 @@ import signal
 import threading
 import time
 
-import grpc
-import numpy as np
 import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 

@@ -9,7 +9,7 @@ import websockets.sync.client
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from cofact_client import InvalidRequestError, OverloadedError, TimeoutError_
+from cofact_client import InvalidRequestError, TimeoutError_
 from cofact_client.websocket_policy import WebsocketPolicy
 from cofact_server.params import CofactParams
 
