@@ -16,6 +16,10 @@ def main(argv: list[str] | None = None) -> None:
     from cofact_sim import libero_cli  # argument definitions only; the simulator loads in run()
 
     libero_cli.add_arguments(libero)
+    reach = sub.add_parser("reach", help="evaluate in the confounded 2-D reaching world")
+    from cofact_sim import reach_cli
+
+    reach_cli.add_arguments(reach)
     piper = sub.add_parser("piper", help="drive an AgileX PiPer with two RealSense cameras")
     from cofact_piper import piper_cli
 
@@ -24,6 +28,8 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=args.log_level.upper())
     if args.command == "libero":
         sys.exit(libero_cli.run(args))
+    if args.command == "reach":
+        sys.exit(reach_cli.run(args))
     if args.command == "piper":
         sys.exit(piper_cli.run(args))
 

@@ -1,0 +1,178 @@
+"""`cofact-client reach`: closed-loop evaluation in the confounded reaching world through the server.
+
+Observations follow the server's metadata: the top-down image goes to every image key (resized with
+padding to the checkpoint's resolution) and the gripper position, zero-padded, is the state; the first
+two action dimensions are the gripper's move. Splits are reported as conditions in the summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cofact_sim.reach_world import CONFOUNDERS, SPLITS
+
+    p.add_argument("--split", action="append", default=None, choices=[s for s in SPLITS if s != "train"],
+                   help="evaluation split (repeatable; default: conflict)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per split")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--transport", default="ws", choices=["ws", "grpc"])
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--workers", type=int, default=1, help="concurrent episodes, each its own connection")
+    p.add_argument("--mode", default=None)
+    p.add_argument("--gamma", type=float, default=None)
+    p.add_argument("--beta", type=float, default=None)
+    p.add_argument("--replan-steps", type=int, default=5)
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--n-objects", type=int, default=3)
+    p.add_argument("--confounder", default="size", choices=CONFOUNDERS)
+    p.add_argument("--salience", type=float, default=0.8)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--colour-and-shape", action="store_true", help='instructions like "move to the red square"')
+    p.add_argument("--out", default="out/reach")
+    p.add_argument("--wait-s", type=float, default=60.0)
+    p.add_argument("--ray", action="store_true", help="run episodes as Ray tasks (each its own connection)")
+    p.add_argument("--ray-address", default=None, help='Ray cluster ("auto": a running one; default: local)')
+
+
+def _observation(scene, world, meta: dict[str, Any]) -> dict[str, Any]:
+    from cofact_client.image_tools import resize_with_pad
+    from cofact_sim.reach_world import render
+
+    size = int(meta.get("image_resolution", [world.image_size])[0])
+    image = resize_with_pad(render(scene, world), size, size)
+    keys = [k for k in meta.get("observation_keys", {"observation/image": "", "observation/state": ""})
+            if k != "prompt"]
+    state_key = next((k for k in keys if "state" in k), "observation/state")
+    state = np.zeros(int(meta.get("state_dim", 2)), np.float32)
+    state[:2] = scene.gripper
+    obs = {k: image for k in keys if k != state_key}
+    obs[state_key] = state
+    obs["prompt"] = scene.instruction
+    return obs
+
+
+def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, Any]) -> dict[str, Any]:
+    from cofact_sim.reach_world import sample_scene, step, success
+
+    rng = np.random.default_rng([args.seed, ("aligned", "conflict", "ood", "paraphrase").index(split), episode])
+    scene = sample_scene(world, split, rng)
+    cofact = {k: v for k, v in (("mode", args.mode), ("gamma", args.gamma), ("beta", args.beta)) if v is not None}
+    record: dict[str, Any] = {"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)",
+                              "episode": episode, "condition": split, "prompt": scene.instruction, "seed": args.seed,
+                              "mode": cofact.get("mode"), "gamma": cofact.get("gamma"), "beta": cofact.get("beta")}
+    t0 = time.perf_counter()
+    try:
+        while scene.steps < world.max_steps:
+            chunk = np.asarray(policy.infer(_observation(scene, world, meta), **cofact)["actions"])
+            for action in chunk[: args.replan_steps]:
+                step(scene, action, world)
+                if scene.steps >= world.max_steps:
+                    break
+        status = "success" if success(scene, world) else "failure"
+        error = None
+    except Exception as exc:  # noqa: BLE001  (the policy call failed after the client's retry)
+        status, error = "error", f"{type(exc).__name__}: {exc}"
+    record.update(status=status, success=status == "success", steps=scene.steps, wall_s=time.perf_counter() - t0,
+                  error=error, target_is_dominant=scene.target == scene.dominant,
+                  final_distance=float(np.linalg.norm(scene.gripper - scene.target_object.position)))
+    return record
+
+
+def _episode_as_ray_task(world, split: str, episode: int, args, meta: dict[str, Any]) -> dict[str, Any]:
+    from cofact_client import connect
+
+    policy = connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
+    try:
+        return run_episode(policy, world, split, episode, args, meta)
+    finally:
+        policy.close()
+
+
+def _run_on_ray(jobs, world, args, meta, on_record) -> None:
+    """Episodes as Ray tasks; only this process writes the log (a retried task is logged once)."""
+    import ray
+
+    ray.init(address=args.ray_address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+    remote = ray.remote(num_cpus=1, max_retries=3)(_episode_as_ray_task)
+    limit = args.workers if args.workers > 1 else max(1, int(ray.cluster_resources().get("CPU", 1)))
+    queue, pending = list(jobs), {}
+    while queue or pending:
+        while queue and len(pending) < limit:
+            split, episode = queue.pop(0)
+            pending[remote.remote(world, split, episode, args, meta)] = (split, episode)
+        (ref,), _ = ray.wait(list(pending), num_returns=1)
+        split, episode = pending.pop(ref)
+        try:
+            on_record(ray.get(ref))
+        except ray.exceptions.RayError as exc:
+            on_record({"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)",
+                       "episode": episode, "condition": split, "status": "error", "success": False, "steps": 0,
+                       "error": f"{type(exc).__name__}: {exc}"[:2000]})
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from cofact_client import PolicyError, connect
+    from cofact_sim.episode_log import EpisodeLog, episode_key, summary_table, write_summary
+    from cofact_sim.reach_world import WorldConfig
+
+    splits = args.split or ["conflict"]
+    world = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
+                        confounder=args.confounder, salience=args.salience)
+    try:
+        probe = connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
+    except PolicyError as exc:
+        print(f"cofact-client reach: cannot reach the policy server: {exc}", file=sys.stderr)
+        return 2
+    meta = probe.metadata
+    probe.close()
+    log = EpisodeLog(Path(args.out))
+    done = log.done()
+    jobs = [(s, e) for s in splits for e in range(args.episodes) if (s, 0, e) not in done]
+    print(f"reach: {len(splits) * args.episodes} episodes ({', '.join(splits)}), {len(done)} already in {log.path}, "
+          f"{len(jobs)} to run on {args.workers} connection(s)", flush=True)
+    local = threading.local()
+    lock = threading.Lock()
+    bar = tqdm(total=len(jobs), unit="ep", dynamic_ncols=True)
+
+    def one(job):
+        if not hasattr(local, "policy"):
+            local.policy = connect(args.host, args.port, args.transport, api_key=args.api_key,
+                                   connect_timeout_s=args.wait_s)
+        result = run_episode(local.policy, world, job[0], job[1], args, meta)
+        with lock:
+            record(result)
+        return result
+
+    def record(r: dict[str, Any]) -> None:
+        log.append(r)
+        bar.update(1)
+
+    try:
+        if args.ray:
+            _run_on_ray(jobs, world, args, meta, record)
+        else:
+            with ThreadPoolExecutor(max(1, args.workers)) as pool:
+                list(pool.map(one, jobs))
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; rerun the same command to resume from {log.path}", file=sys.stderr)
+        return 130
+    finally:
+        bar.close()
+    wanted = {(s, 0, e) for s in splits for e in range(args.episodes)}
+    records = [r for r in log.records() if episode_key(r) in wanted]
+    summary = write_summary(Path(args.out), records, f"reach ({world.confounder} confounder)")
+    print(summary_table(summary))
+    return 0

@@ -1,0 +1,113 @@
+"""The confounded reaching world: splits, confounder, rendering, dynamics and the scripted expert."""
+
+import numpy as np
+import pytest
+
+from cofact_sim import reach_world as rw
+
+
+@pytest.mark.parametrize("confounder", rw.CONFOUNDERS)
+def test_splits_place_the_target_against_or_with_the_dominant_object(confounder):
+    cfg = rw.WorldConfig(confounder=confounder)
+    rng = np.random.default_rng(0)
+    aligned = [rw.sample_scene(cfg, "aligned", rng) for _ in range(50)]
+    conflict = [rw.sample_scene(cfg, "conflict", rng) for _ in range(50)]
+    train = [rw.sample_scene(cfg, "train", rng) for _ in range(400)]
+    assert all(s.target == s.dominant for s in aligned)
+    assert all(s.target != s.dominant for s in conflict)
+    rate = np.mean([s.target == s.dominant for s in train])
+    assert 0.85 < rate < 0.99  # confounder_rate 0.9, plus chance hits of the random 10%
+
+
+def test_instruction_names_the_target_by_its_unique_colour():
+    cfg = rw.WorldConfig()
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        s = rw.sample_scene(cfg, "conflict", rng)
+        named = [o for o in s.objects if o.colour in s.instruction.split()]
+        assert named == [s.target_object]
+    para = rw.sample_scene(cfg, "paraphrase", rng).instruction
+    assert not para.startswith("move to the")
+
+
+def test_dominant_object_is_visually_dominant():
+    rng = np.random.default_rng(2)
+    s = rw.sample_scene(rw.WorldConfig(confounder="size", salience=0.8), "aligned", rng)
+    others = [o.radius for i, o in enumerate(s.objects) if i != s.dominant]
+    assert s.objects[s.dominant].radius > max(others)
+
+
+def test_render_is_deterministic_and_shows_the_gripper_and_ood_table():
+    cfg = rw.WorldConfig(image_size=64)
+    s = rw.sample_scene(cfg, "aligned", np.random.default_rng(3))
+    a, b = rw.render(s, cfg), rw.render(s, cfg)
+    assert a.shape == (64, 64, 3) and a.dtype == np.uint8 and np.array_equal(a, b)
+    s.gripper = np.array([0.5, 0.02])
+    moved = rw.render(s, cfg)
+    assert not np.array_equal(a, moved)
+    ood = rw.sample_scene(cfg, "ood", np.random.default_rng(3))
+    assert len(ood.objects) == cfg.n_objects + 1 and ood.table != rw.TRAIN_TABLE
+
+
+def test_step_is_bounded_and_ignores_non_finite_actions():
+    cfg = rw.WorldConfig()
+    s = rw.sample_scene(cfg, "train", np.random.default_rng(4))
+    before = s.gripper.copy()
+    rw.step(s, np.array([5.0, 5.0]), cfg)
+    assert np.linalg.norm(s.gripper - before) <= cfg.max_step + 1e-9
+    here = s.gripper.copy()
+    rw.step(s, np.array([np.nan, 1.0]), cfg)
+    assert np.array_equal(s.gripper, here)
+
+
+def test_the_expert_succeeds_on_every_split():
+    cfg = rw.WorldConfig()
+    rng = np.random.default_rng(5)
+    for split in ("aligned", "conflict", "ood", "paraphrase"):
+        wins = 0
+        for _ in range(20):
+            s = rw.sample_scene(cfg, split, rng)
+            while s.steps < cfg.max_steps:
+                for delta in rw.expert_chunk(s, cfg, rng)[:5]:
+                    rw.step(s, delta, cfg)
+            wins += rw.success(s, cfg)
+        assert wins == 20, split
+
+
+def reach_cmd(server, out, *extra):
+    import sys
+
+    return [sys.executable, "-m", "cofact_client.cli", "reach", "--port", str(server.port), "--split", "conflict",
+            "--split", "aligned", "--episodes", "2", "--out", str(out), "--wait-s", "30", *extra]
+
+
+def test_reach_cli_runs_closed_loop_through_the_server_and_resumes(server, tmp_path):
+    import json
+    import subprocess
+
+    out = tmp_path / "reach"
+    first = subprocess.run(reach_cmd(server, out, "--workers", "2", "--mode", "opg"), capture_output=True,
+                           text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted((r["condition"], r["episode"]) for r in records) == [("aligned", 0), ("aligned", 1),
+                                                                         ("conflict", 0), ("conflict", 1)]
+    assert all(r["status"] in ("success", "failure") and r["steps"] == 30 and r["mode"] == "opg" for r in records)
+    assert all(r["target_is_dominant"] == (r["condition"] == "aligned") for r in records)
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["conditions"]) == {"aligned", "conflict"}
+    again = subprocess.run(reach_cmd(server, out), capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "4 already in" in again.stdout
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
+
+
+def test_reach_on_ray_writes_the_same_log(server, tmp_path):
+    import json
+    import subprocess
+
+    out = tmp_path / "reach-ray"
+    done = subprocess.run(reach_cmd(server, out, "--ray", "--workers", "2"), capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(records) == 4 and len({(r["condition"], r["episode"]) for r in records}) == 4
