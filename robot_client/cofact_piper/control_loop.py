@@ -123,7 +123,7 @@ class ControlLoop:
             self.arm.command(joints, gripper)
             self.report.commands_sent += 1
 
-    def _hold(self, state: ArmState) -> None:
+    def _hold(self) -> None:
         """Hold where the arm is (measured), then measure the next command from there."""
         if not self.cfg.dry_run:
             self.arm.hold()
@@ -200,7 +200,7 @@ class ControlLoop:
                                        "command": cmd.joints.tolist(), "command_gripper": cmd.gripper})
                 else:
                     if not holding:
-                        self._hold(state)
+                        self._hold()
                         holding = True
                     if plan:  # the plan is too old to execute: drop it
                         plan.clear()
