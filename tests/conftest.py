@@ -49,23 +49,18 @@ def make_observations():
 
 
 # ------------------------------------------------------------------ a real cofact-serve on loopback
-import signal
 import subprocess
-import sys
-import time
 import urllib.request
 from dataclasses import dataclass
 
-
-from cofact_server.launch import free_port  # noqa: E402
+from cofact_server import launch
 
 
 @dataclass
-class RunningServer:
-    proc: subprocess.Popen
-    port: int
-    grpc_port: int
-    log_path: str
+class RunningServer(launch.LocalServer):
+    """A cofact-serve child process with its log in a file, plus HTTP helpers for tests."""
+
+    log_path: str = ""
 
     def url(self, path: str) -> str:
         return f"http://127.0.0.1:{self.port}{path}"
@@ -88,38 +83,18 @@ class RunningServer:
         with open(self.log_path) as f:
             return f.read()
 
-    def stop(self, sig=signal.SIGTERM, timeout=30) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                return self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                return self.proc.wait()
-        return self.proc.returncode
-
 
 def start_server(tmp_path, *args, port=None, wait=True) -> RunningServer:
-    port = port or free_port()
-    grpc_port = free_port()
+    port = port or launch.free_port()
     log_path = str(tmp_path / f"serve-{port}.log")
-    cmd = [sys.executable, "-m", "cofact_server.cli", "--port", str(port), "--grpc-port", str(grpc_port),
-           "--threads", "1", "--device", "cpu", *args]
-    proc = subprocess.Popen(cmd, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
-    server = RunningServer(proc, port, grpc_port, log_path)
+    base = launch.start_server("--threads", "1", "--device", "cpu", *args, port=port, stdout=open(log_path, "w"),
+                               stderr=subprocess.STDOUT)
+    server = RunningServer(base.proc, base.port, base.grpc_port, log_path)
     if wait:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"cofact-serve exited with {proc.returncode}:\n{server.log()}")
-            try:
-                if server.get("/readyz")[0] == 200:
-                    return server
-            except OSError:
-                pass
-            time.sleep(0.2)
-        server.stop(signal.SIGKILL)
-        raise RuntimeError(f"cofact-serve not ready in 90 s:\n{server.log()}")
+        try:
+            server.wait_ready(90)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{exc}:\n{server.log()}") from None
     return server
 
 

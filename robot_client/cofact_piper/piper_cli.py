@@ -56,17 +56,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"cofact-client piper: {exc}", file=sys.stderr)
         return 2
-    from cofact_client import PolicyError, connect
+    from cofact_client.cli_args import cofact_overrides, connect_or_report
     from cofact_piper.arm import ArmError
     from cofact_piper.cameras import CameraError, RecordedCamera, open_cameras
     from cofact_piper.control_loop import ControlLoop, LoopConfig
     from cofact_piper.piper_arm import PiperArm
     from cofact_piper.safety import SafetyFilter, SafetyLimits
 
-    try:
-        policy = connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
-    except PolicyError as exc:
-        print(f"cofact-client piper: cannot reach the policy server: {exc}", file=sys.stderr)
+    policy = connect_or_report(args, "cofact-client piper")
+    if policy is None:
         return 2
     meta = policy.metadata
     action_space = args.action_space or meta.get("action_space") or "joint"
@@ -83,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
         dry_run=args.dry_run, image_size=int(meta.get("image_resolution", [224])[0]),
         state_dim=int(meta.get("state_dim", 7)),
-        cofact={k: v for k, v in (("mode", args.mode), ("gamma", args.gamma), ("beta", args.beta)) if v is not None})
+        cofact=cofact_overrides(args))
     if keys:  # wire keys: the server's first two cameras and its state
         images = [w for w in meta["observation_keys"] if w not in ("prompt",) and "state" not in w]
         cfg.wire_keys = {"top": images[0], "wrist": images[1], "state": keys.get("observation.state",

@@ -51,7 +51,7 @@ def parse_tasks(text: str, n_tasks: int) -> list[int]:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from cofact_client import ServerUnavailableError, UnauthenticatedError, connect
+    from cofact_client.cli_args import cofact_overrides, connect_or_report
     from cofact_sim import libero_env as le
     from cofact_sim.episode_log import EpisodeLog, episode_key, summary_table, write_summary
     from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray
@@ -61,17 +61,15 @@ def run(args: argparse.Namespace) -> int:
         specs = [s for text in args.perturb for s in PerturbationSpec.parse(text)]
     except ValueError as exc:
         raise SystemExit(f"cofact-client libero: {exc}") from exc
-    cofact = {k: v for k, v in (("mode", args.mode), ("gamma", args.gamma), ("beta", args.beta)) if v is not None}
+    cofact = cofact_overrides(args)
     cfg = RunConfig(suite=args.suite, host=args.host, port=args.port, transport=args.transport,
                     api_key=args.api_key, replan_steps=args.replan_steps, seed=args.seed, max_steps=args.max_steps,
                     cofact=cofact, video_dir=args.video_dir, connect_timeout_s=args.wait_s)
-    try:  # fail early and clearly when nothing is listening
-        probe = connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
-        server_meta = probe.metadata
-        probe.close()
-    except (ServerUnavailableError, UnauthenticatedError) as exc:
-        print(f"cofact-client libero: cannot reach the policy server: {exc}", file=sys.stderr)
+    probe = connect_or_report(args, "cofact-client libero")  # fail early and clearly when nothing listens
+    if probe is None:
         return 2
+    server_meta = probe.metadata
+    probe.close()
 
     tasks = le.load_suite(args.suite)
     task_ids = parse_tasks(args.tasks, len(tasks))

@@ -63,11 +63,12 @@ def _observation(scene, world, meta: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, Any]) -> dict[str, Any]:
+    from cofact_client.cli_args import cofact_overrides
     from cofact_sim.reach_world import sample_scene, step, success
 
     rng = np.random.default_rng([args.seed, ("aligned", "conflict", "ood", "paraphrase").index(split), episode])
     scene = sample_scene(world, split, rng)
-    cofact = {k: v for k, v in (("mode", args.mode), ("gamma", args.gamma), ("beta", args.beta)) if v is not None}
+    cofact = cofact_overrides(args)
     record: dict[str, Any] = {"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)",
                               "episode": episode, "condition": split, "prompt": scene.instruction, "seed": args.seed,
                               "mode": cofact.get("mode"), "gamma": cofact.get("gamma"), "beta": cofact.get("beta")}
@@ -124,17 +125,16 @@ def _run_on_ray(jobs, world, args, meta, on_record) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from cofact_client import PolicyError, connect
+    from cofact_client import connect
+    from cofact_client.cli_args import connect_or_report
     from cofact_sim.episode_log import EpisodeLog, episode_key, summary_table, write_summary
     from cofact_sim.reach_world import WorldConfig
 
     splits = args.split or ["conflict"]
     world = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
                         confounder=args.confounder, salience=args.salience)
-    try:
-        probe = connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
-    except PolicyError as exc:
-        print(f"cofact-client reach: cannot reach the policy server: {exc}", file=sys.stderr)
+    probe = connect_or_report(args, "cofact-client reach")
+    if probe is None:
         return 2
     meta = probe.metadata
     probe.close()
