@@ -18,7 +18,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[server,libero,piper,ray,dev]"
+	$(BIN)/python -m pip install --quiet -e ".[server,libero,piper,ray,train,dev]"
 	$(BIN)/python -m pip install --quiet --no-deps $(OPENPI_CLIENT) $(LIBERO)
 	@touch $(STAMP)
 

@@ -111,3 +111,21 @@ def test_reach_on_ray_writes_the_same_log(server, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(records) == 4 and len({(r["condition"], r["episode"]) for r in records}) == 4
+
+
+def test_expert_demonstrations_are_a_lerobot_dataset(tmp_path):
+    import json
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from cofact_sim.reach_dataset import write_reach_dataset
+
+    cfg = rw.WorldConfig(image_size=32, confounder_rate=1.0)
+    write_reach_dataset(tmp_path / "ds", 4, cfg, seed=3, progress=False)
+    ds = LeRobotDataset("local/cofact_reach", root=tmp_path / "ds", delta_timestamps={"action": [0.0, 0.1, 0.2]})
+    assert ds.num_episodes == 4 and ds.num_frames > 4 * 5
+    item = ds[0]
+    assert tuple(item["observation.image"].shape) == (3, 32, 32) and tuple(item["action"].shape) == (3, 2)
+    assert item["task"].startswith("move to the")
+    meta = json.loads((tmp_path / "ds" / "cofact_world.json").read_text())
+    assert meta["dominant_named_rate"] == 1.0 and meta["world"]["image_size"] == 32

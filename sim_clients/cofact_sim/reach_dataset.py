@@ -1,0 +1,75 @@
+"""Scripted-expert demonstrations of the reaching world, written as a lerobot `LeRobotDataset` on
+local disk (no hub), so lerobot's own tools and `lerobot-train` read it.
+
+`cofact-make-reach-dataset --out DIR --episodes 500 --confounder size --confounder-rate 0.9`
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from cofact_sim.reach_world import CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step
+
+FPS = 10
+
+
+def features(cfg: WorldConfig) -> dict:
+    s = cfg.image_size
+    return {
+        "observation.image": {"dtype": "image", "shape": (s, s, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]},
+    }
+
+
+def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed: int = 0,
+                        repo_id: str = "local/cofact_reach", progress: bool = True):
+    """Roll out the expert for `episodes` training scenes; returns the finalised LeRobotDataset."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    root = Path(root)
+    dataset = LeRobotDataset.create(repo_id=repo_id, root=root, fps=FPS, features=features(cfg), use_videos=False)
+    rng = np.random.default_rng(seed)
+    dominant_named = 0
+    for _ in tqdm(range(episodes), desc="episodes", unit="ep", disable=not progress):
+        scene = sample_scene(cfg, "train", rng)
+        dominant_named += scene.target == scene.dominant
+        while scene.steps < cfg.max_steps:
+            delta = expert_chunk(scene, cfg, rng)[0]
+            dataset.add_frame({"observation.image": render(scene, cfg),
+                               "observation.state": scene.gripper.astype(np.float32),
+                               "action": delta.astype(np.float32), "task": scene.instruction})
+            step(scene, delta, cfg)  # episodes run the full max_steps, as evaluation does
+        dataset.save_episode()
+    dataset.finalize()
+    (root / "cofact_world.json").write_text(json.dumps({"world": asdict(cfg), "seed": seed, "episodes": episodes,
+                                                        "dominant_named_rate": dominant_named / episodes}, indent=2))
+    return dataset
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, type=Path, help="dataset root (must not exist yet)")
+    p.add_argument("--episodes", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--confounder", default="size", choices=CONFOUNDERS)
+    p.add_argument("--confounder-rate", type=float, default=0.9, help="P(the named target is the dominant object)")
+    p.add_argument("--salience", type=float, default=0.8)
+    p.add_argument("--n-objects", type=int, default=3)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--colour-and-shape", action="store_true")
+    args = p.parse_args(argv)
+    cfg = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
+                      confounder=args.confounder, salience=args.salience, confounder_rate=args.confounder_rate)
+    ds = write_reach_dataset(args.out, args.episodes, cfg, args.seed)
+    print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
