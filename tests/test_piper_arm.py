@@ -8,12 +8,10 @@ import uuid
 import numpy as np
 import pytest
 
-pytest.importorskip("piper_sdk")
-pytest.importorskip("can")
 
-from cofact_piper.arm import ArmError  # noqa: E402
-from cofact_piper.fake_piper import FakePiper  # noqa: E402
-from cofact_piper.piper_arm import PiperArm  # noqa: E402
+from cofact_piper.arm import ArmError
+from cofact_piper.fake_piper import FakePiper
+from cofact_piper.piper_arm import PiperArm
 
 POSE = np.array([0.3, 1.2, -0.8, 0.5, -0.4, 1.0])
 GRIPPER = 0.0425

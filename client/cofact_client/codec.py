@@ -16,7 +16,7 @@ _REFUSED_KINDS = ("V", "O", "c")
 
 
 class DecodeError(ValueError):
-    pass
+    """A frame that is not valid msgpack-numpy."""
 
 
 def _pack_default(obj: Any) -> Any:

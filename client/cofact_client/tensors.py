@@ -10,7 +10,7 @@ _REFUSED_KINDS = ("V", "O", "c")
 
 
 class TensorError(ValueError):
-    pass
+    """A tensor message that cannot be an array (dtype, shape or byte count wrong)."""
 
 
 def to_proto(array: np.ndarray) -> policy_pb2.Tensor:

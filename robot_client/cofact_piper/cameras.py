@@ -10,7 +10,7 @@ import numpy as np
 
 
 class CameraError(RuntimeError):
-    pass
+    """A camera that cannot be opened or gives no frame."""
 
 
 class Camera(Protocol):

@@ -14,7 +14,7 @@ STATE_MARKER = ", State: "
 
 
 class PromptFormatError(ValueError):
-    pass
+    """A prompt that does not follow pi0.5's "Task: ..., State: ...;" format."""
 
 
 def task_char_span(prompt: str) -> tuple[int, int]:
