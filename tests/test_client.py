@@ -61,7 +61,7 @@ def test_chunk_executor_replans_every_k_actions_against_the_server(server, make_
                 return policy.infer(obs, **kw)
 
             def close(self):
-                pass
+                """The wrapped policy is closed by the with-block."""
 
         executor = ActionChunkExecutor(Counting(), replan_steps=5, mode="none", seed=1)
         actions = [executor.act(make_libero_observation()) for _ in range(12)]

@@ -80,7 +80,7 @@ class RecordedCamera:
         return self._frames[i % len(self._frames)]
 
     def close(self) -> None:
-        pass
+        """Nothing to release: the frames are in memory."""
 
 
 def open_cameras(top: str | None, wrist: str | None) -> tuple[Camera, Camera]:

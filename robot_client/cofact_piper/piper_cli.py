@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         if moving.is_set() and not estopped.is_set():
             try:
                 arm.hold()  # stopping = holding position, not cutting power
-            except ArmError:
+            except ArmError:  # no feedback to hold at: the arm keeps its last target by itself
                 pass
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -159,7 +159,7 @@ class DynamicBatcher:
         return {}
 
     def end_session(self, session: str) -> None:
-        pass
+        """Sessions need no bookkeeping when one batcher serves them all."""
 
     async def close(self) -> None:
         if self._task is not None:

@@ -32,3 +32,34 @@ class ServerMetrics:
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+def merge_expositions(front: bytes, replicas: dict[str, bytes]) -> bytes:
+    """One Prometheus exposition: the front's samples, then each replica's with replica="<id>"."""
+    families: dict[str, list[str]] = {}
+    headers: dict[str, list[str]] = {}
+    for source, text in [(None, front), *replicas.items()]:
+        family = None
+        for line in text.decode().splitlines():
+            if line.startswith("# HELP ") or line.startswith("# TYPE "):
+                family = line.split()[2]
+                if line.startswith("# TYPE ") or family not in headers:
+                    headers.setdefault(family, [])
+                    if line not in headers[family]:
+                        headers[family].append(line)
+                families.setdefault(family, [])
+                continue
+            if not line or family is None:
+                continue
+            if source is not None:
+                name, brace, rest = line.partition("{")
+                if brace:
+                    line = f'{name}{{replica="{source}",{rest}'
+                else:
+                    name, _, value = line.partition(" ")
+                    line = f'{name}{{replica="{source}"}} {value}'
+            families[family].append(line)
+    out = []
+    for family, samples in families.items():
+        out += headers.get(family, []) + samples
+    return ("\n".join(out) + "\n").encode()

@@ -182,34 +182,3 @@ def start_ray_backend(cfg) -> tuple[RayServeBackend, Any, dict[str, Any]]:
     spec, metadata = handle.describe.remote().result(timeout_s=60)
     metadata = {**metadata, "replicas": cfg.replicas, "backend": "ray-serve"}
     return RayServeBackend(handle, board, cfg.replicas, owns_cluster=cfg.ray_address is None), spec, metadata
-
-
-def merge_metrics(front: bytes, replicas: dict[str, bytes]) -> bytes:
-    """One Prometheus exposition: the front's samples, then each replica's with replica="<id>"."""
-    families: dict[str, list[str]] = {}
-    headers: dict[str, list[str]] = {}
-    for source, text in [(None, front), *replicas.items()]:
-        family = None
-        for line in text.decode().splitlines():
-            if line.startswith("# HELP ") or line.startswith("# TYPE "):
-                family = line.split()[2]
-                if line.startswith("# TYPE ") or family not in headers:
-                    headers.setdefault(family, [])
-                    if line not in headers[family]:
-                        headers[family].append(line)
-                families.setdefault(family, [])
-                continue
-            if not line or family is None:
-                continue
-            if source is not None:
-                name, brace, rest = line.partition("{")
-                if brace:
-                    line = f'{name}{{replica="{source}",{rest}'
-                else:
-                    name, _, value = line.partition(" ")
-                    line = f'{name}{{replica="{source}"}} {value}'
-            families[family].append(line)
-    out = []
-    for family, samples in families.items():
-        out += headers.get(family, []) + samples
-    return ("\n".join(out) + "\n").encode()

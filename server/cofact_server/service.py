@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cofact_server.batcher import DynamicBatcher
-from cofact_server.metrics import ServerMetrics
+from cofact_server.metrics import ServerMetrics, merge_expositions
 from cofact_server.params import CofactParams
 from cofact_server.schema import InputSpec, RequestError, parse_request
 
@@ -76,9 +76,7 @@ class CofactService:
         replicas = await self.batcher.replica_metrics() if self.batcher is not None else {}
         if not replicas:
             return front
-        from cofact_server.ray_serve import merge_metrics
-
-        return merge_metrics(front, replicas)
+        return merge_expositions(front, replicas)
 
     def fail(self, transport: str, reason: str) -> None:
         self.metrics.request_failure.labels(transport, reason).inc()
