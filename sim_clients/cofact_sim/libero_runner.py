@@ -208,24 +208,12 @@ def _episode_as_ray_task(cfg: RunConfig, job: EpisodeJob) -> dict[str, Any]:
 
 def run_jobs_on_ray(cfg: RunConfig, jobs: list[EpisodeJob], max_in_flight: int | None,
                     on_record: Callable[[dict], None], address: str | None = None) -> None:
-    """Episodes as Ray tasks across the cluster; records come back to this process, which alone
-    writes the log. A task whose worker dies is retried by Ray, so no episode is lost or logged twice."""
-    import ray
+    """Episodes as Ray tasks across the cluster, each its own environment and connection."""
+    from cofact_sim.ray_tasks import run_on_ray
 
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1, max_retries=3)(_episode_as_ray_task)
-    limit = max_in_flight or max(1, int(ray.cluster_resources().get("CPU", 1)))
-    queue, pending = list(jobs), {}
-    while queue or pending:
-        while queue and len(pending) < limit:
-            job = queue.pop(0)
-            pending[remote.remote(cfg, job)] = job
-        (ref,), _ = ray.wait(list(pending), num_returns=1)
-        job = pending.pop(ref)
-        try:
-            record = ray.get(ref)
-        except ray.exceptions.RayError as exc:  # retries exhausted: an error, not a failure
-            record = {"task_id": job.task_id, "episode": job.episode, "condition": job.condition,
-                      "status": "error", "success": False, "error": f"{type(exc).__name__}: {exc}"[:2000]}
-        on_record(record)
+    def error_record(job_args: tuple, error: str) -> dict[str, Any]:
+        job = job_args[1]
+        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "status": "error",
+                "success": False, "error": error}
+
+    run_on_ray(_episode_as_ray_task, [(cfg, job) for job in jobs], max_in_flight, on_record, error_record, address)

@@ -101,25 +101,16 @@ def _episode_as_ray_task(world, split: str, episode: int, args, meta: dict[str, 
 
 
 def _run_on_ray(jobs, world, args, meta, on_record) -> None:
-    """Episodes as Ray tasks; only this process writes the log (a retried task is logged once)."""
-    import ray
+    """Episodes as Ray tasks, each its own connection; only this process writes the log."""
+    from cofact_sim.ray_tasks import run_on_ray
 
-    ray.init(address=args.ray_address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
-    remote = ray.remote(num_cpus=1, max_retries=3)(_episode_as_ray_task)
-    limit = args.workers if args.workers > 1 else max(1, int(ray.cluster_resources().get("CPU", 1)))
-    queue, pending = list(jobs), {}
-    while queue or pending:
-        while queue and len(pending) < limit:
-            split, episode = queue.pop(0)
-            pending[remote.remote(world, split, episode, args, meta)] = (split, episode)
-        (ref,), _ = ray.wait(list(pending), num_returns=1)
-        split, episode = pending.pop(ref)
-        try:
-            on_record(ray.get(ref))
-        except ray.exceptions.RayError as exc:
-            on_record({"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)",
-                       "episode": episode, "condition": split, "status": "error", "success": False, "steps": 0,
-                       "error": f"{type(exc).__name__}: {exc}"[:2000]})
+    def error_record(job_args: tuple, error: str) -> dict[str, Any]:
+        _, split, episode, _, _ = job_args
+        return {"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)", "episode": episode,
+                "condition": split, "status": "error", "success": False, "steps": 0, "error": error}
+
+    run_on_ray(_episode_as_ray_task, [(world, split, episode, args, meta) for split, episode in jobs],
+               args.workers if args.workers > 1 else None, on_record, error_record, args.ray_address)
 
 
 def run(args: argparse.Namespace) -> int:
