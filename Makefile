@@ -10,16 +10,19 @@ OPENPI_CLIENT := openpi-client==0.1.2
 # hf-libero's declared dependencies are training-only (wandb, robomimic, ...); the environments
 # need only what the project's libero extra lists.
 LIBERO := hf-libero==0.1.4
+# lerobot finds the cofact_pi05 policy type through this plugin distribution (its name starts with lerobot_policy_).
+PLUGIN := plugins/lerobot_policy_cofact
 
 .PHONY: install demo demo-model test bench protos tiny clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml Makefile $(PLUGIN)/pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[server,libero,piper,ray,train,dev]"
 	$(BIN)/python -m pip install --quiet --no-deps $(OPENPI_CLIENT) $(LIBERO)
+	$(BIN)/python -m pip install --quiet --no-deps -e $(PLUGIN)
 	@touch $(STAMP)
 
 # cofact-serve on the bundled tiny checkpoint + one short LIBERO-goal episode through cofact-client.

@@ -9,7 +9,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from cofact_server.checkpoint import BUNDLED_TINY, CheckpointError, build_policy, load_policy
-from cofact_server.model import CofactPI05, default_ccr_layers
+from cofact_server.counterfactual import default_ccr_layers
+from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams
 from cofact_server.tiny import make_tiny_checkpoint
 

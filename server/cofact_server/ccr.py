@@ -88,17 +88,28 @@ def remove_bias(features: torch.Tensor, basis: torch.Tensor, beta: torch.Tensor)
     return (f - beta.float()[..., None, None] * proj).to(features.dtype)
 
 
+def counterfactual_bias_basis(
+    factual: torch.Tensor, counterfactual: torch.Tensor, factual_mask: torch.Tensor,
+    counterfactual_mask: torch.Tensor, top_k: int = 16, eps: float = 1e-3, solver: str = "eigh",
+) -> torch.Tensor:
+    """U_bias [S, G, d, k]: the positive eigenspace of Cov(cf) - Cov(f), per sample and group.
+
+    factual/counterfactual: [S, G, P, d] (S samples, G groups = layers x K/V x kv-heads); masks [S, P].
+    """
+    sigma_f = masked_covariance(factual, factual_mask[:, None, :])
+    sigma_cf = masked_covariance(counterfactual, counterfactual_mask[:, None, :])
+    return covariance_bias_basis(sigma_cf - sigma_f, top_k=top_k, eps=eps, solver=solver)
+
+
 def counterfactual_covariance_reduction(
     factual: torch.Tensor, counterfactual: torch.Tensor, factual_mask: torch.Tensor,
     counterfactual_mask: torch.Tensor, beta: torch.Tensor, top_k: int = 16, eps: float = 1e-3,
     solver: str = "eigh",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Clean factual features of the positive eigenspace of Cov(cf) - Cov(f).
+    """Clean factual features of the positive eigenspace of Cov(cf) - Cov(f); beta [S].
 
-    factual/counterfactual: [S, G, P, d] (S samples, G groups = layers x K/V x kv-heads);
-    masks [S, P]; beta [S]. Returns (cleaned factual features, basis [S, G, d, k]).
+    Returns (cleaned factual features, basis [S, G, d, k]).
     """
-    sigma_f = masked_covariance(factual, factual_mask[:, None, :])
-    sigma_cf = masked_covariance(counterfactual, counterfactual_mask[:, None, :])
-    basis = covariance_bias_basis(sigma_cf - sigma_f, top_k=top_k, eps=eps, solver=solver)
+    basis = counterfactual_bias_basis(factual, counterfactual, factual_mask, counterfactual_mask,
+                                      top_k=top_k, eps=eps, solver=solver)
     return remove_bias(factual, basis, beta[:, None]), basis

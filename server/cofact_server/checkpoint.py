@@ -9,19 +9,16 @@ match; load_policy instead refuses to return anything it did not fully load.
 from __future__ import annotations
 
 import copy
-import functools
 import json
 import logging
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 
 import lerobot.policies.pi05  # noqa: F401  (registers the pi05 processor steps)
 from lerobot.configs import PreTrainedConfig
-from lerobot.policies.pi05 import processor_pi05
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
@@ -30,7 +27,8 @@ from safetensors import SafetensorError
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-from cofact_server.lerobot_policy import CofactPI05Config, CofactPI05Policy
+from cofact_server.lerobot_policy import (CofactPI05Config, CofactPI05Policy, load_tokenizer,  # noqa: F401
+                                         make_processors)
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
@@ -63,23 +61,6 @@ def default_device() -> str:
 
 def default_dtype(device: str) -> str:
     return "bfloat16" if str(device).startswith("cuda") else "float32"
-
-
-@contextmanager
-def _pi05_tokenizer(tokenizer) -> Iterator[None]:
-    """make_pi05_pre_post_processors names the hub-only PaliGemma tokenizer; hand it ours instead."""
-    saved = processor_pi05.TokenizerProcessorStep
-    processor_pi05.TokenizerProcessorStep = functools.partial(TokenizerProcessorStep, tokenizer=tokenizer)
-    try:
-        yield
-    finally:
-        processor_pi05.TokenizerProcessorStep = saved
-
-
-def make_processors(config: PI05Config, dataset_stats: dict, tokenizer) -> tuple[PolicyProcessorPipeline, PolicyProcessorPipeline]:
-    """lerobot's own pi0.5 pre/post-processing pipelines, with a local tokenizer."""
-    with _pi05_tokenizer(tokenizer):
-        return processor_pi05.make_pi05_pre_post_processors(config, dataset_stats=dataset_stats)
 
 
 def save_checkpoint(policy: PI05Policy, preprocessor, postprocessor, tokenizer, directory: str | Path) -> Path:
@@ -191,6 +172,11 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device}}
     if (path / TOKENIZER_DIR).is_dir():
         pre_overrides["tokenizer_processor"] = {"tokenizer_name": str(path / TOKENIZER_DIR)}
+    elif isinstance(config, CofactPI05Config):  # e.g. lerobot-train's output: the config names the tokenizer
+        try:
+            pre_overrides["tokenizer_processor"] = {"tokenizer": load_tokenizer(config)}
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"{path}: no {TOKENIZER_DIR}/ and the configured tokenizer cannot be loaded ({exc})") from exc
     preprocessor = PolicyProcessorPipeline.from_pretrained(path, config_filename=PREPROCESSOR_FILE,
                                                            overrides=pre_overrides)
     postprocessor = PolicyProcessorPipeline.from_pretrained(

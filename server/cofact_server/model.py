@@ -21,12 +21,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d, resize_with_pad_torch
+from lerobot.policies.common.vla_utils import resize_with_pad_torch
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from transformers import DynamicCache
 
-from cofact_server import ccr, guidance
+from cofact_server import guidance
 from cofact_server.checkpoint import LoadedPolicy
+from cofact_server.counterfactual import (CCRSettings, backbone_depth, clean_cache, default_ccr_layers,
+                                         prefix_with_counterfactual, select_rows)
 from cofact_server.lerobot_policy import CofactPI05Config
 from cofact_server.params import MODE_CODES, CofactParams
 from cofact_server.prompt_mask import task_token_mask
@@ -36,19 +38,6 @@ log = logging.getLogger(__name__)
 # lerobot runs the prefix with eager attention; SDPA gives the same result (to ~1e-6 in float32) at a
 # fraction of the memory traffic, which is what makes batching pay off. "eager" stays available.
 PREFIX_ATTENTION = ("sdpa", "eager")
-
-
-@dataclass
-class CCRSettings:
-    layers: tuple[int, ...]
-    top_k: int = 16
-    eps: float = 1e-3
-    solver: str = "eigh"
-
-
-def default_ccr_layers(depth: int) -> tuple[int, ...]:
-    """The paper's layers 15 and 16 of pi0.5's 18; the last two for a shallower backbone."""
-    return (15, 16) if depth == 18 else (depth - 2, depth - 1)
 
 
 @dataclass
@@ -85,12 +74,11 @@ class CofactPI05:
         self.policy = loaded.policy
         self.model = loaded.policy.model
         self.config = loaded.policy.config
-        self.depth = len(self.model.paligemma_with_expert.paligemma.model.language_model.layers)
+        self.depth = backbone_depth(self.model)
         if ccr_settings is None:
             c = self.config
             if isinstance(c, CofactPI05Config):
-                layers = tuple(c.ccr_layers) if c.ccr_layers else default_ccr_layers(self.depth)
-                ccr_settings = CCRSettings(layers, c.ccr_top_k, c.ccr_eps, c.ccr_solver)
+                ccr_settings = c.ccr_settings(self.depth)
             else:
                 ccr_settings = CCRSettings(default_ccr_layers(self.depth))
         bad = [layer for layer in ccr_settings.layers if not 0 <= layer < self.depth]
@@ -159,7 +147,7 @@ class CofactPI05:
         guided = [i for i in cf_of if params[i].guides_actions]
         keep = list(range(b)) + [b + cf_of.index(i) for i in guided]
         if len(keep) < pad_masks.shape[0]:  # counterfactual rows only CCR needed
-            pad_masks, cache = pad_masks[keep], _select_rows(cache, keep)
+            pad_masks, cache = pad_masks[keep], select_rows(cache, keep)
         guided_idx = torch.tensor(guided, dtype=torch.long, device=self.device)
         modes = torch.tensor([MODE_CODES[params[i].mode] for i in guided], device=self.device)
         gammas = torch.tensor([params[i].gamma for i in guided], dtype=torch.float32, device=self.device)
@@ -179,41 +167,16 @@ class CofactPI05:
             return euler_integrate(velocity, noise, self.config.num_inference_steps)
 
     def _prefix(self, batch: PreparedBatch, cf_of: list[int]) -> tuple[torch.Tensor, DynamicCache]:
-        """Embed once, repeat the counterfactual rows with the task masked, one backbone pass."""
-        embs, pad_masks, att_masks = self.model.embed_prefix(batch.images, batch.image_masks, batch.tokens,
-                                                             batch.token_masks)
-        if cf_of:
-            idx = torch.tensor(cf_of, dtype=torch.long, device=pad_masks.device)
-            cf_pad = pad_masks[idx].clone()
-            n_lang = batch.tokens.shape[1]  # language tokens close the prefix
-            cf_pad[:, -n_lang:] &= ~batch.task_masks[idx]
-            embs = torch.cat([embs, embs[idx]])
-            pad_masks = torch.cat([pad_masks, cf_pad])
-            att_masks = torch.cat([att_masks, att_masks[idx]])
-        att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
-        position_ids = torch.cumsum(pad_masks, dim=1) - 1
-        self.model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = self.prefix_attention  # noqa: SLF001
-        _, cache = self.model.paligemma_with_expert.forward(
-            attention_mask=att_4d, position_ids=position_ids, past_key_values=None,
-            inputs_embeds=[embs, None], use_cache=True)
-        return pad_masks, cache
+        return prefix_with_counterfactual(self.model, batch.images, batch.image_masks, batch.tokens,
+                                          batch.token_masks, batch.task_masks, cf_of, self.prefix_attention)
 
     def _apply_ccr(self, cache: DynamicCache, pad_masks: torch.Tensor, b: int, cf_of: list[int],
                    cleaned: list[int], params: Sequence[CofactParams]) -> None:
-        """Clean the factual rows' K/V of the chosen layers in place (one batched eigen-solve)."""
         dev = pad_masks.device
         f_rows = torch.tensor(cleaned, dtype=torch.long, device=dev)
         cf_rows = torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long, device=dev)
         beta = torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32, device=dev)
-        tensors = [t for layer in self.ccr.layers for t in (cache.layers[layer].keys, cache.layers[layer].values)]
-        heads = tensors[0].shape[1]
-        factual = torch.cat([t[f_rows] for t in tensors], dim=1)  # [S, layers*2*heads, P, d]
-        counterfactual = torch.cat([t[cf_rows] for t in tensors], dim=1)
-        clean, _ = ccr.counterfactual_covariance_reduction(
-            factual, counterfactual, pad_masks[f_rows], pad_masks[cf_rows], beta,
-            top_k=self.ccr.top_k, eps=self.ccr.eps, solver=self.ccr.solver)
-        for j, t in enumerate(tensors):
-            t[f_rows] = clean[:, j * heads:(j + 1) * heads]
+        clean_cache(cache, pad_masks, f_rows, cf_rows, beta, self.ccr)
 
     # ---------------------------------------------------------------- end to end
     def predict(self, observations: Sequence[Mapping[str, Any]], params: Sequence[CofactParams]) -> np.ndarray:
@@ -246,11 +209,6 @@ class _Timer:
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def _select_rows(cache: DynamicCache, rows: list[int]) -> DynamicCache:
-    idx = torch.tensor(rows, dtype=torch.long, device=cache.layers[0].keys.device)
-    return DynamicCache(tuple((layer.keys[idx], layer.values[idx]) for layer in cache.layers))
 
 
 def _image_tensor(image: Any, resolution: tuple[int, int]) -> torch.Tensor:

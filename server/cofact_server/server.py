@@ -16,7 +16,8 @@ from cofact_server.grpc_transport import create_grpc_server
 from cofact_server.http_app import create_app
 from cofact_server.lerobot_policy import CofactPI05Config
 from cofact_server.metrics import ServerMetrics
-from cofact_server.model import CCRSettings, CofactPI05
+from cofact_server.counterfactual import CCRSettings
+from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams
 from cofact_server.schema import InputSpec
 from cofact_server.service import CofactService, Limits

@@ -33,19 +33,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gamma", type=float, default=None)
     p.add_argument("--beta", type=float, default=None)
     p.add_argument("--replan-steps", type=int, default=5)
+    p.add_argument("--no-instruction", action="store_true",
+                   help="send an empty instruction: what the policy does from the image alone")
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--n-objects", type=int, default=3)
-    p.add_argument("--confounder", default="size", choices=CONFOUNDERS)
-    p.add_argument("--salience", type=float, default=0.8)
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--colour-and-shape", action="store_true", help='instructions like "move to the red square"')
+    # The world: by default the one the checkpoint was trained on (its metadata's "trained_on"), else
+    # WorldConfig's defaults; each flag overrides one setting.
+    p.add_argument("--n-objects", type=int, default=None)
+    p.add_argument("--confounder", default=None, choices=CONFOUNDERS)
+    p.add_argument("--salience", type=float, default=None)
+    p.add_argument("--image-size", type=int, default=None)
+    p.add_argument("--colour-and-shape", action="store_true", default=None,
+                   help='instructions like "move to the red square"')
     p.add_argument("--out", default="out/reach")
     p.add_argument("--wait-s", type=float, default=60.0)
     p.add_argument("--ray", action="store_true", help="run episodes as Ray tasks (each its own connection)")
     p.add_argument("--ray-address", default=None, help='Ray cluster ("auto": a running one; default: local)')
 
 
-def _observation(scene, world, meta: dict[str, Any]) -> dict[str, Any]:
+def _observation(scene, world, meta: dict[str, Any], instruction: str) -> dict[str, Any]:
     from cofact_client.image_tools import resize_with_pad
     from cofact_sim.reach_world import render
 
@@ -58,7 +63,7 @@ def _observation(scene, world, meta: dict[str, Any]) -> dict[str, Any]:
     state[:2] = scene.gripper
     obs = {k: image for k in keys if k != state_key}
     obs[state_key] = state
-    obs["prompt"] = scene.instruction
+    obs["prompt"] = instruction
     return obs
 
 
@@ -69,13 +74,14 @@ def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, A
     rng = np.random.default_rng([args.seed, ("aligned", "conflict", "ood", "paraphrase").index(split), episode])
     scene = sample_scene(world, split, rng)
     cofact = cofact_overrides(args)
+    instruction = "" if getattr(args, "no_instruction", False) else scene.instruction
     record: dict[str, Any] = {"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)",
-                              "episode": episode, "condition": split, "prompt": scene.instruction, "seed": args.seed,
+                              "episode": episode, "condition": split, "prompt": instruction, "seed": args.seed,
                               "mode": cofact.get("mode"), "gamma": cofact.get("gamma"), "beta": cofact.get("beta")}
     t0 = time.perf_counter()
     try:
         while scene.steps < world.max_steps:
-            chunk = np.asarray(policy.infer(_observation(scene, world, meta), **cofact)["actions"])
+            chunk = np.asarray(policy.infer(_observation(scene, world, meta, instruction), **cofact)["actions"])
             for action in chunk[: args.replan_steps]:
                 step(scene, action, world)
                 if scene.steps >= world.max_steps:
@@ -86,7 +92,9 @@ def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, A
         status, error = "error", f"{type(exc).__name__}: {exc}"
     record.update(status=status, success=status == "success", steps=scene.steps, wall_s=time.perf_counter() - t0,
                   error=error, target_is_dominant=scene.target == scene.dominant,
-                  final_distance=float(np.linalg.norm(scene.gripper - scene.target_object.position)))
+                  final_distance=float(np.linalg.norm(scene.gripper - scene.target_object.position)),
+                  ended_on_dominant=bool(np.linalg.norm(scene.gripper - scene.objects[scene.dominant].position)
+                                         <= world.success_radius))
     return record
 
 
@@ -113,22 +121,36 @@ def _run_on_ray(jobs, world, args, meta, on_record) -> None:
                args.workers if args.workers > 1 else None, on_record, error_record, args.ray_address)
 
 
+def world_for(meta: dict[str, Any], args: argparse.Namespace):
+    """The checkpoint's training world (from the server's metadata) with the command line's overrides."""
+    from dataclasses import fields
+
+    from cofact_sim.reach_world import WorldConfig
+
+    known = {f.name for f in fields(WorldConfig)}
+    trained = ((meta.get("trained_on") or {}).get("world") or {})
+    settings = {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k in known}
+    flags = {"n_objects": args.n_objects, "confounder": args.confounder, "salience": args.salience,
+             "image_size": args.image_size,
+             "colour_only": None if args.colour_and_shape is None else not args.colour_and_shape}
+    settings.update({k: v for k, v in flags.items() if v is not None})
+    return WorldConfig(**settings)
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from cofact_client import connect
     from cofact_client.cli_args import connect_or_report
     from cofact_sim.episode_log import EpisodeLog, episode_key, summary_table, write_summary
-    from cofact_sim.reach_world import WorldConfig
 
     splits = args.split or ["conflict"]
-    world = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                        confounder=args.confounder, salience=args.salience)
     probe = connect_or_report(args, "cofact-client reach")
     if probe is None:
         return 2
     meta = probe.metadata
     probe.close()
+    world = world_for(meta, args)
     log = EpisodeLog(Path(args.out))
     done = log.done()
     jobs = [(s, e) for s in splits for e in range(args.episodes) if (s, 0, e) not in done]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cofact_sim.reach_world import CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step
+from cofact_sim.reach_world import CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step, success
 
 FPS = 10
 
@@ -28,8 +28,9 @@ def features(cfg: WorldConfig) -> dict:
 
 
 def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed: int = 0,
-                        repo_id: str = "local/cofact_reach", progress: bool = True):
-    """Roll out the expert for `episodes` training scenes; returns the finalised LeRobotDataset."""
+                        repo_id: str = "local/cofact_reach", progress: bool = True, hold_steps: int = 4):
+    """Roll out the expert for `episodes` training scenes, each until it has stayed `hold_steps` steps
+    on the target; returns the finalised LeRobotDataset."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -40,12 +41,14 @@ def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed:
     for _ in tqdm(range(episodes), desc="episodes", unit="ep", disable=not progress):
         scene = sample_scene(cfg, "train", rng)
         dominant_named += scene.target == scene.dominant
-        while scene.steps < cfg.max_steps:
+        held = 0
+        while scene.steps < cfg.max_steps and held <= hold_steps:
             delta = expert_chunk(scene, cfg, rng)[0]
             dataset.add_frame({"observation.image": render(scene, cfg),
                                "observation.state": scene.gripper.astype(np.float32),
                                "action": delta.astype(np.float32), "task": scene.instruction})
-            step(scene, delta, cfg)  # episodes run the full max_steps, as evaluation does
+            step(scene, delta, cfg)
+            held += success(scene, cfg)  # a few frames of staying on the target, not the rest of max_steps
         dataset.save_episode()
     dataset.finalize()
     (root / "cofact_world.json").write_text(json.dumps({"world": asdict(cfg), "seed": seed, "episodes": episodes,

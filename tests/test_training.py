@@ -1,0 +1,153 @@
+"""Training CofactVLA: the lerobot plugin, the training forward (CCR, language dropout), and
+cofact-train-reach end to end (lerobot-train -> checkpoint -> cofact-serve -> cofact-client reach)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+
+def reach_batch(policy, preprocessor, n=4, seed=0, tasks=None):
+    g = torch.Generator().manual_seed(seed)
+    s = policy.config.image_resolution[0]
+    batch = {"observation.image": torch.rand(n, 3, s, s, generator=g),
+             "observation.state": torch.rand(n, 2, generator=g),
+             "action": torch.rand(n, policy.config.chunk_size, 2, generator=g) * 0.1,
+             "task": tasks or ["move to the red one", "move to the blue one", "move to the green one",
+                               "move to the yellow one"][:n]}
+    return preprocessor(batch)
+
+
+@pytest.fixture(scope="module")
+def small_policy():
+    """A randomly initialised cofact_pi05 at the reach world's dimensions, built by lerobot's factories."""
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    from cofact_sim.reach_train import REACH_DIMENSIONS
+
+    register_third_party_plugins()
+    cfg = make_policy_config("cofact_pi05", model_dimensions=REACH_DIMENSIONS, device="cpu", chunk_size=10,
+                             n_action_steps=10, max_action_dim=2, max_state_dim=2, tokenizer_max_length=32,
+                             image_resolution=(32, 32),
+                             input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                                             "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+                             output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))})
+    ones = torch.ones(2)
+    stats = {k: {"q01": -ones, "q99": ones, "min": -ones, "max": ones, "mean": 0 * ones, "std": ones}
+             for k in ("observation.state", "action")}
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)  # resolves make_cofact_pi05_pre_post_processors
+    torch.manual_seed(0)
+    policy = get_policy_class("cofact_pi05")(cfg)
+    return policy, pre
+
+
+def test_lerobot_finds_the_plugin_distribution():
+    import importlib.metadata
+
+    from lerobot.policies.factory import get_policy_class
+
+    from cofact_server.lerobot_policy import CofactPI05Policy
+
+    assert importlib.metadata.distribution("lerobot_policy_cofact").metadata["Name"] == "lerobot_policy_cofact"
+    # a fresh interpreter: only lerobot's own plugin discovery imports the module that registers the type
+    code = ("from lerobot.utils.import_utils import register_third_party_plugins; register_third_party_plugins(); "
+            "from lerobot.policies.factory import get_policy_class; print(get_policy_class('cofact_pi05').__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "CofactPI05Policy", out.stderr[-2000:]
+    assert get_policy_class("cofact_pi05") is CofactPI05Policy
+
+
+def test_two_pass_ccr_loss_at_beta_zero_equals_lerobots_joint_forward(small_policy):
+    """The CCR training path (prefix + cache, then the expert) computes lerobot's own loss when beta = 0."""
+    policy, pre = small_policy
+    batch = reach_batch(policy, pre)
+    images, img_masks = policy._preprocess_images(batch)
+    tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    from cofact_server.prompt_mask import task_token_mask
+
+    task_masks = task_token_mask(policy.tokenizer, list(batch["task"]), tokens.shape[1], expected_ids=tokens)
+    actions = policy.prepare_action(batch)
+    noise = torch.randn(actions.shape, generator=torch.Generator().manual_seed(1))
+    time = torch.tensor([0.1, 0.4, 0.7, 0.95])
+    policy.eval()
+    joint = policy.model.forward(images, img_masks, tokens, masks, actions, noise, time)
+    saved, policy.config.cofact_beta = policy.config.cofact_beta, 0.0
+    try:
+        split = policy._ccr_loss(images, img_masks, tokens, masks, task_masks, actions, noise, time)
+    finally:
+        policy.config.cofact_beta = saved
+    torch.testing.assert_close(split, joint, atol=2e-5, rtol=1e-4)
+    cleaned = policy._ccr_loss(images, img_masks, tokens, masks, task_masks, actions, noise, time)
+    assert (cleaned - joint).abs().max() > 1e-6  # beta 0.15 changes what the expert sees
+
+
+def test_training_forward_backpropagates_through_ccr_and_dropout(small_policy):
+    policy, pre = small_policy
+    policy.train()
+    policy.zero_grad()
+    torch.manual_seed(3)
+    loss, info = policy.forward(reach_batch(policy, pre))
+    assert torch.isfinite(loss) and 0.0 <= info["language_dropped"] <= 1.0
+    loss.backward()
+    grads = {name: p.grad for name, p in policy.named_parameters() if p.grad is not None}
+    assert all(torch.isfinite(g).all() for g in grads.values())
+    assert any("vision_tower" in n and g.abs().sum() > 0 for n, g in grads.items())
+    assert any("embed_tokens" in n and g.abs().sum() > 0 for n, g in grads.items())
+    policy.zero_grad()
+
+
+def test_full_language_dropout_makes_the_loss_independent_of_the_task(small_policy):
+    policy, pre = small_policy
+    policy.train()
+    saved = policy.config.language_dropout
+    policy.config.language_dropout = 1.0
+    try:
+        losses = []
+        for tasks in (["move to the red one"] * 4, ["move to the blue one"] * 4):
+            torch.manual_seed(5)  # same noise, time and dropout draws
+            losses.append(policy.forward(reach_batch(policy, pre, tasks=tasks))[0].item())
+        policy.config.language_dropout = 0.0
+        torch.manual_seed(5)
+        kept = policy.forward(reach_batch(policy, pre, tasks=["move to the blue one"] * 4))[0].item()
+    finally:
+        policy.config.language_dropout = saved
+    assert losses[0] == pytest.approx(losses[1], abs=1e-6)
+    assert kept != pytest.approx(losses[1], abs=1e-6)
+
+
+def test_cofact_train_reach_end_to_end(tmp_path, launch_server):
+    """A scaled-down run: the loss decreases, the checkpoint loads in cofact-serve, the client evaluates it."""
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cofact_sim.reach_train", "--out", str(run), "--episodes", "16", "--steps", "40",
+           "--log-freq", "5", "--batch-size", "16", "--image-size", "32", "--threads", "1", "--seed", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    curve = json.loads((run / "loss.json").read_text())["curve"]
+    assert len(curve) >= 6
+    first, last = curve[0][1], sum(v for _, v in curve[-2:]) / 2
+    assert last < 0.8 * first, curve
+    assert (run / "loss.png").stat().st_size > 0
+    ckpt = run / "checkpoint"
+    assert {"config.json", "model.safetensors", "cofact_world.json"} <= {p.name for p in ckpt.iterdir()}
+    assert (ckpt / "tokenizer").is_dir() and not (run / "train").exists()
+    server = launch_server(tmp_path, "--ckpt", str(ckpt))
+    try:
+        from cofact_client import connect
+
+        policy = connect("127.0.0.1", server.port, "ws")
+        meta = policy.metadata
+        policy.close()
+        assert meta["trained_on"]["world"]["image_size"] == 32 and meta["trained_on"]["steps"] == 40
+        out = tmp_path / "eval"
+        ev = subprocess.run([sys.executable, "-m", "cofact_client.cli", "reach", "--port", str(server.port),
+                             "--split", "conflict", "--episodes", "2", "--mode", "opg", "--beta", "0.15",
+                             "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert ev.returncode == 0, ev.stderr[-2000:]
+        records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        assert len(records) == 2 and all(r["status"] in ("success", "failure") for r in records)
+    finally:
+        server.stop()
