@@ -3,7 +3,7 @@
 Against one real cofact-serve on a trained reach checkpoint, closed loop through `cofact-client
 reach`'s episode runner: success on aligned / conflict / ood / paraphrase for each intervention
 (none, cfg, add, sub, opg, ccr, opg+ccr) with 95% Wilson intervals, the same with the instruction
-removed (does the model use language at all?), and the gamma and beta sweeps on conflict. Every
+removed (the counterfactual branch alone, CFG at gamma 0: does the model use language at all?), and the gamma and beta sweeps on conflict. Every
 episode goes to a resumable log under --out; rerunning the same command picks up where it stopped.
 Writes results.json, table.md, and sweeps.png.
 
@@ -49,8 +49,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float, args,
-         no_instruction: bool = False) -> dict:
+def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float, args) -> dict:
     """Run (or resume) one cell's episodes through cofact-client reach; returns its success statistics."""
     from cofact_sim.episode_log import EpisodeLog
     from cofact_sim.reach_cli import add_arguments, run
@@ -59,8 +58,6 @@ def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float,
     add_arguments(p)
     argv = ["--split", split, "--episodes", str(args.episodes), "--port", str(port), "--workers", str(args.workers),
             "--mode", mode, "--gamma", str(gamma), "--beta", str(beta), "--seed", str(args.seed), "--out", str(out)]
-    if no_instruction:
-        argv.append("--no-instruction")
     ns = p.parse_args(argv)
     with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
         saved, sys.stdout = sys.stdout, quiet
@@ -152,7 +149,8 @@ def main(argv: list[str] | None = None) -> None:
                     print(f"{name:>8} {split:<10} {fmt(c)}  ({time.perf_counter() - t0:.0f} s)", flush=True)
             results["no_instruction"] = {}
             for split in SPLITS:
-                c = cell(server.port, out / "table" / "none_no_instruction", split, "none", 0.0, 0.0, args, True)
+                # CFG at gamma 0 is the counterfactual velocity alone: the task tokens masked out of attention
+                c = cell(server.port, out / "table" / "instruction_removed", split, "cfg", 0.0, 0.0, args)
                 results["no_instruction"][split] = c
                 print(f"{'no-instr':>8} {split:<10} {fmt(c)}", flush=True)
         if args.only != "table":

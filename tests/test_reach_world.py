@@ -129,3 +129,20 @@ def test_expert_demonstrations_are_a_lerobot_dataset(tmp_path):
     assert item["task"].startswith("move to the")
     meta = json.loads((tmp_path / "ds" / "cofact_world.json").read_text())
     assert meta["dominant_named_rate"] == 1.0 and meta["world"]["image_size"] == 32
+
+
+def test_the_client_takes_the_checkpoints_training_world_and_flags_override_it():
+    import argparse
+
+    from cofact_sim.reach_cli import add_arguments, world_for
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    meta = {"trained_on": {"world": {"n_objects": 2, "image_size": 48, "object_radius": [0.08, 0.11],
+                                     "confounder": "brightness", "unknown_setting": 1}}}
+    world = world_for(meta, p.parse_args([]))
+    assert (world.n_objects, world.image_size, world.object_radius, world.confounder) == (2, 48, (0.08, 0.11),
+                                                                                          "brightness")
+    world = world_for(meta, p.parse_args(["--n-objects", "3", "--colour-and-shape"]))
+    assert world.n_objects == 3 and world.colour_only is False and world.image_size == 48
+    assert world_for({}, p.parse_args([])) == rw.WorldConfig()  # an untrained checkpoint: the defaults

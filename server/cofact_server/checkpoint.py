@@ -34,6 +34,18 @@ PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 TOKENIZER_DIR = "tokenizer"
 BUNDLED_TINY = Path(__file__).parent / "checkpoints" / "tiny"
+# Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed) and
+# "reach" (trained by cofact-train-reach on the confounded reaching world).
+BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach"}
+
+
+def resolve_checkpoint(path: str | Path | None) -> Path:
+    """A checkpoint directory, or the bundled one of that name (default: tiny)."""
+    if path is None:
+        return BUNDLED_TINY
+    if str(path) in BUNDLED and not Path(path).exists():
+        return BUNDLED[str(path)]
+    return Path(path)
 
 
 class CheckpointError(RuntimeError):
@@ -154,8 +166,8 @@ def _is_tied_alias(policy: PI05Policy, key: str, state: dict[str, torch.Tensor])
 
 
 def load_policy(path: str | Path | None = None, device: str | None = None, dtype: str | None = None) -> LoadedPolicy:
-    """Load and verify a pi0.5 checkpoint directory (default: the bundled tiny checkpoint)."""
-    path = Path(path) if path is not None else BUNDLED_TINY
+    """Load and verify a pi0.5 checkpoint directory or bundled name (default: the bundled tiny checkpoint)."""
+    path = resolve_checkpoint(path)
     if not path.is_dir():
         raise CheckpointError(f"{path}: not a directory")
     device = device or default_device()

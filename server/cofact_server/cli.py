@@ -22,7 +22,8 @@ def _default_device() -> str:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cofact-serve", description=__doc__)
-    p.add_argument("--ckpt", default=None, help="pi0.5 checkpoint directory (default: the bundled tiny checkpoint)")
+    p.add_argument("--ckpt", default=None, help="pi0.5 checkpoint directory, or a bundled one: tiny (default, random weights) or reach "
+                        "(trained on the confounded reaching world)")
     p.add_argument("--device", default=None, help="cuda when available, else cpu")
     p.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                    help="bfloat16 on CUDA, float32 on CPU by default")

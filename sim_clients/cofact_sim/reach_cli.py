@@ -33,8 +33,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gamma", type=float, default=None)
     p.add_argument("--beta", type=float, default=None)
     p.add_argument("--replan-steps", type=int, default=5)
-    p.add_argument("--no-instruction", action="store_true",
-                   help="send an empty instruction: what the policy does from the image alone")
     p.add_argument("--seed", type=int, default=7)
     # The world: by default the one the checkpoint was trained on (its metadata's "trained_on"), else
     # WorldConfig's defaults; each flag overrides one setting.
@@ -50,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None, help='Ray cluster ("auto": a running one; default: local)')
 
 
-def _observation(scene, world, meta: dict[str, Any], instruction: str) -> dict[str, Any]:
+def _observation(scene, world, meta: dict[str, Any]) -> dict[str, Any]:
     from cofact_client.image_tools import resize_with_pad
     from cofact_sim.reach_world import render
 
@@ -63,7 +61,7 @@ def _observation(scene, world, meta: dict[str, Any], instruction: str) -> dict[s
     state[:2] = scene.gripper
     obs = {k: image for k in keys if k != state_key}
     obs[state_key] = state
-    obs["prompt"] = instruction
+    obs["prompt"] = scene.instruction
     return obs
 
 
@@ -74,14 +72,13 @@ def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, A
     rng = np.random.default_rng([args.seed, ("aligned", "conflict", "ood", "paraphrase").index(split), episode])
     scene = sample_scene(world, split, rng)
     cofact = cofact_overrides(args)
-    instruction = "" if getattr(args, "no_instruction", False) else scene.instruction
     record: dict[str, Any] = {"suite": "reach", "task_id": 0, "task": f"reach ({world.confounder} confounder)",
-                              "episode": episode, "condition": split, "prompt": instruction, "seed": args.seed,
+                              "episode": episode, "condition": split, "prompt": scene.instruction, "seed": args.seed,
                               "mode": cofact.get("mode"), "gamma": cofact.get("gamma"), "beta": cofact.get("beta")}
     t0 = time.perf_counter()
     try:
         while scene.steps < world.max_steps:
-            chunk = np.asarray(policy.infer(_observation(scene, world, meta, instruction), **cofact)["actions"])
+            chunk = np.asarray(policy.infer(_observation(scene, world, meta), **cofact)["actions"])
             for action in chunk[: args.replan_steps]:
                 step(scene, action, world)
                 if scene.steps >= world.max_steps:
