@@ -127,6 +127,10 @@ def test_expert_demonstrations_are_a_lerobot_dataset(tmp_path):
     item = ds[0]
     assert tuple(item["observation.image"].shape) == (3, 32, 32) and tuple(item["action"].shape) == (3, 2)
     assert item["task"].startswith("move to the")
+    # state/action statistics over all frames (lerobot's per-episode aggregation narrows the quantiles)
+    actions = np.stack([ds[i]["action"][0].numpy() for i in range(ds.num_frames)])
+    np.testing.assert_allclose(ds.meta.stats["action"]["q99"], np.quantile(actions, 0.99, axis=0), atol=1e-5)
+    np.testing.assert_allclose(ds.meta.stats["action"]["min"], actions.min(0), atol=1e-6)
     meta = json.loads((tmp_path / "ds" / "cofact_world.json").read_text())
     assert meta["dominant_named_rate"] == 1.0 and meta["world"]["image_size"] == 32
 

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cofact_sim.reach_world import CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step, success
+from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step, success
 
 FPS = 10
+FORMAT = 2  # 2: state/action statistics over all frames
 
 
 def features(cfg: WorldConfig) -> dict:
@@ -23,7 +24,8 @@ def features(cfg: WorldConfig) -> dict:
     return {
         "observation.image": {"dtype": "image", "shape": (s, s, 3), "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]},
+        "action": {"dtype": "float32", "shape": (2,),
+                   "names": ["x", "y"] if cfg.action_space == "position" else ["dx", "dy"]},
     }
 
 
@@ -38,22 +40,43 @@ def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed:
     dataset = LeRobotDataset.create(repo_id=repo_id, root=root, fps=FPS, features=features(cfg), use_videos=False)
     rng = np.random.default_rng(seed)
     dominant_named = 0
+    columns: dict[str, list[np.ndarray]] = {"observation.state": [], "action": []}
     for _ in tqdm(range(episodes), desc="episodes", unit="ep", disable=not progress):
         scene = sample_scene(cfg, "train", rng)
         dominant_named += scene.target == scene.dominant
         held = 0
         while scene.steps < cfg.max_steps and held <= hold_steps:
-            delta = expert_chunk(scene, cfg, rng)[0]
-            dataset.add_frame({"observation.image": render(scene, cfg),
-                               "observation.state": scene.gripper.astype(np.float32),
-                               "action": delta.astype(np.float32), "task": scene.instruction})
-            step(scene, delta, cfg)
+            action = expert_chunk(scene, cfg, rng)[0]
+            frame = {"observation.state": scene.gripper.astype(np.float32), "action": action.astype(np.float32)}
+            for key, value in frame.items():
+                columns[key].append(value)
+            dataset.add_frame({"observation.image": render(scene, cfg), **frame, "task": scene.instruction})
+            step(scene, action, cfg)
             held += success(scene, cfg)  # a few frames of staying on the target, not the rest of max_steps
         dataset.save_episode()
     dataset.finalize()
-    (root / "cofact_world.json").write_text(json.dumps({"world": asdict(cfg), "seed": seed, "episodes": episodes,
+    _write_global_stats(root, {k: np.stack(v) for k, v in columns.items()})
+    (root / "cofact_world.json").write_text(json.dumps({"format": FORMAT, "world": asdict(cfg), "seed": seed,
+                                                        "episodes": episodes,
                                                         "dominant_named_rate": dominant_named / episodes}, indent=2))
     return dataset
+
+
+def _write_global_stats(root: Path, columns: dict[str, np.ndarray]) -> None:
+    """Replace the state/action statistics by ones over all frames.
+
+    lerobot aggregates per-episode statistics, and its aggregated quantiles are averages of per-episode
+    quantiles: for an episode whose action is nearly constant (a reach target) those collapse to a
+    narrow band, and pi0.5's quantile normalisation would blow actions up a hundredfold.
+    """
+    path = root / "meta" / "stats.json"
+    stats = json.loads(path.read_text())
+    for key, x in columns.items():
+        entry = stats[key]
+        entry.update(min=x.min(0).tolist(), max=x.max(0).tolist(), mean=x.mean(0).tolist(), std=x.std(0).tolist())
+        for q in [k for k in entry if k.startswith("q") and k[1:].isdigit()]:
+            entry[q] = np.quantile(x, int(q[1:]) / 100, axis=0).tolist()
+    path.write_text(json.dumps(stats, indent=4))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -66,10 +89,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--salience", type=float, default=0.8)
     p.add_argument("--n-objects", type=int, default=3)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
+                   help="position: where the gripper should go; delta: its move")
     p.add_argument("--colour-and-shape", action="store_true")
     args = p.parse_args(argv)
     cfg = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                      confounder=args.confounder, salience=args.salience, confounder_rate=args.confounder_rate)
+                      action_space=args.action_space, confounder=args.confounder, salience=args.salience,
+                      confounder_rate=args.confounder_rate)
     ds = write_reach_dataset(args.out, args.episodes, cfg, args.seed)
     print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames to {args.out}")
 

@@ -23,7 +23,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from cofact_sim.reach_world import CONFOUNDERS, WorldConfig
+from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, WorldConfig
 
 # 1.2 M parameters: VLM width 128 x 4 layers, expert width 64, SigLIP 3 layers with 8x8 patches on 64x64.
 REACH_DIMENSIONS = {
@@ -52,7 +52,7 @@ def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world
         f"--policy.cofact_beta={args.beta}",
         f"--policy.device={args.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
         "--num_workers=0", f"--batch_size={args.batch_size}", f"--steps={args.steps}",
-        f"--log_freq={args.log_freq}", f"--save_freq={args.steps}", f"--output_dir={out}", f"--seed={args.seed}",
+        f"--log_freq={args.log_freq}", f"--save_freq={args.save_every or args.steps}", f"--output_dir={out}", f"--seed={args.seed}",
         f"--policy.optimizer_lr={args.lr}", f"--policy.scheduler_warmup_steps={min(200, args.steps // 10)}",
         f"--policy.scheduler_decay_steps={args.steps}", f"--policy.scheduler_decay_lr={args.lr / 20}",
     ]
@@ -63,18 +63,19 @@ DATASET_REPO_ID = "local/cofact_reach"
 
 def world_from_args(args: argparse.Namespace) -> WorldConfig:
     return WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                       confounder=args.confounder, salience=args.salience, confounder_rate=args.confounder_rate)
+                       action_space=args.action_space, confounder=args.confounder, salience=args.salience,
+                       confounder_rate=args.confounder_rate)
 
 
 def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> Path:
     """The demonstrations for this world and seed; rewritten when what is on disk differs."""
-    from cofact_sim.reach_dataset import write_reach_dataset
+    from cofact_sim.reach_dataset import FORMAT, write_reach_dataset
 
     meta = root / "cofact_world.json"
     if meta.is_file():
         saved = json.loads(meta.read_text())
         if saved.get("world") == json.loads(json.dumps(asdict(world))) and saved.get("seed") == seed \
-                and saved.get("episodes") == episodes:
+                and saved.get("episodes") == episodes and saved.get("format") == FORMAT:
             print(f"dataset: reusing {root}", flush=True)
             return root
         shutil.rmtree(root)
@@ -155,7 +156,7 @@ def train(args: argparse.Namespace) -> Path:
     (out / "loss.json").write_text(json.dumps({"curve": curve, **info}, indent=1) + "\n")
     if curve:
         plot_curve(curve, out / "loss.png", f"cofact-train-reach (confounder rate {world.confounder_rate})")
-    if not args.keep_train_dir:
+    if not (args.keep_train_dir or args.save_every):
         shutil.rmtree(train_dir)
     first, last = (curve[0][1], curve[-1][1]) if curve else (float("nan"), float("nan"))
     print(f"trained in {minutes:.1f} min; loss {first:.4f} -> {last:.4f}; checkpoint {ckpt}", flush=True)
@@ -181,8 +182,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--salience", type=float, default=0.8)
     p.add_argument("--n-objects", type=int, default=2)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
+                   help="position: where the gripper should go; delta: its move")
     p.add_argument("--colour-and-shape", action="store_true")
     p.add_argument("--keep-train-dir", action="store_true", help="keep lerobot-train's own output directory")
+    p.add_argument("--save-every", type=int, default=None,
+                   help="also keep lerobot's checkpoints every N steps (implies --keep-train-dir)")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -23,6 +23,9 @@ COLOURS = {"red": (220, 40, 40), "green": (40, 170, 60), "blue": (40, 80, 220), 
 SHAPES = ("square", "circle", "triangle")
 SPLITS = ("train", "aligned", "conflict", "ood", "paraphrase")
 CONFOUNDERS = ("size", "brightness", "place")
+# "position": an action is where the gripper should go (it moves there at most max_step per step);
+# "delta": an action is the gripper's move. Position actions leave only "which object?" to learn.
+ACTION_SPACES = ("position", "delta")
 TRAIN_TEMPLATES = ("move to the {colour} {shape}", "move to the {colour} one")
 PARAPHRASE_TEMPLATES = ("go over to the {colour} {shape}", "reach the {colour} {shape}", "touch the {colour} one",
                         "bring the gripper to the {colour} object")
@@ -40,14 +43,17 @@ class WorldConfig:
     confounder: str = "size"
     salience: float = 0.8  # how dominant the dominant object looks (size factor - 1, brightness, ...)
     confounder_rate: float = 0.9  # training: P(target is the dominant object)
+    action_space: str = "position"
     max_step: float = 0.08  # largest gripper move per action
     chunk: int = 10
     max_steps: int = 30
-    success_radius: float = 0.08
+    success_radius: float = 0.1  # about an object's radius: the gripper ends on the object
 
     def __post_init__(self) -> None:
         if self.confounder not in CONFOUNDERS:
             raise ValueError(f"confounder must be one of {CONFOUNDERS}, got {self.confounder!r}")
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
         if not 2 <= self.n_objects <= len(COLOURS):
             raise ValueError(f"n_objects must be in [2, {len(COLOURS)}]")
 
@@ -152,10 +158,11 @@ def render(scene: Scene, cfg: WorldConfig) -> np.ndarray:
 
 
 def step(scene: Scene, action: np.ndarray, cfg: WorldConfig) -> None:
-    """Move the gripper by a 2-D delta, at most max_step, inside the table."""
-    delta = np.asarray(action, dtype=np.float64)[:2]
-    if not np.isfinite(delta).all():
-        delta = np.zeros(2)
+    """Move the gripper towards a 2-D position (or by a 2-D delta), at most max_step, inside the table."""
+    a = np.asarray(action, dtype=np.float64)[:2]
+    if not np.isfinite(a).all():
+        a = scene.gripper if cfg.action_space == "position" else np.zeros(2)
+    delta = a - scene.gripper if cfg.action_space == "position" else a
     norm = np.linalg.norm(delta)
     if norm > cfg.max_step:
         delta = delta * cfg.max_step / norm
@@ -169,7 +176,10 @@ def success(scene: Scene, cfg: WorldConfig) -> bool:
 
 
 def expert_chunk(scene: Scene, cfg: WorldConfig, rng: np.random.Generator | None = None) -> np.ndarray:
-    """The scripted expert's next `chunk` deltas: straight to the target at full speed, then stay."""
+    """The scripted expert's next `chunk` actions: straight to the target at full speed, then stay."""
+    if cfg.action_space == "position":
+        out = np.repeat(scene.target_object.position[None].astype(np.float64), cfg.chunk, axis=0)
+        return out + (rng.normal(0, 0.005, out.shape) if rng is not None else 0.0)
     pos = scene.gripper.copy()
     out = np.zeros((cfg.chunk, 2))
     for k in range(cfg.chunk):
