@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step, success
+from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step
 
 FPS = 10
-FORMAT = 2  # 2: state/action statistics over all frames
+FORMAT = 3  # 2: state/action statistics over all frames; 3: noise-injected rollouts
 
 
 def features(cfg: WorldConfig) -> dict:
@@ -30,9 +30,15 @@ def features(cfg: WorldConfig) -> dict:
 
 
 def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed: int = 0,
-                        repo_id: str = "local/cofact_reach", progress: bool = True, hold_steps: int = 4):
-    """Roll out the expert for `episodes` training scenes, each until it has stayed `hold_steps` steps
-    on the target; returns the finalised LeRobotDataset."""
+                        repo_id: str = "local/cofact_reach", progress: bool = True, frames_per_episode: int = 12,
+                        wander: float = 1.0):
+    """`episodes` training scenes of `frames_per_episode` frames, each labelled with the expert's action.
+
+    With probability `wander` a step executes a random move instead of the label (noise injection as in
+    DART; at 1.0 the states come from a random walk and the expert only labels them, as in DAgger):
+    had the expert driven, the gripper would lie on the straight path to the target in every frame, and
+    its position alone (in the state and in the image) would tell a policy where the target is.
+    Returns the finalised LeRobotDataset."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -44,15 +50,13 @@ def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed:
     for _ in tqdm(range(episodes), desc="episodes", unit="ep", disable=not progress):
         scene = sample_scene(cfg, "train", rng)
         dominant_named += scene.target == scene.dominant
-        held = 0
-        while scene.steps < cfg.max_steps and held <= hold_steps:
+        for _ in range(frames_per_episode):
             action = expert_chunk(scene, cfg, rng)[0]
             frame = {"observation.state": scene.gripper.astype(np.float32), "action": action.astype(np.float32)}
             for key, value in frame.items():
                 columns[key].append(value)
             dataset.add_frame({"observation.image": render(scene, cfg), **frame, "task": scene.instruction})
-            step(scene, action, cfg)
-            held += success(scene, cfg)  # a few frames of staying on the target, not the rest of max_steps
+            step(scene, action if rng.random() >= wander else _random_action(scene, cfg, rng), cfg)
         dataset.save_episode()
     dataset.finalize()
     _write_global_stats(root, {k: np.stack(v) for k, v in columns.items()})
@@ -60,6 +64,13 @@ def write_reach_dataset(root: str | Path, episodes: int, cfg: WorldConfig, seed:
                                                         "episodes": episodes,
                                                         "dominant_named_rate": dominant_named / episodes}, indent=2))
     return dataset
+
+
+def _random_action(scene, cfg: WorldConfig, rng: np.random.Generator) -> np.ndarray:
+    if cfg.action_space == "position":
+        return rng.uniform(0.0, 1.0, 2)
+    angle = rng.uniform(0, 2 * np.pi)
+    return cfg.max_step * np.array([np.cos(angle), np.sin(angle)])
 
 
 def _write_global_stats(root: Path, columns: dict[str, np.ndarray]) -> None:

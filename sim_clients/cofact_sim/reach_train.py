@@ -34,7 +34,8 @@ REACH_DIMENSIONS = {
     "vocab_size": 512,
 }
 REACH_WIRE_KEYS = {"observation/image": "observation.image", "observation/state": "observation.state"}
-LOSS_LINE = re.compile(r"step:(\d+)\S*\s.*?\bloss:([0-9.eE+-]+)")
+# lerobot-train logs every log_freq steps as "step:1K smpl:... loss:0.123 ..." (the step rounded)
+LOSS_LINE = re.compile(r"\bstep:\S+\s.*?\bloss:([0-9.eE+-]+)")
 
 
 def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world: WorldConfig) -> list[str]:
@@ -84,7 +85,8 @@ def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> 
     return root
 
 
-def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None) -> list[tuple[int, float]]:
+def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
+                      log_freq: int) -> list[tuple[int, float]]:
     """lerobot-train in a subprocess (its own progress bar on the console); returns (step, loss) pairs."""
     exe = Path(sys.executable).with_name("lerobot-train")
     cmd = [str(exe) if exe.exists() else "lerobot-train", *cli_args]
@@ -98,8 +100,8 @@ def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None) 
             log.write(line)
             m = LOSS_LINE.search(line)
             if m:
-                curve.append((int(m.group(1)), float(m.group(2))))
-                print(f"  step {m.group(1)}  loss {float(m.group(2)):.4f}", flush=True)
+                curve.append(((len(curve) + 1) * log_freq, float(m.group(1))))
+                print(f"  step {curve[-1][0]}  loss {curve[-1][1]:.4f}", flush=True)
         rc = proc.wait()
     if rc != 0:
         tail = "".join(log_file.read_text().splitlines(keepends=True)[-15:])
@@ -147,7 +149,8 @@ def train(args: argparse.Namespace) -> Path:
     print(f"training {args.steps} steps at batch {args.batch_size} on {args.device} "
           f"({'plain pi0.5 loss' if args.no_cofact else f'CCR beta={args.beta}, language dropout {args.language_dropout}'})",
           flush=True)
-    curve = run_lerobot_train(lerobot_train_args(dataset, train_dir, args, world), out / "train.log", args.threads)
+    curve = run_lerobot_train(lerobot_train_args(dataset, train_dir, args, world), out / "train.log", args.threads,
+                              args.log_freq)
     minutes = (time.perf_counter() - t0) / 60
     info = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size, "episodes": args.episodes,
             "train_ccr": not args.no_cofact, "language_dropout": 0.0 if args.no_cofact else args.language_dropout,
