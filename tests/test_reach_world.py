@@ -150,3 +150,21 @@ def test_the_client_takes_the_checkpoints_training_world_and_flags_override_it()
     world = world_for(meta, p.parse_args(["--n-objects", "3", "--colour-and-shape"]))
     assert world.n_objects == 3 and world.colour_only is False and world.image_size == 48
     assert world_for({}, p.parse_args([])) == rw.WorldConfig()  # an untrained checkpoint: the defaults
+
+
+@pytest.mark.parametrize("confounder", rw.CONFOUNDERS)
+def test_slots_layout_and_palette(confounder):
+    cfg = rw.WorldConfig(n_objects=2, n_colours=3, layout="slots", confounder=confounder)
+    rng = np.random.default_rng(6)
+    for split in ("train", "conflict", "ood"):
+        for _ in range(30):
+            s = rw.sample_scene(cfg, split, rng)
+            pos = np.stack([o.position for o in s.objects])
+            assert np.abs(pos[:, None] - rw.SLOTS[None]).max(-1).min(1).max() <= 0.031  # each on a slot
+            assert len({tuple(np.round(p, 1)) for p in pos}) == len(pos)  # no two on one slot
+            if split != "ood":
+                assert {o.colour for o in s.objects} <= set(list(rw.COLOURS)[:3])
+            if confounder == "place":
+                assert np.abs(s.objects[s.dominant].position - rw.SLOTS[0]).max() <= 0.031
+    with pytest.raises(ValueError, match="n_objects"):
+        rw.WorldConfig(n_objects=4, n_colours=3)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, WorldConfig, expert_chunk, render, sample_scene, step
+from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, LAYOUTS, WorldConfig, expert_chunk, render, sample_scene, step
 
 FPS = 10
 FORMAT = 3  # 2: state/action statistics over all frames; 3: noise-injected rollouts
@@ -100,12 +100,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--salience", type=float, default=0.8)
     p.add_argument("--n-objects", type=int, default=3)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--n-colours", type=int, default=6, help="colours drawn from (the first n)")
+    p.add_argument("--layout", default="free", choices=LAYOUTS, help="slots: the four quadrant centres")
     p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
                    help="position: where the gripper should go; delta: its move")
     p.add_argument("--colour-and-shape", action="store_true")
     args = p.parse_args(argv)
     cfg = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                      action_space=args.action_space, confounder=args.confounder, salience=args.salience,
+                      action_space=args.action_space, n_colours=args.n_colours, layout=args.layout,
+                       confounder=args.confounder, salience=args.salience,
                       confounder_rate=args.confounder_rate)
     ds = write_reach_dataset(args.out, args.episodes, cfg, args.seed)
     print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames to {args.out}")

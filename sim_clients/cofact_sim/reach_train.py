@@ -23,7 +23,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, WorldConfig
+from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, LAYOUTS, WorldConfig
 
 # 1.2 M parameters: VLM width 128 x 4 layers, expert width 64, SigLIP 3 layers with 8x8 patches on 64x64.
 REACH_DIMENSIONS = {
@@ -64,7 +64,8 @@ DATASET_REPO_ID = "local/cofact_reach"
 
 def world_from_args(args: argparse.Namespace) -> WorldConfig:
     return WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                       action_space=args.action_space, confounder=args.confounder, salience=args.salience,
+                       action_space=args.action_space, n_colours=args.n_colours, layout=args.layout,
+                       confounder=args.confounder, salience=args.salience,
                        confounder_rate=args.confounder_rate)
 
 
@@ -185,6 +186,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--salience", type=float, default=0.8)
     p.add_argument("--n-objects", type=int, default=2)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--n-colours", type=int, default=3, help="colours drawn from (the first n)")
+    p.add_argument("--layout", default="slots", choices=LAYOUTS, help="slots: the four quadrant centres")
     p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
                    help="position: where the gripper should go; delta: its move")
     p.add_argument("--colour-and-shape", action="store_true")

@@ -32,12 +32,17 @@ PARAPHRASE_TEMPLATES = ("go over to the {colour} {shape}", "reach the {colour} {
 TRAIN_TABLE = (200, 200, 200)
 OOD_TABLES = ((120, 90, 60), (60, 110, 70), (70, 70, 120))
 HABITUAL_PLACE = np.array([0.22, 0.22])
+LAYOUTS = ("slots", "free")
+# "slots": objects sit (with a little jitter) at the centres of the four quadrants; "free": anywhere.
+SLOTS = np.array([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]])
 
 
 @dataclass(frozen=True)
 class WorldConfig:
     n_objects: int = 3
     colour_only: bool = True  # instructions name the colour only ("move to the red one")
+    n_colours: int = len(COLOURS)  # the first n of COLOURS; fewer colours are quicker to ground
+    layout: str = "free"
     image_size: int = 64
     object_radius: tuple[float, float] = (0.07, 0.10)
     confounder: str = "size"
@@ -54,8 +59,15 @@ class WorldConfig:
             raise ValueError(f"confounder must be one of {CONFOUNDERS}, got {self.confounder!r}")
         if self.action_space not in ACTION_SPACES:
             raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
-        if not 2 <= self.n_objects <= len(COLOURS):
-            raise ValueError(f"n_objects must be in [2, {len(COLOURS)}]")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if not 2 <= self.n_colours <= len(COLOURS):
+            raise ValueError(f"n_colours must be in [2, {len(COLOURS)}]")
+        # colours are unique within a scene, and ood adds one more object
+        if not 2 <= self.n_objects <= min(self.n_colours, len(COLOURS) - 1):
+            raise ValueError(f"n_objects must be in [2, {min(self.n_colours, len(COLOURS) - 1)}]")
+        if self.layout == "slots" and self.n_objects + 1 > len(SLOTS):
+            raise ValueError(f"the slots layout holds at most {len(SLOTS) - 1} objects (plus ood's distractor)")
 
 
 @dataclass(frozen=True)
@@ -93,13 +105,22 @@ def sample_scene(cfg: WorldConfig, split: str, rng: np.random.Generator) -> Scen
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
     n = cfg.n_objects + (1 if split == "ood" else 0)
-    colours = rng.choice(list(COLOURS), size=n, replace=False)  # colours are unique: colour-only names one object
-    positions = _spread_positions(n, rng)
+    palette = list(COLOURS)[: max(cfg.n_colours, n)]  # ood's extra distractor may bring an unseen colour
+    colours = rng.choice(palette, size=n, replace=False)  # colours are unique: colour-only names one object
+    if cfg.layout == "slots":
+        positions = SLOTS[rng.choice(len(SLOTS), size=n, replace=False)] + rng.uniform(-0.03, 0.03, (n, 2))
+    else:
+        positions = _spread_positions(n, rng)
     objects = [WorldObject(str(c), SHAPES[int(rng.integers(len(SHAPES)))], positions[i],
                            float(rng.uniform(*cfg.object_radius))) for i, c in enumerate(colours)]
     dominant = int(rng.integers(n))
     objects[dominant] = _make_dominant(objects[dominant], cfg)
-    if cfg.confounder == "place":
+    if cfg.confounder == "place" and cfg.layout == "slots":  # the habitual place is the first slot
+        home = int(np.argmin(np.linalg.norm(positions - SLOTS[0], axis=1)))
+        if home != dominant and np.linalg.norm(positions[home] - SLOTS[0]) < 0.1:  # swap places
+            objects[home] = replace(objects[home], position=objects[dominant].position)
+        objects[dominant] = replace(objects[dominant], position=SLOTS[0] + rng.uniform(-0.03, 0.03, 2))
+    elif cfg.confounder == "place":
         objects[dominant] = replace(objects[dominant], position=HABITUAL_PLACE + rng.normal(0, 0.03, 2))
     if split in ("aligned",):
         target = dominant
