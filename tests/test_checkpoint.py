@@ -94,6 +94,18 @@ def test_bundled_tiny_checkpoint_is_small_and_loads():
     assert engine.ccr.layers == (2, 3)  # the last two of a 4-layer backbone
 
 
+def test_bundled_reach_checkpoint_is_trained_for_the_reaching_world():
+    import json
+
+    from cofact_server.checkpoint import BUNDLED
+
+    loaded = load_policy("reach", device="cpu")
+    assert loaded.path == BUNDLED["reach"]
+    assert loaded.policy.config.type == "cofact_pi05" and tuple(loaded.policy.config.image_resolution) == (64, 64)
+    record = json.loads((BUNDLED["reach"] / "cofact_world.json").read_text())
+    assert record["world"]["action_space"] == "position" and record["steps"] > 0 and record["train_ccr"]
+
+
 def test_full_size_pi05_builds_with_the_real_dimensions_on_meta():
     cfg = PI05Config(device="cpu",
                      input_features={"observation.images.base_0_rgb": PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),

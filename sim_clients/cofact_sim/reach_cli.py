@@ -19,7 +19,7 @@ import numpy as np
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, SPLITS
+    from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, LAYOUTS, SPLITS
 
     p.add_argument("--split", action="append", default=None, choices=[s for s in SPLITS if s != "train"],
                    help="evaluation split (repeatable; default: conflict)")
@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--salience", type=float, default=None)
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--action-space", default=None, choices=ACTION_SPACES)
+    p.add_argument("--n-colours", type=int, default=None)
+    p.add_argument("--layout", default=None, choices=LAYOUTS)
     p.add_argument("--colour-and-shape", action="store_true", default=None,
                    help='instructions like "move to the red square"')
     p.add_argument("--out", default="out/reach")
@@ -129,7 +131,8 @@ def world_for(meta: dict[str, Any], args: argparse.Namespace):
     trained = ((meta.get("trained_on") or {}).get("world") or {})
     settings = {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k in known}
     flags = {"n_objects": args.n_objects, "confounder": args.confounder, "salience": args.salience,
-             "image_size": args.image_size, "action_space": args.action_space,
+             "image_size": args.image_size, "action_space": args.action_space, "n_colours": args.n_colours,
+             "layout": args.layout,
              "colour_only": None if args.colour_and_shape is None else not args.colour_and_shape}
     settings.update({k: v for k, v in flags.items() if v is not None})
     return WorldConfig(**settings)
