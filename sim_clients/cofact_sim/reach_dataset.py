@@ -90,26 +90,36 @@ def _write_global_stats(root: Path, columns: dict[str, np.ndarray]) -> None:
     path.write_text(json.dumps(stats, indent=4))
 
 
+def add_world_arguments(p: argparse.ArgumentParser, n_objects: int, n_colours: int, layout: str,
+                        confounder_rate: float) -> None:
+    """The world's command-line settings (shared with cofact-train-reach, which has its own defaults)."""
+    p.add_argument("--confounder", default="size", choices=CONFOUNDERS)
+    p.add_argument("--confounder-rate", type=float, default=confounder_rate,
+                   help="P(the named target is the dominant object) in the demonstrations; 0: a control")
+    p.add_argument("--salience", type=float, default=0.8)
+    p.add_argument("--n-objects", type=int, default=n_objects)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--n-colours", type=int, default=n_colours, help="colours drawn from (the first n)")
+    p.add_argument("--layout", default=layout, choices=LAYOUTS, help="slots: the four quadrant centres")
+    p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
+                   help="position: where the gripper should go; delta: its move")
+    p.add_argument("--colour-and-shape", action="store_true")
+
+
+def world_from_args(args: argparse.Namespace) -> WorldConfig:
+    return WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
+                       action_space=args.action_space, n_colours=args.n_colours, layout=args.layout,
+                       confounder=args.confounder, salience=args.salience, confounder_rate=args.confounder_rate)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, type=Path, help="dataset root (must not exist yet)")
     p.add_argument("--episodes", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--confounder", default="size", choices=CONFOUNDERS)
-    p.add_argument("--confounder-rate", type=float, default=0.9, help="P(the named target is the dominant object)")
-    p.add_argument("--salience", type=float, default=0.8)
-    p.add_argument("--n-objects", type=int, default=3)
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--n-colours", type=int, default=6, help="colours drawn from (the first n)")
-    p.add_argument("--layout", default="free", choices=LAYOUTS, help="slots: the four quadrant centres")
-    p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
-                   help="position: where the gripper should go; delta: its move")
-    p.add_argument("--colour-and-shape", action="store_true")
+    add_world_arguments(p, n_objects=3, n_colours=6, layout="free", confounder_rate=0.9)
     args = p.parse_args(argv)
-    cfg = WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                      action_space=args.action_space, n_colours=args.n_colours, layout=args.layout,
-                       confounder=args.confounder, salience=args.salience,
-                      confounder_rate=args.confounder_rate)
+    cfg = world_from_args(args)
     ds = write_reach_dataset(args.out, args.episodes, cfg, args.seed)
     print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames to {args.out}")
 

@@ -7,7 +7,7 @@ lerobot's own trainer, and assemble a checkpoint cofact-serve loads.
   3. DIR/checkpoint: lerobot's pretrained_model plus the tokenizer and the world it was trained on,
      and DIR/loss.json + loss.png (the training curve).
 
-    cofact-train-reach --out runs/reach --confounder-rate 0.9 --steps 3000
+    cofact-train-reach --out runs/reach --confounder-rate 0.6 --steps 1800
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, LAYOUTS, WorldConfig
+from cofact_sim.reach_dataset import add_world_arguments, world_from_args
+from cofact_sim.reach_world import WorldConfig
 
 # 1.2 M parameters: VLM width 128 x 4 layers, expert width 64, SigLIP 3 layers with 8x8 patches on 64x64.
 REACH_DIMENSIONS = {
@@ -60,13 +61,6 @@ def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world
 
 
 DATASET_REPO_ID = "local/cofact_reach"
-
-
-def world_from_args(args: argparse.Namespace) -> WorldConfig:
-    return WorldConfig(n_objects=args.n_objects, colour_only=not args.colour_and_shape, image_size=args.image_size,
-                       action_space=args.action_space, n_colours=args.n_colours, layout=args.layout,
-                       confounder=args.confounder, salience=args.salience,
-                       confounder_rate=args.confounder_rate)
 
 
 def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> Path:
@@ -171,7 +165,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="run directory (dataset/, checkpoint/, loss.png, ...)")
     p.add_argument("--seed", type=int, default=0, help="seeds the demonstrations and lerobot-train")
     p.add_argument("--episodes", type=int, default=1500, help="expert demonstrations")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=1800)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to lr/20)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -180,17 +174,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-cofact", action="store_true", help="plain pi0.5 training: no CCR, no language dropout")
     p.add_argument("--language-dropout", type=float, default=0.1)
     p.add_argument("--beta", type=float, default=0.15, help="CCR strength in the training forward")
-    p.add_argument("--confounder", default="size", choices=CONFOUNDERS)
-    p.add_argument("--confounder-rate", type=float, default=0.9,
-                   help="P(the named target is the dominant object) in the demonstrations; 0: a control")
-    p.add_argument("--salience", type=float, default=0.8)
-    p.add_argument("--n-objects", type=int, default=2)
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--n-colours", type=int, default=3, help="colours drawn from (the first n)")
-    p.add_argument("--layout", default="slots", choices=LAYOUTS, help="slots: the four quadrant centres")
-    p.add_argument("--action-space", default="position", choices=ACTION_SPACES,
-                   help="position: where the gripper should go; delta: its move")
-    p.add_argument("--colour-and-shape", action="store_true")
+    add_world_arguments(p, n_objects=2, n_colours=3, layout="slots", confounder_rate=0.6)
     p.add_argument("--keep-train-dir", action="store_true", help="keep lerobot-train's own output directory")
     p.add_argument("--save-every", type=int, default=None,
                    help="also keep lerobot's checkpoints every N steps (implies --keep-train-dir)")
