@@ -168,3 +168,11 @@ def test_slots_layout_and_palette(confounder):
                 assert np.abs(s.objects[s.dominant].position - rw.SLOTS[0]).max() <= 0.031
     with pytest.raises(ValueError, match="n_objects"):
         rw.WorldConfig(n_objects=4, n_colours=3)
+
+
+def test_a_world_flag_that_does_not_fit_is_a_clear_error(server, tmp_path):
+    import subprocess
+
+    done = subprocess.run(reach_cmd(server, tmp_path / "bad", "--n-objects", "9"), capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "n_objects must be in" in done.stderr and "Traceback" not in done.stderr

@@ -151,7 +151,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     meta = probe.metadata
     probe.close()
-    world = world_for(meta, args)
+    try:
+        world = world_for(meta, args)
+    except ValueError as exc:  # a flag that does not fit the checkpoint's world
+        print(f"cofact-client reach: {exc}", file=sys.stderr)
+        return 2
     log = EpisodeLog(Path(args.out))
     done = log.done()
     jobs = [(s, e) for s in splits for e in range(args.episodes) if (s, 0, e) not in done]

@@ -34,6 +34,7 @@ REACH_DIMENSIONS = {
                "patch_size": 8},
     "vocab_size": 512,
 }
+DATASET_REPO_ID = "local/cofact_reach"
 REACH_WIRE_KEYS = {"observation/image": "observation.image", "observation/state": "observation.state"}
 # lerobot-train logs every log_freq steps as "step:1K smpl:... loss:0.123 ..." (the step rounded)
 LOSS_LINE = re.compile(r"\bstep:\S+\s.*?\bloss:([0-9.eE+-]+)")
@@ -59,8 +60,6 @@ def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world
         f"--policy.scheduler_decay_steps={args.steps}", f"--policy.scheduler_decay_lr={args.lr / 20}",
     ]
 
-
-DATASET_REPO_ID = "local/cofact_reach"
 
 
 def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> Path:
