@@ -33,6 +33,8 @@ from cofact_server.lerobot_policy import (CofactPI05Config, CofactPI05Policy, lo
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 TOKENIZER_DIR = "tokenizer"
+# What a training run recorded about its environment (cofact-train-reach: the world), for clients.
+TRAINING_RECORD = "cofact_world.json"
 BUNDLED_TINY = Path(__file__).parent / "checkpoints" / "tiny"
 # Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed) and
 # "reach" (trained by cofact-train-reach on the confounded reaching world).
@@ -46,6 +48,16 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
     if str(path) in BUNDLED and not Path(path).exists():
         return BUNDLED[str(path)]
     return Path(path)
+
+
+def training_record(path: str | Path) -> dict[str, Any] | None:
+    """The checkpoint's TRAINING_RECORD, or None when it has none (or an unreadable one, with a warning)."""
+    record = Path(path) / TRAINING_RECORD
+    try:
+        return json.loads(record.read_text()) if record.is_file() else None
+    except (OSError, json.JSONDecodeError):
+        logging.getLogger(__name__).warning("%s: unreadable, ignored", record)
+        return None
 
 
 class CheckpointError(RuntimeError):

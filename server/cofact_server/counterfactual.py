@@ -20,6 +20,12 @@ class CCRSettings:
     eps: float = 1e-3
     solver: str = "eigh"
 
+    def check_depth(self, depth: int) -> "CCRSettings":
+        bad = [layer for layer in self.layers if not 0 <= layer < depth]
+        if bad:
+            raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
+        return self
+
 
 def default_ccr_layers(depth: int) -> tuple[int, ...]:
     """The paper's layers 15 and 16 of pi0.5's 18; the last two for a shallower backbone."""

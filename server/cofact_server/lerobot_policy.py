@@ -142,10 +142,7 @@ class CofactPI05Config(PI05Config):
 
     def ccr_settings(self, depth: int) -> CCRSettings:
         layers = tuple(self.ccr_layers) if self.ccr_layers else default_ccr_layers(depth)
-        bad = [layer for layer in layers if not 0 <= layer < depth]
-        if bad:
-            raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
-        return CCRSettings(layers, self.ccr_top_k, self.ccr_eps, self.ccr_solver)
+        return CCRSettings(layers, self.ccr_top_k, self.ccr_eps, self.ccr_solver).check_depth(depth)
 
 
 class CofactPI05Policy(PI05Policy):

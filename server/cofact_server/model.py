@@ -81,10 +81,7 @@ class CofactPI05:
                 ccr_settings = c.ccr_settings(self.depth)
             else:
                 ccr_settings = CCRSettings(default_ccr_layers(self.depth))
-        bad = [layer for layer in ccr_settings.layers if not 0 <= layer < self.depth]
-        if bad:
-            raise ValueError(f"CCR layers {bad} do not exist in a {self.depth}-layer backbone")
-        self.ccr = ccr_settings
+        self.ccr = ccr_settings.check_depth(self.depth)
         self.action_dim = self.config.output_features[ACTION].shape[0]
         self.device = next(self.policy.parameters()).device
         self.profile = False

@@ -3,20 +3,18 @@ from one thread, one batch at a time."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from cofact_server.checkpoint import training_record
 from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams
 from cofact_server.schema import InputSpec
 
 log = logging.getLogger(__name__)
-TRAINING_RECORD = "cofact_world.json"
 
 
 class PolicyWorker:
@@ -64,15 +62,6 @@ class PolicyWorker:
             "modes": ["none", "opg", "cfg", "add", "sub"],
             "device": str(self.engine.device),
             "dtype": str(next(self.engine.policy.parameters()).dtype),
-            # what a training run recorded about its environment (cofact-train-reach: the world), for clients
-            "trained_on": _training_record(self.engine.loaded.path),
+            "trained_on": training_record(self.engine.loaded.path),
         }
 
-
-def _training_record(checkpoint: Path) -> dict[str, Any] | None:
-    path = Path(checkpoint) / TRAINING_RECORD
-    try:
-        return json.loads(path.read_text()) if path.is_file() else None
-    except (OSError, json.JSONDecodeError):
-        log.warning("%s: unreadable, ignored", path)
-        return None

@@ -104,6 +104,7 @@ def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
 
 
 def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: dict) -> Path:
+    from cofact_server.checkpoint import TRAINING_RECORD
     from cofact_server.tokenizer import build_tokenizer, save_tokenizer
 
     src = train_dir / "checkpoints" / "last" / "pretrained_model"
@@ -113,7 +114,7 @@ def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: d
         shutil.rmtree(dest)
     shutil.copytree(src, dest, ignore=shutil.ignore_patterns("train_config.json"))
     save_tokenizer(build_tokenizer(REACH_DIMENSIONS["vocab_size"]), dest / "tokenizer")
-    (dest / "cofact_world.json").write_text(json.dumps({"world": asdict(world), **info}, indent=2) + "\n")
+    (dest / TRAINING_RECORD).write_text(json.dumps({"world": asdict(world), **info}, indent=2) + "\n")
     return dest
 
 
