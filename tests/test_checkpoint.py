@@ -9,7 +9,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from cofact_server.checkpoint import BUNDLED_TINY, CheckpointError, build_policy, load_policy
-from cofact_server.counterfactual import default_ccr_layers
+from cofact_server.counterfactual import default_ccr_layers, default_ccr_top_k
 from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams
 from cofact_server.tiny import make_tiny_checkpoint
@@ -91,7 +91,8 @@ def test_bundled_tiny_checkpoint_is_small_and_loads():
     size = sum(f.stat().st_size for f in BUNDLED_TINY.rglob("*") if f.is_file())
     assert size < 4e6
     engine = CofactPI05(load_policy(device="cpu"))
-    assert engine.ccr.layers == (2, 3)  # the last two of a 4-layer backbone
+    assert engine.ccr.layers == (3,)  # the paper's 15, 16 of 18 at the same relative depth of 4 layers
+    assert engine.ccr.top_k == 16  # the tiny checkpoint's config sets it; only None means "scaled"
 
 
 def test_bundled_reach_checkpoint_is_trained_for_the_reaching_world():
@@ -123,6 +124,14 @@ def test_full_size_pi05_builds_with_the_real_dimensions_on_meta():
     used = sum(p.numel() for n, p in policy.named_parameters() if "lm_head" not in n)
     assert 3.3e9 < used < 3.4e9
     assert default_ccr_layers(text.num_hidden_layers) == (15, 16)
+    assert default_ccr_top_k(text.head_dim) == 16
+
+
+def test_ccr_footprint_scales_with_depth_and_head_dim():
+    assert default_ccr_layers(4) == (3,)
+    assert default_ccr_layers(9) == (7, 8)
+    assert default_ccr_layers(36) == (31, 33)  # two layers, still short of the end
+    assert [default_ccr_top_k(d) for d in (16, 64, 128, 256, 512)] == [1, 4, 8, 16, 32]
 
 
 def test_missing_tensor_is_a_clear_error(fresh_tiny, tmp_path):

@@ -1,10 +1,13 @@
 """The counterfactual branch on lerobot's pi0.5, shared by inference (model.py) and training
-(lerobot_policy.py): one backbone pass over factual and task-masked rows, and CCR on its KV cache.
+(lerobot_policy.py): one backbone pass over factual and task-masked rows, with CCR on the factual
+rows' K/V at the chosen layers, either inside that pass or on its KV cache afterwards.
 """
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
@@ -13,12 +16,40 @@ from transformers import DynamicCache
 from cofact_server import ccr
 
 
-@dataclass
+# The paper's CCR footprint on pi0.5 (appendix table 5): layers 15 and 16 of an 18-layer backbone, and at most
+# 16 bias directions of head_dim 256. Smaller models get the same relative footprint (see the defaults below).
+PAPER_LAYERS, PAPER_DEPTH = (15, 16), 18
+PAPER_TOP_K, PAPER_HEAD_DIM = 16, 256
+
+# "forward": each chosen layer's factual K/V are cleaned as that layer computes them, before its attention uses
+# them, so later layers and the cache see the cleaned states (the paper: "we intercept the computation of the Key
+# and Value states"). "cache": the whole backbone pass runs first, then the cached K/V of the chosen layers are
+# cleaned in one batched solve; later layers never see the cleaning. Identical when only the last layer is chosen.
+CCR_PLACEMENTS = ("forward", "cache")
+
+
+@dataclass(frozen=True)
 class CCRSettings:
     layers: tuple[int, ...]
-    top_k: int = 16
+    top_k: int = PAPER_TOP_K
     eps: float = 1e-3
+    # relative: lambda > eps * max|lambda| of the same delta, which does not depend on the K/V scale (that differs
+    # between layers, between K and V, and between checkpoints); the paper gives no value for its absolute epsilon.
+    eps_mode: str = "relative"
+    placement: str = "forward"
     solver: str = "eigh"
+
+    def __post_init__(self) -> None:
+        if self.placement not in CCR_PLACEMENTS:
+            raise ValueError(f"unknown CCR placement {self.placement!r}; expected one of {CCR_PLACEMENTS}")
+        if self.eps_mode not in ccr.EPS_MODES:
+            raise ValueError(f"unknown CCR eps mode {self.eps_mode!r}; expected one of {ccr.EPS_MODES}")
+        if self.solver not in ccr.SOLVERS:
+            raise ValueError(f"unknown CCR solver {self.solver!r}; expected one of {ccr.SOLVERS}")
+        if self.top_k < 1:
+            raise ValueError(f"CCR top_k must be >= 1, got {self.top_k}")
+        if not self.eps >= 0:
+            raise ValueError(f"CCR eps must be >= 0, got {self.eps}")
 
     def check_depth(self, depth: int) -> "CCRSettings":
         bad = [layer for layer in self.layers if not 0 <= layer < depth]
@@ -26,21 +57,62 @@ class CCRSettings:
             raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
         return self
 
+    def describe(self) -> dict:
+        """The applied settings, as the server's metadata reports them."""
+        return {"layers": list(self.layers), "placement": self.placement, "top_k": self.top_k, "eps": self.eps,
+                "eps_mode": self.eps_mode, "solver": self.solver}
+
+
+@dataclass
+class CCRRequest:
+    """What CCR does in one prefix pass: clean `factual_rows` against `counterfactual_rows` (the same samples with
+    the task masked) with per-row strength beta, at the layers and placement of `settings`."""
+
+    factual_rows: torch.Tensor
+    counterfactual_rows: torch.Tensor
+    beta: torch.Tensor
+    settings: CCRSettings
+    # Wraps each eigen-solve (the engine's profiler); inside the pass for the forward placement.
+    timed: Callable[[], AbstractContextManager] = nullcontext
+
 
 def default_ccr_layers(depth: int) -> tuple[int, ...]:
-    """The paper's layers 15 and 16 of pi0.5's 18; the last two for a shallower backbone."""
-    return (15, 16) if depth == 18 else (depth - 2, depth - 1)
+    """The paper's layers 15 and 16 of 18, mapped linearly onto `depth` layers (l -> round(l (depth-1) / 17)).
+
+    The same relative place in the network and about the same share of it: (15, 16) for pi0.5, only the
+    last layer (3) of a 4-layer backbone, where "the last two" would be half the network.
+    """
+    return tuple(sorted({round(layer * (depth - 1) / (PAPER_DEPTH - 1)) for layer in PAPER_LAYERS}))
+
+
+def default_ccr_top_k(head_dim: int) -> int:
+    """The paper's 16 of 256 directions as a share of head_dim (1 at head_dim 16, where 16 would be all of them)."""
+    return max(1, round(PAPER_TOP_K * head_dim / PAPER_HEAD_DIM))
+
+
+def _language_model(model):
+    return model.paligemma_with_expert.paligemma.model.language_model
 
 
 def backbone_depth(model) -> int:
-    return len(model.paligemma_with_expert.paligemma.model.language_model.layers)
+    return len(_language_model(model).layers)
+
+
+def backbone_head_dim(model) -> int:
+    return int(_language_model(model).config.head_dim)
+
+
+def default_ccr_settings(model) -> CCRSettings:
+    """CCR at the paper's footprint, scaled to the model's depth and head_dim."""
+    return CCRSettings(default_ccr_layers(backbone_depth(model)), default_ccr_top_k(backbone_head_dim(model)))
 
 
 def prefix_with_counterfactual(model, images, image_masks, tokens: torch.Tensor, token_masks: torch.Tensor,
-                               task_masks: torch.Tensor, cf_of: list[int],
-                               attention: str = "sdpa") -> tuple[torch.Tensor, DynamicCache]:
+                               task_masks: torch.Tensor, cf_of: list[int], attention: str = "sdpa",
+                               ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
     """Embed the B prefixes once, append the rows `cf_of` again with their task tokens masked out of
-    attention (state and scaffold kept), and fill the KV cache of all B + len(cf_of) rows in one pass."""
+    attention (state and scaffold kept), and fill the KV cache of all B + len(cf_of) rows in one pass,
+    with CCR as `ccr_request` says (row indices into that B + len(cf_of))."""
     embs, pad_masks, att_masks = model.embed_prefix(images, image_masks, tokens, token_masks)
     if cf_of:
         idx = torch.tensor(cf_of, dtype=torch.long, device=pad_masks.device)
@@ -52,33 +124,65 @@ def prefix_with_counterfactual(model, images, image_masks, tokens: torch.Tensor,
         att_masks = torch.cat([att_masks, att_masks[idx]])
     att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
     position_ids = torch.cumsum(pad_masks, dim=1) - 1
-    model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = attention  # noqa: SLF001
-    _, cache = model.paligemma_with_expert.forward(attention_mask=att_4d, position_ids=position_ids,
-                                                   past_key_values=None, inputs_embeds=[embs, None], use_cache=True)
+    _language_model(model).config._attn_implementation = attention  # noqa: SLF001
+    in_forward = ccr_request is not None and ccr_request.settings.placement == "forward"
+    cache = CCRInForwardCache(pad_masks, ccr_request) if in_forward else DynamicCache()
+    model.paligemma_with_expert.forward(attention_mask=att_4d, position_ids=position_ids, past_key_values=cache,
+                                        inputs_embeds=[embs, None], use_cache=True)
+    if in_forward:  # a plain cache from here on: the action expert's own K/V must not be cleaned
+        cache = DynamicCache(tuple((layer.keys, layer.values) for layer in cache.layers))
+    elif ccr_request is not None:
+        clean_cache(cache, pad_masks, ccr_request)
     return pad_masks, cache
 
 
-def clean_cache(cache: DynamicCache, pad_masks: torch.Tensor, factual_rows: torch.Tensor,
-                counterfactual_rows: torch.Tensor, beta: torch.Tensor, settings: CCRSettings) -> None:
-    """CCR on the factual rows' K/V at the chosen layers (one batched eigen-solve).
+def clean_kv(kv: list[tuple[torch.Tensor, torch.Tensor]], pad_masks: torch.Tensor,
+             request: CCRRequest) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """CCR on the factual rows of some layers' (K, V) [rows, kv-heads, P, d], in one batched eigen-solve.
 
-    The cache's tensors are replaced, not written into, so this also runs inside a training graph;
+    Returns new tensors (nothing is written into the inputs), so this also runs inside a training graph;
     the bias basis is a statistic of the batch and carries no gradient (eigh's is unstable there).
     """
-    layers = [cache.layers[layer] for layer in settings.layers]
-    tensors = [t for layer in layers for t in (layer.keys, layer.values)]
+    f_rows, cf_rows, s = request.factual_rows, request.counterfactual_rows, request.settings
+    tensors = [t for pair in kv for t in pair]
     heads = tensors[0].shape[1]
-    factual = torch.cat([t[factual_rows] for t in tensors], dim=1)  # [S, layers*2*heads, P, d]
-    counterfactual = torch.cat([t[counterfactual_rows] for t in tensors], dim=1)
-    basis = ccr.counterfactual_bias_basis(factual.detach(), counterfactual.detach(), pad_masks[factual_rows],
-                                          pad_masks[counterfactual_rows], top_k=settings.top_k, eps=settings.eps,
-                                          solver=settings.solver)
-    clean = ccr.remove_bias(factual, basis, beta[:, None])
-    for j, layer in enumerate(layers):
-        k = clean[:, (2 * j) * heads:(2 * j + 1) * heads]
-        v = clean[:, (2 * j + 1) * heads:(2 * j + 2) * heads]
-        layer.keys = layer.keys.index_copy(0, factual_rows, k.to(layer.keys.dtype))
-        layer.values = layer.values.index_copy(0, factual_rows, v.to(layer.values.dtype))
+    factual = torch.cat([t[f_rows] for t in tensors], dim=1)  # [S, layers*2*heads, P, d]
+    counterfactual = torch.cat([t[cf_rows] for t in tensors], dim=1)
+    with request.timed():
+        basis = ccr.counterfactual_bias_basis(factual.detach(), counterfactual.detach(), pad_masks[f_rows],
+                                              pad_masks[cf_rows], top_k=s.top_k, eps=s.eps, eps_mode=s.eps_mode,
+                                              solver=s.solver)
+        clean = ccr.remove_bias(factual, basis, request.beta[:, None])
+    out = []
+    for j, (k, v) in enumerate(kv):
+        ck = clean[:, (2 * j) * heads:(2 * j + 1) * heads]
+        cv = clean[:, (2 * j + 1) * heads:(2 * j + 2) * heads]
+        out.append((k.index_copy(0, f_rows, ck.to(k.dtype)), v.index_copy(0, f_rows, cv.to(v.dtype))))
+    return out
+
+
+def clean_cache(cache: DynamicCache, pad_masks: torch.Tensor, request: CCRRequest) -> None:
+    """The "cache" placement: CCR on the filled cache's K/V at the chosen layers (their tensors are replaced)."""
+    layers = [cache.layers[layer] for layer in request.settings.layers]
+    cleaned = clean_kv([(layer.keys, layer.values) for layer in layers], pad_masks, request)
+    for layer, (k, v) in zip(layers, cleaned):
+        layer.keys, layer.values = k, v
+
+
+class CCRInForwardCache(DynamicCache):
+    """The "forward" placement, on transformers' own attention: GemmaAttention hands each layer's new K (post-RoPE)
+    and V to `update` and attends to what it returns, so cleaning them here, at the chosen layers, is cleaning them
+    before that layer's attention; later layers and the cache see the result."""
+
+    def __init__(self, pad_masks: torch.Tensor, request: CCRRequest):
+        super().__init__()
+        self._pad_masks, self._request = pad_masks, request
+        self._layers = frozenset(request.settings.layers)
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, *args, **kwargs):
+        if layer_idx in self._layers:
+            [(key_states, value_states)] = clean_kv([(key_states, value_states)], self._pad_masks, self._request)
+        return super().update(key_states, value_states, layer_idx, *args, **kwargs)
 
 
 def select_rows(cache: DynamicCache, rows: list[int] | torch.Tensor) -> DynamicCache:

@@ -30,8 +30,9 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.counterfactual import (CCRSettings, backbone_depth, clean_cache, default_ccr_layers,
-                                         prefix_with_counterfactual, select_rows)
+from cofact_server.counterfactual import (CCRSettings, backbone_depth, backbone_head_dim, clean_cache,
+                                         default_ccr_layers, default_ccr_top_k, prefix_with_counterfactual,
+                                         select_rows)
 from cofact_server.prompt_mask import task_token_mask
 
 GEMMA_FIELDS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
@@ -114,9 +115,11 @@ class CofactPI05Config(PI05Config):
     cofact_mode: str = "opg"
     cofact_gamma: float = 2.0
     cofact_beta: float = 0.15
-    # Backbone layers whose K/V CCR cleans; None = [15, 16] for 18 layers, else the last two.
+    # Backbone layers whose K/V CCR cleans; None = the paper's 15 and 16 of 18 at the same relative depth
+    # (counterfactual.default_ccr_layers: only the last layer of a 4-layer backbone).
     ccr_layers: list[int] | None = None
-    ccr_top_k: int = 16
+    # Most bias directions CCR removes per K/V head; None = the paper's 16 of 256 as a share of head_dim.
+    ccr_top_k: int | None = None
     ccr_eps: float = 1e-3
     ccr_solver: str = "eigh"
     # Observation keys of the openpi wire format -> this checkpoint's input features.
@@ -140,9 +143,10 @@ class CofactPI05Config(PI05Config):
     def dimensions(self) -> ModelDimensions | None:
         return None if self.model_dimensions is None else ModelDimensions(**self.model_dimensions)
 
-    def ccr_settings(self, depth: int) -> CCRSettings:
+    def ccr_settings(self, depth: int, head_dim: int) -> CCRSettings:
         layers = tuple(self.ccr_layers) if self.ccr_layers else default_ccr_layers(depth)
-        return CCRSettings(layers, self.ccr_top_k, self.ccr_eps, self.ccr_solver).check_depth(depth)
+        top_k = self.ccr_top_k if self.ccr_top_k is not None else default_ccr_top_k(head_dim)
+        return CCRSettings(layers, top_k, self.ccr_eps, self.ccr_solver).check_depth(depth)
 
 
 class CofactPI05Policy(PI05Policy):
@@ -203,7 +207,7 @@ class CofactPI05Policy(PI05Policy):
         dev = pad_masks.device
         beta = torch.full((b,), float(self.config.cofact_beta), device=dev)
         clean_cache(cache, pad_masks, torch.arange(b, device=dev), torch.arange(b, 2 * b, device=dev), beta,
-                    self.config.ccr_settings(backbone_depth(self.model)))
+                    self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model)))
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         v_t = self.model.denoise_step(prefix_pad_masks=pad_masks[:b], past_key_values=select_rows(cache, rows),

@@ -27,8 +27,8 @@ from transformers import DynamicCache
 
 from cofact_server import guidance
 from cofact_server.checkpoint import LoadedPolicy
-from cofact_server.counterfactual import (CCRSettings, backbone_depth, clean_cache, default_ccr_layers,
-                                         prefix_with_counterfactual, select_rows)
+from cofact_server.counterfactual import (CCRSettings, backbone_depth, backbone_head_dim, clean_cache,
+                                         default_ccr_settings, prefix_with_counterfactual, select_rows)
 from cofact_server.lerobot_policy import CofactPI05Config
 from cofact_server.params import MODE_CODES, CofactParams
 from cofact_server.prompt_mask import task_token_mask
@@ -78,9 +78,9 @@ class CofactPI05:
         if ccr_settings is None:
             c = self.config
             if isinstance(c, CofactPI05Config):
-                ccr_settings = c.ccr_settings(self.depth)
+                ccr_settings = c.ccr_settings(self.depth, backbone_head_dim(self.model))
             else:
-                ccr_settings = CCRSettings(default_ccr_layers(self.depth))
+                ccr_settings = default_ccr_settings(self.model)
         self.ccr = ccr_settings.check_depth(self.depth)
         self.action_dim = self.config.output_features[ACTION].shape[0]
         self.device = next(self.policy.parameters()).device
