@@ -52,10 +52,9 @@ def test_no_positive_eigenvalue_gives_an_empty_basis():
     assert ccr.covariance_bias_basis(delta).abs().max() == 0
 
 
-@pytest.mark.parametrize("solver", ["eigh", "subspace"])
-def test_beta_one_makes_features_orthogonal_to_the_basis(solver):
+def test_beta_one_makes_features_orthogonal_to_the_basis():
     f, cf, mask, _ = features()
-    clean, basis = ccr.counterfactual_covariance_reduction(f, cf, mask, mask, torch.ones(3), top_k=4, solver=solver)
+    clean, basis = ccr.counterfactual_covariance_reduction(f, cf, mask, mask, torch.ones(3), top_k=4)
     assert (clean @ basis).abs().max() < 1e-4
 
 
@@ -81,17 +80,6 @@ def test_batched_equals_per_sample_loop():
         one, _ = ccr.counterfactual_covariance_reduction(f[s:s + 1], cf[s:s + 1], mask[s:s + 1], mask[s:s + 1],
                                                          beta[s:s + 1])
         torch.testing.assert_close(clean[s:s + 1], one, atol=1e-5, rtol=1e-5)
-
-
-def test_subspace_solver_matches_eigh_on_random_data():
-    gen = torch.Generator().manual_seed(3)
-    d, k = 64, 6
-    q = torch.linalg.qr(torch.randn(8, d, d, generator=gen)).Q
-    spectrum = torch.cat([torch.linspace(10, 5, k), torch.linspace(0.5, -3, d - k)])
-    delta = q @ torch.diag(spectrum) @ q.transpose(-1, -2)
-    ref = ccr.covariance_bias_basis(delta, top_k=k, solver="eigh")
-    sub = ccr.covariance_bias_basis(delta, top_k=k, solver="subspace", iters=40)
-    torch.testing.assert_close(sub @ sub.transpose(-1, -2), ref @ ref.transpose(-1, -2), atol=1e-3, rtol=1e-3)
 
 
 def test_statistics_run_in_float32_for_bfloat16_features():

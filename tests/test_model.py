@@ -58,18 +58,64 @@ def test_gamma_zero_and_cfg_gamma_one_give_the_factual_result(tiny_engine, batch
     assert (guided - factual).abs().max() > 1e-5
 
 
-def test_beta_zero_leaves_the_kv_cache_untouched(tiny_engine, batch2):
-    eng = tiny_engine
+def engine_with(tiny_engine, **ccr):
+    """The tiny engine with other CCR settings (the same loaded weights)."""
+    return CofactPI05(tiny_engine.loaded, ccr_settings=tiny_engine.ccr.overridden(**ccr))
+
+
+def kv(cache):
+    return [(layer.keys.clone(), layer.values.clone()) for layer in cache.layers]
+
+
+def rows_equal(a, b, row):
+    return all(torch.equal(ka[row], kb[row]) and torch.equal(va[row], vb[row]) for (ka, va), (kb, vb) in zip(a, b))
+
+
+@pytest.mark.parametrize("placement", ["forward", "cache"])
+def test_beta_zero_leaves_the_kv_cache_untouched(tiny_engine, batch2, placement):
+    eng = engine_with(tiny_engine, layers=(1, 3), placement=placement)
     params = [p("opg", 2.0, 0.0), p("opg", 2.0, 0.5)]
-    pad, cache = eng._prefix(batch2, [0, 1])
-    before = [(layer.keys.clone(), layer.values.clone()) for layer in cache.layers]
-    eng._apply_ccr(cache, pad, 2, [0, 1], [1], params)
-    for li, (layer, (k, v)) in enumerate(zip(cache.layers, before)):
-        # row 0: factual, beta 0; rows 2, 3: counterfactual rows; all untouched
-        for row in (0, 2, 3):
-            assert torch.equal(layer.keys[row], k[row]) and torch.equal(layer.values[row], v[row])
-        changed = not torch.equal(layer.keys[1], k[1])
-        assert changed == (li in eng.ccr.layers)
+    plain = kv(eng._prefix(batch2, [0, 1])[1])
+    cleaned = kv(eng._prefix(batch2, [0, 1], eng._ccr_request(2, [0, 1], params))[1])
+    # row 0: factual, beta 0; rows 2, 3: counterfactual rows; all untouched
+    for row in (0, 2, 3):
+        assert rows_equal(cleaned, plain, row)
+    # row 1 (beta 0.5) changes from its first CCR layer on; below it nothing does
+    changed = [not rows_equal(cleaned[li:li + 1], plain[li:li + 1], 1) for li in range(eng.depth)]
+    assert changed == ([False, True, True, True] if placement == "forward" else [False, True, False, True])
+
+
+@pytest.mark.parametrize("placement", ["forward", "cache"])
+def test_beta_zero_for_every_row_equals_no_ccr(tiny_engine, batch2, placement):
+    eng = engine_with(tiny_engine, layers=(1, 3), placement=placement)
+    request = eng._ccr_request(2, [0, 1], [p(beta=0.5), p(beta=0.5)])
+    request.beta = torch.zeros(2)
+    assert rows_equal(kv(eng._prefix(batch2, [0, 1], request)[1]), kv(eng._prefix(batch2, [0, 1])[1]), slice(None))
+    alone = eng.sample_actions(batch2, [p("opg", 2.0, 0.0, 5), p("none", 0.0, 0.0, 6)])
+    mixed = eng.sample_actions(batch2, [p("opg", 2.0, 0.0, 5), p("none", 0.0, 0.3, 6)])
+    assert torch.equal(mixed[0], alone[0]) and not torch.equal(mixed[1], alone[1])
+
+
+def test_forward_placement_equals_cache_placement_with_only_the_last_layer(tiny_engine, batch2):
+    params = [p("opg", 2.0, 0.5, 5), p("none", 0.0, 1.0, 6)]
+    last = (tiny_engine.depth - 1,)
+    fwd, cache = (engine_with(tiny_engine, layers=last, placement=pl) for pl in ("forward", "cache"))
+    request = fwd._ccr_request(2, [0, 1], params)
+    assert rows_equal(kv(fwd._prefix(batch2, [0, 1], request)[1]), kv(cache._prefix(batch2, [0, 1], request)[1]),
+                      slice(None))
+    assert torch.equal(fwd.sample_actions(batch2, params), cache.sample_actions(batch2, params))
+    # an earlier layer changes what the later ones compute, so there the placements differ
+    fwd, cache = (engine_with(tiny_engine, layers=(1, 3), placement=pl) for pl in ("forward", "cache"))
+    assert (fwd.sample_actions(batch2, params) - cache.sample_actions(batch2, params)).abs().max() > 1e-6
+
+
+@pytest.mark.parametrize("placement", ["forward", "cache"])
+def test_counterfactual_rows_are_those_of_a_run_without_ccr(tiny_engine, batch2, placement):
+    eng = engine_with(tiny_engine, layers=(1, 2), placement=placement)
+    plain = kv(eng._prefix(batch2, [0, 1])[1])
+    cleaned = kv(eng._prefix(batch2, [0, 1], eng._ccr_request(2, [0, 1], [p(beta=1.0), p(beta=0.5)]))[1])
+    assert rows_equal(cleaned, plain, slice(2, 4))
+    assert not rows_equal(cleaned, plain, 0)
 
 
 def test_ccr_changes_actions_and_mode_none_with_ccr_differs_from_plain(tiny_engine, batch2):
@@ -78,13 +124,15 @@ def test_ccr_changes_actions_and_mode_none_with_ccr_differs_from_plain(tiny_engi
     assert (plain - cleaned).abs().max() > 1e-5
 
 
-def test_mixed_batch_gives_each_request_its_result_alone(tiny_engine, make_observations):
+@pytest.mark.parametrize("placement, layers", [("forward", None), ("forward", (1, 3)), ("cache", (1, 3))])
+def test_mixed_batch_gives_each_request_its_result_alone(tiny_engine, make_observations, placement, layers):
+    eng = engine_with(tiny_engine, placement=placement, layers=layers)
     obs = make_observations(tiny_engine, 8, seed=11)
     params = [p("none", 0.0, 0.0, 1), p("opg", 2.0, 0.15, 2), p("cfg", 1.5, 0.0, 3), p("add", 0.5, 0.1, 4),
               p("sub", 0.7, 0.0, 5), p("opg", 3.0, 0.0, 6), p("none", 0.0, 0.2, 7), p("opg", 1.0, 1.0, 8)]
-    together = tiny_engine.sample_actions(tiny_engine.prepare(obs), params)
+    together = eng.sample_actions(eng.prepare(obs), params)
     for i in range(8):
-        alone = tiny_engine.sample_actions(tiny_engine.prepare(obs[i:i + 1]), params[i:i + 1])
+        alone = eng.sample_actions(eng.prepare(obs[i:i + 1]), params[i:i + 1])
         torch.testing.assert_close(together[i:i + 1], alone, atol=1e-5, rtol=1e-5)
 
 

@@ -9,7 +9,20 @@ from __future__ import annotations
 
 import torch
 
-SOLVERS = ("eigh", "subspace")
+# torch.linalg.eigh is the only solver: exact and batched. A block-power "subspace" solver (for CUDA, whose eigh
+# loops per matrix above 32 x 32) was removed: at d = 256 it kept too few directions, some with negative Rayleigh
+# quotients, whenever the positive part of the spectrum is small beside the negative one, as in real K/V deltas.
+SOLVERS = ("eigh",)
+# Where in the backbone pass CCR acts (counterfactual.py). "forward": each chosen layer's factual K/V are cleaned as
+# that layer computes them, before its attention uses them, so later layers and the cache see the cleaned states
+# (the paper: "we intercept the computation of the Key and Value states"). "cache": the whole pass runs first, then
+# the cached K/V of the chosen layers are cleaned in one batched solve. Identical when only the last layer is chosen.
+PLACEMENTS = ("forward", "cache")
+# "relative": lambda > eps * max|lambda| of the same matrix; "absolute": lambda > eps (the paper's wording).
+EPS_MODES = ("relative", "absolute")
+# Eigenvalues within this many float32 roundings (of max|lambda|) above the threshold cannot be told from it and are
+# dropped, so a kept direction's Rayleigh quotient is never at or below the threshold.
+ROUNDING_MARGIN = 64 * torch.finfo(torch.float32).eps
 
 
 def masked_covariance(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -22,60 +35,32 @@ def masked_covariance(features: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
     return xc.transpose(-1, -2) @ xc / (n - 1.0).clamp_min(1.0)
 
 
-def _select_positive(evals_ascending: torch.Tensor, evecs: torch.Tensor, top_k: int,
-                     eps: float, scale: torch.Tensor) -> torch.Tensor:
-    """Keep the top_k eigenvectors whose eigenvalue exceeds eps * scale (and 0).
-
-    Returns [..., d, top_k] with the unused columns zeroed, so one fixed-shape basis covers
-    matrices with different numbers of bias directions.
-    """
-    k = min(top_k, evals_ascending.shape[-1])
-    vals = evals_ascending[..., -k:].flip(-1)
-    vecs = evecs[..., -k:].flip(-1)
-    keep = (vals > eps * scale) & (vals > 0)
-    return vecs * keep[..., None, :].to(vecs.dtype)
+def bias_threshold(evals: torch.Tensor, eps: float, eps_mode: str) -> torch.Tensor:
+    """The eigenvalue a bias direction must exceed, per matrix ([..., 1]); never below 0."""
+    radius = evals.abs().amax(-1, keepdim=True)
+    if eps_mode == "relative":
+        threshold = eps * radius
+    elif eps_mode == "absolute":
+        threshold = torch.full_like(radius, float(eps))
+    else:
+        raise ValueError(f"unknown CCR eps mode {eps_mode!r}; expected one of {EPS_MODES}")
+    return threshold.clamp_min(0.0) + ROUNDING_MARGIN * radius
 
 
 def covariance_bias_basis(delta: torch.Tensor, top_k: int = 16, eps: float = 1e-3,
-                          solver: str = "eigh", iters: int = 24) -> torch.Tensor:
-    """U_bias: orthonormal basis of the positive eigenspace of the symmetric delta [..., d, d].
-
-    Eigenvalues count as positive above eps * max|lambda| (relative, so the threshold does not
-    depend on the feature scale); at most top_k directions are kept, largest first.
-    solver "eigh": batched torch.linalg.eigh (exact). "subspace": batched block power iteration
-    on delta + s*I, then Rayleigh-Ritz on the small k x k problem: only matmuls, a batched QR and
-    a k x k eigh, which avoids the per-matrix loop CUDA's eigh runs for matrices above 32 x 32.
+                          eps_mode: str = "relative", solver: str = "eigh") -> torch.Tensor:
+    """U_bias [..., d, top_k]: the top_k eigenvectors of the symmetric delta [..., d, d] whose eigenvalue exceeds the
+    threshold (bias_threshold), largest first; unused columns are zero, so one fixed-shape basis covers matrices with
+    different numbers of bias directions. One batched torch.linalg.eigh call, no host synchronisation.
     """
-    delta = delta.float()
-    if solver == "eigh":
-        evals, evecs = torch.linalg.eigh(delta)
-        return _select_positive(evals, evecs, top_k, eps, evals.abs().amax(-1, keepdim=True))
-    if solver != "subspace":
+    if solver not in SOLVERS:
         raise ValueError(f"unknown CCR solver {solver!r}; expected one of {SOLVERS}")
-    d = delta.shape[-1]
-    k = min(top_k, d)
-    block = min(d, k + max(4, k // 2))  # oversampling speeds convergence to lambda_k / lambda_(block+1)
-    gen = torch.Generator(device="cpu").manual_seed(0)
-    radius = _spectral_radius(delta, gen)
-    # Shifting by the spectral radius maps every eigenvalue to [0, 2 rho] in order, so the dominant
-    # subspace of the shifted matrix is the most positive one of delta.
-    shifted = delta + radius[..., None] * torch.eye(d, dtype=delta.dtype, device=delta.device)
-    start = torch.randn(d, block, generator=gen, dtype=delta.dtype).to(delta.device)
-    q = start.expand(*delta.shape[:-2], d, block)
-    for _ in range(iters):
-        q = torch.linalg.qr(shifted @ q).Q
-    ritz_vals, ritz_vecs = torch.linalg.eigh(q.transpose(-1, -2) @ delta @ q)
-    return _select_positive(ritz_vals, q @ ritz_vecs, k, eps, radius)
-
-
-def _spectral_radius(delta: torch.Tensor, gen: torch.Generator, iters: int = 12) -> torch.Tensor:
-    """Power-iteration estimate of max|lambda| per matrix ([..., 1])."""
-    x = torch.randn(delta.shape[-1], 1, generator=gen, dtype=delta.dtype).to(delta.device)
-    x = x.expand(*delta.shape[:-2], -1, 1)
-    for _ in range(iters):
-        x = delta @ x
-        x = x / x.norm(dim=-2, keepdim=True).clamp_min(1e-30)
-    return (delta @ x).norm(dim=-2)
+    evals, evecs = torch.linalg.eigh(delta.float())
+    k = min(top_k, evals.shape[-1])
+    vals = evals[..., -k:].flip(-1)
+    vecs = evecs[..., -k:].flip(-1)
+    keep = vals > bias_threshold(evals, eps, eps_mode)
+    return vecs * keep[..., None, :].to(vecs.dtype)
 
 
 def remove_bias(features: torch.Tensor, basis: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
@@ -90,7 +75,8 @@ def remove_bias(features: torch.Tensor, basis: torch.Tensor, beta: torch.Tensor)
 
 def counterfactual_bias_basis(
     factual: torch.Tensor, counterfactual: torch.Tensor, factual_mask: torch.Tensor,
-    counterfactual_mask: torch.Tensor, top_k: int = 16, eps: float = 1e-3, solver: str = "eigh",
+    counterfactual_mask: torch.Tensor, top_k: int = 16, eps: float = 1e-3, eps_mode: str = "relative",
+    solver: str = "eigh",
 ) -> torch.Tensor:
     """U_bias [S, G, d, k]: the positive eigenspace of Cov(cf) - Cov(f), per sample and group.
 
@@ -98,18 +84,18 @@ def counterfactual_bias_basis(
     """
     sigma_f = masked_covariance(factual, factual_mask[:, None, :])
     sigma_cf = masked_covariance(counterfactual, counterfactual_mask[:, None, :])
-    return covariance_bias_basis(sigma_cf - sigma_f, top_k=top_k, eps=eps, solver=solver)
+    return covariance_bias_basis(sigma_cf - sigma_f, top_k=top_k, eps=eps, eps_mode=eps_mode, solver=solver)
 
 
 def counterfactual_covariance_reduction(
     factual: torch.Tensor, counterfactual: torch.Tensor, factual_mask: torch.Tensor,
     counterfactual_mask: torch.Tensor, beta: torch.Tensor, top_k: int = 16, eps: float = 1e-3,
-    solver: str = "eigh",
+    eps_mode: str = "relative", solver: str = "eigh",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Clean factual features of the positive eigenspace of Cov(cf) - Cov(f); beta [S].
 
     Returns (cleaned factual features, basis [S, G, d, k]).
     """
     basis = counterfactual_bias_basis(factual, counterfactual, factual_mask, counterfactual_mask,
-                                      top_k=top_k, eps=eps, solver=solver)
+                                      top_k=top_k, eps=eps, eps_mode=eps_mode, solver=solver)
     return remove_bias(factual, basis, beta[:, None]), basis

@@ -8,6 +8,7 @@ import json
 import logging
 import os
 
+from cofact_server.ccr import EPS_MODES, PLACEMENTS, SOLVERS
 from cofact_server.params import MODE_CODES, CofactParams, InvalidParams
 from cofact_server.service import Limits
 
@@ -41,7 +42,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-queue", type=int, default=256, help="queued requests before answering 'overloaded'")
     p.add_argument("--request-timeout-s", type=float, default=30.0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--ccr-solver", default=None, choices=["eigh", "subspace"])
+    p.add_argument("--ccr-placement", default=None, choices=PLACEMENTS,
+                   help="CCR inside the backbone pass (forward, the paper's) or on its KV cache after it "
+                        "(cache); default: the checkpoint's")
+    p.add_argument("--ccr-eps-mode", default=None, choices=EPS_MODES,
+                   help="bias directions: eigenvalue > eps * max|eigenvalue| (relative) or > eps (absolute); "
+                        "default: the checkpoint's")
+    p.add_argument("--ccr-eps", type=float, default=None, help="CCR eigenvalue threshold (default: the checkpoint's)")
+    p.add_argument("--ccr-top-k", type=int, default=None,
+                   help="most bias directions per K/V head (default: the checkpoint's)")
+    p.add_argument("--ccr-solver", default=None, choices=SOLVERS)
     p.add_argument("--key-map", default=None,
                    help='JSON map of wire keys to checkpoint features, e.g. \'{"observation/image": "observation.images.base_0_rgb"}\'')
     p.add_argument("--ray", action="store_true", help="serve through Ray Serve replicas (same endpoints here)")
@@ -73,7 +83,8 @@ def main(argv: list[str] | None = None) -> None:
         ray_num_cpus=args.num_cpus_per_replica, ray_autoscale=args.autoscale,
         ckpt=args.ckpt, device=device, dtype=args.dtype, host=args.host, port=args.port,
         grpc_port=args.grpc_port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, defaults=defaults,
-        api_key=args.api_key, threads=args.threads, ccr_solver=args.ccr_solver,
+        api_key=args.api_key, threads=args.threads, ccr_placement=args.ccr_placement, ccr_eps_mode=args.ccr_eps_mode,
+        ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_solver=args.ccr_solver,
         wire_keys=json.loads(args.key_map) if args.key_map else None,
         limits=Limits(int(args.max_message_mb * 1024 * 1024), args.max_queue, args.request_timeout_s))
     asyncio.run(serve(cfg))

@@ -5,6 +5,7 @@ rows' K/V at the chosen layers, either inside that pass or on its KV cache after
 
 from __future__ import annotations
 
+import dataclasses
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Callable
@@ -21,11 +22,7 @@ from cofact_server import ccr
 PAPER_LAYERS, PAPER_DEPTH = (15, 16), 18
 PAPER_TOP_K, PAPER_HEAD_DIM = 16, 256
 
-# "forward": each chosen layer's factual K/V are cleaned as that layer computes them, before its attention uses
-# them, so later layers and the cache see the cleaned states (the paper: "we intercept the computation of the Key
-# and Value states"). "cache": the whole backbone pass runs first, then the cached K/V of the chosen layers are
-# cleaned in one batched solve; later layers never see the cleaning. Identical when only the last layer is chosen.
-CCR_PLACEMENTS = ("forward", "cache")
+CCR_PLACEMENTS = ccr.PLACEMENTS
 
 
 @dataclass(frozen=True)
@@ -56,6 +53,10 @@ class CCRSettings:
         if bad:
             raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
         return self
+
+    def overridden(self, **values) -> "CCRSettings":
+        """These settings with the given fields replaced; None leaves a field as it is (an unset server flag)."""
+        return dataclasses.replace(self, **{k: v for k, v in values.items() if v is not None})
 
     def describe(self) -> dict:
         """The applied settings, as the server's metadata reports them."""

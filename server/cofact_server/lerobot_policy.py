@@ -30,7 +30,7 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.counterfactual import (CCRSettings, backbone_depth, backbone_head_dim, clean_cache,
+from cofact_server.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
                                          default_ccr_layers, default_ccr_top_k, prefix_with_counterfactual,
                                          select_rows)
 from cofact_server.prompt_mask import task_token_mask
@@ -120,7 +120,14 @@ class CofactPI05Config(PI05Config):
     ccr_layers: list[int] | None = None
     # Most bias directions CCR removes per K/V head; None = the paper's 16 of 256 as a share of head_dim.
     ccr_top_k: int | None = None
+    # A direction is a bias direction when its eigenvalue exceeds ccr_eps * max|lambda| ("relative", the default:
+    # scale-free, so one value holds for every layer, K and V alike) or ccr_eps itself ("absolute", the paper's
+    # lambda > epsilon, whose value the paper does not give and whose units are those of the K/V variance).
     ccr_eps: float = 1e-3
+    ccr_eps_mode: str = "relative"
+    # "forward" (the paper's text): cleaned inside the backbone pass, before each chosen layer's attention;
+    # "cache": cleaned on the KV cache after the pass (counterfactual.CCR_PLACEMENTS).
+    ccr_placement: str = "forward"
     ccr_solver: str = "eigh"
     # Observation keys of the openpi wire format -> this checkpoint's input features.
     wire_keys: dict[str, str] = field(default_factory=dict)
@@ -139,6 +146,9 @@ class CofactPI05Config(PI05Config):
             raise ValueError(f"language_dropout must be in [0, 1], got {self.language_dropout}")
         if self.cofact_beta < 0:
             raise ValueError(f"cofact_beta must be >= 0, got {self.cofact_beta}")
+        # names a bad CCR field when the config is made (the layers are checked against the depth later)
+        CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
+                    self.ccr_placement, self.ccr_solver)
 
     def dimensions(self) -> ModelDimensions | None:
         return None if self.model_dimensions is None else ModelDimensions(**self.model_dimensions)
@@ -146,7 +156,8 @@ class CofactPI05Config(PI05Config):
     def ccr_settings(self, depth: int, head_dim: int) -> CCRSettings:
         layers = tuple(self.ccr_layers) if self.ccr_layers else default_ccr_layers(depth)
         top_k = self.ccr_top_k if self.ccr_top_k is not None else default_ccr_top_k(head_dim)
-        return CCRSettings(layers, top_k, self.ccr_eps, self.ccr_solver).check_depth(depth)
+        return CCRSettings(layers, top_k, self.ccr_eps, self.ccr_eps_mode, self.ccr_placement,
+                           self.ccr_solver).check_depth(depth)
 
 
 class CofactPI05Policy(PI05Policy):
@@ -199,15 +210,16 @@ class CofactPI05Policy(PI05Policy):
         return loss, loss_dict
 
     def _ccr_loss(self, images, img_masks, tokens, masks, task_masks, actions, noise, time) -> torch.Tensor:
-        """The prefix pass over factual + counterfactual rows, CCR on the factual K/V at cofact_beta, then the
-        action expert on the cleaned cache: the same computation as inference, with gradients."""
-        b = tokens.shape[0]
+        """The prefix pass over factual + counterfactual rows with CCR on the factual K/V at cofact_beta (at
+        ccr_placement), then the action expert on the cleaned cache: the same computation as inference, with
+        gradients."""
+        b, dev = tokens.shape[0], tokens.device
         rows = list(range(b))
-        pad_masks, cache = prefix_with_counterfactual(self.model, images, img_masks, tokens, masks, task_masks, rows)
-        dev = pad_masks.device
-        beta = torch.full((b,), float(self.config.cofact_beta), device=dev)
-        clean_cache(cache, pad_masks, torch.arange(b, device=dev), torch.arange(b, 2 * b, device=dev), beta,
-                    self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model)))
+        request = CCRRequest(torch.arange(b, device=dev), torch.arange(b, 2 * b, device=dev),
+                             torch.full((b,), float(self.config.cofact_beta), device=dev),
+                             self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model)))
+        pad_masks, cache = prefix_with_counterfactual(self.model, images, img_masks, tokens, masks, task_masks, rows,
+                                                      ccr_request=request)
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         v_t = self.model.denoise_step(prefix_pad_masks=pad_masks[:b], past_key_values=select_rows(cache, rows),

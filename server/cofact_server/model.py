@@ -6,6 +6,7 @@ One call serves a batch of B requests, each with its own CofactParams:
           out of attention (state tokens kept), and one backbone pass fills the KV cache of all rows.
   CCR:    for requests with beta > 0, the factual rows' K/V at the chosen layers are cleaned of
           the positive eigenspace of Cov(counterfactual) - Cov(factual); counterfactual rows stay.
+          Placement "forward" cleans inside the backbone pass (later layers see it), "cache" after it.
   Euler:  the action expert runs on the factual rows plus the counterfactual rows of requests
           with an action-level mode; their velocities are combined per request (OPG, CFG, ...).
 Requests with mode "none" and beta 0 add no rows at all.
@@ -27,7 +28,7 @@ from transformers import DynamicCache
 
 from cofact_server import guidance
 from cofact_server.checkpoint import LoadedPolicy
-from cofact_server.counterfactual import (CCRSettings, backbone_depth, backbone_head_dim, clean_cache,
+from cofact_server.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
                                          default_ccr_settings, prefix_with_counterfactual, select_rows)
 from cofact_server.lerobot_policy import CofactPI05Config
 from cofact_server.params import MODE_CODES, CofactParams
@@ -135,12 +136,8 @@ class CofactPI05:
         noise = self.noise_for(params) if noise is None else noise
         b = len(batch)
         cf_of = [i for i, p in enumerate(params) if p.needs_counterfactual]
-        with self._timed("prefix"):
-            pad_masks, cache = self._prefix(batch, cf_of)
-        cleaned = [i for i in cf_of if params[i].beta > 0]
-        if cleaned:
-            with self._timed("ccr"):
-                self._apply_ccr(cache, pad_masks, b, cf_of, cleaned, params)
+        with self._timed("prefix"):  # includes "ccr"
+            pad_masks, cache = self._prefix(batch, cf_of, self._ccr_request(b, cf_of, params))
         guided = [i for i in cf_of if params[i].guides_actions]
         keep = list(range(b)) + [b + cf_of.index(i) for i in guided]
         if len(keep) < pad_masks.shape[0]:  # counterfactual rows only CCR needed
@@ -163,17 +160,22 @@ class CofactPI05:
         with self._timed("denoise"):
             return euler_integrate(velocity, noise, self.config.num_inference_steps)
 
-    def _prefix(self, batch: PreparedBatch, cf_of: list[int]) -> tuple[torch.Tensor, DynamicCache]:
+    def _prefix(self, batch: PreparedBatch, cf_of: list[int],
+                ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
         return prefix_with_counterfactual(self.model, batch.images, batch.image_masks, batch.tokens,
-                                          batch.token_masks, batch.task_masks, cf_of, self.prefix_attention)
+                                          batch.token_masks, batch.task_masks, cf_of, self.prefix_attention,
+                                          ccr_request)
 
-    def _apply_ccr(self, cache: DynamicCache, pad_masks: torch.Tensor, b: int, cf_of: list[int],
-                   cleaned: list[int], params: Sequence[CofactParams]) -> None:
-        dev = pad_masks.device
-        f_rows = torch.tensor(cleaned, dtype=torch.long, device=dev)
-        cf_rows = torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long, device=dev)
-        beta = torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32, device=dev)
-        clean_cache(cache, pad_masks, f_rows, cf_rows, beta, self.ccr)
+    def _ccr_request(self, b: int, cf_of: list[int], params: Sequence[CofactParams]) -> CCRRequest | None:
+        """CCR for the requests with beta > 0: row i against its counterfactual row b + cf_of.index(i)."""
+        cleaned = [i for i in cf_of if params[i].beta > 0]
+        if not cleaned:
+            return None
+        dev = self.device
+        return CCRRequest(torch.tensor(cleaned, dtype=torch.long, device=dev),
+                          torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long, device=dev),
+                          torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32, device=dev),
+                          self.ccr, timed=lambda: self._timed("ccr"))
 
     # ---------------------------------------------------------------- end to end
     def predict(self, observations: Sequence[Mapping[str, Any]], params: Sequence[CofactParams]) -> np.ndarray:

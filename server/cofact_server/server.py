@@ -16,7 +16,6 @@ from cofact_server.grpc_transport import create_grpc_server
 from cofact_server.http_app import create_app
 from cofact_server.lerobot_policy import CofactPI05Config
 from cofact_server.metrics import ServerMetrics
-from cofact_server.counterfactual import CCRSettings
 from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams
 from cofact_server.schema import InputSpec
@@ -40,6 +39,11 @@ class ServeConfig:
     api_key: str | None = None
     limits: Limits = field(default_factory=Limits)
     threads: int | None = None
+    # CCR settings over the checkpoint's (None: the checkpoint's own)
+    ccr_placement: str | None = None
+    ccr_eps_mode: str | None = None
+    ccr_eps: float | None = None
+    ccr_top_k: int | None = None
     ccr_solver: str | None = None
     wire_keys: dict[str, str] | None = None
     drain_timeout_s: float = 30.0
@@ -57,8 +61,8 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
         torch.set_num_threads(cfg.threads)
     loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype)
     engine = CofactPI05(loaded)
-    if cfg.ccr_solver:
-        engine.ccr = CCRSettings(engine.ccr.layers, engine.ccr.top_k, engine.ccr.eps, cfg.ccr_solver)
+    engine.ccr = engine.ccr.overridden(placement=cfg.ccr_placement, eps_mode=cfg.ccr_eps_mode, eps=cfg.ccr_eps,
+                                       top_k=cfg.ccr_top_k, solver=cfg.ccr_solver)
     pc = loaded.policy.config
     wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
     spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys)

@@ -58,7 +58,7 @@ class PolicyWorker:
             "observation_keys": {**self.spec.wire_keys, "prompt": "task"},
             "action_space": getattr(cfg, "action_space", None),
             "defaults": {"mode": self.defaults.mode, "gamma": self.defaults.gamma, "beta": self.defaults.beta},
-            "ccr_layers": list(self.engine.ccr.layers),
+            "ccr": self.engine.ccr.describe(),  # layers, placement, top_k, eps, eps_mode, solver as applied
             "modes": ["none", "opg", "cfg", "add", "sub"],
             "device": str(self.engine.device),
             "dtype": str(next(self.engine.policy.parameters()).dtype),
