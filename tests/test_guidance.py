@@ -56,6 +56,15 @@ def test_padded_action_dims_do_not_enter():
     torch.testing.assert_close(b[..., D:], c2[..., D:])
 
 
+@pytest.mark.parametrize("mode", [g.MODE_NONE, g.MODE_OPG, g.MODE_CFG, g.MODE_ADD, g.MODE_SUB])
+def test_padded_action_dims_keep_v_cond_in_every_mode(mode):
+    c, u = rand(3, seed=4)
+    out = g.guided_velocity(c, u, torch.full((3,), mode), torch.tensor([0.5, 2.0, 3.0]), D)
+    assert torch.equal(out[..., D:], c[..., D:])
+    if mode != g.MODE_NONE:  # the real dims are guided
+        assert (out[..., :D] - c[..., :D]).abs().min() > 0
+
+
 def test_degenerate_uncond_keeps_cond_direction():
     c, u = rand(2)
     u[0] = 0.0
@@ -74,9 +83,9 @@ def test_batched_equals_per_sample_loop():
     for i in range(5):
         alone = g.guided_velocity(c[i:i + 1], u[i:i + 1], mode[i:i + 1], gamma[i:i + 1], D)
         torch.testing.assert_close(out[i:i + 1], alone, atol=1e-6, rtol=1e-6)
-    torch.testing.assert_close(out[1], u[1] + 1.5 * (c[1] - u[1]))
-    torch.testing.assert_close(out[2], c[2] + 0.3 * u[2])
-    torch.testing.assert_close(out[3], c[3] - 0.7 * u[3])
+    torch.testing.assert_close(out[1, :, :D], (u[1] + 1.5 * (c[1] - u[1]))[:, :D])
+    torch.testing.assert_close(out[2, :, :D], (c[2] + 0.3 * u[2])[:, :D])
+    torch.testing.assert_close(out[3, :, :D], (c[3] - 0.7 * u[3])[:, :D])
     torch.testing.assert_close(out[4], c[4])
 
 

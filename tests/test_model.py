@@ -29,16 +29,27 @@ def test_mode_none_equals_stock_pi05(tiny_engine, batch2, attention, tolerance):
 
 
 def test_counterfactual_rows_equal_stock_run_with_task_masked(tiny_engine, batch2):
-    # cfg with gamma 0 returns v_uncond: the counterfactual trajectory alone
+    # cfg with gamma 0 returns v_uncond on the real action dims (padded dims keep v_cond's): over one Euler step
+    # from the same noise, the real dims are stock pi0.5's on the task-masked prompt, the padded ones the factual's
+    eng, d = tiny_engine, tiny_engine.action_dim
     params = [p("cfg", 0.0, 0.0, seed=5), p("cfg", 0.0, 0.0, seed=6)]
-    noise = tiny_engine.noise_for(params)
+    noise = eng.noise_for(params)
     masked = batch2.token_masks & ~batch2.task_masks
     assert masked.sum() < batch2.token_masks.sum() and masked.sum() > 0
-    stock = tiny_engine.model.sample_actions(batch2.images, batch2.image_masks, batch2.tokens, masked, noise=noise)
-    ours = tiny_engine.sample_actions(batch2, params)
-    torch.testing.assert_close(ours, stock, atol=1e-5, rtol=1e-5)
-    factual = tiny_engine.sample_actions(batch2, [p("none", 0, 0, 5), p("none", 0, 0, 6)])
-    assert (factual - ours).abs().max() > 1e-4  # the task does change the actions
+
+    def stock(token_masks):
+        return eng.model.sample_actions(batch2.images, batch2.image_masks, batch2.tokens, token_masks, noise=noise,
+                                        num_steps=1)
+
+    saved, eng.config.num_inference_steps = eng.config.num_inference_steps, 1
+    try:
+        ours = eng.sample_actions(batch2, params)
+    finally:
+        eng.config.num_inference_steps = saved
+    cf, factual = stock(masked), stock(batch2.token_masks)
+    torch.testing.assert_close(ours[..., :d], cf[..., :d], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(ours[..., d:], factual[..., d:], atol=1e-5, rtol=1e-5)
+    assert (factual - cf)[..., :d].abs().max() > 1e-4  # the task does change the actions
 
 
 def test_task_mask_covers_the_task_words_and_keeps_the_state(tiny_engine, batch2):

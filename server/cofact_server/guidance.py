@@ -69,7 +69,8 @@ def guided_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, mode: torch.Te
     """Per-sample dispatch over a mixed batch; mode is an int tensor [N] of MODE_* codes.
 
     Each sample's result depends only on its own rows, so a request's output is the same
-    whichever requests share its batch. Padded action dims keep v_cond's values.
+    whichever requests share its batch. Padded action dims keep v_cond's values in every mode:
+    they feed action_in_proj at the next Euler step, so changing them would change the real dims.
     """
     combine = {
         MODE_OPG: lambda c, u, g: opg_velocity(c, u, g, action_dim, eps),
@@ -81,5 +82,5 @@ def guided_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, mode: torch.Te
     for code, fn in combine.items():
         idx = (mode == code).nonzero(as_tuple=True)[0]
         if idx.numel():
-            out[idx] = fn(v_cond[idx], v_uncond[idx], gamma[idx])
+            out[idx, ..., :action_dim] = fn(v_cond[idx], v_uncond[idx], gamma[idx])[..., :action_dim]
     return out
