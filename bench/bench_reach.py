@@ -1,20 +1,25 @@
 """The vision-override benchmark at small scale (the paper's table 3 and figure 4 in the reaching world).
 
-Against one real cofact-serve on a trained reach checkpoint, closed loop through `cofact-client
-reach`'s episode runner: success on aligned / conflict / ood / paraphrase for each intervention
-(none, cfg, add, sub, opg, ccr, opg+ccr) with 95% Wilson intervals, the same with the instruction
-removed (the counterfactual branch alone, CFG at gamma 0: does the model use language at all?), and the gamma and beta sweeps on conflict. Every
-episode goes to a resumable log under --out; rerunning the same command picks up where it stopped.
-Writes results.json, table.md, and sweeps.png.
+First the calibration: the word-swap probe of the model and of the control (a model trained without the
+confounder), then the control's own success with and without the instruction. A control below the bar
+(probe, aligned and conflict success all >= 80%) stops the benchmark before any guidance figure, unless
+--allow-uncalibrated, and then every output says so.
 
-    python bench/bench_reach.py --ckpt runs/reach/checkpoint --episodes 200 [--device cpu] [--threads 2]
+Then, against one real cofact-serve on the model, closed loop through `cofact-client reach`'s episode
+runner: success on aligned / conflict / ood / paraphrase for each intervention (none, cfg, add, sub, opg,
+ccr, opg+ccr) and with the instruction removed (the counterfactual branch alone: CFG at gamma 0), and the
+gamma and beta sweeps on conflict. Every intervention runs the same episodes with the same per-request
+noise seeds, so each is compared with `none` episode by episode: the paired difference with a bootstrap
+95% interval, and McNemar's exact test. Every episode goes to a resumable log under --out.
+Writes results.json, table.md and sweeps.png.
+
+    python bench/bench_reach.py --ckpt reach --control reach-control --episodes 200 --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -35,23 +40,17 @@ INTERVENTIONS = {
     "ccr": ("none", 0.0, BETA),
     "opg+ccr": ("opg", GAMMA, BETA),
 }
+# CFG at gamma 0 is the counterfactual velocity alone: the task tokens masked out of attention
+INSTRUCTION_REMOVED = ("cfg", 0.0, 0.0)
 GAMMA_SWEEP = (0.0, 0.5, 1.0, 2.0, 3.0)
 BETA_SWEEP = (0.0, 0.05, 0.1, 0.15, 0.2)
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return (float("nan"), float("nan"))
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
+CALIBRATION_BAR = 0.8
 
 
 def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float, args) -> dict:
-    """Run (or resume) one cell's episodes through cofact-client reach; returns its success statistics."""
+    """Run (or resume) one cell's episodes through cofact-client reach; returns its statistics and outcomes."""
     from cofact_sim.episode_log import EpisodeLog
+    from cofact_sim.paired_stats import wilson
     from cofact_sim.reach_cli import add_arguments, run
 
     p = argparse.ArgumentParser()
@@ -72,22 +71,42 @@ def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float,
     if errors:
         raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
     n, k = len(records), sum(r["success"] for r in records)
-    lo, hi = wilson(k, n)
     on_dominant = sum(bool(r.get("ended_on_dominant")) for r in records)
-    return {"episodes": n, "successes": k, "success": k / n, "ci95": [lo, hi], "ended_on_dominant": on_dominant / n}
+    return {"episodes": n, "successes": k, "success": k / n, "ci95": list(wilson(k, n)),
+            "ended_on_dominant": on_dominant / n,
+            "outcomes": {str(r["episode"]): bool(r["success"]) for r in records}}
+
+
+def paired_against(base: dict, other: dict) -> dict:
+    from cofact_sim.paired_stats import paired_difference
+
+    d = paired_difference({int(k): v for k, v in base["outcomes"].items()},
+                          {int(k): v for k, v in other["outcomes"].items()})
+    return {"difference": d.difference, "ci95": list(d.ci95), "only_none": d.only_a, "only_this": d.only_b,
+            "p_value": d.p_value, "significant": d.significant}
 
 
 def fmt(c: dict) -> str:
     return f"{100 * c['success']:.1f} [{100 * c['ci95'][0]:.0f}, {100 * c['ci95'][1]:.0f}]"
 
 
+def fmt_paired(p: dict | None) -> str:
+    if p is None:
+        return ""
+    star = "*" if p["significant"] else ""
+    return f" ({100 * p['difference']:+.1f}{star}, p={p['p_value']:.2g})"
+
+
 def table_markdown(results: dict) -> str:
+    """The intervention table: success [95% CI] and, against none, the paired difference (* p < 0.05)."""
     rows = ["| intervention | " + " | ".join(SPLITS) + " |", "|---|" + "---|" * len(SPLITS)]
     for name, per_split in results["table"].items():
-        rows.append(f"| {name} | " + " | ".join(fmt(per_split[s]) for s in SPLITS) + " |")
+        rows.append(f"| {name} | " + " | ".join(fmt(per_split[s]) + fmt_paired(per_split[s].get("vs_none"))
+                                              for s in SPLITS) + " |")
     ni = results.get("no_instruction")
     if ni:
-        rows.append("| none, instruction removed | " + " | ".join(fmt(ni[s]) for s in SPLITS) + " |")
+        rows.append("| none, instruction removed | " + " | ".join(fmt(ni[s]) + fmt_paired(ni[s].get("vs_none"))
+                                                               for s in SPLITS) + " |")
     return "\n".join(rows)
 
 
@@ -98,83 +117,147 @@ def plot_sweeps(results: dict, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    none = results.get("table", {}).get("none", {}).get("conflict")
     for ax, key, label, fixed in ((axes[0], "gamma_sweep", "gamma (OPG scale)", f"beta={BETA}"),
                                   (axes[1], "beta_sweep", "beta (CCR strength)", f"gamma={GAMMA}")):
         pts = results[key]
         xs = [p["value"] for p in pts]
         ys = [100 * p["success"] for p in pts]
         err = [[100 * (p["success"] - p["ci95"][0]) for p in pts], [100 * (p["ci95"][1] - p["success"]) for p in pts]]
-        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3)
-        ax.set(xlabel=label, title=f"conflict, opg+ccr, {fixed}")
+        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label="opg+ccr")
+        if none:
+            ax.axhline(100 * none["success"], color="grey", ls="--", lw=1, label="none")
+        ax.set(xlabel=label, title=f"conflict, {fixed}")
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("success (%), 95% CI")
+    axes[0].set_ylabel("success (%), 95% Wilson CI")
+    axes[0].legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
+def serve(ckpt: str, args):
     from cofact_server.launch import start_server
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ckpt", required=True, help="a cofact-train-reach checkpoint")
-    p.add_argument("--episodes", type=int, default=200, help="episodes per cell")
-    p.add_argument("--workers", type=int, default=32, help="concurrent episodes (connections)")
-    p.add_argument("--seed", type=int, default=7, help="evaluation scenes (different from training's)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=2, help="server torch threads")
-    p.add_argument("--max-batch", type=int, default=32)
-    p.add_argument("--out", default="bench/results/reach")
-    p.add_argument("--only", choices=["table", "sweeps"], default=None)
-    p.add_argument("--interventions", nargs="*", default=list(INTERVENTIONS), choices=list(INTERVENTIONS))
-    args = p.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    server = start_server("--ckpt", args.ckpt, "--device", args.device, "--threads", str(args.threads),
-                          "--max-batch", str(args.max_batch), "--max-wait-ms", "5", "--max-queue", "4096",
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
-    results: dict = {"checkpoint": str(Path(args.ckpt).resolve()), "episodes_per_cell": args.episodes,
-                     "device": args.device, "server_threads": args.threads, "seed": args.seed,
-                     "gamma": GAMMA, "beta": BETA, "table": {}}
+    return start_server("--ckpt", ckpt, "--device", args.device, "--threads", str(args.threads),
+                        "--max-batch", str(args.max_batch), "--max-wait-ms", "5", "--max-queue", "4096",
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
+
+
+def calibrate(args, out: Path) -> dict:
+    """The control's probe and its success with and without the instruction (aligned and conflict)."""
+    from cofact_sim.reach_probe import probe_checkpoint
+
+    probe = probe_checkpoint(args.control)
+    print(f"control {args.control}: {probe.line()}", flush=True)
+    server = serve(args.control, args)
+    calib: dict = {"checkpoint": args.control, "probe": vars(probe), "none": {}, "no_instruction": {}}
+    try:
+        for split in ("aligned", "conflict"):
+            calib["none"][split] = cell(server.port, out / "control" / "none", split, "none", 0.0, 0.0, args)
+            calib["no_instruction"][split] = cell(server.port, out / "control" / "instruction_removed", split,
+                                                  *INSTRUCTION_REMOVED, args)
+            print(f"control {split}: {fmt(calib['none'][split])}, instruction removed "
+                  f"{fmt(calib['no_instruction'][split])}", flush=True)
+    finally:
+        server.stop()
+    below = [f"probe {100 * probe.swap_changes_pick:.1f}%"] if probe.swap_changes_pick < CALIBRATION_BAR else []
+    below += [f"{s} {100 * c['success']:.1f}%" for s, c in calib["none"].items() if c["success"] < CALIBRATION_BAR]
+    calib["passed"] = not below
+    calib["below_bar"] = below
+    return calib
+
+
+def evaluate(args, out: Path, results: dict) -> None:
+    """The intervention table and the sweeps on the model, every cell paired with `none`."""
     t0 = time.perf_counter()
+    server = serve(args.ckpt, args)
     try:
         if args.only != "sweeps":
-            for name in args.interventions:
-                mode, gamma, beta = INTERVENTIONS[name]
+            for name in ["none"] + [n for n in args.interventions if n != "none"]:
                 results["table"][name] = {}
                 for split in SPLITS:
-                    c = cell(server.port, out / "table" / name, split, mode, gamma, beta, args)
+                    c = cell(server.port, out / "table" / name, split, *INTERVENTIONS[name], args)
+                    if name != "none":
+                        c["vs_none"] = paired_against(results["table"]["none"][split], c)
                     results["table"][name][split] = c
-                    print(f"{name:>8} {split:<10} {fmt(c)}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+                    print(f"{name:>8} {split:<10} {fmt(c)}{fmt_paired(c.get('vs_none'))}  "
+                          f"({time.perf_counter() - t0:.0f} s)", flush=True)
             results["no_instruction"] = {}
             for split in SPLITS:
-                # CFG at gamma 0 is the counterfactual velocity alone: the task tokens masked out of attention
-                c = cell(server.port, out / "table" / "instruction_removed", split, "cfg", 0.0, 0.0, args)
+                c = cell(server.port, out / "table" / "instruction_removed", split, *INSTRUCTION_REMOVED, args)
+                c["vs_none"] = paired_against(results["table"]["none"][split], c)
                 results["no_instruction"][split] = c
-                print(f"{'no-instr':>8} {split:<10} {fmt(c)}", flush=True)
+                print(f"{'no-instr':>8} {split:<10} {fmt(c)}{fmt_paired(c['vs_none'])}", flush=True)
         if args.only != "table":
+            none = cell(server.port, out / "table" / "none", "conflict", *INTERVENTIONS["none"], args)
             for key, values, make in (("gamma_sweep", GAMMA_SWEEP, lambda v: ("opg", v, BETA)),
                                       ("beta_sweep", BETA_SWEEP, lambda v: ("opg", GAMMA, v))):
                 results[key] = []
                 for v in values:
                     mode, gamma, beta = make(v)
-                    label = f"opg_g{gamma:g}_b{beta:g}"
-                    c = cell(server.port, out / "sweeps" / label, "conflict", mode, gamma, beta, args)
+                    c = cell(server.port, out / "sweeps" / f"opg_g{gamma:g}_b{beta:g}", "conflict", mode, gamma,
+                             beta, args)
+                    c["vs_none"] = paired_against(none, c)
                     results[key].append({"value": v, **c})
-                    print(f"{key} {v:g}: {fmt(c)}", flush=True)
+                    print(f"{key} {v:g}: {fmt(c)}{fmt_paired(c['vs_none'])}", flush=True)
     finally:
         server.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cofact_sim.reach_probe import probe_checkpoint
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", required=True, help="a cofact-train-reach checkpoint (or a bundled name)")
+    p.add_argument("--control", default="reach-control",
+                   help="the model trained without the confounder that calibrates the benchmark")
+    p.add_argument("--episodes", type=int, default=200, help="episodes per cell")
+    p.add_argument("--workers", type=int, default=32, help="concurrent episodes (connections)")
+    p.add_argument("--seed", type=int, default=7, help="evaluation scenes and noise (different from training's)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1, help="server torch threads")
+    p.add_argument("--max-batch", type=int, default=32)
+    p.add_argument("--out", default="bench/results/reach")
+    p.add_argument("--only", choices=["table", "sweeps"], default=None)
+    p.add_argument("--probe-only", action="store_true", help="print the word-swap probes and stop")
+    p.add_argument("--allow-uncalibrated", action="store_true",
+                   help="run the guidance table even when the control is below the bar (flagged everywhere)")
+    p.add_argument("--interventions", nargs="*", default=list(INTERVENTIONS), choices=list(INTERVENTIONS))
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    probe = probe_checkpoint(args.ckpt)
+    print(f"model {args.ckpt}: {probe.line()}", flush=True)
+    if args.probe_only:
+        print(f"control {args.control}: {probe_checkpoint(args.control).line()}")
+        return 0
+    results: dict = {"checkpoint": args.ckpt, "episodes_per_cell": args.episodes, "device": args.device,
+                     "server_threads": args.threads, "seed": args.seed, "gamma": GAMMA, "beta": BETA,
+                     "probe": vars(probe), "calibration": calibrate(args, out), "table": {}}
+    calib = results["calibration"]
+    if not calib["passed"]:
+        print(f"\n*** CONTROL BELOW THE {CALIBRATION_BAR:.0%} BAR ({', '.join(calib['below_bar'])}): "
+              "this benchmark cannot test the method ***\n", flush=True)
+        if not args.allow_uncalibrated:
+            (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+            return 2
+    evaluate(args, out, results)
     results["wall_s"] = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     if results["table"]:
         md = table_markdown(results)
+        if not calib["passed"]:
+            md = f"**Control below the bar ({', '.join(calib['below_bar'])}): not a test of the method.**\n\n" + md
         (out / "table.md").write_text(md + "\n")
         print(md)
     if "gamma_sweep" in results:
-        plot_sweeps(results, out / "sweeps.png", f"{Path(args.ckpt).name}: {args.episodes} episodes per point")
+        plot_sweeps(results, out / "sweeps.png", f"{args.ckpt}: {args.episodes} episodes per point, paired seeds")
     print(f"wrote {out}/results.json ({results['wall_s']:.0f} s)")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

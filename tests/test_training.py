@@ -119,13 +119,23 @@ def test_full_language_dropout_makes_the_loss_independent_of_the_task(small_poli
     assert kept != pytest.approx(losses[1], abs=1e-6)
 
 
-def test_cofact_train_reach_end_to_end(tmp_path, launch_server):
-    """A scaled-down run: the loss decreases, the checkpoint loads in cofact-serve, the client evaluates it."""
-    run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "cofact_sim.reach_train", "--out", str(run), "--episodes", "16", "--steps", "40",
-           "--log-freq", "5", "--batch-size", "16", "--image-size", "32", "--threads", "1", "--seed", "1"]
+# The scaled-down world of the end-to-end runs (cofact-train-reach's defaults otherwise).
+SMALL_RUN = ["--episodes", "16", "--log-freq", "5", "--batch-size", "16", "--image-size", "32", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A scaled-down cofact-train-reach run from scratch (40 steps), shared by the tests below."""
+    run = tmp_path_factory.mktemp("reach") / "run"
+    cmd = [sys.executable, "-m", "cofact_sim.reach_train", "--out", str(run), "--steps", "40", "--seed", "1", *SMALL_RUN]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return run
+
+
+def test_cofact_train_reach_end_to_end(trained_run, tmp_path, launch_server):
+    """A scaled-down run: the loss decreases, the checkpoint loads in cofact-serve, the client evaluates it."""
+    run = trained_run
     curve = json.loads((run / "loss.json").read_text())["curve"]
     assert len(curve) >= 6
     first, last = curve[0][1], sum(v for _, v in curve[-2:]) / 2
@@ -142,12 +152,44 @@ def test_cofact_train_reach_end_to_end(tmp_path, launch_server):
         meta = policy.metadata
         policy.close()
         assert meta["trained_on"]["world"]["image_size"] == 32 and meta["trained_on"]["steps"] == 40
-        out = tmp_path / "eval"
-        ev = subprocess.run([sys.executable, "-m", "cofact_client.cli", "reach", "--port", str(server.port),
-                             "--split", "conflict", "--episodes", "2", "--mode", "opg", "--beta", "0.15",
-                             "--out", str(out)], capture_output=True, text=True, timeout=300)
-        assert ev.returncode == 0, ev.stderr[-2000:]
-        records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-        assert len(records) == 2 and all(r["status"] in ("success", "failure") for r in records)
+        runs = []
+        for out in (tmp_path / "eval", tmp_path / "again"):
+            ev = subprocess.run([sys.executable, "-m", "cofact_client.cli", "reach", "--port", str(server.port),
+                                 "--split", "conflict", "--episodes", "2", "--mode", "opg", "--beta", "0.15",
+                                 "--out", str(out)], capture_output=True, text=True, timeout=300)
+            assert ev.returncode == 0, ev.stderr[-2000:]
+            records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+            assert len(records) == 2 and all(r["status"] in ("success", "failure") for r in records)
+            runs.append({r["episode"]: r["final_distance"] for r in records})
+        assert runs[0] == runs[1]  # per-request seeds: the same episodes replay exactly (paired comparisons)
     finally:
         server.stop()
+
+
+def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
+    """--init-from continues a trained checkpoint (lerobot-train --policy.path) and --save-every probes each save."""
+    from safetensors.torch import load_file
+
+    base = trained_run / "checkpoint"
+    tuned = tmp_path / "tuned"
+    done = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(tuned), "--steps", "10",
+                           "--save-every", "5", "--confounder-rate", "1.0", "--init-from", str(base),
+                           "--seed", "3", "--no-cofact", *SMALL_RUN], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "fine-tuning" in done.stdout and "probe at step 5" in done.stdout and "probe at step 10" in done.stdout
+    probes = json.loads((tuned / "probe.json").read_text())
+    assert sorted(probes) == ["10", "5"]
+    assert all(0.0 <= p["swap_changes_pick"] <= 1.0 and p["samples"] == 200 for p in probes.values())
+    record = json.loads((tuned / "checkpoint" / "cofact_world.json").read_text())
+    assert record["init_from"]["path"] == str(base) and record["init_from"]["confounder_rate"] == 0.6
+    assert record["world"]["confounder_rate"] == 1.0 and record["probe"] == probes["10"]
+    before = load_file(base / "model.safetensors")
+    after = load_file(tuned / "checkpoint" / "model.safetensors")
+    assert before.keys() == after.keys()  # same model, continued
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    # a checkpoint of another world is refused in one line, before any work
+    other = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(tmp_path / "x"),
+                            "--steps", "5", "--init-from", str(base), "--n-colours", "2", *SMALL_RUN],
+                           capture_output=True, text=True, timeout=300)
+    assert other.returncode == 1 and "trained on another world (n_colours differ)" in other.stderr
+    assert "Traceback" not in other.stderr and not (tmp_path / "x" / "dataset").exists()

@@ -68,6 +68,14 @@ def _observation(scene, world, meta: dict[str, Any]) -> dict[str, Any]:
     return obs
 
 
+def request_seed(seed: int, split: str, episode: int, step: int) -> int:
+    """The noise seed of one request, from the episode and step alone: every intervention evaluated on an
+    episode meets the same scene and the same noise at the same step, so their differences are paired."""
+    from cofact_sim.reach_world import SPLITS
+
+    return int(np.random.SeedSequence([seed, SPLITS.index(split), episode, step]).generate_state(1)[0])
+
+
 def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, Any]) -> dict[str, Any]:
     from cofact_client.cli_args import cofact_overrides
     from cofact_sim.reach_world import sample_scene, step, success
@@ -81,7 +89,8 @@ def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, A
     t0 = time.perf_counter()
     try:
         while scene.steps < world.max_steps:
-            chunk = np.asarray(policy.infer(_observation(scene, world, meta), **cofact)["actions"])
+            seed = request_seed(args.seed, split, episode, scene.steps)
+            chunk = np.asarray(policy.infer(_observation(scene, world, meta), **cofact, seed=seed)["actions"])
             for action in chunk[: args.replan_steps]:
                 step(scene, action, world)
                 if scene.steps >= world.max_steps:

@@ -7,7 +7,13 @@ lerobot's own trainer, and assemble a checkpoint cofact-serve loads.
   3. DIR/checkpoint: lerobot's pretrained_model plus the tokenizer and the world it was trained on,
      and DIR/loss.json + loss.png (the training curve).
 
-    cofact-train-reach --out runs/reach --confounder-rate 0.6 --steps 1800
+    cofact-train-reach --out runs/base --confounder-rate 0 --n-colours 2 --no-cofact --save-every 200 --until-probe 0.8
+    cofact-train-reach --out runs/reach --init-from runs/base/checkpoint --confounder-rate 1.0 --n-colours 2 --steps 600
+
+With --save-every, every checkpoint lerobot-train saves is probed (the word-swap probe, reach_probe.py) and the
+results go to DIR/probe.json; --until-probe P stops training at the first save whose probe reaches P, and that
+checkpoint is the run's. --init-from fine-tunes a checkpoint (lerobot-train --policy.path) instead of training
+from scratch, as the paper fine-tunes a pretrained pi0.5.
 """
 
 from __future__ import annotations
@@ -40,16 +46,19 @@ REACH_WIRE_KEYS = {"observation/image": "observation.image", "observation/state"
 LOSS_LINE = re.compile(r"\bstep:\S+\s.*?\bloss:([0-9.eE+-]+)")
 
 
-def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world: WorldConfig) -> list[str]:
+def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world: WorldConfig,
+                       init: Path | None = None) -> list[str]:
     s = world.image_size
-    return [
-        f"--dataset.repo_id={DATASET_REPO_ID}", f"--dataset.root={dataset}",
+    # from scratch: the model's shape; fine-tuning: the shape (and processors) come with the checkpoint
+    policy = [f"--policy.path={init}"] if init else [
         "--policy.type=cofact_pi05", f"--policy.model_dimensions={json.dumps(REACH_DIMENSIONS)}",
         f"--policy.image_resolution=[{s},{s}]", f"--policy.chunk_size={world.chunk}",
         f"--policy.n_action_steps={world.chunk}",
         # the loss ignores padded action dims, and the state is written into the prompt: no padding
         "--policy.max_action_dim=2", "--policy.max_state_dim=2", "--policy.tokenizer_max_length=32",
-        f"--policy.wire_keys={json.dumps(REACH_WIRE_KEYS)}",
+        f"--policy.wire_keys={json.dumps(REACH_WIRE_KEYS)}"]
+    return [
+        f"--dataset.repo_id={DATASET_REPO_ID}", f"--dataset.root={dataset}", *policy,
         f"--policy.train_ccr={str(not args.no_cofact).lower()}",
         f"--policy.language_dropout={0.0 if args.no_cofact else args.language_dropout}",
         f"--policy.cofact_beta={args.beta}",
@@ -79,9 +88,61 @@ def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> 
     return root
 
 
+def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
+    """A copy of the checkpoint to fine-tune that lerobot-train can load: its tokenizer step names the
+    checkpoint's own tokenizer directory (a bundled-style checkpoint's names none). The checkpoint's world
+    must be this run's, but for the confounder rate."""
+    from cofact_server.checkpoint import PREPROCESSOR_FILE, TOKENIZER_DIR, resolve_checkpoint, training_record
+
+    src = resolve_checkpoint(ckpt)
+    if not (src / "model.safetensors").is_file():
+        raise RuntimeError(f"--init-from {ckpt}: not a checkpoint directory")
+    trained = (training_record(src) or {}).get("world")
+    if trained:
+        here = {k: v for k, v in json.loads(json.dumps(asdict(world))).items() if k != "confounder_rate"}
+        differ = sorted(k for k, v in here.items() if trained.get(k) != v)
+        if differ:
+            raise RuntimeError(f"--init-from {ckpt} was trained on another world ({', '.join(differ)} differ); "
+                               "pass the same world flags")
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(src, dest)
+    pre = json.loads((dest / PREPROCESSOR_FILE).read_text())
+    for step in pre["steps"]:
+        if step.get("registry_name") == "tokenizer_processor" and (dest / TOKENIZER_DIR).is_dir():
+            step.setdefault("config", {})["tokenizer_name"] = str((dest / TOKENIZER_DIR).resolve())
+    (dest / PREPROCESSOR_FILE).write_text(json.dumps(pre, indent=2) + "\n")
+    return dest
+
+
+class SaveProber:
+    """Probes each checkpoint lerobot-train saves (in the order saved) and remembers the results."""
+
+    def __init__(self, train_dir: Path, world: WorldConfig, record: Path, until: float | None):
+        self.train_dir, self.world, self.record, self.until = train_dir, world, record, until
+        self.results: dict[int, dict] = {}
+        self.passed_at: int | None = None
+
+    def poll(self) -> None:
+        from cofact_sim.reach_probe import probe_checkpoint, saved_checkpoints
+
+        for step, path in saved_checkpoints(self.train_dir):
+            if step in self.results:
+                continue
+            r = probe_checkpoint(path, self.world)
+            self.results[step] = vars(r)
+            print(f"  probe at step {step}: {r.line()}", flush=True)
+            self.record.write_text(json.dumps({str(k): v for k, v in sorted(self.results.items())}, indent=1) + "\n")
+            if self.until is not None and self.passed_at is None and r.swap_changes_pick >= self.until:
+                self.passed_at = step
+
+
 def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
-                      log_freq: int) -> list[tuple[int, float]]:
-    """lerobot-train in a subprocess (its own progress bar on the console); returns (step, loss) pairs."""
+                      log_freq: int, prober: SaveProber | None = None) -> list[tuple[int, float]]:
+    """lerobot-train in a subprocess (its own progress bar on the console); returns (step, loss) pairs.
+
+    With a prober, each saved checkpoint is probed as it appears; once the prober's bar is passed,
+    lerobot-train is stopped."""
     exe = Path(sys.executable).with_name("lerobot-train")
     cmd = [str(exe) if exe.exists() else "lerobot-train", *cli_args]
     env = dict(os.environ, HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false")
@@ -96,18 +157,30 @@ def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
             if m:
                 curve.append(((len(curve) + 1) * log_freq, float(m.group(1))))
                 print(f"  step {curve[-1][0]}  loss {curve[-1][1]:.4f}", flush=True)
+            if prober is not None and m:  # a cheap look for a new save at every log line
+                prober.poll()
+                if prober.passed_at is not None:
+                    print(f"  probe passed {prober.until:.0%} at step {prober.passed_at}: stopping", flush=True)
+                    proc.terminate()
+                    break
         rc = proc.wait()
-    if rc != 0:
+    if prober is not None and prober.passed_at is None:
+        prober.poll()  # the final save
+    if rc != 0 and not (prober is not None and prober.passed_at is not None):
         tail = "".join(log_file.read_text().splitlines(keepends=True)[-15:])
         raise RuntimeError(f"lerobot-train failed (exit {rc}); see {log_file}:\n{tail}")
     return curve
 
 
-def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: dict) -> Path:
+def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: dict, step: int | None = None) -> Path:
+    """DEST: lerobot's pretrained_model of the final save (or of `step`) plus the tokenizer and the world."""
     from cofact_server.checkpoint import TRAINING_RECORD
     from cofact_server.tokenizer import build_tokenizer, save_tokenizer
 
-    src = train_dir / "checkpoints" / "last" / "pretrained_model"
+    from cofact_sim.reach_probe import saved_checkpoints
+
+    src = dict(saved_checkpoints(train_dir))[step] if step is not None else \
+        train_dir / "checkpoints" / "last" / "pretrained_model"
     if not (src / "model.safetensors").is_file():
         raise RuntimeError(f"{src}: lerobot-train wrote no final checkpoint")
     if dest.exists():
@@ -136,22 +209,29 @@ def train(args: argparse.Namespace) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     world = world_from_args(args)
+    init = prepare_init(args.init_from, out / "init", world) if args.init_from else None
     dataset = ensure_dataset(out / "dataset", world, args.episodes, args.seed)
     train_dir = out / "train"
     if train_dir.exists():  # lerobot-train refuses an existing output directory unless resuming
         shutil.rmtree(train_dir)
+    prober = SaveProber(train_dir, world, out / "probe.json", args.until_probe) if args.save_every else None
     t0 = time.perf_counter()
-    print(f"training {args.steps} steps at batch {args.batch_size} on {args.device} "
+    print(f"{'fine-tuning ' + str(args.init_from) + ' for' if init else 'training'} {args.steps} steps at batch "
+          f"{args.batch_size} on {args.device} "
           f"({'plain pi0.5 loss' if args.no_cofact else f'CCR beta={args.beta}, language dropout {args.language_dropout}'})",
           flush=True)
-    curve = run_lerobot_train(lerobot_train_args(dataset, train_dir, args, world), out / "train.log", args.threads,
-                              args.log_freq)
+    curve = run_lerobot_train(lerobot_train_args(dataset, train_dir, args, world, init), out / "train.log",
+                              args.threads, args.log_freq, prober)
     minutes = (time.perf_counter() - t0) / 60
-    info = {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size, "episodes": args.episodes,
+    stop = prober.passed_at if prober is not None else None
+    info = {"seed": args.seed, "steps": stop or args.steps, "batch_size": args.batch_size, "episodes": args.episodes,
             "train_ccr": not args.no_cofact, "language_dropout": 0.0 if args.no_cofact else args.language_dropout,
-            "cofact_beta": args.beta, "lr": args.lr, "train_minutes": round(minutes, 2), "device": args.device}
-    ckpt = assemble_checkpoint(train_dir, out / "checkpoint", world, info)
-    (out / "loss.json").write_text(json.dumps({"curve": curve, **info}, indent=1) + "\n")
+            "cofact_beta": args.beta, "lr": args.lr, "train_minutes": round(minutes, 2), "device": args.device,
+            "init_from": _init_record(args.init_from) if args.init_from else None,
+            "probe": prober.results.get(stop or max(prober.results, default=-1)) if prober else None}
+    ckpt = assemble_checkpoint(train_dir, out / "checkpoint", world, info, stop)
+    (out / "loss.json").write_text(json.dumps({"curve": curve, **info,
+                                               "probes": prober.results if prober else None}, indent=1) + "\n")
     if curve:
         plot_curve(curve, out / "loss.png", f"cofact-train-reach (confounder rate {world.confounder_rate})")
     if not (args.keep_train_dir or args.save_every):
@@ -159,6 +239,16 @@ def train(args: argparse.Namespace) -> Path:
     first, last = (curve[0][1], curve[-1][1]) if curve else (float("nan"), float("nan"))
     print(f"trained in {minutes:.1f} min; loss {first:.4f} -> {last:.4f}; checkpoint {ckpt}", flush=True)
     return ckpt
+
+
+def _init_record(ckpt: str) -> dict:
+    """What a fine-tune started from: the checkpoint's path and its own training record."""
+    from cofact_server.checkpoint import resolve_checkpoint, training_record
+
+    src = resolve_checkpoint(ckpt)
+    record = training_record(src) or {}
+    return {"path": str(ckpt), **{k: record.get(k) for k in ("steps", "seed", "train_ccr", "probe") if k in record},
+            "confounder_rate": (record.get("world") or {}).get("confounder_rate")}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -177,13 +267,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_world_arguments(p, n_objects=2, n_colours=3, layout="slots", confounder_rate=0.6)
     p.add_argument("--keep-train-dir", action="store_true", help="keep lerobot-train's own output directory")
     p.add_argument("--save-every", type=int, default=None,
-                   help="also keep lerobot's checkpoints every N steps (implies --keep-train-dir)")
+                   help="keep lerobot's checkpoints every N steps and probe each (implies --keep-train-dir)")
+    p.add_argument("--until-probe", type=float, default=None,
+                   help="with --save-every: stop at the first save whose word-swap probe reaches this share")
+    p.add_argument("--init-from", default=None,
+                   help="fine-tune this checkpoint (a directory or bundled name) instead of training from scratch")
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
     args = p.parse_args(argv)
+    if args.until_probe is not None and not args.save_every:
+        p.error("--until-probe needs --save-every (the probe runs on each save)")
     try:
         train(args)
     except RuntimeError as exc:
