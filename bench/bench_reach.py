@@ -149,7 +149,7 @@ def calibrate(args, out: Path) -> dict:
     """The control's probe and its success with and without the instruction (aligned and conflict)."""
     from cofact_sim.reach_probe import probe_checkpoint
 
-    probe = probe_checkpoint(args.control)
+    probe = probe_checkpoint(args.control, scenes=args.probe_scenes)
     print(f"control {args.control}: {probe.line()}", flush=True)
     server = serve(args.control, args)
     calib: dict = {"checkpoint": args.control, "probe": vars(probe), "none": {}, "no_instruction": {}}
@@ -222,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="bench/results/reach")
     p.add_argument("--only", choices=["table", "sweeps"], default=None)
     p.add_argument("--probe-only", action="store_true", help="print the word-swap probes and stop")
+    p.add_argument("--probe-scenes", type=int, default=50, help="conflict scenes of the probe (x 4 noise seeds)")
     p.add_argument("--allow-uncalibrated", action="store_true",
                    help="run the guidance table even when the control is below the bar (flagged everywhere)")
     p.add_argument("--interventions", nargs="*", default=list(INTERVENTIONS), choices=list(INTERVENTIONS))
@@ -229,10 +230,10 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    probe = probe_checkpoint(args.ckpt)
+    probe = probe_checkpoint(args.ckpt, scenes=args.probe_scenes)
     print(f"model {args.ckpt}: {probe.line()}", flush=True)
     if args.probe_only:
-        print(f"control {args.control}: {probe_checkpoint(args.control).line()}")
+        print(f"control {args.control}: {probe_checkpoint(args.control, scenes=args.probe_scenes).line()}")
         return 0
     results: dict = {"checkpoint": args.ckpt, "episodes_per_cell": args.episodes, "device": args.device,
                      "server_threads": args.threads, "seed": args.seed, "gamma": GAMMA, "beta": BETA,
