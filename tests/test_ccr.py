@@ -82,6 +82,89 @@ def test_batched_equals_per_sample_loop():
         torch.testing.assert_close(clean[s:s + 1], one, atol=1e-5, rtol=1e-5)
 
 
+# ------------------------------------------------------------------ the solver at pi0.5's head_dim
+D = 256
+
+
+def spectrum(name: str, n: int = 6) -> torch.Tensor:
+    """[n, D] eigenvalues (float64). planted: 16 clear bias directions over a small-noise bulk; clustered: 4 groups of
+    4 nearly equal eigenvalues beside large negative ones; kv: shaped like real K/V deltas, lambda_max / |lambda_min|
+    about 0.1 with a slowly decaying positive part, so the top_k = 16 cap cuts through it."""
+    gen = torch.Generator().manual_seed(1)
+    uniform = torch.rand(n, D, generator=gen, dtype=torch.float64)
+    if name == "planted":
+        return torch.cat([torch.linspace(10, 5, 16, dtype=torch.float64).expand(n, 16), uniform[:, 16:] * 3.5 - 3], 1)
+    if name == "clustered":
+        groups = torch.tensor([8.0, 6.0, 4.0, 2.0], dtype=torch.float64).repeat_interleave(4)
+        return torch.cat([groups * (1 + 1e-6 * uniform[:, :16]), 0.3 - 20 * uniform[:, 16:]], 1)
+    positive = 10 * 0.79 ** torch.arange(30, dtype=torch.float64)
+    return torch.cat([positive.expand(n, 30), -100 * uniform[:, 30:] ** 2], 1)
+
+
+def symmetric(eigenvalues: torch.Tensor, seed: int = 2) -> torch.Tensor:
+    """A float32 symmetric matrix per row of eigenvalues, with random eigenvectors."""
+    gen = torch.Generator().manual_seed(seed)
+    q = torch.linalg.qr(torch.randn(eigenvalues.shape[0], D, D, generator=gen, dtype=torch.float64)).Q
+    return (q @ torch.diag_embed(eigenvalues) @ q.transpose(-1, -2)).float()
+
+
+def largest_principal_angle_sine(basis: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """sin of the largest principal angle between span(basis) and span(reference), per matrix (float64)."""
+    residual = basis - reference @ (reference.transpose(-1, -2) @ basis)
+    return torch.linalg.matrix_norm(residual, ord=2)
+
+
+# The accuracy table (observed on this CPU, float32 eigh against float64 eigh of the same matrices):
+#   spectrum   top_k  sin(largest principal angle)
+#   planted    16 / 8    7e-7 / 3e-6
+#   clustered  16 / 8    3e-6 / 2e-6
+#   kv         16 / 8    8e-5 / 2e-5   (float32 round-off over a gap of 0.06 beside |lambda| = 100)
+@pytest.mark.parametrize("top_k", [16, 8])
+@pytest.mark.parametrize("name", ["planted", "clustered", "kv"])
+def test_bias_basis_matches_float64_eigh_at_head_dim_256(name, top_k):
+    delta = symmetric(spectrum(name))
+    basis = ccr.covariance_bias_basis(delta, top_k=top_k).double()
+    kept = (basis.abs().sum(-2) > 0).sum(-1)
+    assert (kept == top_k).all()  # every spectrum has more than top_k directions above the threshold
+    reference = torch.linalg.eigh(delta.double()).eigenvectors[..., -top_k:]
+    assert largest_principal_angle_sine(basis, reference).max() < 1e-4
+    # orthonormal columns, largest eigenvalue first
+    torch.testing.assert_close(basis.transpose(-1, -2) @ basis, torch.eye(top_k, dtype=torch.float64).expand(
+        delta.shape[0], -1, -1), atol=1e-5, rtol=0)
+    rayleigh = torch.einsum("nik,nij,njk->nk", basis, delta.double(), basis)
+    assert (rayleigh[:, :-1] >= rayleigh[:, 1:] - 1e-4).all()  # ties within a cluster come in any order
+
+
+@pytest.mark.parametrize("eps_mode, eps", [("relative", 1e-3), ("absolute", 0.01), ("absolute", 0.0)])
+def test_no_kept_direction_is_at_or_below_the_threshold(eps_mode, eps):
+    threshold = 0.01 if eps > 0 else 0.0  # relative: 1e-3 * max|lambda| = 1e-3 * 10
+    at_and_around = torch.tensor([threshold + 1e-3, threshold, threshold - 1e-6, threshold - 1e-3])
+    values = spectrum("planted", 4)
+    values[:, 8:12] = at_and_around  # 8 clear directions, then one just above the threshold, then at and below
+    values[:, 12:] = -values[:, 12:].abs() - 0.01  # a bulk well below it
+    delta = symmetric(values)
+    basis = ccr.covariance_bias_basis(delta, top_k=16, eps=eps, eps_mode=eps_mode).double()
+    rayleigh = torch.einsum("nik,nij,njk->nk", basis, delta.double(), basis)
+    kept = basis.abs().sum(-2) > 0
+    assert (rayleigh[kept] > threshold).all()
+    assert (kept.sum(-1) == 9).all()  # the 8 clear ones and the one just above
+
+
+def test_relative_threshold_ignores_the_feature_scale_and_absolute_does_not():
+    delta = symmetric(spectrum("kv", 2))
+    for scale in (1e-3, 1e3):
+        torch.testing.assert_close(ccr.covariance_bias_basis(scale * delta, top_k=64).abs(),
+                                   ccr.covariance_bias_basis(delta, top_k=64).abs(), atol=1e-4, rtol=0)
+    counts = [int((ccr.covariance_bias_basis(scale * delta, top_k=64, eps=0.5, eps_mode="absolute").abs().sum(-2)
+                   > 0).sum(-1).max()) for scale in (0.1, 1.0, 10.0)]
+    assert counts == [3, 13, 23]  # scale * 10 * 0.79^i > 0.5 for i < 2.9, 12.7, 22.5
+
+
+def test_unknown_eps_mode_is_rejected():
+    with pytest.raises(ValueError, match="unknown CCR eps mode"):
+        ccr.covariance_bias_basis(torch.eye(3), eps_mode="percent")
+
+
 def test_statistics_run_in_float32_for_bfloat16_features():
     f, cf, mask, _ = features()
     clean, basis = ccr.counterfactual_covariance_reduction(f.bfloat16(), cf.bfloat16(), mask, mask, torch.ones(3))
