@@ -4,6 +4,7 @@ cofact-train-reach end to end (lerobot-train -> checkpoint -> cofact-serve -> co
 import json
 import subprocess
 import sys
+from contextlib import contextmanager
 
 import pytest
 import torch
@@ -61,28 +62,78 @@ def test_lerobot_finds_the_plugin_distribution():
     assert get_policy_class("cofact_pi05") is CofactPI05Policy
 
 
-def test_two_pass_ccr_loss_at_beta_zero_equals_lerobots_joint_forward(small_policy):
-    """The CCR training path (prefix + cache, then the expert) computes lerobot's own loss when beta = 0."""
-    policy, pre = small_policy
+def ccr_loss_inputs(policy, pre):
+    """The arguments of CofactPI05Policy._ccr_loss for one reach batch, with fixed noise and times."""
+    from cofact_server.prompt_mask import task_token_mask
+
     batch = reach_batch(policy, pre)
     images, img_masks = policy._preprocess_images(batch)
     tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
-    from cofact_server.prompt_mask import task_token_mask
-
     task_masks = task_token_mask(policy.tokenizer, list(batch["task"]), tokens.shape[1], expected_ids=tokens)
     actions = policy.prepare_action(batch)
     noise = torch.randn(actions.shape, generator=torch.Generator().manual_seed(1))
     time = torch.tensor([0.1, 0.4, 0.7, 0.95])
+    return images, img_masks, tokens, masks, task_masks, actions, noise, time
+
+
+@contextmanager
+def config_fields(policy, **values):
+    saved = {k: getattr(policy.config, k) for k in values}
+    for k, v in values.items():
+        setattr(policy.config, k, v)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(policy.config, k, v)
+
+
+@pytest.mark.parametrize("placement", ["forward", "cache"])
+def test_two_pass_ccr_loss_at_beta_zero_equals_lerobots_joint_forward(small_policy, placement):
+    """The CCR training path (prefix + cache, then the expert) computes lerobot's own loss when beta = 0."""
+    policy, pre = small_policy
+    inputs = ccr_loss_inputs(policy, pre)
+    images, img_masks, tokens, masks, _, actions, noise, time = inputs
     policy.eval()
     joint = policy.model.forward(images, img_masks, tokens, masks, actions, noise, time)
-    saved, policy.config.cofact_beta = policy.config.cofact_beta, 0.0
-    try:
-        split = policy._ccr_loss(images, img_masks, tokens, masks, task_masks, actions, noise, time)
-    finally:
-        policy.config.cofact_beta = saved
+    with config_fields(policy, ccr_placement=placement, ccr_layers=[1, 3]):
+        with config_fields(policy, cofact_beta=0.0):
+            split = policy._ccr_loss(*inputs)
+        cleaned = policy._ccr_loss(*inputs)
     torch.testing.assert_close(split, joint, atol=2e-5, rtol=1e-4)
-    cleaned = policy._ccr_loss(images, img_masks, tokens, masks, task_masks, actions, noise, time)
     assert (cleaned - joint).abs().max() > 1e-6  # beta 0.15 changes what the expert sees
+
+
+def test_ccr_placement_in_the_training_forward(small_policy):
+    """forward and cache placements train the same loss when only the last layer is cleaned, and differ when an
+    earlier one is (later layers then see the cleaning); the forward placement backpropagates."""
+    policy, pre = small_policy
+    inputs = ccr_loss_inputs(policy, pre)
+    policy.eval()
+
+    def loss(placement, layers):
+        with config_fields(policy, ccr_placement=placement, ccr_layers=layers):
+            return policy._ccr_loss(*inputs)
+
+    assert torch.equal(loss("forward", [3]), loss("cache", [3]))
+    assert (loss("forward", [1, 3]) - loss("cache", [1, 3])).abs().max() > 1e-6
+    policy.train()
+    policy.zero_grad()
+    loss("forward", [1, 3]).mean().backward()
+    grads = {name: p.grad for name, p in policy.named_parameters() if p.grad is not None}
+    assert all(torch.isfinite(g).all() for g in grads.values())
+    # the K/V projections of the cleaned layer learn through the cleaning
+    assert any("layers.1.self_attn.k_proj" in n and g.abs().sum() > 0 for n, g in grads.items())
+    policy.zero_grad()
+
+
+@pytest.mark.parametrize("field, value", [("ccr_placement", "sideways"), ("ccr_eps_mode", "percent"),
+                                          ("ccr_top_k", 0), ("ccr_eps", -1.0), ("ccr_solver", "subspace")])
+def test_a_bad_ccr_field_is_named_when_the_config_is_made(field, value):
+    from cofact_server.lerobot_policy import CofactPI05Config
+
+    with pytest.raises(ValueError, match="CCR"):
+        CofactPI05Config(**{field: value})
 
 
 def test_training_forward_backpropagates_through_ccr_and_dropout(small_policy):
