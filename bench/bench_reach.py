@@ -99,14 +99,15 @@ def fmt_paired(p: dict | None) -> str:
 
 def table_markdown(results: dict) -> str:
     """The intervention table: success [95% CI] and, against none, the paired difference (* p < 0.05)."""
-    rows = ["| intervention | " + " | ".join(SPLITS) + " |", "|---|" + "---|" * len(SPLITS)]
+    splits = [s for s in SPLITS if s in results["table"].get("none", {})]
+    rows = ["| intervention | " + " | ".join(splits) + " |", "|---|" + "---|" * len(splits)]
     for name, per_split in results["table"].items():
         rows.append(f"| {name} | " + " | ".join(fmt(per_split[s]) + fmt_paired(per_split[s].get("vs_none"))
-                                              for s in SPLITS) + " |")
+                                              for s in splits) + " |")
     ni = results.get("no_instruction")
     if ni:
         rows.append("| none, instruction removed | " + " | ".join(fmt(ni[s]) + fmt_paired(ni[s].get("vs_none"))
-                                                               for s in SPLITS) + " |")
+                                                               for s in splits) + " |")
     return "\n".join(rows)
 
 
@@ -137,11 +138,11 @@ def plot_sweeps(results: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def serve(ckpt: str, args):
+def serve(ckpt: str, args, *extra: str):
     from cofact_server.launch import start_server
 
     return start_server("--ckpt", ckpt, "--device", args.device, "--threads", str(args.threads),
-                        "--max-batch", str(args.max_batch), "--max-wait-ms", "5", "--max-queue", "4096",
+                        "--max-batch", str(args.max_batch), "--max-wait-ms", "5", "--max-queue", "4096", *extra,
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
 
 
@@ -152,11 +153,12 @@ def calibrate(args, out: Path) -> dict:
     probe = probe_checkpoint(args.control, scenes=args.probe_scenes)
     print(f"control {args.control}: {probe.line()}", flush=True)
     server = serve(args.control, args)
+    control = f"control_{model_name(args.control)}"
     calib: dict = {"checkpoint": args.control, "probe": vars(probe), "none": {}, "no_instruction": {}}
     try:
         for split in ("aligned", "conflict"):
-            calib["none"][split] = cell(server.port, out / "control" / "none", split, "none", 0.0, 0.0, args)
-            calib["no_instruction"][split] = cell(server.port, out / "control" / "instruction_removed", split,
+            calib["none"][split] = cell(server.port, out / control / "none", split, "none", 0.0, 0.0, args)
+            calib["no_instruction"][split] = cell(server.port, out / control / "instruction_removed", split,
                                                   *INSTRUCTION_REMOVED, args)
             print(f"control {split}: {fmt(calib['none'][split])}, instruction removed "
                   f"{fmt(calib['no_instruction'][split])}", flush=True)
@@ -172,12 +174,12 @@ def calibrate(args, out: Path) -> dict:
 def evaluate(args, out: Path, results: dict) -> None:
     """The intervention table and the sweeps on the model, every cell paired with `none`."""
     t0 = time.perf_counter()
-    server = serve(args.ckpt, args)
+    server = serve(args.ckpt, args, *args.server_arg)
     try:
         if args.only != "sweeps":
             for name in ["none"] + [n for n in args.interventions if n != "none"]:
                 results["table"][name] = {}
-                for split in SPLITS:
+                for split in args.splits:
                     c = cell(server.port, out / "table" / name, split, *INTERVENTIONS[name], args)
                     if name != "none":
                         c["vs_none"] = paired_against(results["table"]["none"][split], c)
@@ -185,7 +187,7 @@ def evaluate(args, out: Path, results: dict) -> None:
                     print(f"{name:>8} {split:<10} {fmt(c)}{fmt_paired(c.get('vs_none'))}  "
                           f"({time.perf_counter() - t0:.0f} s)", flush=True)
             results["no_instruction"] = {}
-            for split in SPLITS:
+            for split in args.splits:
                 c = cell(server.port, out / "table" / "instruction_removed", split, *INSTRUCTION_REMOVED, args)
                 c["vs_none"] = paired_against(results["table"]["none"][split], c)
                 results["no_instruction"][split] = c
@@ -206,6 +208,12 @@ def evaluate(args, out: Path, results: dict) -> None:
         server.stop()
 
 
+def model_name(ckpt: str) -> str:
+    """runs/NAME/checkpoint -> NAME; other paths and bundled names -> their last part."""
+    path = Path(ckpt)
+    return path.parent.name if path.name == "checkpoint" and path.parent.name else path.name
+
+
 def main(argv: list[str] | None = None) -> int:
     from cofact_sim.reach_probe import probe_checkpoint
 
@@ -219,15 +227,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="server torch threads")
     p.add_argument("--max-batch", type=int, default=32)
-    p.add_argument("--out", default="bench/results/reach")
+    p.add_argument("--out", default="bench/results/reach", help="OUT/control/ and OUT/NAME/ hold the episode logs")
+    p.add_argument("--name", default=None, help="the model's folder under --out (default: from --ckpt)")
     p.add_argument("--only", choices=["table", "sweeps"], default=None)
     p.add_argument("--probe-only", action="store_true", help="print the word-swap probes and stop")
     p.add_argument("--probe-scenes", type=int, default=50, help="conflict scenes of the probe (x 4 noise seeds)")
     p.add_argument("--allow-uncalibrated", action="store_true",
                    help="run the guidance table even when the control is below the bar (flagged everywhere)")
+    p.add_argument("--server-arg", action="append", default=[],
+                   help="a cofact-serve flag for the model's server, e.g. --server-arg=--ccr-placement=cache")
+    p.add_argument("--splits", nargs="*", default=list(SPLITS), choices=SPLITS, help="the table's splits")
     p.add_argument("--interventions", nargs="*", default=list(INTERVENTIONS), choices=list(INTERVENTIONS))
     args = p.parse_args(argv)
-    out = Path(args.out)
+    root = Path(args.out)
+    out = root / (args.name or model_name(args.ckpt))  # the control's cells live beside, shared by every model
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     probe = probe_checkpoint(args.ckpt, scenes=args.probe_scenes)
@@ -235,9 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.probe_only:
         print(f"control {args.control}: {probe_checkpoint(args.control, scenes=args.probe_scenes).line()}")
         return 0
-    results: dict = {"checkpoint": args.ckpt, "episodes_per_cell": args.episodes, "device": args.device,
+    results: dict = {"checkpoint": args.ckpt, "server_args": args.server_arg, "episodes_per_cell": args.episodes, "device": args.device,
                      "server_threads": args.threads, "seed": args.seed, "gamma": GAMMA, "beta": BETA,
-                     "probe": vars(probe), "calibration": calibrate(args, out), "table": {}}
+                     "probe": vars(probe), "calibration": calibrate(args, root), "table": {}}
     calib = results["calibration"]
     if not calib["passed"]:
         print(f"\n*** CONTROL BELOW THE {CALIBRATION_BAR:.0%} BAR ({', '.join(calib['below_bar'])}): "

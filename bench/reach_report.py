@@ -52,19 +52,20 @@ def calibration_md(results: dict) -> str:
 
 def table_md(models: dict[str, dict]) -> str:
     """Table 3: per model and intervention, success [95% Wilson] and the paired difference to none."""
-    head = "| model | intervention | " + " | ".join(SPLITS) + " |"
-    rows = [head, "|---|---|" + "---|" * len(SPLITS)]
+    splits = [s for s in SPLITS if all(s in r["table"].get("none", {}) for r in models.values())]
+    head = "| model | intervention | " + " | ".join(splits) + " |"
+    rows = [head, "|---|---|" + "---|" * len(splits)]
     for key, res in models.items():
         probe = res["probe"]["swap_changes_pick"]
         label = f"{MODELS.get(key, key)}, probe {100 * probe:.1f}%"
         for name, per_split in res["table"].items():
             rows.append(f"| {label} | {name} | " + " | ".join(pct(per_split[s]) + paired(per_split[s].get("vs_none"))
-                                                              for s in SPLITS) + " |")
+                                                              for s in splits) + " |")
             label = ""
         ni = res.get("no_instruction")
         if ni:
             rows.append("| | instruction removed | " + " | ".join(pct(ni[s]) + paired(ni[s].get("vs_none"))
-                                                                for s in SPLITS) + " |")
+                                                                for s in splits) + " |")
     return "\n".join(rows)
 
 

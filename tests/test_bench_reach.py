@@ -15,13 +15,14 @@ def test_uncalibrated_control_stops_the_benchmark_then_flags_every_output(tmp_pa
     refused = subprocess.run([*common, "--control", "reach"], capture_output=True, text=True, timeout=600)
     assert refused.returncode == 2, refused.stdout[-2000:] + refused.stderr[-2000:]
     assert "CONTROL BELOW THE 80% BAR" in refused.stdout
-    results = json.loads((tmp_path / "results.json").read_text())
+    results = json.loads((tmp_path / "reach" / "results.json").read_text())
     assert results["calibration"]["passed"] is False and results["table"] == {}
     ran = subprocess.run([*common, "--control", "reach", "--allow-uncalibrated", "--only", "table",
                           "--interventions", "none", "opg"], capture_output=True, text=True, timeout=600)
     assert ran.returncode == 0, ran.stdout[-2000:] + ran.stderr[-2000:]
-    results = json.loads((tmp_path / "results.json").read_text())
+    results = json.loads((tmp_path / "reach" / "results.json").read_text())
+    assert (tmp_path / "control_reach" / "none" / "episodes.jsonl").is_file()  # the control's cells, shared by models
     opg = results["table"]["opg"]["conflict"]
     assert opg["episodes"] == 3 and set(opg["vs_none"]) >= {"difference", "ci95", "p_value", "significant"}
     assert opg["vs_none"]["only_none"] + opg["vs_none"]["only_this"] <= 3
-    assert (tmp_path / "table.md").read_text().startswith("**Control below the bar")
+    assert (tmp_path / "reach" / "table.md").read_text().startswith("**Control below the bar")

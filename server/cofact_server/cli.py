@@ -21,6 +21,20 @@ def _default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cofact-serve", description=__doc__)
     p.add_argument("--ckpt", default=None, help="pi0.5 checkpoint directory, or a bundled one: tiny (default, random weights) or reach "
@@ -48,8 +62,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--ccr-eps-mode", default=None, choices=EPS_MODES,
                    help="bias directions: eigenvalue > eps * max|eigenvalue| (relative) or > eps (absolute); "
                         "default: the checkpoint's")
-    p.add_argument("--ccr-eps", type=float, default=None, help="CCR eigenvalue threshold (default: the checkpoint's)")
-    p.add_argument("--ccr-top-k", type=int, default=None,
+    p.add_argument("--ccr-eps", type=_non_negative_float, default=None,
+                   help="CCR eigenvalue threshold (default: the checkpoint's)")
+    p.add_argument("--ccr-top-k", type=_positive_int, default=None,
                    help="most bias directions per K/V head (default: the checkpoint's)")
     p.add_argument("--ccr-solver", default=None, choices=SOLVERS)
     p.add_argument("--key-map", default=None,
