@@ -168,3 +168,28 @@ def test_predict_returns_unnormalised_chunks_of_the_real_action_dim(tiny_engine,
 def test_invalid_params_name_the_field(bad, field):
     with pytest.raises(InvalidParams, match=field):
         CofactParams().updated(bad)
+
+
+def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(tiny_engine):
+    from cofact_server.cli import parser
+    from cofact_server.server import ServeConfig, build_worker
+
+    args = parser().parse_args(["--ccr-placement", "cache", "--ccr-eps-mode", "absolute", "--ccr-eps", "0.5",
+                                "--ccr-top-k", "2"])
+    worker = build_worker(ServeConfig(ccr_placement=args.ccr_placement, ccr_eps_mode=args.ccr_eps_mode,
+                                      ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k))
+    assert worker.metadata()["ccr"] == {"layers": [3], "placement": "cache", "top_k": 2, "eps": 0.5,
+                                        "eps_mode": "absolute", "solver": "eigh"}
+    # unset flags keep the checkpoint's settings: the paper's placement and the relative threshold
+    assert build_worker(ServeConfig()).metadata()["ccr"] == tiny_engine.ccr.describe()
+    assert (tiny_engine.ccr.placement, tiny_engine.ccr.eps_mode) == ("forward", "relative")
+
+
+@pytest.mark.parametrize("flag, value", [("--ccr-placement", "sideways"), ("--ccr-eps-mode", "percent"),
+                                         ("--ccr-top-k", "0"), ("--ccr-eps", "-1"), ("--ccr-solver", "subspace")])
+def test_bad_ccr_flags_exit_2_naming_the_flag(flag, value, capsys):
+    from cofact_server.cli import parser
+
+    with pytest.raises(SystemExit) as exited:
+        parser().parse_args([flag, value])
+    assert exited.value.code == 2 and flag in capsys.readouterr().err.splitlines()[-1]
