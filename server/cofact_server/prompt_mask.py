@@ -3,6 +3,13 @@
 pi0.5 writes each prompt as "Task: {task}, State: {digits};\nAction: " (lerobot's
 Pi05PrepareStateTokenizerProcessorStep). The counterfactual keeps everything but {task}, so the
 state digits and the prompt scaffold still condition it.
+
+The rule: a token is masked when it carries at least one character of {task}. Subword tokenizers
+make tokens that straddle the span's edges: Gemma's SentencePiece pieces include the space before
+a word ("▁pick" covers " pick", one scaffold character and four task characters), and punctuation
+merges across the task's end ("drawer." + ", State" gives a token ".,"). Such a token is masked, so
+the counterfactual never sees a task character; the price is at most one scaffold character at each
+end of the span. A token of scaffold or state characters only is never masked.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ def task_char_span(prompt: str) -> tuple[int, int]:
 
 def task_token_mask(tokenizer, prompts: list[str], max_length: int,
                     expected_ids: torch.Tensor | None = None) -> torch.Tensor:
-    """[B, max_length] bool: True where a token lies inside the prompt's task span.
+    """[B, max_length] bool: True where a token carries at least one character of the prompt's task span.
 
     Tokenises exactly as lerobot's TokenizerProcessorStep does (right padding to max_length,
     truncation) and, given the ids that step produced, checks that they agree.
@@ -40,5 +47,5 @@ def task_token_mask(tokenizer, prompts: list[str], max_length: int,
     offsets = enc["offset_mapping"]  # [B, L, 2] character spans; (0, 0) for special/pad tokens
     spans = torch.tensor([task_char_span(p) for p in prompts])
     start, end = offsets[..., 0], offsets[..., 1]
-    inside = (start >= spans[:, None, 0]) & (end <= spans[:, None, 1]) & (end > start)
-    return inside & enc["attention_mask"].bool()
+    overlaps = (start < spans[:, None, 1]) & (end > spans[:, None, 0]) & (end > start)
+    return overlaps & enc["attention_mask"].bool()

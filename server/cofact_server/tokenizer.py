@@ -8,6 +8,7 @@ PreTrainedTokenizerFast, so lerobot's TokenizerProcessorStep loads it like any h
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
@@ -66,3 +67,41 @@ def save_tokenizer(tokenizer: PreTrainedTokenizerFast, directory: Path) -> None:
     tokenizer.save_pretrained(directory)
     # AutoTokenizer resolves the tokenizer class through the model type, as for PaliGemma's.
     (directory / "config.json").write_text(json.dumps({"model_type": "paligemma"}) + "\n")
+
+
+# ---------------------------------------------------------------- a Gemma-style subword tokenizer
+# PaliGemma's tokenizer (gated on the hub) is Gemma's SentencePiece BPE: pieces carry the space before a
+# word ("▁pick"), unknown characters fall back to bytes (<0xC3>), and punctuation merges across word ends
+# (".,"). This offline stand-in has the same structure, so the task span is tested against the real rules.
+GEMMA_SPECIAL_TOKENS = ["<pad>", "<eos>", "<bos>", "<unk>", "<mask>"]
+BYTE_TOKENS = [f"<0x{i:02X}>" for i in range(256)]
+GEMMA_STYLE_CORPUS = [
+    "Task: pick up the black bowl between the plate and the ramekin and place it on the plate, State: 12 128 255 0;\nAction: ",
+    "Task: open the top drawer and put the bowl inside., State: 3 44 200 17;\nAction: ",
+    "Task: put the cream cheese in the bowl., State: 101 99 7;\nAction: ",
+    "Task: turn on the stove, State: 64 32 16 8 4 2 1;\nAction: ",
+    "Task: push the plate to the front of the stove, State: 250 251 252 253 254;\nAction: ",
+    "Task: put both the alphabet soup and the tomato sauce in the basket., State: 90 91 92;\nAction: ",
+    "Task: move the red cube onto the blue plate!, State: 5 6 7 8 9 10 11;\nAction: ",
+]
+
+
+def build_gemma_style_tokenizer(vocab_size: int = 800, extra_text: list[str] | tuple[str, ...] = ()):
+    """A small byte-fallback BPE tokenizer with Gemma's conventions, loaded through GemmaTokenizerFast
+    (the class transformers uses for PaliGemma's tokenizer). Deterministic: same corpus, same vocabulary."""
+    from tokenizers import decoders, trainers
+    from transformers import GemmaTokenizerFast
+
+    corpus = GEMMA_STYLE_CORPUS + [" ".join(INSTRUCTION_WORDS)] + [" ".join(map(str, range(256)))] + list(extra_text)
+    tok = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=True, fuse_unk=True))
+    tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="never", split=True)
+    tok.decoder = decoders.Sequence([decoders.Replace("▁", " "), decoders.ByteFallback(), decoders.Fuse()])
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=GEMMA_SPECIAL_TOKENS + BYTE_TOKENS,
+                                  show_progress=False)
+    tok.train_from_iterator(corpus * 8, trainer)  # repeated so that frequent pairs (".,", "▁the") merge
+    bos = tok.token_to_id("<bos>")
+    tok.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", bos)])
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "tokenizer.json"
+        tok.save(str(path))
+        return GemmaTokenizerFast(tokenizer_file=str(path))
