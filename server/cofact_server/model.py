@@ -101,11 +101,16 @@ class CofactPI05:
     def prepare(self, observations: Sequence[Mapping[str, Any]]) -> PreparedBatch:
         """Run lerobot's preprocessing on B observations (feature-keyed tensors/arrays plus "task").
 
-        Images are [3, H, W] float in [0, 1] or [H, W, 3] uint8; state is [state_dim].
+        Images are [3, H, W] float in [0, 1] or [H, W, 3] uint8; state is [state_dim]. A camera the
+        observations leave out is an empty camera: lerobot's _preprocess_images pads and masks it.
         """
         batch: dict[str, Any] = {}
         for key in self.image_keys:
-            batch[key] = torch.stack([_image_tensor(o[key], self.config.image_resolution) for o in observations])
+            fed = [key in o for o in observations]
+            if any(fed) and not all(fed):
+                raise ValueError(f"{key}: present in some observations of the batch and not in others")
+            if all(fed):
+                batch[key] = torch.stack([_image_tensor(o[key], self.config.image_resolution) for o in observations])
         batch[OBS_STATE] = torch.stack([torch.as_tensor(np.asarray(o[OBS_STATE], dtype=np.float32))
                                         for o in observations])
         batch["task"] = [str(o["task"]) for o in observations]

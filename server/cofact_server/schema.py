@@ -11,6 +11,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from cofact_server import key_maps
 from cofact_server.params import CofactParams, InvalidParams
 
 PROMPT_KEY = "prompt"
@@ -34,6 +35,7 @@ class InputSpec:
     image_keys: dict[str, str]  # wire key -> image feature key
     state_key: tuple[str, str]  # (wire key, feature key)
     state_dim: int
+    empty_images: tuple[str, ...] = ()  # image features no request feeds: padded and masked as lerobot does
 
     @property
     def wire_keys(self) -> dict[str, str]:
@@ -41,20 +43,12 @@ class InputSpec:
 
     @classmethod
     def for_checkpoint(cls, image_features: list[str], state_dim: int,
-                       wire_keys: Mapping[str, str] | None = None) -> "InputSpec":
-        """Default mapping: openpi's LIBERO keys onto the checkpoint's first two cameras and its state."""
-        if not wire_keys:
-            names = ["observation/image", "observation/wrist_image"] + [f"observation/image_{i}" for i in
-                                                                          range(2, len(image_features))]
-            wire_keys = {**dict(zip(names, image_features)), "observation/state": "observation.state"}
-        images = {w: f for w, f in wire_keys.items() if f in image_features}
-        missing = set(image_features) - set(images.values())
-        if missing:
-            raise ValueError(f"the wire key mapping leaves image features {sorted(missing)} unfed")
-        states = [(w, f) for w, f in wire_keys.items() if f == "observation.state"]
-        if len(states) != 1:
-            raise ValueError("the wire key mapping must name exactly one key for observation.state")
-        return cls(images, states[0], state_dim)
+                       wire_keys: Mapping[str, str | None] | None = None) -> "InputSpec":
+        """From a key map (key_maps.py; None: a preset matching the checkpoint's cameras, else openpi's LIBERO
+        keys onto its first cameras). Raises KeyMapError naming what does not fit."""
+        mapping = wire_keys or key_maps.default_key_map(list(image_features))
+        images, empty, state = key_maps.split_key_map(mapping, list(image_features))
+        return cls(images, state, state_dim, empty)
 
 
 def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[dict[str, Any], CofactParams]:

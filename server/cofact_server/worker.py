@@ -39,8 +39,11 @@ class PolicyWorker:
         """Run one request of each path (plain, counterfactual with CCR) so the first client pays nothing."""
         from cofact_server.demo import synthetic_observation
 
+        log.warning("warming up (one plain and one counterfactual + CCR request) ...")
         t0 = time.perf_counter()
         obs = synthetic_observation(self.engine, "warm up", 0)
+        for feature in self.spec.empty_images:  # served empty: warm the path requests will take
+            obs.pop(feature, None)
         self.engine.predict([obs, obs], [CofactParams(mode="none", gamma=0.0, beta=0.0, seed=0),
                                          CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=0)])
         return time.perf_counter() - t0
@@ -56,6 +59,7 @@ class PolicyWorker:
             "state_dim": self.spec.state_dim,
             "image_resolution": list(cfg.image_resolution),
             "observation_keys": {**self.spec.wire_keys, "prompt": "task"},
+            "empty_images": list(self.spec.empty_images),
             "action_space": getattr(cfg, "action_space", None),
             "defaults": {"mode": self.defaults.mode, "gamma": self.defaults.gamma, "beta": self.defaults.beta},
             "ccr": self.engine.ccr.describe(),  # layers, placement, top_k, eps, eps_mode, solver as applied
