@@ -199,8 +199,10 @@ def evaluate(args, out: Path, results: dict) -> None:
                 results[key] = []
                 for v in values:
                     mode, gamma, beta = make(v)
-                    c = cell(server.port, out / "sweeps" / f"opg_g{gamma:g}_b{beta:g}", "conflict", mode, gamma,
-                             beta, args)
+                    # a point with a table row's exact settings is that row's episodes (the same seeds)
+                    same = [n for n, setting in INTERVENTIONS.items() if setting == (mode, gamma, beta)]
+                    log = out / "table" / same[0] if same else out / "sweeps" / f"opg_g{gamma:g}_b{beta:g}"
+                    c = cell(server.port, log, "conflict", mode, gamma, beta, args)
                     c["vs_none"] = paired_against(none, c)
                     results[key].append({"value": v, **c})
                     print(f"{key} {v:g}: {fmt(c)}{fmt_paired(c['vs_none'])}", flush=True)

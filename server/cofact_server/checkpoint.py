@@ -36,9 +36,11 @@ TOKENIZER_DIR = "tokenizer"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
 TRAINING_RECORD = "cofact_world.json"
 BUNDLED_TINY = Path(__file__).parent / "checkpoints" / "tiny"
-# Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed) and
-# "reach" (trained by cofact-train-reach on the confounded reaching world).
-BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach"}
+# Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
+# "reach" (CofactVLA fine-tuned on the confounded reaching world) and "reach-control" (plain pi0.5 trained
+# without the confounder: the benchmark's calibration).
+BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
+           "reach-control": BUNDLED_TINY.parent / "reach-control"}
 
 
 def resolve_checkpoint(path: str | Path | None) -> Path:

@@ -106,10 +106,14 @@ def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
                                "pass the same world flags")
     if dest.exists():
         shutil.rmtree(dest)
-    shutil.copytree(src, dest)
+    shutil.copytree(src, dest, ignore=shutil.ignore_patterns("train_config.json"))
+    if not (dest / TOKENIZER_DIR).is_dir():  # a save of lerobot-train's own (checkpoints/N/pretrained_model)
+        from cofact_server.tokenizer import build_tokenizer, save_tokenizer
+
+        save_tokenizer(build_tokenizer(REACH_DIMENSIONS["vocab_size"]), dest / TOKENIZER_DIR)
     pre = json.loads((dest / PREPROCESSOR_FILE).read_text())
     for step in pre["steps"]:
-        if step.get("registry_name") == "tokenizer_processor" and (dest / TOKENIZER_DIR).is_dir():
+        if step.get("registry_name") == "tokenizer_processor":
             step.setdefault("config", {})["tokenizer_name"] = str((dest / TOKENIZER_DIR).resolve())
     (dest / PREPROCESSOR_FILE).write_text(json.dumps(pre, indent=2) + "\n")
     return dest
