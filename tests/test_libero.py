@@ -26,13 +26,15 @@ def test_suite_constants_follow_openpi():
     assert le.MAX_STEPS == {"spatial": 220, "object": 280, "goal": 300, "10": 520, "90": 400}
     assert le.NUM_WAIT_STEPS == 10 and le.WAIT_ACTION == [0, 0, 0, 0, 0, 0, -1]
     assert (le.RENDER_SIZE, le.MODEL_IMAGE_SIZE, le.DEFAULT_SEED) == (256, 224, 7)
-    from cofact_sim.libero_cli import add_arguments
     import argparse
+
+    from cofact_sim.libero_cli import add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)
     args = p.parse_args([])
     assert (args.replan_steps, args.seed, args.episodes, args.suite) == (5, 7, 50, "goal")
+    assert "(default: 7)" in p.format_help()  # --help shows the defaults
 
 
 def test_images_are_rotated_180_and_resized_with_pad_like_openpi():
@@ -141,7 +143,7 @@ def libero_cmd(server, out, *extra):
 def test_cli_runs_an_episode_and_writes_log_summary_plot_video(server, tmp_path):
     out = tmp_path / "run"
     done = subprocess.run(libero_cmd(server, out, "--episodes", "1", "--video-dir", str(tmp_path / "videos"),
-                                     "--mode", "opg", "--gamma", "2.0", "--beta", "0.15"),
+                                     "--mode", "cfg", "--gamma", "1.5", "--beta", "0.1", "--api-key", "s3cret"),
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
@@ -150,12 +152,18 @@ def test_cli_runs_an_episode_and_writes_log_summary_plot_video(server, tmp_path)
         assert key in record
     assert record["status"] in ("success", "failure") and record["steps"] == 15
     assert record["prompt"] == "open the middle drawer of the cabinet"  # the env's own instruction
-    assert (record["mode"], record["gamma"], record["beta"], record["seed"]) == ("opg", 2.0, 0.15, 7)
+    # what the server applied (its replies' "cofact" map), beside what was asked
+    assert (record["mode"], record["gamma"], record["beta"], record["seed"]) == ("cfg", 1.5, 0.1, 7)
+    assert record["requested"] == {"mode": "cfg", "gamma": 1.5, "beta": 0.1}
     summary = json.loads((out / "summary.json").read_text())
     assert summary["conditions"]["none"]["episodes"] == 1
+    assert summary["parameters"] == "mode cfg, gamma 1.5, beta 0.1" and summary["checkpoint"]
     assert (out / "success_per_task.png").stat().st_size > 1000
     assert (tmp_path / "videos" / "goal_task00_ep000_none.mp4").stat().st_size > 1000
-    assert "avg" in done.stdout
+    assert "all" in done.stdout and "95% CI" in done.stdout
+    assert "step 10/15" in done.stderr  # progress within the episode, not only per episode
+    run_json = (out / "run.json").read_text()
+    assert "s3cret" not in run_json and json.loads(run_json)["config"]["mode"] == "cfg"
 
 
 def test_rerun_resumes_after_a_kill_without_repeating_or_losing(server, tmp_path):
@@ -173,8 +181,27 @@ def test_rerun_resumes_after_a_kill_without_repeating_or_losing(server, tmp_path
     done = subprocess.run(libero_cmd(server, out, "--episodes", "2"), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "1 already in" in done.stdout
-    episodes = sorted(json.loads(line)["episode"] for line in log.read_text().splitlines())
-    assert episodes == [0, 1]
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert sorted(r["episode"] for r in records) == [0, 1]
+    # no --mode: the records say what the server applied, its defaults, not null
+    defaults = server_defaults(server)
+    assert all((r["mode"], r["gamma"], r["beta"]) == (defaults["mode"], defaults["gamma"], defaults["beta"])
+               for r in records)
+    # the same --out with other settings is refused, naming them, before any episode runs
+    other = subprocess.run(libero_cmd(server, out, "--episodes", "2", "--mode", "none"), capture_output=True,
+                           text=True, timeout=120)
+    assert other.returncode == 2 and f"mode={defaults['mode']!r} (now 'none')" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1 and len(log.read_text().splitlines()) == 2
+
+
+def server_defaults(server) -> dict:
+    from cofact_client import connect
+
+    policy = connect("127.0.0.1", server.port, "ws")
+    try:
+        return policy.metadata["defaults"]
+    finally:
+        policy.close()
 
 
 def test_unreachable_server_is_a_clear_error(tmp_path):
@@ -204,4 +231,77 @@ def test_episode_whose_server_call_fails_is_recorded_as_an_error(tmp_path, launc
     assert [r["status"] for r in records][0] in ("success", "failure")
     assert records[1]["status"] == "error" and "ServerUnavailable" in records[1]["error"]
     summary = json.loads((out / "summary.json").read_text())["conditions"]["none"]
-    assert summary["errors"] == 1 and summary["episodes"] == 1  # an error is neither success nor failure
+    # as openpi counts it: the error is a failure in the rate, and listed apart
+    assert summary["errors"] == 1 and summary["episodes"] == 2
+    assert summary["success_rate"] == summary["successes"] / 2
+    # a new server (same checkpoint): --retry-errors runs the errored episode again, the first stays
+    srv2 = launch_server(tmp_path)
+    try:
+        done = subprocess.run(libero_cmd(srv2, out, "--episodes", "2", "--retry-errors"), capture_output=True,
+                              text=True, timeout=300)
+    finally:
+        srv2.stop()
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "1 already in" in done.stdout
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert len(records) == 3 and records[2]["episode"] == 1 and records[2]["status"] in ("success", "failure")
+    assert json.loads((out / "summary.json").read_text())["conditions"]["none"]["errors"] == 0
+
+
+def test_a_mode_the_server_lacks_is_refused_before_any_episode(server, tmp_path):
+    done = subprocess.run(libero_cmd(server, tmp_path / "bad", "--episodes", "1", "--mode", "opgg"),
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--mode 'opgg' is not a mode this server has" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad" / "episodes.jsonl").exists()
+
+
+def test_a_run_whose_every_episode_errors_exits_non_zero(tmp_path, launch_server):
+    srv = launch_server(tmp_path, "--max-message-mb", "0.1")  # a LIBERO observation is about 0.3 MB
+    try:
+        done = subprocess.run(libero_cmd(srv, tmp_path / "errs", "--episodes", "1", "--max-steps", "2"),
+                              capture_output=True, text=True, timeout=300)
+    finally:
+        srv.stop()
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert "every episode failed to run" in done.stderr
+    (record,) = [json.loads(line) for line in (tmp_path / "errs" / "episodes.jsonl").read_text().splitlines()]
+    assert record["status"] == "error"
+
+
+def test_glfw_on_a_headless_machine_is_one_line(tmp_path):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"MUJOCO_GL": "glfw"}
+    done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--out", str(tmp_path), "--port", "9",
+                           "--wait-s", "1"], capture_output=True, text=True, timeout=60, env=env)
+    assert done.returncode == 2 and "MUJOCO_GL=glfw needs a display" in done.stderr and "MUJOCO_GL=egl" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_openpi_suite_names_are_aliases_and_an_unknown_suite_is_one_line(tmp_path):
+    assert le.resolve_suite("libero_goal") == le.resolve_suite("goal") == ("goal", None)
+    assert le.resolve_suite("libero_10") == ("10", None) and le.resolve_suite("libero_object_swap") == ("object", "swap")
+    with pytest.raises(le.UnknownSuite, match="libero_spatial"):
+        le.resolve_suite("libero_nope")
+    done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "libero_nope", "--out",
+                           str(tmp_path), "--port", "9", "--wait-s", "1"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "unknown LIBERO suite 'libero_nope'" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "libero_goal", "--tasks",
+                           "3-12", "--out", str(tmp_path), "--port", "9", "--wait-s", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "task ids [10, 11, 12] do not exist" in done.stderr
+
+
+def test_each_worker_seeds_numpy_globally_as_openpi_does(server):
+    from cofact_sim.libero_runner import EpisodeWorker, RunConfig
+
+    np.random.seed(12345)
+    worker = EpisodeWorker(RunConfig(port=server.port, seed=7))
+    try:
+        after = np.random.random(4)
+    finally:
+        worker.close()
+    np.random.seed(7)
+    np.testing.assert_array_equal(after, np.random.random(4))

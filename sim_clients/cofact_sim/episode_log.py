@@ -1,5 +1,17 @@
 """A resumable evaluation: one JSON line per finished episode, appended (and flushed) at once;
-the summary, its table and its bar chart are derived from the log alone."""
+the summary, its table and its bar chart are derived from the log alone.
+
+Used by every simulated client (LIBERO, reach). The interface:
+- `EpisodeLog(out_dir, settings)`: `settings` is a JSON-able dict of what decides the results
+  (checkpoint, mode, gamma, beta, step limit, seed, ...). The first run records it in
+  `settings.json`; a later run into the same directory with different settings raises
+  `SettingsMismatch` (its message names each differing setting), so a resume never mixes runs.
+- `log.done(retry_errors=False)`: the episode keys already recorded; with `retry_errors`, episodes
+  whose latest record is an error count as not done, so they run again.
+- `log.latest(keys)`: one record per episode key (the latest: a retried error is replaced).
+- `summarize` / `summary_table` / `write_summary`: success rates as openpi counts them.
+Records need "condition", "task_id", "episode", "status" (success | failure | error), "task", "steps".
+"""
 
 from __future__ import annotations
 
@@ -10,6 +22,11 @@ from pathlib import Path
 from typing import Any, Iterable
 
 EPISODES_FILE = "episodes.jsonl"
+SETTINGS_FILE = "settings.json"
+
+
+class SettingsMismatch(ValueError):
+    """The output directory holds episodes run with other settings; the message names them."""
 
 
 def episode_key(record: dict[str, Any]) -> tuple:
@@ -17,10 +34,27 @@ def episode_key(record: dict[str, Any]) -> tuple:
 
 
 class EpisodeLog:
-    def __init__(self, out_dir: Path):
+    def __init__(self, out_dir: Path, settings: dict[str, Any] | None = None):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.out_dir / EPISODES_FILE
+        if settings is not None:
+            self._check_settings(json.loads(json.dumps(settings)))  # as they will read back from disk
+
+    def _check_settings(self, settings: dict[str, Any]) -> None:
+        path = self.out_dir / SETTINGS_FILE
+        if path.exists():
+            recorded = json.loads(path.read_text())
+            differ = [f"{k}={recorded.get(k)!r} (now {settings.get(k)!r})" for k in sorted(set(recorded) | set(settings))
+                      if recorded.get(k) != settings.get(k)]
+            if differ:
+                raise SettingsMismatch(f"{self.out_dir} holds episodes run with other settings: {', '.join(differ)}; "
+                                       f"use another --out, or remove it to start again")
+            return
+        if self.records():
+            raise SettingsMismatch(f"{self.out_dir} holds episodes without recorded settings, so a resume cannot "
+                                   f"tell whether they match; use another --out, or remove it to start again")
+        path.write_text(json.dumps(settings, indent=2, sort_keys=True))
 
     def records(self) -> list[dict[str, Any]]:
         if not self.path.exists():
@@ -33,9 +67,15 @@ class EpisodeLog:
                 continue
         return out
 
-    def done(self) -> set[tuple]:
-        """Episodes already recorded (errors too, so a rerun does not repeat them)."""
-        return {episode_key(r) for r in self.records()}
+    def latest(self, keys: Iterable[tuple] | None = None) -> list[dict[str, Any]]:
+        """One record per episode (the last written), limited to `keys` when given, in log order."""
+        by_key = {episode_key(r): r for r in self.records()}
+        wanted = None if keys is None else set(keys)
+        return [r for k, r in by_key.items() if wanted is None or k in wanted]
+
+    def done(self, retry_errors: bool = False) -> set[tuple]:
+        """Episodes already recorded (errors too, unless retry_errors: then they run again)."""
+        return {episode_key(r) for r in self.latest() if not (retry_errors and r["status"] == "error")}
 
     def append(self, record: dict[str, Any]) -> None:
         with self.path.open("a") as f:
@@ -44,28 +84,37 @@ class EpisodeLog:
             os.fsync(f.fileno())
 
 
+def all_errors(records: list[dict[str, Any]]) -> bool:
+    """True when there were episodes and every one of them failed to run (nothing was evaluated)."""
+    return bool(records) and all(r["status"] == "error" for r in records)
+
+
 def summarize(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
-    """Per condition (unperturbed or a perturbation) and task: success rate over episodes that ran
-    (errors are counted apart, neither success nor failure)."""
+    """Per condition (unperturbed, a perturbation or a LIBERO-Pro family) and task, as openpi counts
+    LIBERO success: every episode is in the denominator, an error counts as a failure (and is listed
+    apart too), and a condition's rate is its total successes over its total episodes."""
+    from cofact_sim.paired_stats import wilson
+
     table: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
     for r in records:
         row = table[r["condition"]].setdefault(r["task_id"], {"task": r["task"], "episodes": 0, "successes": 0,
                                                                "errors": 0, "steps": 0})
-        if r["status"] == "error":
-            row["errors"] += 1
-            continue
         row["episodes"] += 1
         row["successes"] += int(r["status"] == "success")
-        row["steps"] += r["steps"]
+        row["errors"] += int(r["status"] == "error")
+        row["steps"] += r.get("steps", 0)
     summary: dict[str, Any] = {"conditions": {}}
     for condition, tasks in sorted(table.items()):
         for row in tasks.values():
-            row["success_rate"] = row["successes"] / row["episodes"] if row["episodes"] else None
-        rates = [row["success_rate"] for row in tasks.values() if row["success_rate"] is not None]
+            row["success_rate"] = row["successes"] / row["episodes"]
+        episodes = sum(r["episodes"] for r in tasks.values())
+        successes = sum(r["successes"] for r in tasks.values())
         summary["conditions"][condition] = {
             "tasks": {str(k): v for k, v in sorted(tasks.items())},
-            "average_success_rate": sum(rates) / len(rates) if rates else None,
-            "episodes": sum(r["episodes"] for r in tasks.values()),
+            "success_rate": successes / episodes,
+            "success_ci95": list(wilson(successes, episodes)),
+            "successes": successes,
+            "episodes": episodes,
             "errors": sum(r["errors"] for r in tasks.values()),
         }
     return summary
@@ -77,22 +126,45 @@ def summary_table(summary: dict[str, Any]) -> str:
         lines.append(f"condition: {condition}")
         lines.append(f"  {'task':<4} {'success':>8} {'episodes':>8} {'errors':>6}  instruction")
         for tid, row in c["tasks"].items():
-            rate = "-" if row["success_rate"] is None else f"{100 * row['success_rate']:.1f}%"
-            lines.append(f"  {tid:<4} {rate:>8} {row['episodes']:>8} {row['errors']:>6}  {row['task']}")
-        avg = "-" if c["average_success_rate"] is None else f"{100 * c['average_success_rate']:.1f}%"
-        lines.append(f"  {'avg':<4} {avg:>8} {c['episodes']:>8} {c['errors']:>6}")
+            lines.append(f"  {tid:<4} {100 * row['success_rate']:>7.1f}% {row['episodes']:>8} {row['errors']:>6}  "
+                         f"{row['task']}")
+        lo, hi = c["success_ci95"]
+        lines.append(f"  {'all':<4} {100 * c['success_rate']:>7.1f}% {c['episodes']:>8} {c['errors']:>6}  "
+                     f"({c['successes']}/{c['episodes']}, 95% CI {100 * lo:.1f}-{100 * hi:.1f}%; errors count as "
+                     f"failures)")
     return "\n".join(lines)
 
 
-def write_summary(out_dir: Path, records: list[dict[str, Any]], title: str) -> dict[str, Any]:
+def applied_parameters(records: Iterable[dict[str, Any]]) -> str:
+    """The CofactVLA parameters the server applied in these episodes, e.g. "mode opg, gamma 2, beta 0.15"."""
+    seen = sorted({(r.get("mode"), r.get("gamma"), r.get("beta")) for r in records if r.get("mode") is not None},
+                  key=str)
+    return "; ".join(f"mode {m}, gamma {g:g}, beta {b:g}" for m, g, b in seen) or "parameters unknown"
+
+
+def write_summary(out_dir: Path, records: list[dict[str, Any]], title: str,
+                  checkpoint: str | None = None) -> dict[str, Any]:
+    """summary.json and success_per_task.png; the plot's title names the applied parameters and the checkpoint."""
     summary = summarize(records)
     summary["title"] = title
+    summary["parameters"] = applied_parameters(records)
+    summary["checkpoint"] = checkpoint
     (Path(out_dir) / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_summary(summary, Path(out_dir) / "success_per_task.png", title)
     return summary
 
 
 def plot_summary(summary: dict[str, Any], path: Path, title: str) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = summary_figure(summary, title)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def summary_figure(summary: dict[str, Any], title: str):
+    """Bars per task and condition, each labelled with its successes/episodes; the legend carries each
+    condition's overall rate and 95% interval, so a 0% run still reads as measured."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,19 +172,26 @@ def plot_summary(summary: dict[str, Any], path: Path, title: str) -> None:
 
     conditions = list(summary["conditions"])
     task_ids = sorted({int(t) for c in summary["conditions"].values() for t in c["tasks"]})
-    fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(task_ids) * max(1, len(conditions)) + 2), 3.6))
+    fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(task_ids) * max(1, len(conditions)) + 2), 4.2))
     width = 0.8 / max(1, len(conditions))
     for j, cond in enumerate(conditions):
-        tasks = summary["conditions"][cond]["tasks"]
-        ys = [100 * (tasks.get(str(t), {}).get("success_rate") or 0.0) for t in task_ids]
-        ax.bar([t + (j - (len(conditions) - 1) / 2) * width for t in range(len(task_ids))], ys, width, label=cond)
+        c = summary["conditions"][cond]
+        xs = [t + (j - (len(conditions) - 1) / 2) * width for t in range(len(task_ids))]
+        rows = [c["tasks"].get(str(t)) for t in task_ids]
+        lo, hi = c["success_ci95"]
+        bars = ax.bar(xs, [100 * r["success_rate"] if r else 0.0 for r in rows], width,
+                      label=f"{cond}: {100 * c['success_rate']:.1f}% ({c['successes']}/{c['episodes']}, "
+                            f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%)")
+        for bar, r in zip(bars, rows):
+            if r:
+                ax.annotate(f"{r['successes']}/{r['episodes']}", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                            ha="center", va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
     ax.set_xticks(range(len(task_ids)), [str(t) for t in task_ids])
     ax.set_xlabel("task")
     ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title(title)
-    if len(conditions) > 1:
-        ax.legend(fontsize=7)
+    ax.set_ylim(0, 110)
+    checkpoint = Path(summary["checkpoint"]).name if summary.get("checkpoint") else "checkpoint unknown"
+    ax.set_title(f"{title}\n{summary.get('parameters', '')} · {checkpoint}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import queue
 import time
 import traceback
 from collections import deque
@@ -23,6 +24,7 @@ from cofact_sim.perturbations import (
 )
 
 UNPERTURBED = "none"
+PRO_CONDITION_PREFIX = "pro:"
 
 
 @dataclass(frozen=True)
@@ -50,10 +52,16 @@ class EpisodeJob:
     task_id: int
     episode: int
     perturbation: PerturbationSpec | None
+    pro: str | None = None  # a LIBERO-Pro family: the task comes from that variant of the suite
 
     @property
     def condition(self) -> str:
+        if self.pro is not None:
+            return f"{PRO_CONDITION_PREFIX}{self.pro}"
         return UNPERTURBED if self.perturbation is None else self.perturbation.label
+
+
+Progress = Callable[[EpisodeJob, int, int], None]  # (job, steps taken, step limit)
 
 
 class _Timed:
@@ -70,17 +78,20 @@ class _Timed:
             self.seconds += time.perf_counter() - t0
 
 
-def run_episode(env, task: le.LiberoTask, job: EpisodeJob, policy, cfg: RunConfig) -> dict[str, Any]:
-    """One episode with openpi's conventions; returns its log record (status success/failure/error)."""
+def run_episode(env, task: le.LiberoTask, job: EpisodeJob, policy, cfg: RunConfig,
+                progress: Progress | None = None) -> dict[str, Any]:
+    """One episode with openpi's conventions; returns its log record (status success/failure/error).
+    The record's mode/gamma/beta are those the server applied (its replies' "cofact" map); `progress`
+    hears the step count at each policy call."""
     t_start = time.perf_counter()
     spec = job.perturbation
     rng = episode_rng(cfg.seed, job.task_id, job.episode, spec) if spec else None
     prompt = apply_to_prompt(task.instruction, spec, rng) if spec else task.instruction
     record: dict[str, Any] = {
-        "suite": cfg.suite, "task_id": job.task_id, "task": task.instruction, "episode": job.episode,
-        "condition": job.condition, "perturbation": spec.category if spec else None,
+        "suite": cfg.suite, "pro": job.pro, "task_id": job.task_id, "task": task.instruction,
+        "episode": job.episode, "condition": job.condition, "perturbation": spec.category if spec else None,
         "severity": spec.severity if spec else None, "prompt": prompt, "seed": cfg.seed,
-        "mode": cfg.cofact.get("mode"), "gamma": cfg.cofact.get("gamma"), "beta": cfg.cofact.get("beta"),
+        "requested": dict(cfg.cofact), "mode": None, "gamma": None, "beta": None,
     }
     env.reset()
     obs = env.set_init_state(task.init_states[job.episode % len(task.init_states)])
@@ -102,10 +113,14 @@ def run_episode(env, task: le.LiberoTask, job: EpisodeJob, policy, cfg: RunConfi
             if cfg.video_dir:
                 frames.append((agent, wrist))
             if not plan:
+                if progress:
+                    progress(job, steps, cfg.step_limit)
                 t0 = time.perf_counter()
                 reply = policy.infer(le.policy_observation(agent, wrist, le.robot_state(obs), prompt), **cfg.cofact)
                 policy_s += time.perf_counter() - t0
                 plan.extend(np.asarray(reply["actions"])[: cfg.replan_steps])
+                if record["mode"] is None:
+                    record.update({k: (reply.get("cofact") or {}).get(k) for k in ("mode", "gamma", "beta")})
             obs, _, done, _ = env.step(plan.popleft().tolist())
             steps += 1
             if done:
@@ -129,20 +144,28 @@ def run_episode(env, task: le.LiberoTask, job: EpisodeJob, policy, cfg: RunConfi
 class EpisodeWorker:
     """Owns one policy connection and the environment of the task it last ran."""
 
-    def __init__(self, cfg: RunConfig):
+    def __init__(self, cfg: RunConfig, progress: Progress | None = None):
         from cofact_client import connect
 
-        self.cfg = cfg
-        self.tasks = {t.task_id: t for t in le.load_suite(cfg.suite)}
+        le.seed_globally(cfg.seed)  # once per process before any environment, as openpi's main.py does
+        self.cfg, self.progress = cfg, progress
+        self._suites: dict[str | None, list[le.LiberoTask]] = {}
         self.policy = connect(cfg.host, cfg.port, cfg.transport, api_key=cfg.api_key,
                               connect_timeout_s=cfg.connect_timeout_s, recv_timeout_s=cfg.recv_timeout_s)
         self._env, self._env_task = None, None
 
+    def task(self, job: EpisodeJob) -> le.LiberoTask:
+        """The job's task, from the original suite or from its LIBERO-Pro variant."""
+        if job.pro not in self._suites:
+            self._suites[job.pro] = le.load_suite(self.cfg.suite, job.pro)
+        return self._suites[job.pro][job.task_id]
+
     def run(self, job: EpisodeJob) -> dict[str, Any]:
-        if self._env_task != job.task_id:
+        task = self.task(job)
+        if self._env_task != (job.pro, job.task_id):
             self.close_env()
-            self._env, self._env_task = le.make_env(self.tasks[job.task_id], self.cfg.seed), job.task_id
-        return run_episode(self._env, self.tasks[job.task_id], job, self.policy, self.cfg)
+            self._env, self._env_task = le.make_env(task, self.cfg.seed), (job.pro, job.task_id)
+        return run_episode(self._env, task, job, self.policy, self.cfg, self.progress)
 
     def close_env(self) -> None:
         if self._env is not None:
@@ -157,44 +180,65 @@ class EpisodeWorker:
 _worker: EpisodeWorker | None = None
 
 
-def _init_worker(cfg: RunConfig) -> None:
+def _init_worker(cfg: RunConfig, steps_queue) -> None:
     global _worker
-    _worker = EpisodeWorker(cfg)
+
+    def report(job: EpisodeJob, steps: int, limit: int) -> None:
+        steps_queue.put((job.condition, job.task_id, job.episode, steps, limit))
+
+    _worker = EpisodeWorker(cfg, report)
 
 
 def _run_in_worker(job: EpisodeJob) -> dict[str, Any]:
     try:
         return _worker.run(job)
     except Exception:  # an environment failure: report it, keep the pool alive
-        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "status": "error",
-                "success": False, "error": traceback.format_exc(limit=3)}
+        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "pro": job.pro,
+                "status": "error", "success": False, "error": traceback.format_exc(limit=3)}
 
 
-def run_jobs(cfg: RunConfig, jobs: list[EpisodeJob], workers: int, on_record: Callable[[dict], None]) -> None:
+def run_jobs(cfg: RunConfig, jobs: list[EpisodeJob], workers: int, on_record: Callable[[dict], None],
+             on_progress: Callable[[str, int, int, int, int], None] | None = None) -> None:
     """Run jobs on `workers` processes (each its own environment and connection); on_record is
-    called in this process as each episode finishes, in completion order."""
+    called in this process as each episode finishes, in completion order; on_progress(condition,
+    task_id, episode, steps, limit) as episodes advance."""
     if workers <= 1:
-        worker = EpisodeWorker(cfg)
+        report = (lambda job, steps, limit: on_progress(job.condition, job.task_id, job.episode, steps, limit)) \
+            if on_progress else None
+        worker = EpisodeWorker(cfg, report)
         try:
             for job in jobs:
                 on_record(worker.run(job))
         finally:
             worker.close()
         return
-    # spawn: MuJoCo's GL contexts do not survive fork
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(cfg,)) as pool:
+    context = mp.get_context("spawn")  # spawn: MuJoCo's GL contexts do not survive fork
+    steps_queue = context.Queue()
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                             initargs=(cfg, steps_queue)) as pool:
         # jobs are sorted by task, so consecutive jobs on a worker mostly reuse its environment
         pending = {pool.submit(_run_in_worker, job) for job in jobs}
         try:
             while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                _drain(steps_queue, on_progress)
                 for fut in finished:
                     on_record(fut.result())
         except KeyboardInterrupt:
             for fut in pending:
                 fut.cancel()
             raise
+
+
+def _drain(steps_queue, on_progress) -> None:
+    """Hand the workers' step reports to on_progress (the latest ones matter; none may be waiting)."""
+    while True:
+        try:
+            update = steps_queue.get_nowait()
+        except queue.Empty:
+            return
+        if on_progress:
+            on_progress(*update)
 
 
 def _episode_as_ray_task(cfg: RunConfig, job: EpisodeJob) -> dict[str, Any]:
@@ -213,7 +257,7 @@ def run_jobs_on_ray(cfg: RunConfig, jobs: list[EpisodeJob], max_in_flight: int |
 
     def error_record(job_args: tuple, error: str) -> dict[str, Any]:
         job = job_args[1]
-        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "status": "error",
-                "success": False, "error": error}
+        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "pro": job.pro,
+                "status": "error", "success": False, "error": error}
 
     run_on_ray(_episode_as_ray_task, [(cfg, job) for job in jobs], max_in_flight, on_record, error_record, address)

@@ -103,6 +103,6 @@ def prepare_libero() -> None:
     import libero.libero as libero_paths
 
     if hasattr(libero_paths, "_assets_path_cache"):  # hf-libero looks up its assets through this cache
-        libero_paths._assets_path_cache = str(assets)  # noqa: SLF001
+        libero_paths._assets_path_cache = str(assets)
     _import_envs_keeping_controller_update()
     _prepared = True
