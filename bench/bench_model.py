@@ -1,10 +1,13 @@
 """Latency of the CofactPI05 modes on one device: none, opg, ccr, opg+ccr at several batch sizes.
 
 Prints the median of repeated runs, the ratio of each mode to plain pi0.5 (none) measured in
-the same run, and the share of time spent in the CCR eigen-solve. Also times the two CCR
-solvers on the checkpoint's cache shapes. Writes JSON (and a PNG plot) to --out.
+the same run, and the share of time spent in the CCR eigen-solve; opg+ccr runs with both CCR
+placements (forward: inside the backbone pass, cache: after it). Also prints how far the two
+placements' actions are apart as a share of CCR's own effect, how many bias directions each
+threshold rule keeps on the checkpoint's K/V, and the eigen-solve alone at the checkpoint's
+shapes and at pi0.5's (batch x 2 layers x K/V x 256 x 256). Writes JSON (and a PNG plot) to --out.
 
-    python bench/bench_model.py [--ckpt DIR] [--device cuda] [--threads 1]
+    python bench/bench_model.py [--ckpt DIR] [--device cuda] [--threads 1] [--ccr-layers 2,3]
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import torch
 
 from cofact_server import ccr
 from cofact_server.checkpoint import default_device, load_policy
+from cofact_server.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
 from cofact_server.model import CofactPI05
 from cofact_server.params import CofactParams
 
@@ -33,6 +37,8 @@ MODES = {
     "ccr": CofactParams(mode="none", gamma=0.0, beta=0.15),
     "opg+ccr": CofactParams(mode="opg", gamma=2.0, beta=0.15),
 }
+# (eps_mode, eps) rules whose kept directions are counted; the first is the default
+THRESHOLD_RULES = (("relative", 1e-3), ("absolute", 1e-3), ("absolute", 0.0))
 
 
 def observations(engine: CofactPI05, n: int) -> list[dict]:
@@ -63,27 +69,55 @@ def time_mode(engine: CofactPI05, batch, params: CofactParams, repeats: int) -> 
     return statistics.median(times), statistics.median(shares)
 
 
-def time_solvers(engine: CofactPI05, batch_size: int, repeats: int) -> dict[str, float]:
-    """The eigen-solve alone, on matrices of the checkpoint's K/V size, batched as in a real batch."""
-    cfg = engine.model.paligemma_with_expert.paligemma.config.text_config
-    n = batch_size * len(engine.ccr.layers) * 2 * cfg.num_key_value_heads
-    d = cfg.head_dim
+def time_eigh(n: int, d: int, device: torch.device, repeats: int, top_k: int) -> float:
+    """Median seconds of the CCR eigen-solve alone on n symmetric d x d matrices."""
     gen = torch.Generator().manual_seed(0)
-    a = torch.randn(n, d, d, generator=gen).to(engine.device)
+    a = torch.randn(n, d, d, generator=gen).to(device)
     delta = a + a.transpose(-1, -2)
+    ccr.covariance_bias_basis(delta, top_k=top_k)
+    ts = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        ccr.covariance_bias_basis(delta, top_k=top_k)
+        _sync(device)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def placement_gap(engines: dict[str, CofactPI05], batch, beta: float) -> float:
+    """||a_forward - a_cache|| / ||a_forward - a_none||: how much of CCR's effect on the actions depends on where
+    it acts (same noise for all three)."""
+    n = len(batch)
+    params = [CofactParams(mode="none", gamma=0.0, beta=beta, seed=i) for i in range(n)]
+    plain = engines["forward"].sample_actions(batch, [CofactParams(mode="none", gamma=0.0, beta=0.0, seed=i)
+                                                      for i in range(n)])
+    fwd, cache = (engines[k].sample_actions(batch, params) for k in ("forward", "cache"))
+    return float((fwd - cache).norm() / (fwd - plain).norm().clamp_min(1e-30))
+
+
+@torch.no_grad()
+def directions_kept(engine: CofactPI05, batch) -> dict[str, dict[str, float]]:
+    """Per threshold rule, the bias directions of Cov(cf) - Cov(f) on the chosen layers' K/V (no CCR applied):
+    mean, min and max over samples x layers x K/V x kv-heads, before and after the top_k cap."""
+    b = len(batch)
+    pad_masks, cache = engine._prefix(batch, list(range(b)))  # noqa: SLF001
+    kv = [(cache.layers[layer].keys, cache.layers[layer].values) for layer in engine.ccr.layers]
+    f_rows, cf_rows = torch.arange(b, device=engine.device), torch.arange(b, 2 * b, device=engine.device)
+    delta = (ccr.masked_covariance(stacked_kv(kv, cf_rows), pad_masks[cf_rows][:, None, :])
+             - ccr.masked_covariance(stacked_kv(kv, f_rows), pad_masks[f_rows][:, None, :]))
+    evals = torch.linalg.eigh(delta).eigenvalues
     out = {}
-    for solver in ccr.SOLVERS:
-        ccr.covariance_bias_basis(delta, top_k=engine.ccr.top_k, solver=solver)
-        ts = []
-        for _ in range(repeats):
-            if engine.device.type == "cuda":
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            ccr.covariance_bias_basis(delta, top_k=engine.ccr.top_k, solver=solver)
-            if engine.device.type == "cuda":
-                torch.cuda.synchronize()
-            ts.append(time.perf_counter() - t0)
-        out[solver] = statistics.median(ts)
+    for mode, eps in THRESHOLD_RULES:
+        above = (evals > ccr.bias_threshold(evals, eps, mode)).sum(-1).float()
+        capped = above.clamp_max(engine.ccr.top_k)
+        out[f"{mode} {eps:g}"] = {"mean": above.mean().item(), "min": above.min().item(), "max": above.max().item(),
+                                  "capped_mean": capped.mean().item()}
     return out
 
 
@@ -95,33 +129,61 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--batches", default="1,4,8")
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--ccr-layers", default=None, help="comma-separated CCR layers (default: the checkpoint's)")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     engine = CofactPI05(load_policy(args.ckpt, device=args.device, dtype=args.dtype))
+    if args.ccr_layers:
+        engine.ccr = engine.ccr.overridden(layers=tuple(int(x) for x in args.ccr_layers.split(","))).check_depth(
+            engine.depth)
+    engines = {placement: CofactPI05(engine.loaded, engine.ccr.overridden(placement=placement))
+               for placement in ccr.PLACEMENTS}
     device_name = torch.cuda.get_device_name() if engine.device.type == "cuda" else f"cpu, {args.threads} thread(s)"
     print(f"checkpoint {engine.loaded.path}  device {device_name}  dtype {next(engine.policy.parameters()).dtype}  "
-          f"CCR layers {list(engine.ccr.layers)} solver {engine.ccr.solver}  median of {args.repeats}")
+          f"CCR {engine.ccr.describe()}  median of {args.repeats}")
     rows = []
-    header = f"{'batch':>5} {'mode':>8} {'ms':>9} {'x none':>7} {'ccr share':>9}"
+    header = f"{'batch':>5} {'mode':>15} {'ms':>9} {'x none':>7} {'ccr share':>9}"
     print(header)
     batch_sizes = [int(b) for b in args.batches.split(",")]
     for bs in batch_sizes:
         batch = engine.prepare(observations(engine, bs))
         base = None
-        for name, params in MODES.items():
-            sec, share = time_mode(engine, batch, params, args.repeats)
+        runs = [(name, params, "forward") for name, params in MODES.items()] + [("opg+ccr", MODES["opg+ccr"], "cache")]
+        for name, params, placement in runs:
+            label = name if placement == "forward" else f"{name} ({placement})"
+            sec, share = time_mode(engines[placement], batch, params, args.repeats)
             base = sec if name == "none" else base
-            rows.append({"batch": bs, "mode": name, "median_s": sec, "ratio_to_none": sec / base, "ccr_share": share})
-            print(f"{bs:>5} {name:>8} {sec * 1e3:9.1f} {sec / base:7.2f} {share:9.1%}", flush=True)
-    solvers = {bs: time_solvers(engine, bs, args.repeats) for bs in batch_sizes}
-    for bs, times in solvers.items():
-        print(f"eigen-solve alone, batch {bs}: " + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in times.items()))
+            rows.append({"batch": bs, "mode": label, "placement": placement, "median_s": sec,
+                         "ratio_to_none": sec / base, "ccr_share": share})
+            print(f"{bs:>5} {label:>15} {sec * 1e3:9.1f} {sec / base:7.2f} {share:9.1%}", flush=True)
+    batch = engine.prepare(observations(engine, max(batch_sizes)))
+    gaps = {beta: placement_gap(engines, batch, beta) for beta in (0.15, 1.0)}
+    for beta, gap in gaps.items():
+        print(f"placements apart at beta {beta:g} (layers {list(engine.ccr.layers)}, batch {len(batch)}): "
+              f"||forward - cache|| / ||forward - none|| = {gap:.3f}")
+    kept = directions_kept(engine, batch)
+    for rule, k in kept.items():
+        print(f"bias directions kept, eps {rule}: mean {k['mean']:.1f} (min {k['min']:.0f}, max {k['max']:.0f}) "
+              f"of head_dim {backbone_head_dim(engine.model)}; {k['capped_mean']:.1f} after top_k "
+              f"{engine.ccr.top_k}", flush=True)
+    cfg = engine.model.paligemma_with_expert.paligemma.config.text_config
+    solvers = {}
+    for bs in batch_sizes:
+        shapes = {"checkpoint": (bs * len(engine.ccr.layers) * 2 * cfg.num_key_value_heads, cfg.head_dim),
+                  "pi0.5": (bs * len(PAPER_LAYERS) * 2, PAPER_HEAD_DIM)}
+        solvers[bs] = {name: {"matrices": n, "d": d, "median_s": time_eigh(n, d, engine.device, args.repeats,
+                                                                          engine.ccr.top_k)}
+                       for name, (n, d) in shapes.items()}
+        print(f"eigen-solve alone (eigh), batch {bs}: " + ", ".join(
+            f"{name} {v['matrices']} x {v['d']}x{v['d']} {v['median_s'] * 1e3:.2f} ms"
+            for name, v in solvers[bs].items()), flush=True)
     full1 = next(r for r in rows if r["batch"] == batch_sizes[0] and r["mode"] == "opg+ccr")["ratio_to_none"]
     print(f"full/none at batch {batch_sizes[0]}: {full1:.2f}  (target <= 1.8)")
     args.out.mkdir(parents=True, exist_ok=True)
-    result = {"device": device_name, "checkpoint": str(engine.loaded.path), "rows": rows,
-              "solver_seconds": solvers, "argv": sys.argv[1:]}
+    result = {"device": device_name, "checkpoint": str(engine.loaded.path), "ccr": engine.ccr.describe(),
+              "rows": rows, "placement_gap": gaps, "directions_kept": kept, "eigh_seconds": solvers,
+              "argv": sys.argv[1:]}
     (args.out / "bench_model.json").write_text(json.dumps(result, indent=2))
     _plot(rows, batch_sizes, args.out / "bench_model.png", device_name)
     print(f"wrote {args.out / 'bench_model.json'} and bench_model.png")
@@ -134,10 +196,11 @@ def _plot(rows, batch_sizes, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    width = 0.2
-    for j, mode in enumerate(MODES):
+    labels = list(dict.fromkeys(r["mode"] for r in rows))
+    width = 0.8 / len(labels)
+    for j, mode in enumerate(labels):
         ys = [next(r["median_s"] for r in rows if r["batch"] == b and r["mode"] == mode) * 1e3 for b in batch_sizes]
-        ax.bar(np.arange(len(batch_sizes)) + (j - 1.5) * width, ys, width, label=mode)
+        ax.bar(np.arange(len(batch_sizes)) + (j - (len(labels) - 1) / 2) * width, ys, width, label=mode)
     ax.set_xticks(range(len(batch_sizes)), [f"batch {b}" for b in batch_sizes])
     ax.set_ylabel("median latency (ms)")
     ax.set_title(f"CofactPI05 modes ({title})")

@@ -145,10 +145,8 @@ def clean_kv(kv: list[tuple[torch.Tensor, torch.Tensor]], pad_masks: torch.Tenso
     the bias basis is a statistic of the batch and carries no gradient (eigh's is unstable there).
     """
     f_rows, cf_rows, s = request.factual_rows, request.counterfactual_rows, request.settings
-    tensors = [t for pair in kv for t in pair]
-    heads = tensors[0].shape[1]
-    factual = torch.cat([t[f_rows] for t in tensors], dim=1)  # [S, layers*2*heads, P, d]
-    counterfactual = torch.cat([t[cf_rows] for t in tensors], dim=1)
+    heads = kv[0][0].shape[1]
+    factual, counterfactual = stacked_kv(kv, f_rows), stacked_kv(kv, cf_rows)
     with request.timed():
         basis = ccr.counterfactual_bias_basis(factual.detach(), counterfactual.detach(), pad_masks[f_rows],
                                               pad_masks[cf_rows], top_k=s.top_k, eps=s.eps, eps_mode=s.eps_mode,
@@ -160,6 +158,11 @@ def clean_kv(kv: list[tuple[torch.Tensor, torch.Tensor]], pad_masks: torch.Tenso
         cv = clean[:, (2 * j + 1) * heads:(2 * j + 2) * heads]
         out.append((k.index_copy(0, f_rows, ck.to(k.dtype)), v.index_copy(0, f_rows, cv.to(v.dtype))))
     return out
+
+
+def stacked_kv(kv: list[tuple[torch.Tensor, torch.Tensor]], rows: torch.Tensor) -> torch.Tensor:
+    """Some rows of some layers' (K, V), as one [S, layers*2*kv-heads, P, d] batch of CCR groups."""
+    return torch.cat([t[rows] for pair in kv for t in pair], dim=1)
 
 
 def clean_cache(cache: DynamicCache, pad_masks: torch.Tensor, request: CCRRequest) -> None:
