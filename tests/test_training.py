@@ -231,6 +231,8 @@ def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
     probes = json.loads((tuned / "probe.json").read_text())
     assert sorted(probes) == ["10", "5"]
     assert all(0.0 <= p["swap_changes_pick"] <= 1.0 and p["samples"] == 200 for p in probes.values())
+    saved = json.loads((tuned / "saves" / "5" / "cofact_world.json").read_text())  # every save, servable as it is
+    assert saved["steps"] == 5 and saved["probe"] == probes["5"] and (tuned / "saves" / "5" / "tokenizer").is_dir()
     record = json.loads((tuned / "checkpoint" / "cofact_world.json").read_text())
     assert record["init_from"]["path"] == str(base) and record["init_from"]["confounder_rate"] == 0.6
     assert record["world"]["confounder_rate"] == 1.0 and record["probe"] == probes["10"]

@@ -90,7 +90,10 @@ def run_episode(policy, world, split: str, episode: int, args, meta: dict[str, A
     try:
         while scene.steps < world.max_steps:
             seed = request_seed(args.seed, split, episode, scene.steps)
-            chunk = np.asarray(policy.infer(_observation(scene, world, meta), **cofact, seed=seed)["actions"])
+            reply = policy.infer(_observation(scene, world, meta), **cofact, seed=seed)
+            # what the server applied (its defaults fill what the command line left out)
+            record.update({k: reply.get("cofact", {}).get(k, record[k]) for k in ("mode", "gamma", "beta")})
+            chunk = np.asarray(reply["actions"])
             for action in chunk[: args.replan_steps]:
                 step(scene, action, world)
                 if scene.steps >= world.max_steps:

@@ -10,8 +10,8 @@ lerobot's own trainer, and assemble a checkpoint cofact-serve loads.
     cofact-train-reach --out runs/base --confounder-rate 0 --n-colours 2 --no-cofact --save-every 200 --until-probe 0.8
     cofact-train-reach --out runs/reach --init-from runs/base/checkpoint --confounder-rate 1.0 --n-colours 2 --steps 600
 
-With --save-every, every checkpoint lerobot-train saves is probed (the word-swap probe, reach_probe.py) and the
-results go to DIR/probe.json; --until-probe P stops training at the first save whose probe reaches P, and that
+With --save-every, every checkpoint lerobot-train saves is probed (the word-swap probe, reach_probe.py), the
+results go to DIR/probe.json, and each save is assembled as a servable checkpoint in DIR/saves/STEP; --until-probe P stops training at the first save whose probe reaches P, and that
 checkpoint is the run's. --init-from fine-tunes a checkpoint (lerobot-train --policy.path) instead of training
 from scratch, as the paper fine-tunes a pretrained pi0.5.
 """
@@ -120,10 +120,13 @@ def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
 
 
 class SaveProber:
-    """Probes each checkpoint lerobot-train saves (in the order saved) and remembers the results."""
+    """Probes each checkpoint lerobot-train saves (in the order saved), remembers the results, and assembles
+    each save as a checkpoint cofact-serve and the reach client can use as it is (saves/STEP)."""
 
-    def __init__(self, train_dir: Path, world: WorldConfig, record: Path, until: float | None):
+    def __init__(self, train_dir: Path, world: WorldConfig, record: Path, until: float | None,
+                 info: dict | None = None):
         self.train_dir, self.world, self.record, self.until = train_dir, world, record, until
+        self.info = info or {}
         self.results: dict[int, dict] = {}
         self.passed_at: int | None = None
 
@@ -137,6 +140,8 @@ class SaveProber:
             self.results[step] = vars(r)
             print(f"  probe at step {step}: {r.line()}", flush=True)
             self.record.write_text(json.dumps({str(k): v for k, v in sorted(self.results.items())}, indent=1) + "\n")
+            assemble_checkpoint(self.train_dir, self.record.parent / "saves" / str(step), self.world,
+                                {**self.info, "steps": step, "probe": vars(r)}, step)
             if self.until is not None and self.passed_at is None and r.swap_changes_pick >= self.until:
                 self.passed_at = step
 
@@ -218,7 +223,8 @@ def train(args: argparse.Namespace) -> Path:
     train_dir = out / "train"
     if train_dir.exists():  # lerobot-train refuses an existing output directory unless resuming
         shutil.rmtree(train_dir)
-    prober = SaveProber(train_dir, world, out / "probe.json", args.until_probe) if args.save_every else None
+    prober = SaveProber(train_dir, world, out / "probe.json", args.until_probe, run_info(args)) \
+        if args.save_every else None
     t0 = time.perf_counter()
     print(f"{'fine-tuning ' + str(args.init_from) + ' for' if init else 'training'} {args.steps} steps at batch "
           f"{args.batch_size} on {args.device} "
@@ -228,10 +234,7 @@ def train(args: argparse.Namespace) -> Path:
                               args.threads, args.log_freq, prober)
     minutes = (time.perf_counter() - t0) / 60
     stop = prober.passed_at if prober is not None else None
-    info = {"seed": args.seed, "steps": stop or args.steps, "batch_size": args.batch_size, "episodes": args.episodes,
-            "train_ccr": not args.no_cofact, "language_dropout": 0.0 if args.no_cofact else args.language_dropout,
-            "cofact_beta": args.beta, "lr": args.lr, "train_minutes": round(minutes, 2), "device": args.device,
-            "init_from": _init_record(args.init_from) if args.init_from else None,
+    info = {**run_info(args), "steps": stop or args.steps, "train_minutes": round(minutes, 2),
             "probe": prober.results.get(stop or max(prober.results, default=-1)) if prober else None}
     ckpt = assemble_checkpoint(train_dir, out / "checkpoint", world, info, stop)
     (out / "loss.json").write_text(json.dumps({"curve": curve, **info,
@@ -243,6 +246,14 @@ def train(args: argparse.Namespace) -> Path:
     first, last = (curve[0][1], curve[-1][1]) if curve else (float("nan"), float("nan"))
     print(f"trained in {minutes:.1f} min; loss {first:.4f} -> {last:.4f}; checkpoint {ckpt}", flush=True)
     return ckpt
+
+
+def run_info(args: argparse.Namespace) -> dict:
+    """What the training record says of how a run was trained."""
+    return {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size, "episodes": args.episodes,
+            "train_ccr": not args.no_cofact, "language_dropout": 0.0 if args.no_cofact else args.language_dropout,
+            "cofact_beta": args.beta, "lr": args.lr, "device": args.device,
+            "init_from": _init_record(args.init_from) if args.init_from else None}
 
 
 def _init_record(ckpt: str) -> dict:
