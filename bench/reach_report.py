@@ -6,7 +6,7 @@ Inputs (each written by a command in the README's benchmark section):
   finetune_sweep.json    which fine-tunes were tried and what their probes and conflict successes were
 Outputs: docs/reach/report.md, the README between the reach-report markers, sweeps.png and probes.png.
 
-    python bench/reach_report.py
+    python bench/reach_report.py [--collect NAME=RUN_DIR ... [--choice TEXT]]
 """
 
 from __future__ import annotations
@@ -80,13 +80,14 @@ def sweeps_md(models: dict[str, dict]) -> str:
 
 
 def finetune_md(sweep: dict) -> str:
-    rows = ["| fine-tune | confounder rate | lr | steps | loss | probe | conflict (none) | aligned (none) |",
-            "|---|---|---|---|---|---|---|---|"]
+    """Each fine-tune tried: from which save of the control run, its data and loss, and the probe at every save."""
+    rows = ["| fine-tune | from the control run at (probe) | confounder rate | lr (schedule) | probe at each save: "
+            "step: word swap changes the pick / picks the named object |", "|---|---|---|---|---|"]
     for run in sweep["runs"]:
-        for point in run["points"]:
-            rows.append(f"| {run['name']} | {run['rate']} | {run['lr']:g} | {point['step']} | "
-                        f"{point.get('loss', float('nan')):.3f} | {100 * point['probe']:.1f}% | "
-                        f"{point.get('conflict', '')} | {point.get('aligned', '')} |")
+        points = ", ".join(f"{p['step']}: {100 * p['probe']:.0f} / {100 * p['named']:.0f}%" for p in run["points"])
+        init = f"step {run['init_steps']} ({100 * run['init_probe']:.1f}%)" if run.get("init_probe") is not None else ""
+        rows.append(f"| {run['name']} ({run['training']}) | {init} | {run['rate']} | {run['lr']:g} "
+                    f"({run['planned_steps']} steps) | {points} |")
     return "\n".join(rows) + ("\n\n" + sweep["choice"] if sweep.get("choice") else "")
 
 
@@ -166,7 +167,45 @@ def report() -> str:
     return "\n\n".join(parts) + "\n"
 
 
+def collect(runs: list[str], choice: str | None) -> None:
+    """Copy each training run's probes and loss curve into docs/reach (NAME=RUN_DIR), and list the fine-tunes
+    (the runs that started from a checkpoint) in finetune_sweep.json, with their settings and every probe."""
+    sys.path.insert(0, str(ROOT / "sim_clients"))
+    from cofact_sim.reach_train import LOSS_LINE, plot_curve
+
+    sweep = {"runs": [], "choice": choice}
+    for spec in runs:
+        name, _, directory = spec.partition("=")
+        run = Path(directory)
+        log = (run / "train.log").read_text(errors="replace")
+        setting = dict(re.findall(r"'(log_freq|optimizer_lr|steps)': ([0-9.e+-]+)", log))
+        freq = int(setting.get("log_freq", 100))
+        curve = [((i + 1) * freq, float(m.group(1))) for i, m in enumerate(LOSS_LINE.finditer(log))]
+        probes = json.loads((run / "probe.json").read_text())
+        (DOCS / f"probe_{name}.json").write_text(json.dumps(probes, indent=1) + "\n")
+        (DOCS / f"loss_{name}.json").write_text(json.dumps({"curve": curve}) + "\n")
+        plot_curve(curve, DOCS / f"loss_{name}.png", name)
+        world = json.loads((run / "dataset" / "cofact_world.json").read_text())["world"]
+        init = run / "init" / "cofact_world.json"
+        if init.is_file():
+            start = json.loads(init.read_text())
+            loss_at = dict(curve)
+            sweep["runs"].append({
+                "name": name, "rate": world["confounder_rate"], "lr": float(setting.get("optimizer_lr", "nan")),
+                "planned_steps": int(setting.get("steps", 0)), "init_steps": start.get("steps"),
+                "init_probe": (start.get("probe") or {}).get("swap_changes_pick"),
+                "training": "CCR + language dropout" if "'train_ccr': True" in log else "plain loss",
+                "points": [{"step": int(k), "probe": v["swap_changes_pick"], "named": v["follows_instruction"],
+                            "loss": loss_at.get(int(k), float("nan"))} for k, v in sorted(probes.items(),
+                                                                                       key=lambda kv: int(kv[0]))]})
+    (DOCS / "finetune_sweep.json").write_text(json.dumps(sweep, indent=1) + "\n")
+
+
 def main() -> int:
+    if "--collect" in sys.argv:
+        i = sys.argv.index("--collect")
+        choice = sys.argv[sys.argv.index("--choice") + 1] if "--choice" in sys.argv else None
+        collect([a for a in sys.argv[i + 1:] if "=" in a], choice)
     md = report()
     (DOCS / "report.md").write_text(md)
     text = README.read_text()
