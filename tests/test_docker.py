@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 
-from cofact_server.cli import API_KEY_ENV, parser as serve_parser
+from cofact_server.cli import API_KEY_ENV, CKPT_ENV, parser as serve_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILES = ["docker/server.Dockerfile", "docker/client.Dockerfile"]
@@ -49,7 +49,22 @@ def test_server_image_ports_and_health_match_the_cli_defaults():
     assert entry[entry.index("--port") + 1] == str(defaults.port)
     assert entry[entry.index("--grpc-port") + 1] == str(defaults.grpc_port)
     (health,) = [a for op, a in ops if op == "HEALTHCHECK"]
-    assert f"127.0.0.1:{defaults.port}/healthz" in health
+    assert f"127.0.0.1:{defaults.port}/readyz" in health  # a model still loading is not healthy
+
+
+def test_server_image_refuses_to_start_without_a_checkpoint(capsys, monkeypatch):
+    from cofact_server import cli
+
+    entry = yaml.safe_load(next(a for op, a in instructions("docker/server.Dockerfile") if op == "ENTRYPOINT"))
+    env = " ".join(a for op, a in instructions("docker/server.Dockerfile") if op == "ENV")
+    assert CKPT_ENV not in env and "HF_HUB_OFFLINE" not in env  # the user chooses both
+    monkeypatch.delenv(CKPT_ENV, raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(entry[1:])  # the image's own arguments, nothing else
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1 and f"set {CKPT_ENV}" in err
+    monkeypatch.setenv(CKPT_ENV, "tiny")  # the variable the compose file sets is the one the CLI reads
+    assert cli.parser().parse_args(entry[1:]).ckpt == "tiny"
 
 
 def test_client_image_renders_headless():
@@ -65,8 +80,11 @@ def test_compose_wires_clients_to_the_server():
     defaults = serve_parser().parse_args([])
     assert {p.split(":")[1] for p in server["ports"]} == {str(defaults.port), str(defaults.grpc_port)}
     assert API_KEY_ENV in server["environment"]  # the variable cofact-serve reads
+    ckpt_mount = next(v.rsplit(":", 2)[1] for v in server["volumes"] if v.endswith(":ro"))
+    assert server["environment"][CKPT_ENV] == ckpt_mount  # the checkpoint served is the one mounted
+    assert ":?" in server["volumes"][0]  # compose itself refuses to start without CKPT_DIR
     cmd = client["command"]
     assert cmd[0] == "libero" and cmd[cmd.index("--host") + 1] == "server"
     assert cmd[cmd.index("--port") + 1] == str(defaults.port)
     assert client["depends_on"]["server"]["condition"] == "service_healthy"
-    assert "/healthz" in " ".join(server["healthcheck"]["test"])
+    assert "/readyz" in " ".join(server["healthcheck"]["test"])

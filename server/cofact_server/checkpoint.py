@@ -4,6 +4,9 @@ A checkpoint directory holds config.json, model.safetensors, policy_preprocessor
 policy_postprocessor.json (with their state files) and, for offline use, tokenizer/. lerobot's
 own from_pretrained returns a randomly initialised model when weights are missing or do not
 match; load_policy instead refuses to return anything it did not fully load.
+
+The model is built with its parameters on the meta device (no memory, no initialisation time) and
+the weights are then assigned into it, so a 3.35 B-parameter pi0.5 is never held twice.
 """
 
 from __future__ import annotations
@@ -23,18 +26,15 @@ from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-from safetensors import SafetensorError
-from safetensors import safe_open
-from safetensors.torch import load_file
+from safetensors import SafetensorError, safe_open
 
-from cofact_server.lerobot_policy import (CofactPI05Config, CofactPI05Policy, load_tokenizer,  # noqa: F401
-                                         make_processors)
+from cofact_server.lerobot_policy import CofactPI05Config, CofactPI05Policy, make_processors  # noqa: F401
+from cofact_server.prompt_tokenizer import PREPROCESSOR_FILE, TOKENIZER_DIR, TokenizerNotFound, resolve_tokenizer
 
-PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
-TOKENIZER_DIR = "tokenizer"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
 TRAINING_RECORD = "cofact_world.json"
+log = logging.getLogger(__name__)
 BUNDLED_TINY = Path(__file__).parent / "checkpoints" / "tiny"
 # Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
 # "reach" (CofactVLA fine-tuned on the confounded reaching world) and "reach-control" (plain pi0.5 trained
@@ -44,12 +44,27 @@ BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
 
 
 def resolve_checkpoint(path: str | Path | None) -> Path:
-    """A checkpoint directory, or the bundled one of that name (default: tiny)."""
+    """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
+    repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
+    from cofact_server import hub
+
     if path is None:
         return BUNDLED_TINY
-    if str(path) in BUNDLED and not Path(path).exists():
-        return BUNDLED[str(path)]
-    return Path(path)
+    spec = str(path)
+    if Path(spec).exists():
+        if not Path(spec).is_dir():
+            raise CheckpointError(f"{spec}: not a directory (a checkpoint is a directory with config.json)")
+        return Path(spec)
+    if spec in BUNDLED:
+        return BUNDLED[spec]
+    repo = hub.parse_repo_id(spec)
+    if repo is None:
+        raise CheckpointError(f"{spec}: no such directory, not a bundled checkpoint ({', '.join(BUNDLED)}) "
+                              "and not a hub repo id (org/name[@revision])")
+    try:
+        return hub.snapshot(*repo, allow_patterns=hub.CHECKPOINT_FILES, what="checkpoint")
+    except hub.HubError as exc:
+        raise CheckpointError(str(exc)) from exc
 
 
 def training_record(path: str | Path) -> dict[str, Any] | None:
@@ -72,6 +87,7 @@ class LoadedPolicy:
     preprocessor: PolicyProcessorPipeline
     postprocessor: PolicyProcessorPipeline
     path: Path
+    tokenizer_source: str = ""  # where the prompt tokenizer came from, in words
 
     @property
     def tokenizer(self):
@@ -119,93 +135,124 @@ def build_policy(config: PI05Config) -> PI05Policy:
     return cls(config)
 
 
-def _read_weights(weights_file: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
+def build_empty_policy(config: PI05Config) -> PI05Policy:
+    """The policy with its parameters on the meta device and its buffers (rotary frequencies, position
+    ids) computed on the CPU: lerobot's own construction, at no memory cost, ready for assign-loading."""
+    from accelerate import init_empty_weights
+
+    empty_config = copy.deepcopy(config)
+    empty_config.device = None  # lerobot ends its constructor with .to(config.device): None keeps things in place
+    with init_empty_weights(include_buffers=False):
+        return build_policy(empty_config)
+
+
+def _weights_header(weights_file: Path) -> dict[str, tuple[int, ...]]:
+    """Tensor names and shapes from the safetensors header (nothing is read but the header)."""
     if not weights_file.is_file():
         raise CheckpointError(f"{weights_file.parent}: model.safetensors is missing; refusing to run a randomly initialised model")
     try:
-        if device == "meta":  # shapes only, from the header
-            with safe_open(str(weights_file), "pt") as f:
-                return {k: torch.empty(f.get_slice(k).get_shape(), device="meta") for k in f.keys()}
-        return load_file(str(weights_file))
+        with safe_open(str(weights_file), "pt") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{weights_file}: cannot be read as safetensors ({exc})") from exc
 
 
-def _verify_shapes(config: PI05Config, weights_file: Path) -> None:
-    """Check the file's tensor names and shapes against a shapes-only (meta) build of the model,
-    before spending the time and memory of building the real one."""
-    meta_config = copy.deepcopy(config)
-    meta_config.device = "meta"
-    with torch.device("meta"):
-        meta_policy = build_policy(meta_config)
-    _check_state(meta_policy, _read_weights(weights_file, device="meta"), weights_file, check_missing=False)
-
-
-def _load_weights(policy: PI05Policy, weights_file: Path) -> None:
-    state = _read_weights(weights_file)
-    state = _check_state(policy, state, weights_file, check_missing=True)
-    policy.load_state_dict(state, strict=False)
-
-
-def _check_state(policy: PI05Policy, state: dict[str, torch.Tensor], weights_file: Path,
-                 check_missing: bool) -> dict[str, torch.Tensor]:
-    # lerobot's own key migration for older pi0.5 checkpoints (it warns on every vision key), then its "model." prefix.
-    logging.disable(logging.WARNING)
+def _canonical_names(policy: PI05Policy, header: dict[str, tuple[int, ...]]) -> dict[str, str]:
+    """{name in the model: name in the file}, by lerobot's own key migration for older and openpi-converted
+    pi0.5 checkpoints (one file key may feed two names: lm_head also fills embed_tokens), then its "model." prefix."""
+    names: dict[str, str] = {}
+    logging.disable(logging.WARNING)  # lerobot warns on every vision key
     try:
-        state = policy._fix_pytorch_state_dict_keys(state, policy.config)  # noqa: SLF001
+        for key, shape in header.items():
+            fixed = policy._fix_pytorch_state_dict_keys({key: torch.empty(shape, device="meta")}, policy.config)  # noqa: SLF001
+            names.update({k if k.startswith("model.") else f"model.{k}": key for k in fixed})
     finally:
         logging.disable(logging.NOTSET)
-    state = {k if k.startswith("model.") else f"model.{k}": v for k, v in state.items()}
+    return names
+
+
+def verify_weights(policy: PI05Policy, weights_file: Path) -> dict[str, str]:
+    """Check the file's tensor names and shapes against the (empty) model before anything is read.
+    -> {canonical name in the model: name in the file}."""
+    header = _weights_header(weights_file)
+    file_name = _canonical_names(policy, header)
+    shapes = {k: header[v] for k, v in file_name.items()}
     expected = policy.state_dict()
-    mismatched = [f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
-                  for k, v in state.items() if k in expected and tuple(v.shape) != tuple(expected[k].shape)]
+    mismatched = [f"{k}: checkpoint {shapes[k]} vs model {tuple(expected[k].shape)}"
+                  for k in shapes if k in expected and shapes[k] != tuple(expected[k].shape)]
     if mismatched:
         raise CheckpointError(f"{weights_file}: {len(mismatched)} tensor(s) do not match the configured model, "
                               f"e.g. {mismatched[:3]}; were the model dimensions in config.json changed?")
-    unexpected = [k for k in state if k not in expected]
-    missing = [k for k in expected if k not in state and not _is_tied_alias(policy, k, state)] if check_missing else []
+    unexpected = [k for k in shapes if k not in expected]
+    aliases = _tied_aliases(policy)
+    missing = [k for k in expected if k not in shapes and not any(a in shapes for a in aliases.get(k, ()))]
     if missing or unexpected:
         raise CheckpointError(f"{weights_file}: {len(missing)} missing and {len(unexpected)} unexpected tensor(s), "
                               f"e.g. missing {missing[:3]}, unexpected {unexpected[:3]}")
-    return state
+    return file_name
 
 
-def _is_tied_alias(policy: PI05Policy, key: str, state: dict[str, torch.Tensor]) -> bool:
-    """A missing key is fine when it shares storage with a loaded one (tied embeddings)."""
-    params = dict(policy.named_parameters(remove_duplicate=False))
-    if key not in params:
-        return False
-    ptr = params[key].data_ptr()
-    return any(name in state and p.data_ptr() == ptr for name, p in params.items() if name != key)
+def _tied_aliases(policy: PI05Policy) -> dict[str, list[str]]:
+    """name -> the other names of the same parameter object (tied weights)."""
+    groups: dict[int, list[str]] = {}
+    for name, p in policy.named_parameters(remove_duplicate=False):
+        groups.setdefault(id(p), []).append(name)
+    return {n: [m for m in g if m != n] for g in groups.values() if len(g) > 1 for n in g}
 
 
-def load_policy(path: str | Path | None = None, device: str | None = None, dtype: str | None = None) -> LoadedPolicy:
-    """Load and verify a pi0.5 checkpoint directory or bundled name (default: the bundled tiny checkpoint)."""
+def load_weights(policy: PI05Policy, weights_file: Path) -> None:
+    """Assign the file's tensors into the empty model, one tensor at a time, each cast to the dtype lerobot
+    gave that parameter (bfloat16 models keep the vision tower and norms in float32)."""
+    file_name = verify_weights(policy, weights_file)
+    expected = policy.state_dict()
+    state: dict[str, torch.Tensor] = {}
+    try:
+        with safe_open(str(weights_file), "pt") as f:
+            for name, in_file in file_name.items():
+                state[name] = f.get_tensor(in_file).to(expected[name].dtype)
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{weights_file}: cannot be read as safetensors ({exc})") from exc
+    policy.load_state_dict(state, strict=False, assign=True)
+    del state
+    for name, others in _tied_aliases(policy).items():  # assign replaced one name's Parameter: re-tie the rest
+        loaded = policy.get_parameter(name)
+        for other in others:
+            module, _, leaf = other.rpartition(".")
+            if policy.get_parameter(other).is_meta and not loaded.is_meta:
+                policy.get_submodule(module)._parameters[leaf] = loaded  # noqa: SLF001
+    empty = [n for n, t in [*policy.named_parameters(), *policy.named_buffers()] if t.is_meta]
+    if empty:
+        raise CheckpointError(f"{weights_file}: {len(empty)} tensor(s) were not loaded, e.g. {empty[:3]}")
+
+
+def load_policy(path: str | Path | None = None, device: str | None = None, dtype: str | None = None,
+                tokenizer: str | Path | None = None) -> LoadedPolicy:
+    """Load and verify a pi0.5 checkpoint (a directory, a bundled name or a hub repo id; default: the bundled
+    tiny checkpoint). `tokenizer`: a tokenizer directory that overrides the checkpoint's."""
     path = resolve_checkpoint(path)
-    if not path.is_dir():
-        raise CheckpointError(f"{path}: not a directory")
     device = device or default_device()
     config = _read_config(path)
     config.device = device
     config.dtype = dtype or default_dtype(device)
-    _verify_shapes(config, path / "model.safetensors")
-    policy = build_policy(config)
-    _load_weights(policy, path / "model.safetensors")
-    policy.to(device).eval()
     for name in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE):
         if not (path / name).is_file():
             raise CheckpointError(f"{path}: {name} is missing")
-    pre_overrides: dict[str, Any] = {"device_processor": {"device": device}}
-    if (path / TOKENIZER_DIR).is_dir():
-        pre_overrides["tokenizer_processor"] = {"tokenizer_name": str(path / TOKENIZER_DIR)}
-    elif isinstance(config, CofactPI05Config):  # e.g. lerobot-train's output: the config names the tokenizer
-        try:
-            pre_overrides["tokenizer_processor"] = {"tokenizer": load_tokenizer(config)}
-        except (OSError, ValueError) as exc:
-            raise CheckpointError(f"{path}: no {TOKENIZER_DIR}/ and the configured tokenizer cannot be loaded ({exc})") from exc
+    try:  # before the weights: a missing tokenizer should cost seconds, not the load of a 3 B model
+        prompt_tokenizer, tokenizer_source = resolve_tokenizer(path, config, tokenizer)
+    except TokenizerNotFound as exc:
+        raise CheckpointError(str(exc)) from exc
+    policy = build_empty_policy(config)
+    weights = path / "model.safetensors"
+    verify_weights(policy, weights)
+    log.warning("loading checkpoint %s (%s, %.2f B parameters, %s on %s) ...", path, config.type,
+                sum(p.numel() for p in policy.parameters()) / 1e9, config.dtype, device)
+    load_weights(policy, weights)
+    policy.to(device).eval()
+    pre_overrides: dict[str, Any] = {"device_processor": {"device": device},
+                                     "tokenizer_processor": {"tokenizer": prompt_tokenizer}}
     preprocessor = PolicyProcessorPipeline.from_pretrained(path, config_filename=PREPROCESSOR_FILE,
                                                            overrides=pre_overrides)
     postprocessor = PolicyProcessorPipeline.from_pretrained(
         path, config_filename=POSTPROCESSOR_FILE, to_transition=policy_action_to_transition,
         to_output=transition_to_policy_action)
-    return LoadedPolicy(policy, preprocessor, postprocessor, path)
+    return LoadedPolicy(policy, preprocessor, postprocessor, path, tokenizer_source)

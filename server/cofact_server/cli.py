@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
 import os
+import sys
 
 from cofact_server.ccr import EPS_MODES, PLACEMENTS, SOLVERS
 from cofact_server.params import MODE_CODES, CofactParams, InvalidParams
 from cofact_server.service import Limits
 
 API_KEY_ENV = "COFACT_API_KEY"
+CKPT_ENV = "COFACT_CKPT"
 
 
 def _default_device() -> str:
@@ -37,8 +38,18 @@ def _non_negative_float(text: str) -> float:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cofact-serve", description=__doc__)
-    p.add_argument("--ckpt", default=None, help="pi0.5 checkpoint directory, or a bundled one: tiny (default, random weights) or reach "
-                        "(trained on the confounded reaching world)")
+    p.add_argument("--ckpt", default=os.environ.get(CKPT_ENV) or None,
+                   help=f"(default: ${CKPT_ENV}) pi0.5 checkpoint: a directory, a hub repo id org/name[@revision] (from the hub cache or "
+                        "downloaded; HF_HUB_OFFLINE, HF_HOME/HF_HUB_CACHE and HF_TOKEN apply), or a bundled one: "
+                        "tiny (default, random weights) or reach (trained on the confounded reaching world)")
+    p.add_argument("--require-ckpt", action="store_true",
+                   help=f"refuse to start without --ckpt or ${CKPT_ENV} (instead of serving the bundled tiny model)")
+    p.add_argument("--tokenizer", default=None,
+                   help="tokenizer directory, overriding the checkpoint's (default: its tokenizer/, else the one its "
+                        "preprocessor names, e.g. the gated google/paligemma-3b-pt-224, from the hub cache or the hub)")
+    p.add_argument("--check", action="store_true",
+                   help="print the checkpoint's features, how wire keys feed them, sizes, statistics and tokenizer, "
+                        "then exit (0: usable, 2: a problem); starts no server")
     p.add_argument("--device", default=None, help="cuda when available, else cpu")
     p.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                    help="bfloat16 on CUDA, float32 on CPU by default")
@@ -68,7 +79,11 @@ def parser() -> argparse.ArgumentParser:
                    help="most bias directions per K/V head (default: the checkpoint's)")
     p.add_argument("--ccr-solver", default=None, choices=SOLVERS)
     p.add_argument("--key-map", default=None,
-                   help='JSON map of wire keys to checkpoint features, e.g. \'{"observation/image": "observation.images.base_0_rgb"}\'')
+                   help="wire keys -> checkpoint features: a preset (pi05_libero, pi05_base: openpi's LIBERO keys onto "
+                        'those checkpoints), or JSON (a string or a file), e.g. \'{"observation/image": '
+                        '"observation.images.base_0_rgb", "observation.images.right_wrist_0_rgb": null}\' (null: that '
+                        "camera stays empty, masked). Default: the checkpoint's wire_keys, else a preset matching its "
+                        "cameras, else openpi's LIBERO keys in order")
     p.add_argument("--ray", action="store_true", help="serve through Ray Serve replicas (same endpoints here)")
     p.add_argument("--ray-address", default=None, help='Ray cluster ("auto": a running one; default: start one)')
     p.add_argument("--replicas", type=int, default=1, help="Ray Serve replicas (the maximum with --autoscale)")
@@ -81,6 +96,45 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fail(message: str) -> None:
+    print(f"cofact-serve: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _check_and_exit(args: argparse.Namespace) -> None:
+    """--check: the report on stdout; exit 0 when the checkpoint is usable as configured, else 2."""
+    from cofact_server.check import inspect_checkpoint
+    from cofact_server.checkpoint import CheckpointError
+    from cofact_server.key_maps import KeyMapError
+
+    try:
+        report = inspect_checkpoint(args.ckpt, args.key_map, args.tokenizer)
+    except (CheckpointError, KeyMapError) as exc:
+        _fail(_one_line(exc))
+    print(report.text(), flush=True)
+    raise SystemExit(2 if report.problems else 0)
+
+
+def _preflight(args: argparse.Namespace) -> tuple[str, dict]:
+    """Resolve the checkpoint (downloading it if need be) and check it as --check does, before any server
+    starts: -> (its local directory, the key map to serve with), or one line and exit 2."""
+    from cofact_server.check import inspect_checkpoint
+    from cofact_server.checkpoint import CheckpointError
+    from cofact_server.key_maps import KeyMapError
+
+    try:
+        report = inspect_checkpoint(args.ckpt, args.key_map, args.tokenizer)
+    except (CheckpointError, KeyMapError) as exc:
+        _fail(_one_line(exc))
+    if report.problems:
+        _fail(f"{report.path}: {'; '.join(report.problems)} (see --check)")
+    return str(report.path), report.key_map
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -88,7 +142,12 @@ def main(argv: list[str] | None = None) -> None:
         defaults = CofactParams(mode=args.mode, gamma=args.gamma, beta=args.beta)
     except InvalidParams as exc:
         raise SystemExit(f"cofact-serve: {exc}") from exc
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if args.require_ckpt and not args.ckpt:
+        _fail(f"no checkpoint given: pass --ckpt or set {CKPT_ENV} (in Docker: -v /path/to/ckpt:/ckpt:ro "
+              f"-e {CKPT_ENV}=/ckpt); the random tiny model is not served in its place")
+    if args.check:
+        _check_and_exit(args)
+    ckpt, wire_keys = _preflight(args)
     from cofact_server.server import ServeConfig, serve
 
     device = args.device or _default_device()
@@ -96,11 +155,11 @@ def main(argv: list[str] | None = None) -> None:
     cfg = ServeConfig(
         ray=args.ray, ray_address=args.ray_address, replicas=args.replicas, ray_num_gpus=gpus,
         ray_num_cpus=args.num_cpus_per_replica, ray_autoscale=args.autoscale,
-        ckpt=args.ckpt, device=device, dtype=args.dtype, host=args.host, port=args.port,
+        ckpt=ckpt, tokenizer=args.tokenizer, device=device, dtype=args.dtype, host=args.host, port=args.port,
         grpc_port=args.grpc_port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, defaults=defaults,
         api_key=args.api_key, threads=args.threads, ccr_placement=args.ccr_placement, ccr_eps_mode=args.ccr_eps_mode,
         ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_solver=args.ccr_solver,
-        wire_keys=json.loads(args.key_map) if args.key_map else None,
+        wire_keys=wire_keys,
         limits=Limits(int(args.max_message_mb * 1024 * 1024), args.max_queue, args.request_timeout_s))
     asyncio.run(serve(cfg))
 

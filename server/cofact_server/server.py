@@ -31,6 +31,7 @@ class ServeConfig:
     device: str = "cpu"
     dtype: str | None = None
     host: str = "127.0.0.1"
+    tokenizer: str | None = None  # a tokenizer directory overriding the checkpoint's
     port: int = 8000
     grpc_port: int = 50051  # 0 picks a free port; -1 disables gRPC
     max_batch: int = 16
@@ -59,7 +60,7 @@ class ServeConfig:
 def build_worker(cfg: ServeConfig) -> PolicyWorker:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype)
+    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, tokenizer=cfg.tokenizer)
     engine = CofactPI05(loaded)
     engine.ccr = engine.ccr.overridden(placement=cfg.ccr_placement, eps_mode=cfg.ccr_eps_mode, eps=cfg.ccr_eps,
                                        top_k=cfg.ccr_top_k, solver=cfg.ccr_solver)
