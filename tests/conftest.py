@@ -63,19 +63,19 @@ class RunningServer(launch.LocalServer):
     log_path: str = ""
 
     def url(self, path: str) -> str:
-        return f"http://127.0.0.1:{self.port}{path}"
+        return f"{'https' if self.ca else 'http'}://127.0.0.1:{self.port}{path}"
 
     def get(self, path: str, headers: dict | None = None) -> tuple[int, str]:
         req = urllib.request.Request(self.url(path), headers=headers or {})
         try:
-            with urllib.request.urlopen(req, timeout=5) as r:
+            with urllib.request.urlopen(req, timeout=5, context=self.ssl_context()) as r:
                 return r.status, r.read().decode()
         except urllib.error.HTTPError as e:
             return e.code, e.read().decode()
 
-    def metric(self, name: str) -> float:
+    def metric(self, name: str, headers: dict | None = None) -> float:
         """Sum of all samples of a metric line prefix in /metrics."""
-        _, text = self.get("/metrics")
+        _, text = self.get("/metrics", headers)
         return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
                    if line.startswith(name) and not line.startswith("#"))
 
@@ -84,15 +84,16 @@ class RunningServer(launch.LocalServer):
             return f.read()
 
 
-def start_server(tmp_path, *args, port=None, wait=True) -> RunningServer:
+def start_server(tmp_path, *args, port=None, grpc_port=None, wait=True, tls=None, tls_client=None) -> RunningServer:
+    """`tls`: the CA of a server started with --tls-cert (its probes then use https); `tls_client`: (cert, key)."""
     port = port or launch.free_port()
     log_path = str(tmp_path / f"serve-{port}.log")
-    base = launch.start_server("--threads", "1", "--device", "cpu", *args, port=port, stdout=open(log_path, "w"),
-                               stderr=subprocess.STDOUT)
-    server = RunningServer(base.proc, base.port, base.grpc_port, log_path)
+    base = launch.start_server("--threads", "1", "--device", "cpu", *args, port=port, grpc_port=grpc_port,
+                               stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
+    server = RunningServer(base.proc, base.port, base.grpc_port, tls, tls_client, log_path)
     if wait:
         try:
-            server.wait_ready(90)
+            server.wait_ready(300)
         except RuntimeError as exc:
             raise RuntimeError(f"{exc}:\n{server.log()}") from None
     return server

@@ -69,3 +69,19 @@ def test_chunk_executor_replans_every_k_actions_against_the_server(server, make_
         assert all(a.shape == (7,) for a in actions)
         first = policy.infer(make_libero_observation(), mode="none", seed=1)["actions"]
         np.testing.assert_allclose(np.stack(actions[:5]), first[:5], atol=1e-5)
+
+
+@pytest.mark.parametrize("shape, n_bytes, message", [
+    ([2**62, 2**62, 4], 0, "too large"),
+    ([2**40, 2**40, 0], 0, "too large"),  # numpy itself refuses this shape
+    ([3, -1], 0, "malformed shape"),
+    ([2, True], 2, "malformed shape"),
+    ([4, 2], 7, "need 8 bytes, got 7"),
+])
+def test_array_sizes_are_checked_in_python_integers(shape, n_bytes, message):
+    from cofact_client.arrays import ArrayError, array_from_bytes
+
+    with pytest.raises(ArrayError, match=message):
+        array_from_bytes(b"\0" * n_bytes, np.dtype("u1"), shape, "x")
+    assert array_from_bytes(b"\0" * 6, np.dtype("<u2"), [3, 1], "x").shape == (3, 1)
+    assert array_from_bytes(b"", np.dtype("<f4"), [2**31, 0], "x").shape == (2**31, 0)

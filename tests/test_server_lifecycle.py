@@ -35,7 +35,12 @@ def test_api_key_is_required_on_every_transport(keyed_server, make_libero_observ
     assert keyed_server.get("/v1/metadata")[0] == 401
     assert keyed_server.get("/v1/metadata", {"Authorization": "Api-Key s3cret"})[0] == 200
     assert keyed_server.get("/healthz")[0] == 200  # probes stay open
-    assert keyed_server.metric('cofact_request_failure_total{reason="UNAUTHENTICATED"') >= 4
+    assert keyed_server.get("/readyz")[0] == 200
+    status, body = keyed_server.get("/metrics")  # it names the checkpoint: not for strangers
+    assert status == 401 and "cofact_model_info" not in body and "checkpoint" not in body
+    key = {"Authorization": "Api-Key s3cret"}
+    assert keyed_server.metric('cofact_request_failure_total{reason="UNAUTHENTICATED",transport="ws"', key) >= 2
+    assert keyed_server.metric('cofact_request_failure_total{reason="UNAUTHENTICATED",transport="http"', key) >= 1
 
 
 def test_sigterm_finishes_in_flight_work_then_exits_and_clients_reconnect(tmp_path, launch_server,
@@ -94,3 +99,69 @@ def test_client_waits_for_the_server_then_gives_up_clearly(tmp_path, launch_serv
         box["c"].close()
     finally:
         late.stop()
+
+
+@pytest.mark.timeout(900)  # two server starts; on a loaded machine each can take minutes
+def test_grpc_client_recovers_within_2s_of_readiness_and_idle_sigterm_is_prompt(tmp_path, launch_server,
+                                                                                  make_libero_observation):
+    from cofact_client import PolicyError
+    from cofact_server.launch import free_port
+
+    port, grpc_port = free_port(), free_port()
+    first = launch_server(tmp_path, port=port, grpc_port=grpc_port)
+    client = GrpcPolicy("127.0.0.1", grpc_port, recv_timeout_s=60)
+    assert client.infer(make_libero_observation())["actions"].shape == (10, 7)
+    first.stop(signal.SIGKILL)
+    successes, stop = [], threading.Event()
+
+    def keep_asking():  # a robot that keeps asking through the outage
+        while not stop.is_set():
+            try:
+                client.infer(make_libero_observation())
+                successes.append(time.monotonic())
+            except PolicyError:
+                time.sleep(0.05)
+
+    asker = threading.Thread(target=keep_asking)
+    asker.start()
+    second = launch_server(tmp_path, port=port, grpc_port=grpc_port, wait=False)
+    try:
+        while not second.ready():
+            assert second.proc.poll() is None, second.log()
+            time.sleep(0.05)
+        ready_at = time.monotonic()
+        while not successes and time.monotonic() - ready_at < 30:
+            time.sleep(0.05)
+        stop.set()
+        asker.join(60)
+        assert successes and successes[0] - ready_at < 2.0, f"first success {successes[0] - ready_at:.1f} s after ready"
+        # idle clients on every transport, one of them in an open StreamInfer session
+        ws = WebsocketPolicy("127.0.0.1", port)
+        stream_items = []
+        feed = threading.Event()
+
+        def observations():
+            yield make_libero_observation()
+            feed.wait(30)
+
+        def stream():
+            try:
+                stream_items.extend(client.stream(observations(), errors="yield"))
+            except PolicyError as exc:  # the server going away ends the session
+                stream_items.append(exc)
+
+        streamer = threading.Thread(target=stream)
+        streamer.start()
+        while not stream_items:
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        assert second.stop(timeout_s=30) == 0
+        took = time.monotonic() - t0
+        assert took < 2.0, f"idle SIGTERM took {took:.1f} s"
+        feed.set()
+        streamer.join(10)
+        ws.close()
+    finally:
+        stop.set()
+        client.close()
+        second.stop(signal.SIGKILL)

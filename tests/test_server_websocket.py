@@ -93,7 +93,7 @@ def test_undecodable_text_and_oversized_frames_get_clear_errors(server, make_lib
     ws.send("a text frame")
     assert "expected a binary msgpack frame" in ws.recv(timeout=10)
     ws.send(msgpack.packb({b"__ndarray__": True, b"data": b"123", b"dtype": "<f4", b"shape": [2]}))
-    assert "needs 8 bytes, got 3" in ws.recv(timeout=10)
+    assert "need 8 bytes, got 3" in ws.recv(timeout=10)
     ws.send(msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]}))
     assert "refused dtype object" in ws.recv(timeout=10)
     big = make_libero_observation()
@@ -143,3 +143,22 @@ def test_health_readiness_metrics_metadata_over_plain_http(server):
         assert name in text
     status, body = server.get("/v1/metadata")
     assert status == 200 and '"policy_type":"cofact_pi05"' in body
+
+
+def test_huge_ndarray_shapes_get_a_clear_error_and_the_session_goes_on(server, make_libero_observation):
+    ws = websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", max_size=None, legacy=True)
+    msgpack_numpy.unpackb(ws.recv(timeout=10))
+    for shape, data, message in (([2**62, 2**62, 4], b"", "is too large"),  # wraps around to 0 in int64
+                                 ([2**20, 2**20, 3], b"0123456789", f"need {3 * 2**40} bytes, got 10"),
+                                 ([2**64 - 1, 0], b"", "is too large")):
+        obs = make_libero_observation()
+        frame = msgpack.packb({**{k: v for k, v in obs.items() if k != "observation/image"},
+                               "observation/image": {b"__ndarray__": True, b"data": data, b"dtype": "|u1",
+                                                     b"shape": shape}},
+                              default=lambda o: msgpack_numpy.pack_array(o))
+        ws.send(frame)
+        reply = ws.recv(timeout=10)
+        assert reply.startswith("INVALID_ARGUMENT: ") and message in reply, reply
+    ws.send(msgpack_numpy.packb(make_libero_observation()))
+    assert isinstance(ws.recv(timeout=30), bytes)
+    ws.close()

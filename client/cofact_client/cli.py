@@ -7,6 +7,8 @@ import argparse
 import logging
 import sys
 
+from cofact_client.tls import add_tls_arguments
+
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="cofact-client", description=__doc__)
@@ -24,6 +26,8 @@ def main(argv: list[str] | None = None) -> None:
     from cofact_piper import piper_cli
 
     piper_cli.add_arguments(piper)
+    for subcommand in (libero, reach, piper):  # every subcommand reaches the server the same way
+        add_tls_arguments(subcommand)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper())
     if args.command == "libero":

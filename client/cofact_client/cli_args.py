@@ -15,9 +15,16 @@ def cofact_overrides(args: argparse.Namespace) -> dict[str, Any]:
 def connect_or_report(args: argparse.Namespace, prog: str):
     """A connected policy, or None after printing why the server could not be reached."""
     from cofact_client import PolicyError, connect
+    from cofact_client.tls import tls_from_args
 
     try:
-        return connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s)
+        tls = tls_from_args(args)
+    except ValueError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return None
+    try:
+        return connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s,
+                       tls=tls)
     except PolicyError as exc:
         print(f"{prog}: cannot reach the policy server: {exc}", file=sys.stderr)
         return None

@@ -12,7 +12,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-_REFUSED_KINDS = ("V", "O", "c")
+from cofact_client.arrays import REFUSED_KINDS, ArrayError, array_from_bytes, wire_dtype
 
 
 class DecodeError(ValueError):
@@ -20,7 +20,7 @@ class DecodeError(ValueError):
 
 
 def _pack_default(obj: Any) -> Any:
-    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in REFUSED_KINDS:
         raise ValueError(f"unsupported dtype {obj.dtype} (object/void/complex arrays are not sent)")
     if isinstance(obj, np.ndarray):
         return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
@@ -31,31 +31,17 @@ def _pack_default(obj: Any) -> Any:
 
 
 def _unpack_hook(obj: dict) -> Any:
-    if b"__ndarray__" in obj:
-        dtype = _dtype(obj.get(b"dtype"))
-        shape = obj.get(b"shape")
-        data = obj.get(b"data")
-        if not isinstance(data, bytes) or not isinstance(shape, (list, tuple)):
-            raise DecodeError("malformed ndarray: data must be bytes and shape a list")
-        if any(not isinstance(s, int) or s < 0 for s in shape):
-            raise DecodeError(f"malformed ndarray shape {shape}")
-        expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        if expected != len(data):
-            raise DecodeError(f"ndarray of shape {tuple(shape)} and dtype {dtype.str} needs {expected} bytes, got {len(data)}")
-        return np.frombuffer(data, dtype=dtype).reshape(shape)
-    if b"__npgeneric__" in obj:
-        return _dtype(obj.get(b"dtype")).type(obj[b"data"])
-    return obj
-
-
-def _dtype(text: Any) -> np.dtype:
     try:
-        dtype = np.dtype(text)
-    except TypeError as exc:
-        raise DecodeError(f"unknown dtype {text!r}") from exc
-    if dtype.kind in _REFUSED_KINDS:
-        raise DecodeError(f"refused dtype {dtype} (object/void/complex arrays are not accepted)")
-    return dtype
+        if b"__ndarray__" in obj:
+            data, shape = obj.get(b"data"), obj.get(b"shape")
+            if not isinstance(data, bytes) or not isinstance(shape, (list, tuple)):
+                raise DecodeError("malformed ndarray: data must be bytes and shape a list")
+            return array_from_bytes(data, wire_dtype(obj.get(b"dtype"), "ndarray"), shape, "ndarray")
+        if b"__npgeneric__" in obj:
+            return wire_dtype(obj.get(b"dtype"), "numpy scalar").type(obj[b"data"])
+    except ArrayError as exc:
+        raise DecodeError(str(exc)) from None
+    return obj
 
 
 def packb(obj: Any) -> bytes:

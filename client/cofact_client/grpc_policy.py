@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import json
-from typing import Any
+import logging
+from typing import Any, Iterable, Iterator
 
 import grpc
 import numpy as np
@@ -11,7 +12,16 @@ import numpy as np
 from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client.errors import CODES, PolicyError, ServerUnavailableError
 from cofact_client.tensors import from_proto, to_proto
+from cofact_client.tls import ClientTLS
 from cofact_client.websocket_policy import with_cofact
+
+log = logging.getLogger(__name__)
+
+
+# Reconnect quickly after a restart: grpc's default backoff grows to 120 s, so a channel that saw its
+# server go away could take tens of seconds to notice it is back.
+RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
+                     ("grpc.max_reconnect_backoff_ms", 1000)]
 
 
 def _error(exc: grpc.RpcError) -> PolicyError:
@@ -20,16 +30,19 @@ def _error(exc: grpc.RpcError) -> PolicyError:
 
 class GrpcPolicy:
     def __init__(self, host: str = "127.0.0.1", port: int = 50051, api_key: str | None = None,
-                 connect_timeout_s: float = 60.0, recv_timeout_s: float = 30.0, max_message_mb: float = 16.0):
+                 connect_timeout_s: float = 60.0, recv_timeout_s: float = 30.0, max_message_mb: float = 16.0,
+                 tls: ClientTLS | bool | None = None):
+        """`tls`: True (the system's CAs) or a ClientTLS opens a secure channel."""
         self._target = f"{host}:{port}"
         limit = int(max_message_mb * 1024 * 1024)
-        self._channel = grpc.insecure_channel(self._target, options=[("grpc.max_receive_message_length", limit),
-                                                                     ("grpc.max_send_message_length", limit)])
-        try:
-            grpc.channel_ready_future(self._channel).result(timeout=connect_timeout_s)
-        except grpc.FutureTimeoutError:
-            self._channel.close()
-            raise ServerUnavailableError(f"no gRPC policy server at {self._target} within {connect_timeout_s:g} s") from None
+        options = [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
+                   *RECONNECT_OPTIONS]
+        if tls:
+            tls = ClientTLS() if tls is True else tls
+            self._channel = grpc.secure_channel(self._target, tls.grpc_credentials(), options=options)
+        else:
+            self._channel = grpc.insecure_channel(self._target, options=options)
+        self._wait_for_channel(connect_timeout_s)
         self._stub = policy_pb2_grpc.PolicyStub(self._channel)
         self._call_metadata = (("authorization", f"Api-Key {api_key}"),) if api_key else ()
         self._recv_timeout_s = recv_timeout_s
@@ -40,6 +53,21 @@ class GrpcPolicy:
             self._channel.close()
             raise _error(exc) from exc
         self._metadata = json.loads(meta.json)
+
+    def _wait_for_channel(self, timeout_s: float) -> None:
+        ready = grpc.channel_ready_future(self._channel)
+        first = min(1.0, timeout_s)
+        try:
+            ready.result(timeout=first)
+            return
+        except grpc.FutureTimeoutError:
+            pass
+        log.warning("waiting for the policy server at %s (gRPC)", self._target)
+        try:
+            ready.result(timeout=max(0.0, timeout_s - first))
+        except grpc.FutureTimeoutError:
+            self._channel.close()
+            raise ServerUnavailableError(f"no gRPC policy server at {self._target} within {timeout_s:g} s") from None
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -54,6 +82,9 @@ class GrpcPolicy:
 
     @staticmethod
     def reply(resp: policy_pb2.InferResponse) -> dict[str, Any]:
+        """The reply dict for a response with actions; a response carrying `error` raises its PolicyError."""
+        if resp.WhichOneof("result") == "error":
+            raise CODES.get(resp.error.code, PolicyError)(f"{resp.error.code}: {resp.error.message}")
         t = resp.server_timing
         applied = {f: getattr(resp.applied, f) for f in ("mode", "gamma", "beta", "seed") if resp.applied.HasField(f)}
         return {"actions": from_proto(resp.actions, "actions"),
@@ -69,14 +100,31 @@ class GrpcPolicy:
             raise _error(exc) from exc
         return self.reply(resp)
 
-    def stream(self, observations, **cofact: Any):
-        """A long-lived StreamInfer session: yields one reply per observation, in order."""
+    def stream(self, observations: Iterable[dict[str, Any]], errors: str = "raise",
+               **cofact: Any) -> Iterator[dict[str, Any] | PolicyError]:
+        """A long-lived StreamInfer session: one item per observation, in order.
+
+        The server answers a refused request (bad input, overload) in its place and keeps the stream
+        open. errors="raise" raises that request's PolicyError from the iterator, which ends the
+        session; errors="yield" yields the PolicyError instance in the request's place and goes on.
+        A transport failure (server gone, missing api key) always raises.
+        """
+        if errors not in ("raise", "yield"):
+            raise ValueError(f"errors must be 'raise' or 'yield', got {errors!r}")
         requests = (self.request(with_cofact(o, cofact), str(i)) for i, o in enumerate(observations))
+        responses = self._stub.StreamInfer(requests, metadata=self._call_metadata, wait_for_ready=True)
         try:
-            for resp in self._stub.StreamInfer(requests, metadata=self._call_metadata, wait_for_ready=True):
-                yield self.reply(resp)
+            for resp in responses:
+                try:
+                    yield self.reply(resp)
+                except PolicyError as exc:
+                    if errors == "raise":
+                        raise
+                    yield exc
         except grpc.RpcError as exc:
             raise _error(exc) from exc
+        finally:
+            responses.cancel()  # a no-op once the stream has ended
 
     def close(self) -> None:
         self._channel.close()

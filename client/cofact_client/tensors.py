@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from cofact.v1 import policy_pb2
-
-_REFUSED_KINDS = ("V", "O", "c")
+from cofact_client.arrays import REFUSED_KINDS, ArrayError, array_from_bytes, wire_dtype
 
 
 class TensorError(ValueError):
@@ -15,7 +14,7 @@ class TensorError(ValueError):
 
 def to_proto(array: np.ndarray) -> policy_pb2.Tensor:
     array = np.asarray(array)
-    if array.dtype.kind in _REFUSED_KINDS:
+    if array.dtype.kind in REFUSED_KINDS:
         raise TensorError(f"unsupported dtype {array.dtype}")
     return policy_pb2.Tensor(dtype=array.dtype.str, shape=list(array.shape),
                              data=np.ascontiguousarray(array).tobytes())
@@ -23,16 +22,6 @@ def to_proto(array: np.ndarray) -> policy_pb2.Tensor:
 
 def from_proto(tensor: policy_pb2.Tensor, name: str = "tensor") -> np.ndarray:
     try:
-        dtype = np.dtype(tensor.dtype)
-    except TypeError as exc:
-        raise TensorError(f"{name}: unknown dtype {tensor.dtype!r}") from exc
-    if dtype.kind in _REFUSED_KINDS:
-        raise TensorError(f"{name}: refused dtype {dtype}")
-    shape = tuple(tensor.shape)
-    if any(s < 0 for s in shape):
-        raise TensorError(f"{name}: negative dimension in shape {list(shape)}")
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if expected != len(tensor.data):
-        raise TensorError(f"{name}: shape {list(shape)} and dtype {dtype.str} need {expected} bytes, "
-                          f"got {len(tensor.data)}")
-    return np.frombuffer(tensor.data, dtype=dtype).reshape(shape)
+        return array_from_bytes(tensor.data, wire_dtype(tensor.dtype, name), tensor.shape, name)
+    except ArrayError as exc:
+        raise TensorError(str(exc)) from None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import ssl
 import time
 from typing import Any
 
@@ -16,6 +17,7 @@ from cofact_client.errors import (
     UnauthenticatedError,
     error_from_text,
 )
+from cofact_client.tls import ClientTLS
 
 log = logging.getLogger(__name__)
 
@@ -30,8 +32,13 @@ def with_cofact(obs: dict[str, Any], cofact: dict[str, Any]) -> dict[str, Any]:
 
 class WebsocketPolicy:
     def __init__(self, host: str = "127.0.0.1", port: int | None = 8000, api_key: str | None = None,
-                 connect_timeout_s: float = 60.0, recv_timeout_s: float = 30.0, reconnect: bool = True):
-        self._uri = host if host.startswith("ws") else f"ws://{host}"
+                 connect_timeout_s: float = 60.0, recv_timeout_s: float = 30.0, reconnect: bool = True,
+                 tls: ClientTLS | bool | None = None):
+        """`tls`: True (the system's CAs) or a ClientTLS connects with wss://; so does a "wss://" host."""
+        if tls is True or (tls is None and host.startswith("wss://")):
+            tls = ClientTLS()
+        self._ssl = tls.ssl_context() if tls else None
+        self._uri = host if host.startswith("ws") else f"{'wss' if self._ssl else 'ws'}://{host}"
         if port is not None:
             self._uri += f":{port}"
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
@@ -49,11 +56,11 @@ class WebsocketPolicy:
     def _connect(self) -> None:
         """Connect, waiting for the server with exponential backoff up to connect_timeout_s."""
         deadline = time.monotonic() + self._connect_timeout_s
-        delay, last = 0.05, None
+        delay, last, said = 0.05, None, False
         while True:
             try:
                 ws = websockets.sync.client.connect(self._uri, compression=None, max_size=None,
-                                                    additional_headers=self._headers, legacy=True,
+                                                    additional_headers=self._headers, legacy=True, ssl=self._ssl,
                                                     open_timeout=max(1.0, min(10.0, deadline - time.monotonic())))
                 self._metadata = codec.unpackb(ws.recv(timeout=self._recv_timeout_s))
                 self._ws = ws
@@ -62,12 +69,18 @@ class WebsocketPolicy:
                 if exc.response.status_code == 401:
                     raise UnauthenticatedError(f"{self._uri}: missing or wrong api key") from exc
                 last = exc
+            except ssl.SSLCertVerificationError as exc:  # waiting would not change the certificate
+                raise ServerUnavailableError(f"{self._uri}: the server's certificate is not trusted "
+                                             f"({exc.verify_message})") from None
             except (OSError, InvalidHandshake, ConnectionClosed, TimeoutError) as exc:
                 last = exc
             if time.monotonic() + delay > deadline:
                 raise ServerUnavailableError(f"no policy server at {self._uri} within {self._connect_timeout_s:g} s "
                                              f"(last error: {last})")
-            log.info("waiting for %s (%s)", self._uri, last)
+            # said once at the default level, so a client that waits for a starting server is not silent
+            log.log(logging.INFO if said else logging.WARNING, "waiting for the policy server at %s (%s)",
+                    self._uri, last)
+            said = True
             time.sleep(delay)
             delay = min(delay * 2, 2.0)
 

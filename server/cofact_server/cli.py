@@ -92,8 +92,38 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--num-cpus-per-replica", type=float, default=1.0)
     p.add_argument("--autoscale", action="store_true",
                    help="scale 1..--replicas on ongoing requests (target: one full batch per replica)")
+    p.add_argument("--tls-cert", default=None, help="PEM certificate: serve websocket/HTTP and gRPC over TLS")
+    p.add_argument("--tls-key", default=None, help="PEM private key of --tls-cert")
+    p.add_argument("--tls-client-ca", default=None,
+                   help="PEM CA: require client certificates signed by it (mutual TLS)")
+    p.add_argument("--handshake-timeout-s", type=float, default=10.0,
+                   help="drop a connection whose request head (gRPC: HTTP/2 handshake) is not complete by then")
+    p.add_argument("--idle-timeout-s", type=float, default=300.0,
+                   help="close a websocket session (gRPC: a connection without calls) silent this long")
+    p.add_argument("--max-connections", type=int, default=256,
+                   help="concurrent websocket/HTTP connections (503 beyond) and concurrent gRPC calls")
+    p.add_argument("--metrics-public", action="store_true",
+                   help="serve /metrics without the api key (it names the checkpoint; /healthz, /readyz are always open)")
     p.add_argument("--log-level", default="WARNING")
     return p
+
+
+def _connection_settings(args: argparse.Namespace):
+    """-> (TLSFiles or None, ConnectionLimits), or SystemExit(2) with one line."""
+    from cofact_server.listeners import TLSFiles
+    from cofact_server.service import ConnectionLimits
+
+    if bool(args.tls_cert) != bool(args.tls_key):
+        _fail("--tls-cert and --tls-key go together")
+    if args.tls_client_ca and not args.tls_cert:
+        _fail("--tls-client-ca needs --tls-cert and --tls-key")
+    for flag in ("handshake_timeout_s", "idle_timeout_s"):
+        if not getattr(args, flag) > 0:
+            _fail(f"--{flag.replace('_', '-')} must be > 0, got {getattr(args, flag):g}")
+    if args.max_connections < 1:
+        _fail(f"--max-connections must be >= 1, got {args.max_connections}")
+    tls = TLSFiles(args.tls_cert, args.tls_key, args.tls_client_ca) if args.tls_cert else None
+    return tls, ConnectionLimits(args.handshake_timeout_s, args.idle_timeout_s, args.max_connections)
 
 
 def _fail(message: str) -> None:
@@ -147,6 +177,17 @@ def main(argv: list[str] | None = None) -> None:
               f"-e {CKPT_ENV}=/ckpt); the random tiny model is not served in its place")
     if args.check:
         _check_and_exit(args)
+    tls, connections = _connection_settings(args)
+    from cofact_server.listeners import StartupError, bind_tcp
+
+    try:  # before anything heavy, so a busy port or a bad certificate is reported at once
+        if tls is not None:
+            tls.check()
+        web_socket = bind_tcp(args.host, args.port, "websocket/HTTP")
+        if args.grpc_port > 0:
+            bind_tcp(args.host, args.grpc_port, "gRPC").close()
+    except StartupError as exc:
+        _fail(str(exc))
     ckpt, wire_keys = _preflight(args)
     from cofact_server.server import ServeConfig, serve
 
@@ -161,7 +202,17 @@ def main(argv: list[str] | None = None) -> None:
         ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_solver=args.ccr_solver,
         wire_keys=wire_keys,
         limits=Limits(int(args.max_message_mb * 1024 * 1024), args.max_queue, args.request_timeout_s))
-    asyncio.run(serve(cfg))
+    cfg.tls, cfg.connections, cfg.metrics_public = tls, connections, args.metrics_public
+    try:
+        asyncio.run(serve(cfg, web_socket))
+    except StartupError as exc:
+        _fail(str(exc))
+    # Every request is answered and every transport closed; the interpreter's own teardown of torch and
+    # grpc would take seconds more, so a SIGTERM'd server exits here.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import uuid
 from typing import Any, AsyncIterator
 
@@ -10,8 +11,11 @@ import grpc
 
 from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client.tensors import TensorError, from_proto, to_proto
+from cofact_server.listeners import StartupError, TLSFiles, bind_tcp
 from cofact_server.schema import COFACT_KEY, PROMPT_KEY, RequestError
 from cofact_server.service import CofactService
+
+log = logging.getLogger(__name__)
 
 
 def request_to_observation(request: policy_pb2.InferRequest) -> dict[str, Any]:
@@ -43,17 +47,21 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             self.service.fail("grpc", "UNAUTHENTICATED")
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong api key")
 
-    async def _infer_one(self, request: policy_pb2.InferRequest, context: grpc.aio.ServicerContext,
-                         session: str | None = None) -> policy_pb2.InferResponse:
+    async def _reply(self, request: policy_pb2.InferRequest, session: str | None = None) -> policy_pb2.InferResponse:
+        """The response for one request, or a RequestError (counted in the metrics)."""
         try:
-            try:
-                observation = request_to_observation(request)
-            except RequestError as exc:
-                self.service.fail("grpc", exc.code)
-                raise
-            reply = await self.service.infer(observation, "grpc", session)
+            observation = request_to_observation(request)
         except RequestError as exc:
-            await context.abort(grpc.StatusCode[exc.code], str(exc))
+            self.service.fail("grpc", exc.code)
+            raise
+        try:
+            reply = await self.service.infer(observation, "grpc", session)
+        except RequestError:
+            raise
+        except Exception as exc:  # a bug, not the caller's fault: log it, tell the caller only that it happened
+            log.exception("gRPC request failed")
+            self.service.fail("grpc", "INTERNAL")
+            raise RequestError("internal error (logged by the server)", code="INTERNAL") from exc
         timing = reply["server_timing"]
         return policy_pb2.InferResponse(
             actions=to_proto(reply["actions"]),
@@ -65,14 +73,22 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
 
     async def Infer(self, request, context):  # noqa: N802
         await self._check(context)
-        return await self._infer_one(request, context)
+        try:
+            return await self._reply(request)
+        except RequestError as exc:
+            await context.abort(grpc.StatusCode[exc.code], str(exc))
 
     async def StreamInfer(self, request_iterator, context) -> AsyncIterator[policy_pb2.InferResponse]:  # noqa: N802
+        """One response per request, in order; a refused request is answered with `error` and the stream goes on."""
         await self._check(context)
         session = uuid.uuid4().hex  # one stream, one replica
         try:
             async for request in request_iterator:
-                yield await self._infer_one(request, context, session)
+                try:
+                    yield await self._reply(request, session)
+                except RequestError as exc:
+                    yield policy_pb2.InferResponse(error=policy_pb2.Error(code=exc.code, message=str(exc)),
+                                                   request_id=request.request_id)
         finally:
             self.service.batcher.end_session(session)
 
@@ -89,12 +105,28 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             json=json.dumps(meta))
 
 
-def create_grpc_server(service: CofactService, host: str, port: int) -> tuple[grpc.aio.Server, int]:
-    limit = service.limits.max_message_bytes
-    server = grpc.aio.server(options=[("grpc.max_receive_message_length", limit),
-                                      ("grpc.max_send_message_length", limit)])
+def server_options(service: CofactService) -> list[tuple[str, int]]:
+    limit, conn = service.limits.max_message_bytes, service.connections
+    return [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
+            ("grpc.so_reuseport", 0),  # grpcio's default lets a second server share the port silently
+            ("grpc.server_handshake_timeout_ms", int(conn.handshake_timeout_s * 1000)),
+            ("grpc.max_connection_idle_ms", int(conn.idle_timeout_s * 1000))]
+
+
+def create_grpc_server(service: CofactService, host: str, port: int,
+                       tls: TLSFiles | None = None) -> tuple[grpc.aio.Server, int]:
+    """A gRPC server bound to host:port (StartupError when the port is taken), not yet started."""
+    server = grpc.aio.server(options=server_options(service),
+                             maximum_concurrent_rpcs=service.connections.max_connections)
     policy_pb2_grpc.add_PolicyServicer_to_server(PolicyServicer(service), server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    address = f"{host}:{port}"
+    if port:
+        bind_tcp(host, port, "gRPC").close()  # a clear StartupError now, rather than grpc's own log line
+    try:
+        bound = (server.add_secure_port(address, tls.grpc_credentials()) if tls is not None
+                 else server.add_insecure_port(address))
+    except RuntimeError:  # grpcio raises "Failed to bind" on some versions and returns 0 on others
+        bound = 0
     if bound == 0:
-        raise OSError(f"cannot bind gRPC to {host}:{port}")
+        raise StartupError(f"cannot listen for gRPC on {address}: the port is in use (or the address is not local)")
     return server, bound

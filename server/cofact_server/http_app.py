@@ -3,6 +3,7 @@ Prometheus metrics and metadata (all readable with curl)."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import uuid
 
@@ -31,13 +32,19 @@ def create_app(service: CofactService) -> FastAPI:
             return {"status": "ready", "queued": service.batcher.queued, **({"replicas": replicas} if replicas else {})}
         return JSONResponse({"status": "not ready"}, status_code=503)
 
+    def authorized(request: Request) -> bool:
+        return service.authorized(request.headers.get("authorization") or request.headers.get("x-api-key"))
+
     @app.get("/metrics")
-    async def metrics():
+    async def metrics(request: Request):
+        if not service.metrics_public and not authorized(request):
+            service.fail("http", "UNAUTHENTICATED")
+            return PlainTextResponse("missing or wrong api key\n", status_code=401)
         return Response(await service.metrics_text(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/v1/metadata")
     async def metadata(request: Request):
-        if not service.authorized(request.headers.get("authorization") or request.headers.get("x-api-key")):
+        if not authorized(request):
             return JSONResponse({"error": "missing or wrong api key"}, status_code=401)
         if not service.ready:
             return JSONResponse({"error": "the model is not ready yet"}, status_code=503)
@@ -52,7 +59,8 @@ def create_app(service: CofactService) -> FastAPI:
 
 async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     """openpi's protocol: metadata frame, then one msgpack reply per msgpack request; an error
-    is a text frame to this client only, and the session stays open."""
+    is a text frame to this client only, and the session stays open. A session that sends nothing
+    (or only part of a frame) for idle_timeout_s is closed with code 1001."""
     if not service.authorized(ws.headers.get("authorization")):
         service.fail("ws", "UNAUTHENTICATED")
         await _deny(ws, 401, "UNAUTHENTICATED: missing or wrong api key")
@@ -64,8 +72,13 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     session = uuid.uuid4().hex  # keeps this connection on one replica of a multi-replica backend
     try:
         await ws.send_bytes(packb(service.metadata))
+        idle_s = service.connections.idle_timeout_s
         while True:
-            message = await ws.receive()
+            try:
+                message = await asyncio.wait_for(ws.receive(), idle_s)
+            except TimeoutError:
+                await ws.close(code=1001, reason=f"idle for {idle_s:g} s")
+                return
             if message["type"] == "websocket.disconnect":
                 return
             reply = await _answer(service, message, session)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -22,10 +23,22 @@ class LocalServer:
     proc: subprocess.Popen
     port: int
     grpc_port: int
+    ca: str | None = None  # set for a server started with --tls-cert: its CA, so probes use https
+    client_cert: tuple[str, str] | None = None  # (cert, key) for a server that wants client certificates
+
+    def ssl_context(self) -> ssl.SSLContext | None:
+        if self.ca is None:
+            return None
+        context = ssl.create_default_context(cafile=self.ca)
+        if self.client_cert:
+            context.load_cert_chain(*self.client_cert)
+        return context
 
     def ready(self) -> bool:
+        scheme = "https" if self.ca else "http"
         try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/readyz", timeout=2) as r:
+            with urllib.request.urlopen(f"{scheme}://127.0.0.1:{self.port}/readyz", timeout=2,
+                                        context=self.ssl_context()) as r:
                 return r.status == 200
         except OSError:
             return False
@@ -53,9 +66,10 @@ class LocalServer:
         return self.proc.returncode
 
 
-def start_server(*args: str, port: int | None = None, grpc: bool = True, **popen) -> LocalServer:
+def start_server(*args: str, port: int | None = None, grpc: bool = True, grpc_port: int | None = None,
+                 **popen) -> LocalServer:
     """`python -m cofact_server.cli --port P --grpc-port G *args` (not yet waited for)."""
     port = port or free_port()
-    grpc_port = free_port() if grpc else -1
+    grpc_port = grpc_port or (free_port() if grpc else -1)
     cmd = [sys.executable, "-m", "cofact_server.cli", "--port", str(port), "--grpc-port", str(grpc_port), *args]
     return LocalServer(subprocess.Popen(cmd, **popen), port, grpc_port)

@@ -23,9 +23,17 @@ class Limits:
     request_timeout_s: float = 30.0
 
 
+@dataclass(frozen=True)
+class ConnectionLimits:
+    handshake_timeout_s: float = 10.0  # accepted -> request head (websocket/HTTP) or HTTP/2 handshake (gRPC) done
+    idle_timeout_s: float = 300.0  # a websocket session, or a gRPC connection without calls, doing nothing
+    max_connections: int = 256  # concurrent websocket/HTTP connections; concurrent gRPC calls
+
+
 class CofactService:
     def __init__(self, batcher: DynamicBatcher, spec: InputSpec, defaults: CofactParams,
-                 metadata: dict[str, Any], metrics: ServerMetrics, limits: Limits, api_key: str | None = None):
+                 metadata: dict[str, Any], metrics: ServerMetrics, limits: Limits, api_key: str | None = None,
+                 connections: ConnectionLimits | None = None, metrics_public: bool = False):
         self.batcher = batcher
         self.spec = spec
         self.defaults = defaults
@@ -33,6 +41,8 @@ class CofactService:
         self.metrics = metrics
         self.limits = limits
         self.api_key = api_key or None
+        self.connections = connections or ConnectionLimits()
+        self.metrics_public = metrics_public  # /metrics names the checkpoint: behind the api key by default
         self.ready = False
 
     def authorized(self, presented: str | None) -> bool:

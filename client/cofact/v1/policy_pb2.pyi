@@ -59,17 +59,27 @@ class ServerTiming(_message.Message):
     batch_size: int
     def __init__(self, queue_ms: _Optional[float] = ..., infer_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., batch_size: _Optional[int] = ...) -> None: ...
 
+class Error(_message.Message):
+    __slots__ = ("code", "message")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    code: str
+    message: str
+    def __init__(self, code: _Optional[str] = ..., message: _Optional[str] = ...) -> None: ...
+
 class InferResponse(_message.Message):
-    __slots__ = ("actions", "server_timing", "request_id", "applied")
+    __slots__ = ("actions", "error", "server_timing", "request_id", "applied")
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
     SERVER_TIMING_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     APPLIED_FIELD_NUMBER: _ClassVar[int]
     actions: Tensor
+    error: Error
     server_timing: ServerTiming
     request_id: str
     applied: CofactParams
-    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., server_timing: _Optional[_Union[ServerTiming, _Mapping]] = ..., request_id: _Optional[str] = ..., applied: _Optional[_Union[CofactParams, _Mapping]] = ...) -> None: ...
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., server_timing: _Optional[_Union[ServerTiming, _Mapping]] = ..., request_id: _Optional[str] = ..., applied: _Optional[_Union[CofactParams, _Mapping]] = ...) -> None: ...
 
 class MetadataRequest(_message.Message):
     __slots__ = ()

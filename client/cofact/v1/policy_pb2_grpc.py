@@ -61,7 +61,8 @@ class PolicyServicer:
         raise NotImplementedError('Method not implemented!')
 
     def StreamInfer(self, request_iterator, context):
-        """A long-lived session: one response per request, in order.
+        """A long-lived session: one response per request, in order. A refused request is answered
+        with InferResponse.error and the stream stays open; only a missing api key ends it.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
