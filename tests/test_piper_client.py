@@ -93,6 +93,13 @@ def test_sigint_stops_motion_and_holds_without_depowering(server, channel, recor
     assert fake.disable_count == 0 and not fake.estopped
 
 
+def enabled_arm(channel):
+    arm = PiperArm(channel, virtual=True)
+    arm.connect()
+    arm.enable(5.0)
+    return arm
+
+
 def make_loop(arm, server_port, **cfg):
     from cofact_client.websocket_policy import WebsocketPolicy
 
@@ -106,9 +113,7 @@ def make_loop(arm, server_port, **cfg):
 def test_watchdog_holds_when_the_server_dies(tmp_path, launch_server, channel):
     srv = launch_server(tmp_path)
     with FakePiper(channel) as fake:
-        arm = PiperArm(channel, virtual=True)
-        arm.connect()
-        arm.enable(5.0)
+        arm = enabled_arm(channel)
         loop, policy = make_loop(arm, srv.port, max_steps=60, action_deadline_s=0.6)
         worker = threading.Thread(target=loop.run)
         worker.start()
@@ -130,9 +135,7 @@ def test_watchdog_holds_when_the_server_dies(tmp_path, launch_server, channel):
 
 def test_stale_feedback_stops_commands_until_fresh_again(server, channel):
     with FakePiper(channel) as fake:
-        arm = PiperArm(channel, virtual=True)
-        arm.connect()
-        arm.enable(5.0)
+        arm = enabled_arm(channel)
         loop, policy = make_loop(arm, server.port, max_steps=80)
         worker = threading.Thread(target=loop.run)
         worker.start()
@@ -169,3 +172,56 @@ def test_emergency_stop_signal_sends_the_sdk_estop(server, channel, recordings, 
         time.sleep(0.1)
         assert fake.estopped and fake.disable_count == 0
     assert code == 0 and '"stopped_by": "emergency stop"' in capsys.readouterr().out
+
+
+def run_client(*args, timeout=240):
+    """`cofact-client piper ...` as a user runs it (default log level), in its own process."""
+    return subprocess.run([sys.executable, "-m", "cofact_client.cli", "piper", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_fake_arm_and_fake_cameras_dry_run_the_whole_loop_from_the_cli(server, tmp_path):
+    done = run_client("--task", "IV", "--port", str(server.port), "--fake-arm", "--fake-cameras", "--max-steps", "80",
+                      "--record", str(tmp_path))
+    assert done.returncode == 0, done.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["steps"] == 80 and report["chunks"] >= 1 and report["commands_sent"] > 0
+    assert report["waiting_for_first_chunk"] >= 1  # the first tick has no chunk yet: start-up, not staleness
+    executed = (tmp_path / "steps.jsonl").read_text().splitlines()  # one line per executed action
+    assert (report["waiting_for_first_chunk"] + report["held_for_stale_actions"] + report["held_for_stale_feedback"]
+            + len(executed)) == 80
+
+
+def test_a_missing_can_interface_is_one_line_and_exit_2(tmp_path):
+    done = run_client("--task", "IV", "--can", "nocan7", "--fake-cameras", "--wait-s", "1", timeout=60)
+    assert done.returncode == 2
+    assert done.stderr.strip() == ("cofact-client piper: PiPer on nocan7: no such CAN interface (see `ip link`; "
+                                   "--fake-arm drives a simulated arm instead)")
+
+
+def test_waiting_for_the_server_is_said_at_the_default_level(tmp_path):
+    from cofact_server.launch import free_port
+
+    port = free_port()
+    done = run_client("--task", "IV", "--port", str(port), "--fake-arm", "--fake-cameras", "--wait-s", "1.5",
+                      timeout=60)
+    assert done.returncode == 2
+    assert f"waiting for the policy server at ws://127.0.0.1:{port}" in done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("cofact-client piper: cannot reach the policy server")
+    grpc_done = run_client("--task", "IV", "--port", str(port), "--transport", "grpc", "--fake-arm", "--fake-cameras",
+                           "--wait-s", "1.5", timeout=60)
+    assert grpc_done.returncode == 2 and f"waiting for the policy server at 127.0.0.1:{port}" in grpc_done.stderr
+
+
+def test_stale_actions_are_counted_apart_from_the_wait_for_the_first_chunk(server, channel):
+    with FakePiper(channel) as fake:
+        arm = enabled_arm(channel)
+        loop, policy = make_loop(arm, server.port, max_steps=60)
+        report = loop.run()
+        policy.close()
+        arm.close()
+    assert report.waiting_for_first_chunk >= 1 and report.chunks >= 1
+    # every tick is accounted for exactly once
+    assert (report.commands_sent + report.waiting_for_first_chunk + report.held_for_stale_actions
+            + report.held_for_stale_feedback) == report.steps
+    assert len(fake.joint_targets) >= report.commands_sent  # plus the holds

@@ -53,7 +53,8 @@ class LoopReport:
     commands_sent: int = 0
     chunks: int = 0
     missed_deadlines: int = 0
-    held_for_stale_actions: int = 0
+    waiting_for_first_chunk: int = 0  # ticks held before the first chunk arrived (start-up, not staleness)
+    held_for_stale_actions: int = 0  # ticks held later: the plan ran out or grew too old
     held_for_stale_feedback: int = 0
     limited_commands: int = 0
     policy_errors: int = 0
@@ -204,7 +205,10 @@ class ControlLoop:
                         holding = True
                     if plan:  # the plan is too old to execute: drop it
                         plan.clear()
-                    rep.held_for_stale_actions += 1
+                    if rep.chunks:
+                        rep.held_for_stale_actions += 1
+                    else:
+                        rep.waiting_for_first_chunk += 1
             rep.steps = step + 1
             next_tick += period
             delay = next_tick - self.clock()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 from piper_sdk import C_PiperInterface_V2
@@ -40,6 +41,9 @@ class PiperArm:
         self.gripper_effort = int(gripper_effort)
         self._last_can_stamp = 0.0
         self._last_stamp = 0.0
+        if not virtual and not Path("/sys/class/net", can_name).exists():  # else the SDK logs its own line, then raises
+            raise ArmError(f"PiPer on {can_name}: no such CAN interface (see `ip link`; "
+                           "--fake-arm drives a simulated arm instead)")
         try:
             if virtual:
                 # The SDK is a singleton per CAN name: a second PiperArm on the same name reuses its bus object.

@@ -22,7 +22,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--transport", default="ws", choices=["ws", "grpc"])
     p.add_argument("--api-key", default=None)
     p.add_argument("--can", default="can0", help="CAN interface of the arm")
-    p.add_argument("--virtual-can", action="store_true", help="use python-can's virtual bus (a simulated arm)")
+    p.add_argument("--virtual-can", action="store_true",
+                   help="talk to the arm over python-can's virtual bus (something else must play the arm there)")
+    p.add_argument("--fake-arm", action="store_true",
+                   help="simulate the PiPer on a virtual bus (implies --virtual-can): dry-run the whole loop")
+    p.add_argument("--fake-cameras", action="store_true", help="synthetic frames instead of cameras")
     p.add_argument("--top-camera", default=None, help="RealSense serial of the overhead camera")
     p.add_argument("--wrist-camera", default=None, help="RealSense serial of the wrist camera")
     p.add_argument("--camera-playback", nargs=2, default=None, metavar=("TOP.npz", "WRIST.npz"),
@@ -46,7 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cofact_piper.tasks import HOME_POSE, instruction_for, task_table
+    from cofact_piper.tasks import instruction_for, task_table
 
     if args.list_tasks:
         print(task_table())
@@ -56,15 +60,51 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"cofact-client piper: {exc}", file=sys.stderr)
         return 2
+    from cofact_piper.arm import ArmError
+    from cofact_piper.piper_arm import PiperArm
+
+    fake_arm = None
+    if args.fake_arm:
+        from cofact_piper.fake_piper import FakePiper
+
+        fake_arm = FakePiper(args.can).start()
+    try:  # the arm first: without one there is nothing to run the policy on
+        arm = PiperArm(args.can, virtual=args.virtual_can or args.fake_arm)
+    except ArmError as exc:
+        print(f"cofact-client piper: {exc}", file=sys.stderr)
+        if fake_arm:
+            fake_arm.stop()
+        return 2
+    try:
+        return _run_with_arm(args, instruction, arm)
+    finally:
+        if fake_arm:
+            fake_arm.stop()
+
+
+def _cameras(args: argparse.Namespace):
+    from cofact_piper.cameras import RecordedCamera, open_cameras
+
+    if args.fake_cameras:
+        rng = np.random.default_rng(0)
+        return tuple(RecordedCamera(rng.integers(0, 256, (4, 480, 640, 3), dtype=np.uint8), f"fake-{name}")
+                     for name in ("top", "wrist"))
+    if args.camera_playback:
+        return RecordedCamera(args.camera_playback[0], "top"), RecordedCamera(args.camera_playback[1], "wrist")
+    return open_cameras(args.top_camera, args.wrist_camera)
+
+
+def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
     from cofact_client.cli_args import cofact_overrides, connect_or_report
     from cofact_piper.arm import ArmError
-    from cofact_piper.cameras import CameraError, RecordedCamera, open_cameras
+    from cofact_piper.cameras import CameraError
     from cofact_piper.control_loop import ControlLoop, LoopConfig
-    from cofact_piper.piper_arm import PiperArm
     from cofact_piper.safety import SafetyFilter, SafetyLimits
+    from cofact_piper.tasks import HOME_POSE
 
     policy = connect_or_report(args, "cofact-client piper")
     if policy is None:
+        arm.close()
         return 2
     meta = policy.metadata
     action_space = args.action_space or meta.get("action_space") or "joint"
@@ -87,15 +127,13 @@ def run(args: argparse.Namespace) -> int:
         cfg.wire_keys = {"top": images[0], "wrist": images[1], "state": keys.get("observation.state",
                                                                                   "observation/state")}
     try:
-        if args.camera_playback:
-            top, wrist = RecordedCamera(args.camera_playback[0], "top"), RecordedCamera(args.camera_playback[1], "wrist")
-        else:
-            top, wrist = open_cameras(args.top_camera, args.wrist_camera)
+        top, wrist = _cameras(args)
     except CameraError as exc:
         print(f"cofact-client piper: {exc}", file=sys.stderr)
+        arm.close()
+        policy.close()
         return 2
 
-    arm = PiperArm(args.can, virtual=args.virtual_can)
     limits = SafetyLimits(max_joint_speed=args.max_joint_speed, max_gripper_speed=args.max_gripper_speed)
     record_dir = Path(args.record) if args.record else None
     steps_file = None
