@@ -175,18 +175,23 @@ def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(
     from cofact_server.server import ServeConfig, build_worker
 
     args = parser().parse_args(["--ccr-placement", "cache", "--ccr-eps-mode", "absolute", "--ccr-eps", "0.5",
-                                "--ccr-top-k", "2"])
+                                "--ccr-top-k", "2", "--ccr-layers", "2,1"])
     worker = build_worker(ServeConfig(ccr_placement=args.ccr_placement, ccr_eps_mode=args.ccr_eps_mode,
-                                      ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k))
-    assert worker.metadata()["ccr"] == {"layers": [3], "placement": "cache", "top_k": 2, "eps": 0.5,
+                                      ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_layers=args.ccr_layers))
+    assert worker.metadata()["ccr"] == {"layers": [1, 2], "placement": "cache", "top_k": 2, "eps": 0.5,
                                         "eps_mode": "absolute", "solver": "eigh"}
+    from cofact_server.listeners import StartupError
+
+    with pytest.raises(StartupError, match=r"--ccr-layers: CCR layers \[7\] do not exist in a 4-layer backbone"):
+        build_worker(ServeConfig(ccr_layers=(3, 7)))
     # unset flags keep the checkpoint's settings: the paper's placement and the relative threshold
     assert build_worker(ServeConfig()).metadata()["ccr"] == tiny_engine.ccr.describe()
     assert (tiny_engine.ccr.placement, tiny_engine.ccr.eps_mode) == ("forward", "relative")
 
 
 @pytest.mark.parametrize("flag, value", [("--ccr-placement", "sideways"), ("--ccr-eps-mode", "percent"),
-                                         ("--ccr-top-k", "0"), ("--ccr-eps", "-1"), ("--ccr-solver", "subspace")])
+                                         ("--ccr-top-k", "0"), ("--ccr-eps", "-1"), ("--ccr-solver", "subspace"),
+                                         ("--ccr-layers", "2,x")])
 def test_bad_ccr_flags_exit_2_naming_the_flag(flag, value, capsys):
     from cofact_server.cli import parser
 

@@ -29,6 +29,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _layer_list(text: str) -> tuple[int, ...]:
+    try:
+        layers = tuple(sorted({int(x) for x in text.split(",") if x.strip()}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated layer indices, e.g. 15,16; got {text!r}") from None
+    if not layers:
+        raise argparse.ArgumentTypeError("name at least one layer")
+    return layers
+
+
 def _non_negative_float(text: str) -> float:
     value = float(text)
     if not value >= 0:
@@ -77,6 +87,8 @@ def parser() -> argparse.ArgumentParser:
                    help="CCR eigenvalue threshold (default: the checkpoint's)")
     p.add_argument("--ccr-top-k", type=_positive_int, default=None,
                    help="most bias directions per K/V head (default: the checkpoint's)")
+    p.add_argument("--ccr-layers", type=_layer_list, default=None,
+                   help="backbone layers whose K/V CCR cleans, e.g. 15,16 (default: the checkpoint's)")
     p.add_argument("--ccr-solver", default=None, choices=SOLVERS)
     p.add_argument("--key-map", default=None,
                    help="wire keys -> checkpoint features: a preset (pi05_libero, pi05_base: openpi's LIBERO keys onto "
@@ -199,7 +211,7 @@ def main(argv: list[str] | None = None) -> None:
         ckpt=ckpt, tokenizer=args.tokenizer, device=device, dtype=args.dtype, host=args.host, port=args.port,
         grpc_port=args.grpc_port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, defaults=defaults,
         api_key=args.api_key, threads=args.threads, ccr_placement=args.ccr_placement, ccr_eps_mode=args.ccr_eps_mode,
-        ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_solver=args.ccr_solver,
+        ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_solver=args.ccr_solver, ccr_layers=args.ccr_layers,
         wire_keys=wire_keys,
         limits=Limits(int(args.max_message_mb * 1024 * 1024), args.max_queue, args.request_timeout_s))
     cfg.tls, cfg.connections, cfg.metrics_public = tls, connections, args.metrics_public

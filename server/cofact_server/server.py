@@ -16,7 +16,7 @@ from cofact_server.checkpoint import load_policy
 from cofact_server.grpc_transport import create_grpc_server
 from cofact_server.connection_guard import guarded_protocols
 from cofact_server.http_app import create_app
-from cofact_server.listeners import TLSFiles, bind_tcp
+from cofact_server.listeners import StartupError, TLSFiles, bind_tcp
 from cofact_server.lerobot_policy import CofactPI05Config
 from cofact_server.metrics import ServerMetrics
 from cofact_server.model import CofactPI05
@@ -49,6 +49,7 @@ class ServeConfig:
     ccr_eps: float | None = None
     ccr_top_k: int | None = None
     ccr_solver: str | None = None
+    ccr_layers: tuple[int, ...] | None = None
     wire_keys: dict[str, str] | None = None
     drain_timeout_s: float = 30.0
     tls: TLSFiles | None = None  # on every transport when set
@@ -68,8 +69,12 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
         torch.set_num_threads(cfg.threads)
     loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, tokenizer=cfg.tokenizer)
     engine = CofactPI05(loaded)
-    engine.ccr = engine.ccr.overridden(placement=cfg.ccr_placement, eps_mode=cfg.ccr_eps_mode, eps=cfg.ccr_eps,
-                                       top_k=cfg.ccr_top_k, solver=cfg.ccr_solver)
+    try:
+        engine.ccr = engine.ccr.overridden(placement=cfg.ccr_placement, eps_mode=cfg.ccr_eps_mode, eps=cfg.ccr_eps,
+                                           top_k=cfg.ccr_top_k, solver=cfg.ccr_solver,
+                                           layers=cfg.ccr_layers).check_depth(engine.depth)
+    except ValueError as exc:
+        raise StartupError(f"--ccr-layers: {exc}") from exc
     pc = loaded.policy.config
     wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
     spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys)
