@@ -156,10 +156,11 @@ def calibrate(args, out: Path) -> dict:
     control = f"control_{model_name(args.control)}"
     calib: dict = {"checkpoint": args.control, "probe": vars(probe), "none": {}, "no_instruction": {}}
     try:
+        at = argparse.Namespace(**{**vars(args), "episodes": args.control_episodes})
         for split in ("aligned", "conflict"):
-            calib["none"][split] = cell(server.port, out / control / "none", split, "none", 0.0, 0.0, args)
+            calib["none"][split] = cell(server.port, out / control / "none", split, "none", 0.0, 0.0, at)
             calib["no_instruction"][split] = cell(server.port, out / control / "instruction_removed", split,
-                                                  *INSTRUCTION_REMOVED, args)
+                                                  *INSTRUCTION_REMOVED, at)
             print(f"control {split}: {fmt(calib['none'][split])}, instruction removed "
                   f"{fmt(calib['no_instruction'][split])}", flush=True)
     finally:
@@ -224,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--control", default="reach-control",
                    help="the model trained without the confounder that calibrates the benchmark")
     p.add_argument("--episodes", type=int, default=200, help="episodes per cell")
+    p.add_argument("--control-episodes", type=int, default=200, help="episodes per calibration cell")
     p.add_argument("--workers", type=int, default=32, help="concurrent episodes (connections)")
     p.add_argument("--seed", type=int, default=7, help="evaluation scenes and noise (different from training's)")
     p.add_argument("--device", default="cpu")

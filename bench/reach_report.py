@@ -22,7 +22,8 @@ README = ROOT / "README.md"
 BEGIN, END = "<!-- reach-report:begin (bench/reach_report.py) -->", "<!-- reach-report:end -->"
 SPLITS = ("aligned", "conflict", "ood", "paraphrase")
 MODELS = {"cofact": "CofactVLA fine-tune (CCR + language dropout; bundled `reach`)",
-          "plain": "pi0.5 fine-tune (plain loss)"}
+          "plain": "pi0.5 fine-tune (plain loss)",
+          "control": "control (plain loss, no confounder; bundled `reach-control`)"}
 
 
 def pct(c: dict) -> str:
@@ -66,6 +67,30 @@ def table_md(models: dict[str, dict]) -> str:
         if ni:
             rows.append("| | instruction removed | " + " | ".join(pct(ni[s]) + paired(ni[s].get("vs_none"))
                                                                 for s in splits) + " |")
+    return "\n".join(rows)
+
+
+def more_md(models: dict[str, dict]) -> str:
+    """The conflict split with more episodes, for the interventions whose 200-episode differences are small."""
+    names = list(next(iter(models.values()))["table"])
+    rows = ["| model | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for key, res in models.items():
+        n = res["table"]["none"]["conflict"]["episodes"]
+        rows.append(f"| {MODELS.get(key, key)} ({n} episodes) | " + " | ".join(
+            pct(res["table"][name]["conflict"]) + paired(res["table"][name]["conflict"].get("vs_none"))
+            for name in names) + " |")
+    return "\n".join(rows)
+
+
+def placements_md(runs: dict[str, dict]) -> str:
+    """CCR alone and opg+ccr with layers 2, 3 cleaned, inside the backbone pass (forward) or on its cache."""
+    rows = ["| model | placement | ccr: conflict | ccr: aligned | opg+ccr: conflict | opg+ccr: aligned |",
+            "|---|---|---|---|---|---|"]
+    for key, res in runs.items():
+        model, _, placement = key.partition("_layers23_")
+        cells = [res["table"][name][split] for name in ("ccr", "opg+ccr") for split in ("conflict", "aligned")]
+        rows.append(f"| {MODELS.get(model, model)} | {placement} | "
+                    + " | ".join(pct(c) + paired(c.get("vs_none")) for c in cells) + " |")
     return "\n".join(rows)
 
 
@@ -160,6 +185,14 @@ def report() -> str:
     if sweep_file.is_file():
         parts.append("### Choosing the confounded fine-tune\n\n" + finetune_md(json.loads(sweep_file.read_text())))
     parts.append("### Table 3 at this scale\n\n" + table_md(models))
+    more = {k: json.loads((DOCS / f"results_{k}_conflict600.json").read_text())
+            for k in MODELS if (DOCS / f"results_{k}_conflict600.json").is_file()}
+    if more:
+        parts.append("### Where the differences are small: the conflict split at 600 episodes\n\n" + more_md(more))
+    placements = {p.stem.removeprefix("results_"): json.loads(p.read_text())
+                  for p in sorted(DOCS.glob("results_*_layers23_*.json"))}
+    if placements:
+        parts.append("### Both CCR placements, at layers 2 and 3 (where they differ)\n\n" + placements_md(placements))
     if any("gamma_sweep" in r for r in models.values()):
         plot_sweeps(models, DOCS / "sweeps.png")
         parts.append("### Figure 4 at this scale: the sweeps (conflict)\n\n![sweeps](docs/reach/sweeps.png)\n\n"
