@@ -149,7 +149,8 @@ def plot_sweeps(models: dict[str, dict], path: Path) -> None:
             pts = res.get(sweep)
             if not pts:
                 continue
-            xs = [p["value"] + 0.01 * (i - 0.5) for p in pts]  # a small offset keeps the bars apart
+            span = (max(p["value"] for p in pts) - min(p["value"] for p in pts)) or 1.0
+            xs = [p["value"] + 0.008 * span * (i - 0.5) for p in pts]  # a small offset keeps the bars apart
             ys = [100 * p["success"] for p in pts]
             err = [[100 * (p["success"] - p["ci95"][0]) for p in pts],
                    [100 * (p["ci95"][1] - p["success"]) for p in pts]]

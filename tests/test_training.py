@@ -213,6 +213,15 @@ def test_cofact_train_reach_end_to_end(trained_run, tmp_path, launch_server):
             assert len(records) == 2 and all(r["status"] in ("success", "failure") for r in records)
             runs.append({r["episode"]: r["final_distance"] for r in records})
         assert runs[0] == runs[1]  # per-request seeds: the same episodes replay exactly (paired comparisons)
+        assert all(r["mode"] == "opg" and r["gamma"] == 2.0 and r["beta"] == 0.15 for r in records)  # as applied
+        other = subprocess.run([sys.executable, "-m", "cofact_client.cli", "reach", "--port", str(server.port),
+                                "--split", "conflict", "--episodes", "2", "--mode", "none", "--out",
+                                str(tmp_path / "eval")], capture_output=True, text=True, timeout=300)
+        assert other.returncode == 2 and "other settings" in other.stderr and "mode='opg' (now 'none')" in other.stderr
+        typo = subprocess.run([sys.executable, "-m", "cofact_client.cli", "reach", "--port", str(server.port),
+                               "--mode", "opgg", "--out", str(tmp_path / "typo")], capture_output=True, text=True,
+                              timeout=300)
+        assert typo.returncode == 2 and "opgg" in typo.stderr and "Traceback" not in typo.stderr
     finally:
         server.stop()
 

@@ -19,7 +19,10 @@ import numpy as np
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cofact_client.cli_args import DefaultsHelpFormatter
     from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, LAYOUTS, SPLITS
+
+    p.formatter_class = DefaultsHelpFormatter
 
     p.add_argument("--split", action="append", default=None, choices=[s for s in SPLITS if s != "train"],
                    help="evaluation split (repeatable; default: conflict)")
@@ -45,7 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--layout", default=None, choices=LAYOUTS)
     p.add_argument("--colour-and-shape", action="store_true", default=None,
                    help='instructions like "move to the red square"')
-    p.add_argument("--out", default="out/reach")
+    p.add_argument("--out", default="out/reach", help="episode log (resumed when the settings match)")
+    p.add_argument("--retry-errors", action="store_true",
+                   help="on resume, run again the episodes that ended in an error")
     p.add_argument("--wait-s", type=float, default=60.0)
     p.add_argument("--ray", action="store_true", help="run episodes as Ray tasks (each its own connection)")
     p.add_argument("--ray-address", default=None, help='Ray cluster ("auto": a running one; default: local)')
@@ -154,22 +159,32 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from cofact_client import connect
-    from cofact_client.cli_args import connect_or_report
-    from cofact_sim.episode_log import EpisodeLog, episode_key, summary_table, write_summary
+    from dataclasses import asdict
 
+    from cofact_client.cli_args import applied_defaults, connect_or_report, params_or_report
+    from cofact_sim.episode_log import (EpisodeLog, SettingsMismatch, all_errors, episode_key, summary_table,
+                                        write_summary)
+
+    prog = "cofact-client reach"
     splits = args.split or ["conflict"]
-    probe = connect_or_report(args, "cofact-client reach")
+    probe = connect_or_report(args, prog)
     if probe is None:
         return 2
     meta = probe.metadata
     probe.close()
+    cofact = params_or_report(args, meta, prog)  # a mode the server lacks fails here, not in every episode
+    if cofact is None:
+        return 2
     try:
         world = world_for(meta, args)
-    except ValueError as exc:  # a flag that does not fit the checkpoint's world
-        print(f"cofact-client reach: {exc}", file=sys.stderr)
+        # a resume must not mix episodes of other settings (checkpoint, parameters, world, replanning, seed)
+        log = EpisodeLog(Path(args.out), {"checkpoint": meta.get("checkpoint"), **applied_defaults(cofact, meta),
+                                          "world": asdict(world), "replan_steps": args.replan_steps,
+                                          "seed": args.seed})
+    except (ValueError, SettingsMismatch) as exc:  # a world flag that does not fit, or another run's --out
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    log = EpisodeLog(Path(args.out))
-    done = log.done()
+    done = log.done(retry_errors=args.retry_errors)
     jobs = [(s, e) for s in splits for e in range(args.episodes) if (s, 0, e) not in done]
     print(f"reach: {len(splits) * args.episodes} episodes ({', '.join(splits)}), {len(done)} already in {log.path}, "
           f"{len(jobs)} to run on {args.workers} connection(s)", flush=True)
@@ -203,6 +218,10 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
     wanted = {(s, 0, e) for s in splits for e in range(args.episodes)}
     records = [r for r in log.records() if episode_key(r) in wanted]
-    summary = write_summary(Path(args.out), records, f"reach ({world.confounder} confounder)")
+    summary = write_summary(Path(args.out), records, f"reach ({world.confounder} confounder)", meta.get("checkpoint"))
     print(summary_table(summary))
+    if all_errors(records):
+        print(f"{prog}: every episode failed to run (first: {records[0].get('error')}); rerun with --retry-errors "
+              "once the cause is fixed", file=sys.stderr)
+        return 1
     return 0
