@@ -156,7 +156,7 @@ def calibrate(args, out: Path) -> dict:
     control = f"control_{model_name(args.control)}"
     calib: dict = {"checkpoint": args.control, "probe": vars(probe), "none": {}, "no_instruction": {}}
     try:
-        at = argparse.Namespace(**{**vars(args), "episodes": args.control_episodes})
+        at = argparse.Namespace(**{**vars(args), "episodes": args.control_episodes or args.episodes})
         for split in ("aligned", "conflict"):
             calib["none"][split] = cell(server.port, out / control / "none", split, "none", 0.0, 0.0, at)
             calib["no_instruction"][split] = cell(server.port, out / control / "instruction_removed", split,
@@ -225,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--control", default="reach-control",
                    help="the model trained without the confounder that calibrates the benchmark")
     p.add_argument("--episodes", type=int, default=200, help="episodes per cell")
-    p.add_argument("--control-episodes", type=int, default=200, help="episodes per calibration cell")
+    p.add_argument("--control-episodes", type=int, default=None,
+                   help="episodes per calibration cell (default: --episodes)")
     p.add_argument("--workers", type=int, default=32, help="concurrent episodes (connections)")
     p.add_argument("--seed", type=int, default=7, help="evaluation scenes and noise (different from training's)")
     p.add_argument("--device", default="cpu")
