@@ -236,5 +236,5 @@ def test_a_second_arm_on_the_same_can_name_reconnects():
 
 
 def test_a_missing_real_can_port_raises_arm_error():
-    with pytest.raises(ArmError, match="does not exist"):
+    with pytest.raises(ArmError, match="no such CAN interface"):
         PiperArm(f"nocan-{uuid.uuid4().hex[:8]}")  # the real (socketcan) path checks /sys/class/net first

@@ -249,6 +249,16 @@ def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
     after = load_file(tuned / "checkpoint" / "model.safetensors")
     assert before.keys() == after.keys()  # same model, continued
     assert any(not torch.equal(before[k], after[k]) for k in before)
+    # --until-probe: training stops at the first save whose probe reaches the bar, and that save is the run's
+    early = tmp_path / "early"
+    done = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(early), "--steps", "40",
+                           "--save-every", "5", "--until-probe", "0", "--init-from", str(base), "--no-cofact",
+                           *SMALL_RUN], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "probe passed 0% at step 5: stopping" in done.stdout
+    assert sorted(json.loads((early / "probe.json").read_text())) == ["5"]
+    assert json.loads((early / "checkpoint" / "cofact_world.json").read_text())["steps"] == 5
+    assert load_file(early / "checkpoint" / "model.safetensors").keys() == after.keys()
     # a checkpoint of another world is refused in one line, before any work
     other = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(tmp_path / "x"),
                             "--steps", "5", "--init-from", str(base), "--n-colours", "2", *SMALL_RUN],

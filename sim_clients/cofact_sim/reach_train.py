@@ -144,6 +144,7 @@ class SaveProber:
                                 {**self.info, "steps": step, "probe": vars(r)}, step)
             if self.until is not None and self.passed_at is None and r.swap_changes_pick >= self.until:
                 self.passed_at = step
+                return  # later saves are past the stopping point
 
 
 def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
