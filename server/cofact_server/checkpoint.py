@@ -244,8 +244,10 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     policy = build_empty_policy(config)
     weights = path / "model.safetensors"
     verify_weights(policy, weights)
-    log.warning("loading checkpoint %s (%s, %.2f B parameters, %s on %s) ...", path, config.type,
-                sum(p.numel() for p in policy.parameters()) / 1e9, config.dtype, device)
+    n = sum(p.numel() for p in policy.parameters())
+    size = f"{n / 1e9:.2f} B" if n >= 1e8 else f"{n / 1e6:.1f} M"  # the reach model is 1.2 M, pi0.5 4.14 B
+    log.warning("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
+                device)
     load_weights(policy, weights)
     policy.to(device).eval()
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device},
