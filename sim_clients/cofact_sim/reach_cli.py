@@ -156,14 +156,13 @@ def world_for(meta: dict[str, Any], args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
     from tqdm import tqdm
 
     from cofact_client import connect
-    from dataclasses import asdict
-
     from cofact_client.cli_args import applied_defaults, connect_or_report, params_or_report
-    from cofact_sim.episode_log import (EpisodeLog, SettingsMismatch, all_errors, episode_key, summary_table,
-                                        write_summary)
+    from cofact_sim.episode_log import EpisodeLog, SettingsMismatch, all_errors, summary_table, write_summary
 
     prog = "cofact-client reach"
     splits = args.split or ["conflict"]
@@ -217,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     wanted = {(s, 0, e) for s in splits for e in range(args.episodes)}
-    records = [r for r in log.records() if episode_key(r) in wanted]
+    records = log.latest(wanted)  # after --retry-errors, an episode's last record counts
     summary = write_summary(Path(args.out), records, f"reach ({world.confounder} confounder)", meta.get("checkpoint"))
     print(summary_table(summary))
     if all_errors(records):
