@@ -140,13 +140,9 @@ def _run_on_ray(jobs, world, args, meta, on_record) -> None:
 
 def world_for(meta: dict[str, Any], args: argparse.Namespace):
     """The checkpoint's training world (from the server's metadata) with the command line's overrides."""
-    from dataclasses import fields
+    from cofact_sim.reach_world import WorldConfig, world_settings
 
-    from cofact_sim.reach_world import WorldConfig
-
-    known = {f.name for f in fields(WorldConfig)}
-    trained = ((meta.get("trained_on") or {}).get("world") or {})
-    settings = {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k in known}
+    settings = world_settings((meta.get("trained_on") or {}).get("world"))
     flags = {"n_objects": args.n_objects, "confounder": args.confounder, "salience": args.salience,
              "image_size": args.image_size, "action_space": args.action_space, "n_colours": args.n_colours,
              "layout": args.layout,

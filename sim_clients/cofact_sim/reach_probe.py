@@ -100,13 +100,13 @@ def probe_checkpoint(path: str | Path, world=None, threads: int | None = 1, **kw
     from cofact_server.checkpoint import load_policy, resolve_checkpoint, training_record
     from cofact_server.model import CofactPI05
 
-    from cofact_sim.reach_world import WorldConfig
+    from cofact_sim.reach_world import WorldConfig, world_settings
 
     if threads:
         torch.set_num_threads(threads)
     if world is None:
         record = training_record(resolve_checkpoint(path)) or {}
-        world = WorldConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.get("world", {}).items()})
+        world = WorldConfig(**world_settings(record.get("world")))
     return word_swap_probe(CofactPI05(load_policy(path, device="cpu")), world, **kwargs)
 
 
@@ -132,10 +132,10 @@ def main(argv: list[str] | None = None) -> None:
     targets: list[tuple[str, Any]] = [(str(c), None) for c in args.ckpt]
     world = None
     if args.train_dir:
-        from cofact_sim.reach_world import WorldConfig
+        from cofact_sim.reach_world import WorldConfig, world_settings
 
         meta = json.loads((args.train_dir.parent / "dataset" / "cofact_world.json").read_text())
-        world = WorldConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["world"].items()})
+        world = WorldConfig(**world_settings(meta["world"]))
         targets += [(f"step {step}", path) for step, path in saved_checkpoints(args.train_dir)]
     if not targets:
         p.error("name a checkpoint or --train-dir")

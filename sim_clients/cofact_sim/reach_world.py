@@ -13,7 +13,7 @@ Pure numpy + PIL; coordinates are in [0, 1]^2 with (0, 0) at the top-left of the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -68,6 +68,12 @@ class WorldConfig:
             raise ValueError(f"n_objects must be in [2, {min(self.n_colours, len(COLOURS) - 1)}]")
         if self.layout == "slots" and self.n_objects + 1 > len(SLOTS):
             raise ValueError(f"the slots layout holds at most {len(SLOTS) - 1} objects (plus ood's distractor)")
+
+
+def world_settings(record: dict | None) -> dict:
+    """WorldConfig's fields from a recorded world (JSON: unknown keys dropped, lists back to tuples)."""
+    known = {f.name for f in fields(WorldConfig)}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in (record or {}).items() if k in known}
 
 
 @dataclass(frozen=True)
