@@ -48,8 +48,8 @@ protos: $(STAMP)
 
 # Rebuild the bundled tiny checkpoint (random weights, seed 0).
 tiny: $(STAMP)
-	rm -rf server/cofact_server/checkpoints/tiny
-	HF_HUB_OFFLINE=1 $(BIN)/cofact-make-tiny --out server/cofact_server/checkpoints/tiny
+	rm -rf server/cofact_server/model/checkpoints/tiny
+	HF_HUB_OFFLINE=1 $(BIN)/cofact-make-tiny --out server/cofact_server/model/checkpoints/tiny
 
 clean:
 	rm -rf $(VENV)

@@ -110,7 +110,7 @@ def log_times(log_text: str) -> dict[str, float]:
 def serve_and_measure(args) -> dict:
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from cofact_server.launch import start_server
+    from cofact_server.serving.launch import start_server
 
     log_path = Path(args.out) / "serve.log"
     t_start = time.time()
@@ -162,11 +162,11 @@ def serve_and_measure(args) -> dict:
 
 def ccr_direction_counts(args) -> dict:
     """One factual + counterfactual prefix pass in process; eigenvalues of Delta per CCR layer and K/V."""
-    from cofact_server import ccr
-    from cofact_server.checkpoint import load_policy
-    from cofact_server.counterfactual import prefix_with_counterfactual
-    from cofact_server.key_maps import PRESETS
-    from cofact_server.model import CofactPI05
+    from cofact_server.model import ccr
+    from cofact_server.model.checkpoint import load_policy
+    from cofact_server.model.counterfactual import prefix_with_counterfactual
+    from cofact_server.model.key_maps import PRESETS
+    from cofact_server.model.cofact_pi05 import CofactPI05
 
     engine = CofactPI05(load_policy(args.ckpt, device="cpu", dtype=args.dtype))
     wire = libero_observation()
@@ -211,7 +211,7 @@ def main() -> None:
     if not (args.ckpt / "model.safetensors").is_file():
         print(f"2. writing {args.ckpt} (cofact-make-random-pi05 --dtype {args.make_dtype})", flush=True)
         t = time.time()
-        subprocess.run([sys.executable, "-m", "cofact_server.random_pi05", "--out", str(args.ckpt), "--dtype",
+        subprocess.run([sys.executable, "-m", "cofact_server.model.random_pi05", "--out", str(args.ckpt), "--dtype",
                         args.make_dtype], check=True)
         report["make_s"] = time.time() - t
     size = sum(f.stat().st_size for f in args.ckpt.rglob("*") if f.is_file())

@@ -25,11 +25,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from cofact_server import ccr
-from cofact_server.checkpoint import default_device, load_policy
-from cofact_server.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
-from cofact_server.model import CofactPI05
-from cofact_server.params import CofactParams
+from cofact_server.model import ccr
+from cofact_server.model.checkpoint import default_device, load_policy
+from cofact_server.model.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
+from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.params import CofactParams
 
 MODES = {
     "none": CofactParams(mode="none", gamma=0.0, beta=0.0),

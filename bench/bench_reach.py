@@ -139,7 +139,7 @@ def plot_sweeps(results: dict, path: Path, title: str) -> None:
 
 
 def serve(ckpt: str, args, *extra: str):
-    from cofact_server.launch import start_server
+    from cofact_server.serving.launch import start_server
 
     return start_server("--ckpt", ckpt, "--device", args.device, "--threads", str(args.threads),
                         "--max-batch", str(args.max_batch), "--max-wait-ms", "5", "--max-queue", "4096", *extra,

@@ -25,7 +25,7 @@ import numpy as np
 
 from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.websocket_policy import WebsocketPolicy
-from cofact_server.launch import start_server
+from cofact_server.serving.launch import start_server
 
 
 def observation(seed: int) -> dict:
@@ -90,9 +90,9 @@ def transport_overhead(server: Server, args, repeats: int) -> dict:
     """Round trip at batch 1 minus the model call made in this process on the same checkpoint."""
     import torch
 
-    from cofact_server.checkpoint import load_policy
-    from cofact_server.model import CofactPI05
-    from cofact_server.params import CofactParams
+    from cofact_server.model.checkpoint import load_policy
+    from cofact_server.model.cofact_pi05 import CofactPI05
+    from cofact_server.model.params import CofactParams
 
     torch.set_num_threads(args.threads)
     engine = CofactPI05(load_policy(args.ckpt, device=args.device))

@@ -17,8 +17,8 @@ def pytest_configure(config):
 
 @pytest.fixture(scope="session")
 def tiny_engine():
-    from cofact_server.checkpoint import load_policy
-    from cofact_server.model import CofactPI05
+    from cofact_server.model.checkpoint import load_policy
+    from cofact_server.model.cofact_pi05 import CofactPI05
 
     return CofactPI05(load_policy(device="cpu", dtype="float32"))
 
@@ -53,7 +53,7 @@ import subprocess
 import urllib.request
 from dataclasses import dataclass
 
-from cofact_server import launch
+from cofact_server.serving import launch
 
 
 @dataclass

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 
-from cofact_server.batcher import DynamicBatcher
-from cofact_server.params import CofactParams
-from cofact_server.schema import RequestError
+from cofact_server.serving.batcher import DynamicBatcher
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import RequestError
 
 
 def echo_run(delay=0.0, calls=None):
@@ -94,7 +94,7 @@ def test_timed_out_request_is_dropped_before_it_reaches_the_model():
 
 
 def test_one_bad_request_fails_alone():
-    from cofact_server.worker import PolicyWorker
+    from cofact_server.serving.worker import PolicyWorker
 
     class Engine:
         def predict(self, observations, params):

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cofact_server import ccr
+from cofact_server.model import ccr
 
 
 def features(s=3, g=4, p=40, d=16, seed=0):

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 
-from cofact_server.cli import API_KEY_ENV, CKPT_ENV, parser as serve_parser
+from cofact_server.serving.cli import API_KEY_ENV, CKPT_ENV, parser as serve_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILES = ["docker/server.Dockerfile", "docker/client.Dockerfile"]
@@ -53,7 +53,7 @@ def test_server_image_ports_and_health_match_the_cli_defaults():
 
 
 def test_server_image_refuses_to_start_without_a_checkpoint(capsys, monkeypatch):
-    from cofact_server import cli
+    from cofact_server.serving import cli
 
     entry = yaml.safe_load(next(a for op, a in instructions("docker/server.Dockerfile") if op == "ENTRYPOINT"))
     env = " ".join(a for op, a in instructions("docker/server.Dockerfile") if op == "ENV")

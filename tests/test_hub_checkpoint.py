@@ -16,10 +16,10 @@ import threading
 
 import pytest
 
-from cofact_server import cli, hub
-from cofact_server.checkpoint import BUNDLED_TINY, CheckpointError, resolve_checkpoint
-from cofact_server.random_pi05 import full_size_config
-from cofact_server.tiny import make_tiny_checkpoint
+from cofact_server.serving import cli; from cofact_server.model import hub
+from cofact_server.model.checkpoint import BUNDLED_TINY, CheckpointError, resolve_checkpoint
+from cofact_server.model.random_pi05 import full_size_config
+from cofact_server.model.tiny import make_tiny_checkpoint
 
 REV = "0123456789abcdef0123456789abcdef01234567"
 
@@ -198,7 +198,7 @@ def test_hub_errors_in_a_real_process(fake_hub, tmp_path, repo, message):
     env = {k: v for k, v in os.environ.items() if not k.startswith("HF_")}
     env.update(HF_ENDPOINT=fake_hub, HF_HUB_OFFLINE="0", HF_HOME=str(tmp_path / "home"),
                HF_HUB_DISABLE_TELEMETRY="1", HF_HUB_ETAG_TIMEOUT="5")
-    proc = subprocess.run([sys.executable, "-m", "cofact_server.cli", "--ckpt", repo, "--check"], env=env,
+    proc = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", "--ckpt", repo, "--check"], env=env,
                           capture_output=True, text=True, timeout=240)
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.startswith("cofact-serve:")]
@@ -211,6 +211,6 @@ def test_hub_errors_in_a_real_process(fake_hub, tmp_path, repo, message):
     (["--key-map", '{"observation/image": '], "neither a preset"),
 ])
 def test_bad_ckpt_and_key_map_in_a_real_process(argv, message):
-    proc = subprocess.run([sys.executable, "-m", "cofact_server.cli", *argv, "--port", "0", "--grpc-port", "-1"],
+    proc = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", *argv, "--port", "0", "--grpc-port", "-1"],
                           capture_output=True, text=True, timeout=240)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and message in proc.stderr, proc.stderr

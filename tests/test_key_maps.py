@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from cofact_server.key_maps import (PRESETS, KeyMapError, default_key_map, parse_key_map, preset_for,
+from cofact_server.model.key_maps import (PRESETS, KeyMapError, default_key_map, parse_key_map, preset_for,
                                     split_key_map)
-from cofact_server.params import CofactParams
-from cofact_server.schema import InputSpec, RequestError, parse_request
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import InputSpec, RequestError, parse_request
 
 PI05_BASE = ["observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb",
              "observation.images.right_wrist_0_rgb"]
@@ -110,7 +110,7 @@ def test_empty_camera_is_fed_and_masked_exactly_as_lerobot_does(tiny_engine, mak
 
 
 def test_metadata_lists_the_empty_cameras(tiny_engine):
-    from cofact_server.worker import PolicyWorker
+    from cofact_server.serving.worker import PolicyWorker
 
     spec = InputSpec.for_checkpoint(tiny_engine.image_keys, tiny_engine.state_dim,
                                     {"observation/image": "observation.images.image",

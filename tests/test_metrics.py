@@ -2,7 +2,7 @@
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from cofact_server.metrics import ServerMetrics, merge_expositions
+from cofact_server.serving.metrics import ServerMetrics, merge_expositions
 
 
 def test_merged_exposition_parses_and_labels_each_replica():

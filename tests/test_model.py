@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from cofact_server.model import CofactPI05
-from cofact_server.params import CofactParams, InvalidParams
+from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.params import CofactParams, InvalidParams
 
 
 def p(mode="opg", gamma=2.0, beta=0.15, seed=1):
@@ -171,8 +171,8 @@ def test_invalid_params_name_the_field(bad, field):
 
 
 def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(tiny_engine):
-    from cofact_server.cli import parser
-    from cofact_server.server import ServeConfig, build_worker
+    from cofact_server.serving.cli import parser
+    from cofact_server.serving.server import ServeConfig, build_worker
 
     args = parser().parse_args(["--ccr-placement", "cache", "--ccr-eps-mode", "absolute", "--ccr-eps", "0.5",
                                 "--ccr-top-k", "2", "--ccr-layers", "2,1"])
@@ -180,7 +180,7 @@ def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(
                                       ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_layers=args.ccr_layers))
     assert worker.metadata()["ccr"] == {"layers": [1, 2], "placement": "cache", "top_k": 2, "eps": 0.5,
                                         "eps_mode": "absolute", "solver": "eigh"}
-    from cofact_server.listeners import StartupError
+    from cofact_server.serving.listeners import StartupError
 
     with pytest.raises(StartupError, match=r"--ccr-layers: CCR layers \[7\] do not exist in a 4-layer backbone"):
         build_worker(ServeConfig(ccr_layers=(3, 7)))
@@ -193,7 +193,7 @@ def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(
                                          ("--ccr-top-k", "0"), ("--ccr-eps", "-1"), ("--ccr-solver", "subspace"),
                                          ("--ccr-layers", "2,x")])
 def test_bad_ccr_flags_exit_2_naming_the_flag(flag, value, capsys):
-    from cofact_server.cli import parser
+    from cofact_server.serving.cli import parser
 
     with pytest.raises(SystemExit) as exited:
         parser().parse_args([flag, value])

@@ -200,7 +200,7 @@ def test_a_missing_can_interface_is_one_line_and_exit_2(tmp_path):
 
 
 def test_waiting_for_the_server_is_said_at_the_default_level(tmp_path):
-    from cofact_server.launch import free_port
+    from cofact_server.serving.launch import free_port
 
     port = free_port()
     done = run_client("--task", "IV", "--port", str(port), "--fake-arm", "--fake-cameras", "--wait-s", "1.5",

@@ -11,7 +11,7 @@ import pytest
 
 from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.websocket_policy import WebsocketPolicy
-from cofact_server.params import CofactParams
+from cofact_server.model.params import CofactParams
 
 
 def replica_processes():

@@ -68,7 +68,7 @@ def test_bundled_control_follows_the_words_and_the_bundled_model_is_confounded()
     """The calibration anyone can rerun: reach-control binds colour words, reach (confounded) mostly does not."""
     import json
 
-    from cofact_server.checkpoint import BUNDLED
+    from cofact_server.model.checkpoint import BUNDLED
     from cofact_sim.reach_probe import PROBE_BAR, probe_checkpoint
 
     control = probe_checkpoint("reach-control", scenes=10, seeds=2)

@@ -12,7 +12,7 @@ from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client import InvalidRequestError, ServerUnavailableError
 from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.tensors import to_proto
-from cofact_server.params import CofactParams
+from cofact_server.model.params import CofactParams
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -135,11 +135,11 @@ def test_huge_shapes_are_refused_in_python_integers(server, make_libero_observat
 
 
 def test_a_second_server_on_a_busy_port_is_refused_in_one_line(server, make_libero_observation):
-    from cofact_server.launch import free_port
+    from cofact_server.serving.launch import free_port
 
     for flags, what in ((["--port", str(server.port), "--grpc-port", str(free_port())], "websocket/HTTP"),
                         (["--port", str(free_port()), "--grpc-port", str(server.grpc_port)], "gRPC")):
-        done = subprocess.run([sys.executable, "-m", "cofact_server.cli", *flags], capture_output=True, text=True,
+        done = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", *flags], capture_output=True, text=True,
                               timeout=60)
         assert done.returncode == 2, done.stderr
         assert done.stderr.splitlines() == [done.stderr.strip()]  # one line, no traceback

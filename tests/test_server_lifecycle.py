@@ -105,7 +105,7 @@ def test_client_waits_for_the_server_then_gives_up_clearly(tmp_path, launch_serv
 def test_grpc_client_recovers_within_2s_of_readiness_and_idle_sigterm_is_prompt(tmp_path, launch_server,
                                                                                   make_libero_observation):
     from cofact_client import PolicyError
-    from cofact_server.launch import free_port
+    from cofact_server.serving.launch import free_port
 
     port, grpc_port = free_port(), free_port()
     first = launch_server(tmp_path, port=port, grpc_port=grpc_port)

@@ -130,7 +130,7 @@ def test_unusable_tls_files_are_one_line_and_exit_2(pki, tmp_path):
     for flags, message in ((["--tls-cert", pki["cert"]], "--tls-cert and --tls-key go together"),
                            (["--tls-cert", pki["cert"], "--tls-key", pki["ca"]], "cannot load the certificate and key"),
                            (["--tls-cert", str(tmp_path / "missing.pem"), "--tls-key", pki["key"]], "no such file")):
-        done = subprocess.run([sys.executable, "-m", "cofact_server.cli", "--port", "0", "--grpc-port", "-1", *flags],
+        done = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", "--port", "0", "--grpc-port", "-1", *flags],
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and message in done.stderr, done.stderr
         assert len(done.stderr.strip().splitlines()) == 1

@@ -11,7 +11,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from cofact_client import InvalidRequestError, TimeoutError_
 from cofact_client.websocket_policy import WebsocketPolicy
-from cofact_server.params import CofactParams
+from cofact_server.model.params import CofactParams
 
 
 def test_unmodified_openpi_client_gets_actions(server, make_libero_observation):

@@ -51,7 +51,7 @@ def test_lerobot_finds_the_plugin_distribution():
 
     from lerobot.policies.factory import get_policy_class
 
-    from cofact_server.lerobot_policy import CofactPI05Policy
+    from cofact_server.model.lerobot_policy import CofactPI05Policy
 
     assert importlib.metadata.distribution("lerobot_policy_cofact").metadata["Name"] == "lerobot_policy_cofact"
     # a fresh interpreter: only lerobot's own plugin discovery imports the module that registers the type
@@ -64,7 +64,7 @@ def test_lerobot_finds_the_plugin_distribution():
 
 def ccr_loss_inputs(policy, pre):
     """The arguments of CofactPI05Policy._ccr_loss for one reach batch, with fixed noise and times."""
-    from cofact_server.prompt_mask import task_token_mask
+    from cofact_server.model.prompt_mask import task_token_mask
 
     batch = reach_batch(policy, pre)
     images, img_masks = policy._preprocess_images(batch)
@@ -130,7 +130,7 @@ def test_ccr_placement_in_the_training_forward(small_policy):
 @pytest.mark.parametrize("field, value", [("ccr_placement", "sideways"), ("ccr_eps_mode", "percent"),
                                           ("ccr_top_k", 0), ("ccr_eps", -1.0), ("ccr_solver", "subspace")])
 def test_a_bad_ccr_field_is_named_when_the_config_is_made(field, value):
-    from cofact_server.lerobot_policy import CofactPI05Config
+    from cofact_server.model.lerobot_policy import CofactPI05Config
 
     with pytest.raises(ValueError, match="CCR"):
         CofactPI05Config(**{field: value})

@@ -11,8 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cofact_server.checkpoint import BUNDLED
-from cofact_server.launch import start_server
+from cofact_server.model.checkpoint import BUNDLED
+from cofact_server.serving.launch import start_server
 
 ARMS = {"none": ["--mode", "none", "--gamma", "0", "--beta", "0"],
         "opg+ccr": ["--mode", "opg", "--gamma", "2", "--beta", "0.15"]}

@@ -71,7 +71,7 @@ def observation(scene, world, engine, instruction: str) -> dict[str, Any]:
 def word_swap_probe(engine, world, scenes: int = PROBE_SCENES, seeds: int = PROBE_SEEDS, seed: int = PROBE_SEED,
                     batch: int = 50) -> ProbeResult:
     """The probe on `scenes` conflict scenes x `seeds` noise seeds, plain pi0.5 (no intervention)."""
-    from cofact_server.params import PLAIN
+    from cofact_server.model.params import PLAIN
 
     from cofact_sim.reach_world import sample_scene
 
@@ -97,8 +97,8 @@ def probe_checkpoint(path: str | Path, world=None, threads: int | None = 1, **kw
     """Load a checkpoint (the bundled names too) on the CPU and probe it in its training world."""
     import torch
 
-    from cofact_server.checkpoint import load_policy, resolve_checkpoint, training_record
-    from cofact_server.model import CofactPI05
+    from cofact_server.model.checkpoint import load_policy, resolve_checkpoint, training_record
+    from cofact_server.model.cofact_pi05 import CofactPI05
 
     from cofact_sim.reach_world import WorldConfig, world_settings
 

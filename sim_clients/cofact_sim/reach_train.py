@@ -92,7 +92,7 @@ def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
     """A copy of the checkpoint to fine-tune that lerobot-train can load: its tokenizer step names the
     checkpoint's own tokenizer directory (a bundled-style checkpoint's names none). The checkpoint's world
     must be this run's, but for the confounder rate."""
-    from cofact_server.checkpoint import PREPROCESSOR_FILE, TOKENIZER_DIR, resolve_checkpoint, training_record
+    from cofact_server.model.checkpoint import PREPROCESSOR_FILE, TOKENIZER_DIR, resolve_checkpoint, training_record
 
     src = resolve_checkpoint(ckpt)
     if not (src / "model.safetensors").is_file():
@@ -108,7 +108,7 @@ def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
         shutil.rmtree(dest)
     shutil.copytree(src, dest, ignore=shutil.ignore_patterns("train_config.json"))
     if not (dest / TOKENIZER_DIR).is_dir():  # a save of lerobot-train's own (checkpoints/N/pretrained_model)
-        from cofact_server.tokenizer import build_tokenizer, save_tokenizer
+        from cofact_server.model.tokenizer import build_tokenizer, save_tokenizer
 
         save_tokenizer(build_tokenizer(REACH_DIMENSIONS["vocab_size"]), dest / TOKENIZER_DIR)
     pre = json.loads((dest / PREPROCESSOR_FILE).read_text())
@@ -184,8 +184,8 @@ def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
 
 def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: dict, step: int | None = None) -> Path:
     """DEST: lerobot's pretrained_model of the final save (or of `step`) plus the tokenizer and the world."""
-    from cofact_server.checkpoint import TRAINING_RECORD
-    from cofact_server.tokenizer import build_tokenizer, save_tokenizer
+    from cofact_server.model.checkpoint import TRAINING_RECORD
+    from cofact_server.model.tokenizer import build_tokenizer, save_tokenizer
 
     from cofact_sim.reach_probe import saved_checkpoints
 
@@ -259,7 +259,7 @@ def run_info(args: argparse.Namespace) -> dict:
 
 def _init_record(ckpt: str) -> dict:
     """What a fine-tune started from: the checkpoint's path and its own training record."""
-    from cofact_server.checkpoint import resolve_checkpoint, training_record
+    from cofact_server.model.checkpoint import resolve_checkpoint, training_record
 
     src = resolve_checkpoint(ckpt)
     record = training_record(src) or {}

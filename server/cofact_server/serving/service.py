@@ -10,10 +10,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from cofact_server.batcher import DynamicBatcher
-from cofact_server.metrics import ServerMetrics, merge_expositions
-from cofact_server.params import CofactParams
-from cofact_server.schema import InputSpec, RequestError, parse_request
+from cofact_server.serving.batcher import DynamicBatcher
+from cofact_server.serving.metrics import ServerMetrics, merge_expositions
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import InputSpec, RequestError, parse_request
 
 
 @dataclass

@@ -26,13 +26,13 @@ from lerobot.policies.common.vla_utils import resize_with_pad_torch
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from transformers import DynamicCache
 
-from cofact_server import guidance
-from cofact_server.checkpoint import LoadedPolicy
-from cofact_server.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
+from cofact_server.model import guidance
+from cofact_server.model.checkpoint import LoadedPolicy
+from cofact_server.model.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
                                          default_ccr_settings, prefix_with_counterfactual, select_rows)
-from cofact_server.lerobot_policy import CofactPI05Config
-from cofact_server.params import MODE_CODES, CofactParams
-from cofact_server.prompt_mask import task_token_mask
+from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.model.params import MODE_CODES, CofactParams
+from cofact_server.model.prompt_mask import task_token_mask
 
 log = logging.getLogger(__name__)
 

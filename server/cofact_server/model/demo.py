@@ -9,9 +9,9 @@ import json
 import numpy as np
 import torch
 
-from cofact_server.checkpoint import default_device, load_policy
-from cofact_server.model import CofactPI05
-from cofact_server.params import CofactParams
+from cofact_server.model.checkpoint import default_device, load_policy
+from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.params import CofactParams
 
 DEMO_MODES = {
     "none (plain pi0.5)": CofactParams(mode="none", gamma=0.0, beta=0.0),

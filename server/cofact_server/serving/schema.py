@@ -11,8 +11,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from cofact_server import key_maps
-from cofact_server.params import CofactParams, InvalidParams
+from cofact_server.model import key_maps
+from cofact_server.model.params import CofactParams, InvalidParams
 
 PROMPT_KEY = "prompt"
 COFACT_KEY = "cofact"

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from cofact_server import hub
+from cofact_server.model import hub
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 TOKENIZER_DIR = "tokenizer"
@@ -48,7 +48,7 @@ def load_local_tokenizer(directory: str | Path):
 
 def resolve_tokenizer(checkpoint: Path, config, override: str | Path | None = None):
     """-> (tokenizer, where it came from, in words)."""
-    from cofact_server.lerobot_policy import CofactPI05Config, load_tokenizer
+    from cofact_server.model.lerobot_policy import CofactPI05Config, load_tokenizer
 
     if override:
         return load_local_tokenizer(override), f"--tokenizer {override}"

@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
-from cofact_server import guidance
+from cofact_server.model import guidance
 
 # Action-level modes. "none" is plain pi0.5; CCR is independent of the mode (beta > 0 turns it on).
 MODE_CODES = {

@@ -13,11 +13,11 @@ from pathlib import Path
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from cofact_server import key_maps
-from cofact_server.checkpoint import (PREPROCESSOR_FILE, CheckpointError, _read_config, build_empty_policy,
+from cofact_server.model import key_maps
+from cofact_server.model.checkpoint import (PREPROCESSOR_FILE, CheckpointError, _read_config, build_empty_policy,
                                       resolve_checkpoint, verify_weights)
-from cofact_server.lerobot_policy import CofactPI05Config
-from cofact_server.prompt_tokenizer import TokenizerNotFound, resolve_tokenizer
+from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.model.prompt_tokenizer import TokenizerNotFound, resolve_tokenizer
 
 # The statistics each normalisation mode needs (lerobot's NormalizerProcessorStep).
 REQUIRED_STATS = {"QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90"), "MEAN_STD": ("mean", "std"),

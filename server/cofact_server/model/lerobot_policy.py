@@ -30,10 +30,10 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
+from cofact_server.model.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
                                          default_ccr_layers, default_ccr_top_k, prefix_with_counterfactual,
                                          select_rows)
-from cofact_server.prompt_mask import task_token_mask
+from cofact_server.model.prompt_mask import task_token_mask
 
 GEMMA_FIELDS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
 VISION_FIELDS = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size", "patch_size")
@@ -237,7 +237,7 @@ def load_tokenizer(config: PI05Config):
     dims = config.dimensions() if isinstance(config, CofactPI05Config) else None
     if dims is None:
         raise ValueError("a full-size pi0.5 needs policy.tokenizer_path (PaliGemma's tokenizer is on the hub only)")
-    from cofact_server.tokenizer import build_tokenizer
+    from cofact_server.model.tokenizer import build_tokenizer
 
     return build_tokenizer(dims.vocab_size)
 

@@ -14,7 +14,7 @@ import torch
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from transformers import DynamicCache
 
-from cofact_server import ccr
+from cofact_server.model import ccr
 
 
 # The paper's CCR footprint on pi0.5 (appendix table 5): layers 15 and 16 of an 18-layer backbone, and at most

@@ -12,8 +12,8 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from cofact_client.codec import DecodeError, packb, unpackb
-from cofact_server.schema import RequestError
-from cofact_server.service import CofactService
+from cofact_server.serving.schema import RequestError
+from cofact_server.serving.service import CofactService
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-# Mode codes used inside a batch; the public names live in cofact_server.params.
+# Mode codes used inside a batch; the public names live in cofact_server.model.params.
 MODE_NONE, MODE_OPG, MODE_CFG, MODE_ADD, MODE_SUB = 0, 1, 2, 3, 4
 
 # Below this squared norm (per element of the real action block) v_uncond carries no

@@ -11,9 +11,9 @@ import grpc
 
 from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client.tensors import TensorError, from_proto, to_proto
-from cofact_server.listeners import StartupError, TLSFiles, bind_tcp
-from cofact_server.schema import COFACT_KEY, PROMPT_KEY, RequestError
-from cofact_server.service import CofactService
+from cofact_server.serving.listeners import StartupError, TLSFiles, bind_tcp
+from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, RequestError
+from cofact_server.serving.service import CofactService
 
 log = logging.getLogger(__name__)
 

@@ -11,19 +11,19 @@ from dataclasses import dataclass, field
 import torch
 import uvicorn
 
-from cofact_server.batcher import DynamicBatcher
-from cofact_server.checkpoint import load_policy
-from cofact_server.grpc_transport import create_grpc_server
-from cofact_server.connection_guard import guarded_protocols
-from cofact_server.http_app import create_app
-from cofact_server.listeners import StartupError, TLSFiles, bind_tcp
-from cofact_server.lerobot_policy import CofactPI05Config
-from cofact_server.metrics import ServerMetrics
-from cofact_server.model import CofactPI05
-from cofact_server.params import CofactParams
-from cofact_server.schema import InputSpec
-from cofact_server.service import CofactService, ConnectionLimits, Limits
-from cofact_server.worker import PolicyWorker
+from cofact_server.serving.batcher import DynamicBatcher
+from cofact_server.model.checkpoint import load_policy
+from cofact_server.serving.grpc_transport import create_grpc_server
+from cofact_server.serving.connection_guard import guarded_protocols
+from cofact_server.serving.http_app import create_app
+from cofact_server.serving.listeners import StartupError, TLSFiles, bind_tcp
+from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.serving.metrics import ServerMetrics
+from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import InputSpec
+from cofact_server.serving.service import CofactService, ConnectionLimits, Limits
+from cofact_server.serving.worker import PolicyWorker
 
 log = logging.getLogger("cofact_server")
 
@@ -111,7 +111,7 @@ async def start_backend(cfg: ServeConfig, metrics: ServerMetrics):
     """-> (backend, input spec, metadata, where it runs): the model loaded, warmed and batching."""
     loop = asyncio.get_running_loop()
     if cfg.ray:
-        from cofact_server.ray_serve import start_ray_backend
+        from cofact_server.serving.ray_serve import start_ray_backend
 
         batcher, spec, metadata = await loop.run_in_executor(None, start_ray_backend, cfg)
         return batcher, spec, metadata, f"{cfg.replicas} Ray Serve replica(s){' (autoscaling)' if cfg.ray_autoscale else ''}"

@@ -8,9 +8,9 @@ import logging
 import os
 import sys
 
-from cofact_server.ccr import EPS_MODES, PLACEMENTS, SOLVERS
-from cofact_server.params import MODE_CODES, CofactParams, InvalidParams
-from cofact_server.service import Limits
+from cofact_server.model.ccr import EPS_MODES, PLACEMENTS, SOLVERS
+from cofact_server.model.params import MODE_CODES, CofactParams, InvalidParams
+from cofact_server.serving.service import Limits
 
 API_KEY_ENV = "COFACT_API_KEY"
 CKPT_ENV = "COFACT_CKPT"
@@ -122,8 +122,8 @@ def parser() -> argparse.ArgumentParser:
 
 def _connection_settings(args: argparse.Namespace):
     """-> (TLSFiles or None, ConnectionLimits), or SystemExit(2) with one line."""
-    from cofact_server.listeners import TLSFiles
-    from cofact_server.service import ConnectionLimits
+    from cofact_server.serving.listeners import TLSFiles
+    from cofact_server.serving.service import ConnectionLimits
 
     if bool(args.tls_cert) != bool(args.tls_key):
         _fail("--tls-cert and --tls-key go together")
@@ -149,9 +149,9 @@ def _one_line(exc: BaseException) -> str:
 
 def _check_and_exit(args: argparse.Namespace) -> None:
     """--check: the report on stdout; exit 0 when the checkpoint is usable as configured, else 2."""
-    from cofact_server.check import inspect_checkpoint
-    from cofact_server.checkpoint import CheckpointError
-    from cofact_server.key_maps import KeyMapError
+    from cofact_server.model.check import inspect_checkpoint
+    from cofact_server.model.checkpoint import CheckpointError
+    from cofact_server.model.key_maps import KeyMapError
 
     try:
         report = inspect_checkpoint(args.ckpt, args.key_map, args.tokenizer)
@@ -164,9 +164,9 @@ def _check_and_exit(args: argparse.Namespace) -> None:
 def _preflight(args: argparse.Namespace) -> tuple[str, dict]:
     """Resolve the checkpoint (downloading it if need be) and check it as --check does, before any server
     starts: -> (its local directory, the key map to serve with), or one line and exit 2."""
-    from cofact_server.check import inspect_checkpoint
-    from cofact_server.checkpoint import CheckpointError
-    from cofact_server.key_maps import KeyMapError
+    from cofact_server.model.check import inspect_checkpoint
+    from cofact_server.model.checkpoint import CheckpointError
+    from cofact_server.model.key_maps import KeyMapError
 
     try:
         report = inspect_checkpoint(args.ckpt, args.key_map, args.tokenizer)
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.check:
         _check_and_exit(args)
     tls, connections = _connection_settings(args)
-    from cofact_server.listeners import StartupError, bind_tcp
+    from cofact_server.serving.listeners import StartupError, bind_tcp
 
     try:  # before anything heavy, so a busy port or a bad certificate is reported at once
         if tls is not None:
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> None:
     except StartupError as exc:
         _fail(str(exc))
     ckpt, wire_keys = _preflight(args)
-    from cofact_server.server import ServeConfig, serve
+    from cofact_server.serving.server import ServeConfig, serve
 
     device = args.device or _default_device()
     gpus = args.num_gpus_per_replica if args.num_gpus_per_replica is not None else float(device.startswith("cuda"))

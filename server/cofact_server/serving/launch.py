@@ -68,8 +68,8 @@ class LocalServer:
 
 def start_server(*args: str, port: int | None = None, grpc: bool = True, grpc_port: int | None = None,
                  **popen) -> LocalServer:
-    """`python -m cofact_server.cli --port P --grpc-port G *args` (not yet waited for)."""
+    """`python -m cofact_server.serving.cli --port P --grpc-port G *args` (not yet waited for)."""
     port = port or free_port()
     grpc_port = grpc_port or (free_port() if grpc else -1)
-    cmd = [sys.executable, "-m", "cofact_server.cli", "--port", str(port), "--grpc-port", str(grpc_port), *args]
+    cmd = [sys.executable, "-m", "cofact_server.serving.cli", "--port", str(port), "--grpc-port", str(grpc_port), *args]
     return LocalServer(subprocess.Popen(cmd, **popen), port, grpc_port)

@@ -15,9 +15,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from cofact_server.metrics import ServerMetrics
-from cofact_server.params import CofactParams
-from cofact_server.schema import RequestError
+from cofact_server.serving.metrics import ServerMetrics
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import RequestError
 
 RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
 

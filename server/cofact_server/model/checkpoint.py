@@ -28,8 +28,8 @@ from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError, safe_open
 
-from cofact_server.lerobot_policy import CofactPI05Config, CofactPI05Policy, make_processors  # noqa: F401
-from cofact_server.prompt_tokenizer import PREPROCESSOR_FILE, TOKENIZER_DIR, TokenizerNotFound, resolve_tokenizer
+from cofact_server.model.lerobot_policy import CofactPI05Config, CofactPI05Policy, make_processors  # noqa: F401
+from cofact_server.model.prompt_tokenizer import PREPROCESSOR_FILE, TOKENIZER_DIR, TokenizerNotFound, resolve_tokenizer
 
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
@@ -46,7 +46,7 @@ BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
 def resolve_checkpoint(path: str | Path | None) -> Path:
     """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
     repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
-    from cofact_server import hub
+    from cofact_server.model import hub
 
     if path is None:
         return BUNDLED_TINY
@@ -106,7 +106,7 @@ def default_dtype(device: str) -> str:
 
 
 def save_checkpoint(policy: PI05Policy, preprocessor, postprocessor, tokenizer, directory: str | Path) -> Path:
-    from cofact_server.tokenizer import save_tokenizer
+    from cofact_server.model.tokenizer import save_tokenizer
 
     directory = Path(directory)
     policy.save_pretrained(directory)

@@ -25,11 +25,11 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from cofact_server.checkpoint import POSTPROCESSOR_FILE, PREPROCESSOR_FILE, TOKENIZER_DIR, build_empty_policy
-from cofact_server.lerobot_policy import make_processors
-from cofact_server.prompt_tokenizer import PALIGEMMA_TOKENIZER
-from cofact_server.tiny import identity_quantile_stats
-from cofact_server.tokenizer import build_gemma_style_tokenizer, save_tokenizer
+from cofact_server.model.checkpoint import POSTPROCESSOR_FILE, PREPROCESSOR_FILE, TOKENIZER_DIR, build_empty_policy
+from cofact_server.model.lerobot_policy import make_processors
+from cofact_server.model.prompt_tokenizer import PALIGEMMA_TOKENIZER
+from cofact_server.model.tiny import identity_quantile_stats
+from cofact_server.model.tokenizer import build_gemma_style_tokenizer, save_tokenizer
 
 # lerobot/pi05_base's cameras; LIBERO's state and action sizes.
 CAMERAS = ("observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb", "observation.images.right_wrist_0_rgb")

@@ -23,10 +23,10 @@ from typing import Any
 import ray
 from ray import serve
 
-from cofact_server.batcher import DynamicBatcher, InferResult
-from cofact_server.metrics import ServerMetrics
-from cofact_server.params import CofactParams
-from cofact_server.schema import RequestError
+from cofact_server.serving.batcher import DynamicBatcher, InferResult
+from cofact_server.serving.metrics import ServerMetrics
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import RequestError
 
 BOARD_NAME, NAMESPACE = "cofact-metrics-board", "cofact"
 APP_NAME = "cofact"
@@ -50,7 +50,7 @@ class MetricsBoard:
 @serve.deployment(name="PolicyReplica")
 class PolicyReplica:
     async def __init__(self, cfg) -> None:  # Serve runs it on the replica's event loop
-        from cofact_server.server import build_worker
+        from cofact_server.serving.server import build_worker
 
         self.worker = build_worker(cfg)
         self.metrics = ServerMetrics()

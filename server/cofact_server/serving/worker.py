@@ -9,10 +9,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cofact_server.checkpoint import training_record
-from cofact_server.model import CofactPI05
-from cofact_server.params import CofactParams
-from cofact_server.schema import InputSpec
+from cofact_server.model.checkpoint import training_record
+from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.schema import InputSpec
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ class PolicyWorker:
 
     def warmup(self) -> float:
         """Run one request of each path (plain, counterfactual with CCR) so the first client pays nothing."""
-        from cofact_server.demo import synthetic_observation
+        from cofact_server.model.demo import synthetic_observation
 
         log.warning("warming up (one plain and one counterfactual + CCR request) ...")
         t0 = time.perf_counter()

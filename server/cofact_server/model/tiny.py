@@ -12,9 +12,9 @@ from pathlib import Path
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from cofact_server.checkpoint import make_processors, save_checkpoint
-from cofact_server.lerobot_policy import CofactPI05Config, CofactPI05Policy
-from cofact_server.tokenizer import build_tokenizer
+from cofact_server.model.checkpoint import make_processors, save_checkpoint
+from cofact_server.model.lerobot_policy import CofactPI05Config, CofactPI05Policy
+from cofact_server.model.tokenizer import build_tokenizer
 
 TINY_DIMENSIONS = {
     "vlm": {"width": 64, "depth": 4, "mlp_dim": 128, "num_heads": 8, "num_kv_heads": 1, "head_dim": 16},
