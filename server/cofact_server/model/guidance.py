@@ -8,10 +8,38 @@ gamma = 0 returns the factual velocity for opg/add/sub (and gamma = 1 does for c
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import torch
 
-# Mode codes used inside a batch; the public names live in cofact_server.model.params.
-MODE_NONE, MODE_OPG, MODE_CFG, MODE_ADD, MODE_SUB = 0, 1, 2, 3, 4
+Combine = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, int, float], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class GuidanceMode:
+    """One action-level mode: its wire name, its code inside a batch, and how it combines velocities."""
+
+    name: str
+    code: int
+    doc: str
+    combine: Combine | None  # (v_cond, v_uncond, gamma [N], action_dim, eps) -> velocity; None: v_cond as is
+
+
+# The one list of modes: the server's flags, its metadata and the request checks are derived from it.
+GUIDANCE_MODES: dict[str, GuidanceMode] = {}
+
+
+def register_mode(name: str, doc: str) -> Callable[[Combine | None], Combine | None]:
+    def add(combine: Combine | None) -> Combine | None:
+        if name in GUIDANCE_MODES:
+            raise ValueError(f"guidance mode {name!r} is registered twice")
+        GUIDANCE_MODES[name] = GuidanceMode(name, len(GUIDANCE_MODES), doc, combine)
+        return combine
+    return add
+
+
+register_mode("none", "plain pi0.5: the factual velocity")(None)
 
 # Below this squared norm (per element of the real action block) v_uncond carries no
 # direction: projecting onto it would divide noise by noise, so v_proj is taken as zero.
@@ -41,11 +69,21 @@ def orthogonal_component(v_cond: torch.Tensor, v_uncond: torch.Tensor, action_di
     return out
 
 
+@register_mode("opg", "Orthogonal Projection Guidance (the paper's): v_cond + gamma * (v_cond orthogonal to v_uncond)")
+def _opg(v_cond, v_uncond, gamma, action_dim, eps):
+    return opg_velocity(v_cond, v_uncond, gamma, action_dim, eps)
+
+
 def opg_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor,
                  action_dim: int, eps: float = 1e-6) -> torch.Tensor:
     """Orthogonal Projection Guidance: v_cond + gamma * v_perp (gamma is [N])."""
     perp = orthogonal_component(v_cond, v_uncond, action_dim, eps)
     return (v_cond.float() + gamma.float()[:, None, None] * perp).to(v_cond.dtype)
+
+
+@register_mode("cfg", "classifier-free style extrapolation: v_uncond + gamma (v_cond - v_uncond)")
+def _cfg(v_cond, v_uncond, gamma, action_dim, eps):
+    return cfg_velocity(v_cond, v_uncond, gamma)
 
 
 def cfg_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
@@ -54,9 +92,19 @@ def cfg_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tens
     return (v_uncond.float() + g * (v_cond.float() - v_uncond.float())).to(v_cond.dtype)
 
 
+@register_mode("add", "table 3's Add baseline: v_cond + gamma * v_uncond")
+def _add(v_cond, v_uncond, gamma, action_dim, eps):
+    return add_velocity(v_cond, v_uncond, gamma)
+
+
 def add_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
     """Table-3 'Add' baseline: v_cond + gamma * v_uncond (amplifies the visual prior)."""
     return (v_cond.float() + gamma.float()[:, None, None] * v_uncond.float()).to(v_cond.dtype)
+
+
+@register_mode("sub", "table 3's Sub baseline: v_cond - gamma * v_uncond")
+def _sub(v_cond, v_uncond, gamma, action_dim, eps):
+    return sub_velocity(v_cond, v_uncond, gamma)
 
 
 def sub_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
@@ -66,21 +114,21 @@ def sub_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, gamma: torch.Tens
 
 def guided_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, mode: torch.Tensor,
                     gamma: torch.Tensor, action_dim: int, eps: float = 1e-6) -> torch.Tensor:
-    """Per-sample dispatch over a mixed batch; mode is an int tensor [N] of MODE_* codes.
+    """Per-sample dispatch over a mixed batch; mode is an int tensor [N] of GuidanceMode codes.
 
     Each sample's result depends only on its own rows, so a request's output is the same
-    whichever requests share its batch. Padded action dims keep v_cond's values in every mode:
-    they feed action_in_proj at the next Euler step, so changing them would change the real dims.
+    whichever requests share its batch. Every mode is computed for every row and picked with
+    torch.where: no data-dependent shapes, no host sync, the same kernels at every step.
+    Padded action dims keep v_cond's values in every mode: they feed action_in_proj at the next
+    Euler step, so changing them would change the real dims.
     """
-    combine = {
-        MODE_OPG: lambda c, u, g: opg_velocity(c, u, g, action_dim, eps),
-        MODE_CFG: cfg_velocity,
-        MODE_ADD: add_velocity,
-        MODE_SUB: sub_velocity,
-    }
-    out = v_cond.clone()
-    for code, fn in combine.items():
-        idx = (mode == code).nonzero(as_tuple=True)[0]
-        if idx.numel():
-            out[idx, ..., :action_dim] = fn(v_cond[idx], v_uncond[idx], gamma[idx])[..., :action_dim]
-    return out
+    real = v_cond[..., :action_dim]
+    out = real
+    for m in GUIDANCE_MODES.values():
+        if m.combine is not None:
+            chosen = (mode == m.code)[:, None, None]
+            out = torch.where(chosen, m.combine(v_cond, v_uncond, gamma, action_dim, eps)[..., :action_dim].to(real.dtype), out)
+    return torch.cat([out, v_cond[..., action_dim:]], dim=-1)
+
+
+MODE_NONE, MODE_OPG, MODE_CFG, MODE_ADD, MODE_SUB = (GUIDANCE_MODES[n].code for n in ("none", "opg", "cfg", "add", "sub"))

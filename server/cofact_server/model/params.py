@@ -8,14 +8,9 @@ from typing import Any, Mapping
 
 from cofact_server.model import guidance
 
-# Action-level modes. "none" is plain pi0.5; CCR is independent of the mode (beta > 0 turns it on).
-MODE_CODES = {
-    "none": guidance.MODE_NONE,
-    "opg": guidance.MODE_OPG,
-    "cfg": guidance.MODE_CFG,
-    "add": guidance.MODE_ADD,
-    "sub": guidance.MODE_SUB,
-}
+# Action-level modes (registered in guidance.py). "none" is plain pi0.5; CCR is independent of the
+# mode (beta > 0 turns it on).
+MODE_CODES = {name: m.code for name, m in guidance.GUIDANCE_MODES.items()}
 MAX_GAMMA = 20.0
 
 
