@@ -7,12 +7,28 @@ so the whole eigen-solve for a batch is one call. Statistics are computed in flo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import torch
 
-# torch.linalg.eigh is the only solver: exact and batched. A block-power "subspace" solver (for CUDA, whose eigh
-# loops per matrix above 32 x 32) was removed: at d = 256 it kept too few directions, some with negative Rayleigh
-# quotients, whenever the positive part of the spectrum is small beside the negative one, as in real K/V deltas.
-SOLVERS = ("eigh",)
+
+@dataclass(frozen=True)
+class Solver:
+    """A symmetric eigensolver: [..., d, d] -> (eigenvalues ascending [..., d], eigenvectors [..., d, d])."""
+
+    name: str
+    doc: str
+    solve: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+# The one list of solvers (flags and checks derive from it). torch.linalg.eigh is the only one: exact and batched.
+# A block-power "subspace" solver (for CUDA, whose eigh loops per matrix above 32 x 32) was removed: at d = 256 it
+# kept too few directions, some with negative Rayleigh quotients, whenever the positive part of the spectrum is
+# small beside the negative one, as in real K/V deltas.
+SOLVERS: dict[str, Solver] = {
+    "eigh": Solver("eigh", "torch.linalg.eigh, exact and batched", torch.linalg.eigh),
+}
 # Where in the backbone pass CCR acts (counterfactual.py). "forward": each chosen layer's factual K/V are cleaned as
 # that layer computes them, before its attention uses them, so later layers and the cache see the cleaned states
 # (the paper: "we intercept the computation of the Key and Value states"). "cache": the whole pass runs first, then
@@ -54,8 +70,8 @@ def covariance_bias_basis(delta: torch.Tensor, top_k: int = 16, eps: float = 1e-
     different numbers of bias directions. One batched torch.linalg.eigh call, no host synchronisation.
     """
     if solver not in SOLVERS:
-        raise ValueError(f"unknown CCR solver {solver!r}; expected one of {SOLVERS}")
-    evals, evecs = torch.linalg.eigh(delta.float())
+        raise ValueError(f"unknown CCR solver {solver!r}; expected one of {tuple(SOLVERS)}")
+    evals, evecs = SOLVERS[solver].solve(delta.float())
     k = min(top_k, evals.shape[-1])
     vals = evals[..., -k:].flip(-1)
     vecs = evecs[..., -k:].flip(-1)

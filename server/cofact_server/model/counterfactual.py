@@ -42,7 +42,7 @@ class CCRSettings:
         if self.eps_mode not in ccr.EPS_MODES:
             raise ValueError(f"unknown CCR eps mode {self.eps_mode!r}; expected one of {ccr.EPS_MODES}")
         if self.solver not in ccr.SOLVERS:
-            raise ValueError(f"unknown CCR solver {self.solver!r}; expected one of {ccr.SOLVERS}")
+            raise ValueError(f"unknown CCR solver {self.solver!r}; expected one of {tuple(ccr.SOLVERS)}")
         if self.top_k < 1:
             raise ValueError(f"CCR top_k must be >= 1, got {self.top_k}")
         if not self.eps >= 0:
