@@ -1,11 +1,81 @@
-"""EngineOptions: how CofactPI05 runs its hot path. Each field is also a cofact-serve flag
-(serving/config.py generates the flags from `metadata["help"]` and `metadata.get("choices")`)."""
+"""How CofactPI05 runs its hot path: one frozen dataclass, from whose fields the server's flags are made.
+
+Each field's metadata has "help" (and "choices" where the values are few); field names are written as
+flags by replacing "_" with "-" (cuda_graphs -> --cuda-graphs).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import argparse
+from dataclasses import dataclass, field, fields
+
+import torch
+
+ATTENTION_KINDS = ("sdpa", "eager")
+VISION_DTYPES = ("float32", "bfloat16", "float16")
+# Row counts the Euler loop pads its batch to, so shapes repeat (a CUDA graph or a compiled step per bucket).
+DEFAULT_ROW_BUCKETS = (1, 2, 4, 8, 16, 32)
+
+
+class EngineOptionError(ValueError):
+    """An engine option that cannot be used as given; the one-line message names the flag."""
+
+
+def row_bucket_list(text: str) -> tuple[int, ...]:
+    """--row-buckets: comma-separated positive row counts, e.g. 1,2,4,8,16."""
+    try:
+        buckets = tuple(sorted({int(x) for x in text.split(",") if x.strip()}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated row counts, e.g. 1,2,4,8; got {text!r}") from None
+    if not buckets or buckets[0] < 1:
+        raise argparse.ArgumentTypeError(f"expected positive row counts, got {text!r}")
+    return buckets
 
 
 @dataclass(frozen=True)
 class EngineOptions:
-    pass
+    attention: str = field(default="sdpa", metadata={
+        "help": "attention kernel of the prefix pass and the action expert: sdpa (grouped-query, no K/V expand) "
+                "or eager (lerobot's: K/V expanded to every query head, float32 scores)",
+        "choices": ATTENTION_KINDS})
+    compile: bool = field(default=False, metadata={
+        "help": "torch.compile the action expert's denoise step (CPU and CUDA; the first batch of each row "
+                "bucket pays the compilation)"})
+    cuda_graphs: bool = field(default=False, metadata={
+        "help": "capture the whole Euler loop as one CUDA graph per row bucket and replay it (CUDA only)"})
+    vision_dtype: str | None = field(default=None, metadata={
+        "help": "dtype of the SigLIP vision tower; unset: the model's dtype on CUDA, float32 (as lerobot) "
+                "on the CPU",
+        "choices": VISION_DTYPES})
+    row_buckets: tuple[int, ...] = field(default=DEFAULT_ROW_BUCKETS, metadata={
+        "help": "row counts (factual + counterfactual rows) the Euler loop pads a batch to, so its shapes "
+                "repeat; a batch above the largest runs unpadded", "parse": row_bucket_list})
+
+    def __post_init__(self) -> None:
+        if self.attention not in ATTENTION_KINDS:
+            raise EngineOptionError(f"--attention: {self.attention!r} is not one of {', '.join(ATTENTION_KINDS)}")
+        if self.vision_dtype is not None and self.vision_dtype not in VISION_DTYPES:
+            raise EngineOptionError(f"--vision-dtype: {self.vision_dtype!r} is not one of {', '.join(VISION_DTYPES)}")
+        buckets = tuple(self.row_buckets)
+        if not buckets or any(isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in buckets):
+            raise EngineOptionError(f"--row-buckets: expected positive integers, got {self.row_buckets!r}")
+        object.__setattr__(self, "row_buckets", tuple(sorted(set(buckets))))
+
+    def check_device(self, device: torch.device) -> "EngineOptions":
+        """These options, if the device can run them (CUDA graphs need CUDA)."""
+        if self.cuda_graphs and device.type != "cuda":
+            raise EngineOptionError(f"--cuda-graphs needs a CUDA device; this model runs on {device.type}")
+        return self
+
+    def vision_torch_dtype(self, device: torch.device, model_dtype: torch.dtype) -> torch.dtype:
+        """The vision tower's dtype: as given, else the model's on CUDA and float32 elsewhere (lerobot's choice)."""
+        if self.vision_dtype is not None:
+            return getattr(torch, self.vision_dtype)
+        return model_dtype if device.type == "cuda" else torch.float32
+
+    def bucket(self, rows: int) -> int:
+        """The row count a batch of `rows` rows is padded to."""
+        return next((b for b in self.row_buckets if b >= rows), rows)
+
+    def describe(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
