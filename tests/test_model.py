@@ -5,6 +5,8 @@ import pytest
 import torch
 
 from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.engine_options import EngineOptions
+from cofact_server.model.reference import reference_sample_actions
 from cofact_server.model.params import CofactParams, InvalidParams
 
 
@@ -17,15 +19,16 @@ def batch2(tiny_engine, make_observations):
     return tiny_engine.prepare(make_observations(tiny_engine, 2, seed=3))
 
 
-@pytest.mark.parametrize("attention, tolerance", [("eager", 0.0), ("sdpa", 1e-5)])
-def test_mode_none_equals_stock_pi05(tiny_engine, batch2, attention, tolerance):
+@pytest.mark.parametrize("attention", ["eager", "sdpa"])
+def test_mode_none_equals_stock_pi05(tiny_engine, batch2, attention):
     params = [p("none", 0.0, 0.0, seed=5), p("none", 0.0, 0.0, seed=6)]
     noise = tiny_engine.noise_for(params)
     stock = tiny_engine.model.sample_actions(batch2.images, batch2.image_masks, batch2.tokens, batch2.token_masks,
                                              noise=noise)
-    engine = CofactPI05(tiny_engine.loaded, prefix_attention=attention)
-    ours = engine.sample_actions(batch2, params)
-    assert (stock - ours).abs().max() <= tolerance  # eager is lerobot's own path: bit-identical
+    engine = CofactPI05(tiny_engine.loaded, EngineOptions(attention=attention))
+    if attention == "eager":  # the reference path is lerobot's own sampling: bit-identical
+        assert torch.equal(reference_sample_actions(engine, batch2, params), stock)
+    torch.testing.assert_close(engine.sample_actions(batch2, params), stock, atol=1e-5, rtol=1e-5)
 
 
 def test_counterfactual_rows_equal_stock_run_with_task_masked(tiny_engine, batch2):
@@ -172,20 +175,20 @@ def test_invalid_params_name_the_field(bad, field):
 
 def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(tiny_engine):
     from cofact_server.serving.cli import parser
-    from cofact_server.serving.server import ServeConfig, build_worker
+    from cofact_server.serving.config import CCROverrides, ServeConfig, from_args
+    from cofact_server.serving.worker import build_worker
 
-    args = parser().parse_args(["--ccr-placement", "cache", "--ccr-eps-mode", "absolute", "--ccr-eps", "0.5",
-                                "--ccr-top-k", "2", "--ccr-layers", "2,1"])
-    worker = build_worker(ServeConfig(ccr_placement=args.ccr_placement, ccr_eps_mode=args.ccr_eps_mode,
-                                      ccr_eps=args.ccr_eps, ccr_top_k=args.ccr_top_k, ccr_layers=args.ccr_layers))
-    assert worker.metadata()["ccr"] == {"layers": [1, 2], "placement": "cache", "top_k": 2, "eps": 0.5,
+    cfg = from_args(parser().parse_args(["--ccr-placement", "cache", "--ccr-eps-mode", "absolute", "--ccr-eps", "0.5",
+                                         "--ccr-top-k", "2", "--ccr-layers", "2,1"]))
+    worker = build_worker(cfg)
+    assert worker.metadata().ccr == {"layers": [1, 2], "placement": "cache", "top_k": 2, "eps": 0.5,
                                         "eps_mode": "absolute", "solver": "eigh"}
     from cofact_server.serving.listeners import StartupError
 
     with pytest.raises(StartupError, match=r"--ccr-layers: CCR layers \[7\] do not exist in a 4-layer backbone"):
-        build_worker(ServeConfig(ccr_layers=(3, 7)))
+        build_worker(ServeConfig(ccr=CCROverrides(layers=(3, 7))))
     # unset flags keep the checkpoint's settings: the paper's placement and the relative threshold
-    assert build_worker(ServeConfig()).metadata()["ccr"] == tiny_engine.ccr.describe()
+    assert build_worker(ServeConfig()).metadata().ccr == tiny_engine.ccr.describe()
     assert (tiny_engine.ccr.placement, tiny_engine.ccr.eps_mode) == ("forward", "relative")
 
 

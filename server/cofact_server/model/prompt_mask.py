@@ -44,8 +44,13 @@ def task_token_mask(tokenizer, prompts: list[str], max_length: int,
                     padding_side="right", return_offsets_mapping=True, return_tensors="pt")
     if expected_ids is not None and not torch.equal(enc["input_ids"], expected_ids.cpu()):
         raise PromptFormatError("task-span tokenisation disagrees with the preprocessor's tokens")
-    offsets = enc["offset_mapping"]  # [B, L, 2] character spans; (0, 0) for special/pad tokens
+    return task_mask_from_offsets(prompts, enc["offset_mapping"], enc["attention_mask"])
+
+
+def task_mask_from_offsets(prompts: list[str], offsets: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """The task-span mask from a tokenisation's offset mapping [B, L, 2] ((0, 0) for special/pad tokens) and its
+    attention mask [B, L], so a caller that tokenises with offsets once needs no second pass."""
     spans = torch.tensor([task_char_span(p) for p in prompts])
     start, end = offsets[..., 0], offsets[..., 1]
     overlaps = (start < spans[:, None, 1]) & (end > spans[:, None, 0]) & (end > start)
-    return overlaps & enc["attention_mask"].bool()
+    return overlaps & attention_mask.bool()
