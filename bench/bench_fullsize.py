@@ -48,12 +48,13 @@ def matmul_probe(sizes=(512, 1024), repeats: int = 2) -> list[dict]:
         row = {"n": n}
         for dtype in (torch.float32, torch.bfloat16):
             x, y = a.to(dtype), b.to(dtype)
-            best = min(_timed(lambda: x @ y) for _ in range(repeats))
+            best = min(_timed(lambda x=x, y=y: x @ y) for _ in range(repeats))
             row[str(dtype).removeprefix("torch.")] = best
         row["ratio"] = row["bfloat16"] / row["float32"]
         rows.append(row)
-        print(f"  matmul {n}x{n}: float32 {row['float32'] * 1e3:.1f} ms ({2 * n ** 3 / row['float32'] / 1e9:.1f} GFLOP/s), "
-              f"bfloat16 {row['bfloat16'] * 1e3:.1f} ms ({2 * n ** 3 / row['bfloat16'] / 1e9:.2f} GFLOP/s): "
+        flops = 2 * n ** 3
+        print(f"  matmul {n}x{n}: float32 {row['float32'] * 1e3:.1f} ms ({flops / row['float32'] / 1e9:.1f} GFLOP/s), "
+              f"bfloat16 {row['bfloat16'] * 1e3:.1f} ms ({flops / row['bfloat16'] / 1e9:.2f} GFLOP/s): "
               f"bfloat16 {row['ratio']:.0f}x slower", flush=True)
     return rows
 
@@ -164,9 +165,9 @@ def ccr_direction_counts(args) -> dict:
     """One factual + counterfactual prefix pass in process; eigenvalues of Delta per CCR layer and K/V."""
     from cofact_server.model import ccr
     from cofact_server.model.checkpoint import load_policy
+    from cofact_server.model.cofact_pi05 import CofactPI05
     from cofact_server.model.counterfactual import prefix_with_counterfactual
     from cofact_server.model.key_maps import PRESETS
-    from cofact_server.model.cofact_pi05 import CofactPI05
 
     engine = CofactPI05(load_policy(args.ckpt, device="cpu", dtype=args.dtype))
     wire = libero_observation()

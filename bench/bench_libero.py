@@ -20,7 +20,6 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_serve import Server  # noqa: E402  (same directory)
-
 from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray  # noqa: E402
 
 

@@ -27,8 +27,8 @@ import torch
 
 from cofact_server.model import ccr
 from cofact_server.model.checkpoint import default_device, load_policy
-from cofact_server.model.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
 from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
 from cofact_server.model.params import CofactParams
 
 MODES = {

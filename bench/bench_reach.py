@@ -232,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="server torch threads")
     p.add_argument("--max-batch", type=int, default=32)
-    p.add_argument("--out", default="bench/results/reach", help="OUT/control_CONTROL/ and OUT/NAME/ hold the episode logs")
+    p.add_argument("--out", default="bench/results/reach",
+                   help="OUT/control_CONTROL/ and OUT/NAME/ hold the episode logs")
     p.add_argument("--name", default=None, help="the model's folder under --out (default: from --ckpt)")
     p.add_argument("--only", choices=["table", "sweeps"], default=None)
     p.add_argument("--probe-only", action="store_true", help="print the word-swap probes and stop")
@@ -254,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"control {args.control}: {probe_checkpoint(args.control, scenes=args.probe_scenes).line()}")
         return 0
     results: dict = {"checkpoint": args.ckpt, "server_args": args.server_arg, "episodes_per_cell": args.episodes,
-                     "device": args.device, "server_threads": args.threads, "seed": args.seed, "gamma": GAMMA, "beta": BETA,
+                     "device": args.device, "server_threads": args.threads, "seed": args.seed,
+                     "gamma": GAMMA, "beta": BETA,
                      "probe": vars(probe), "calibration": calibrate(args, root), "table": {}}
     calib = results["calibration"]
     if not calib["passed"]:

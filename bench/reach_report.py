@@ -175,7 +175,8 @@ def report() -> str:
     first = next(iter(models.values()))
     curves = {p.stem.removeprefix("probe_"): json.loads(p.read_text()) for p in sorted(DOCS.glob("probe_*.json"))}
     parts = [f"Measured on {first['device']} with {first['server_threads']} server thread(s), "
-             f"{first['episodes_per_cell']} episodes per cell, evaluation seed {first['seed']}; every intervention runs "
+             f"{first['episodes_per_cell']} episodes per cell, evaluation seed {first['seed']}; "
+             "every intervention runs "
              "the same episodes with the same per-request noise seeds, so each difference to `none` is paired "
              "(bootstrap over episodes; p from McNemar's exact test; **bold**: p < 0.05).",
              "### Calibration: the control\n\n" + calibration_md(first)]

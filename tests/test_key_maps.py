@@ -116,5 +116,5 @@ def test_metadata_lists_the_empty_cameras(tiny_engine):
                                     {"observation/image": "observation.images.image",
                                      "observation.images.wrist_image": None, "observation/state": "observation.state"})
     meta = PolicyWorker(tiny_engine, spec, CofactParams()).metadata()
-    assert meta["empty_images"] == ["observation.images.wrist_image"]
-    assert "observation/wrist_image" not in meta["observation_keys"]
+    assert meta.empty_images == ("observation.images.wrist_image",)
+    assert "observation/wrist_image" not in meta.to_wire()["observation_keys"]

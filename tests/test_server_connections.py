@@ -77,6 +77,17 @@ def test_stalled_peers_are_dropped_while_others_are_served(guarded, make_libero_
     assert b"\x88" in closed["idle_ws"][1] and b"\x03\xe9idle for 3 s" in closed["idle_ws"][1]  # close 1001
 
 
+def _connect_when_admitted(port: int, deadline_s: float) -> WebsocketPolicy:
+    end = time.monotonic() + deadline_s
+    while True:
+        try:
+            return WebsocketPolicy("127.0.0.1", port, api_key=KEY, connect_timeout_s=5)
+        except Exception:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.05)
+
+
 def test_connections_beyond_the_limit_get_503_until_one_leaves(guarded, make_libero_observation):
     holders = [raw_websocket(guarded.port) for _ in range(MAX_CONNECTIONS)]
     try:
@@ -86,8 +97,8 @@ def test_connections_beyond_the_limit_get_503_until_one_leaves(guarded, make_lib
         assert refused.value.response.status_code == 503
         assert b"too many connections (limit 6)" in refused.value.response.body
         holders.pop().close()
-        time.sleep(0.2)
-        with WebsocketPolicy("127.0.0.1", guarded.port, api_key=KEY, connect_timeout_s=5) as client:
+        client = _connect_when_admitted(guarded.port, deadline_s=10.0)  # the server notices the close in its own time
+        with client:
             assert client.infer(make_libero_observation())["actions"].shape == (10, 7)
     finally:
         for h in holders:

@@ -24,6 +24,26 @@ def test_unmodified_openpi_client_gets_actions(server, make_libero_observation):
     assert reply["cofact"]["mode"] == "opg" and reply["cofact"]["beta"] == pytest.approx(0.15)  # server defaults
 
 
+def test_metadata_is_the_typed_document_every_client_reads(server, make_libero_observation):
+    from cofact_client.metadata import MetadataError, ServerMetadata
+
+    meta = ServerMetadata.from_wire(WebsocketClientPolicy("127.0.0.1", server.port).get_server_metadata())
+    assert meta.image_keys == ("observation/image", "observation/wrist_image")
+    assert (meta.state_key, meta.prompt_key, meta.cofact_key) == ("observation/state", "prompt", "cofact")
+    assert (meta.action_dim, meta.chunk_size, meta.state_dim) == (7, 10, 8)
+    assert meta.defaults.mode == "opg" and meta.defaults.beta == pytest.approx(0.15)
+    assert set(meta.modes) == {"none", "opg", "cfg", "add", "sub"}
+    # a request built only from the document is served
+    obs = make_libero_observation()
+    request = {meta.image_keys[0]: obs["observation/image"], meta.image_keys[1]: obs["observation/wrist_image"],
+               meta.state_key: obs["observation/state"], meta.prompt_key: obs["prompt"], meta.cofact_key: {"mode": "none"}}
+    with WebsocketPolicy("127.0.0.1", server.port) as client:
+        assert client.infer(request)["actions"].shape == (meta.chunk_size, meta.action_dim)
+    with pytest.raises(MetadataError, match="missing image_keys"):
+        ServerMetadata.from_wire({k: v for k, v in meta.to_wire().items() if k != "image_keys"})
+    assert ServerMetadata.from_wire({**meta.to_wire(), "added_later": 1}).extra == {"added_later": 1}
+
+
 def test_wire_result_equals_in_process_result(server, tiny_engine, make_libero_observation, to_engine_observation):
     obs = make_libero_observation(seed=5)
     with WebsocketPolicy("127.0.0.1", server.port) as client:

@@ -7,8 +7,8 @@ so the whole eigen-solve for a batch is one call. Statistics are computed in flo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 

@@ -14,8 +14,14 @@ from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from cofact_server.model import key_maps
-from cofact_server.model.checkpoint import (PREPROCESSOR_FILE, CheckpointError, _read_config, build_empty_policy,
-                                      resolve_checkpoint, verify_weights)
+from cofact_server.model.checkpoint import (
+    PREPROCESSOR_FILE,
+    CheckpointError,
+    _read_config,
+    build_empty_policy,
+    resolve_checkpoint,
+    verify_weights,
+)
 from cofact_server.model.lerobot_policy import CofactPI05Config
 from cofact_server.model.prompt_tokenizer import TokenizerNotFound, resolve_tokenizer
 
@@ -64,7 +70,8 @@ def inspect_checkpoint(ckpt: str | None, key_map: str | None = None, tokenizer: 
         tok, tok_source = resolve_tokenizer(path, config, tokenizer)
     except TokenizerNotFound as exc:
         raise CheckpointError(str(exc)) from exc
-    tokenizer_line = f"tokenizer: {type(tok).__name__} from {tok_source} (prompts up to {config.tokenizer_max_length} tokens)"
+    tokenizer_line = (f"tokenizer: {type(tok).__name__} from {tok_source} "
+                      f"(prompts up to {config.tokenizer_max_length} tokens)")
     policy = build_empty_policy(config)
     n_tensors = len(verify_weights(policy, path / "model.safetensors"))
     used = sum(p.numel() for n, p in policy.named_parameters() if "lm_head" not in n)

@@ -18,9 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-
 import lerobot.policies.pi05  # noqa: F401  (registers the pi05 processor steps)
+import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
@@ -149,7 +148,8 @@ def build_empty_policy(config: PI05Config) -> PI05Policy:
 def _weights_header(weights_file: Path) -> dict[str, tuple[int, ...]]:
     """Tensor names and shapes from the safetensors header (nothing is read but the header)."""
     if not weights_file.is_file():
-        raise CheckpointError(f"{weights_file.parent}: model.safetensors is missing; refusing to run a randomly initialised model")
+        raise CheckpointError(f"{weights_file.parent}: model.safetensors is missing; "
+                              "refusing to run a randomly initialised model")
     try:
         with safe_open(str(weights_file), "pt") as f:
             return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}

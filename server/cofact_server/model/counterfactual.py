@@ -6,16 +6,15 @@ rows' K/V at the chosen layers, either inside that pass or on its KV cache after
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from transformers import DynamicCache
 
 from cofact_server.model import ccr
-
 
 # The paper's CCR footprint on pi0.5 (appendix table 5): layers 15 and 16 of an 18-layer backbone, and at most
 # 16 bias directions of head_dim 256. Smaller models get the same relative footprint (see the defaults below).
@@ -48,13 +47,13 @@ class CCRSettings:
         if not self.eps >= 0:
             raise ValueError(f"CCR eps must be >= 0, got {self.eps}")
 
-    def check_depth(self, depth: int) -> "CCRSettings":
+    def check_depth(self, depth: int) -> CCRSettings:
         bad = [layer for layer in self.layers if not 0 <= layer < depth]
         if bad:
             raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
         return self
 
-    def overridden(self, **values) -> "CCRSettings":
+    def overridden(self, **values) -> CCRSettings:
         """These settings with the given fields replaced; None leaves a field as it is (an unset server flag)."""
         return dataclasses.replace(self, **{k: v for k, v in values.items() if v is not None})
 

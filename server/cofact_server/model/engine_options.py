@@ -61,7 +61,7 @@ class EngineOptions:
             raise EngineOptionError(f"--row-buckets: expected positive integers, got {self.row_buckets!r}")
         object.__setattr__(self, "row_buckets", tuple(sorted(set(buckets))))
 
-    def check_device(self, device: torch.device) -> "EngineOptions":
+    def check_device(self, device: torch.device) -> EngineOptions:
         """These options, if the device can run them (CUDA graphs need CUDA)."""
         if self.cuda_graphs and device.type != "cuda":
             raise EngineOptionError(f"--cuda-graphs needs a CUDA device; this model runs on {device.type}")

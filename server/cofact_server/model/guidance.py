@@ -8,8 +8,8 @@ gamma = 0 returns the factual velocity for opg/add/sub (and gamma = 1 does for c
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 
@@ -127,8 +127,10 @@ def guided_velocity(v_cond: torch.Tensor, v_uncond: torch.Tensor, mode: torch.Te
     for m in GUIDANCE_MODES.values():
         if m.combine is not None:
             chosen = (mode == m.code)[:, None, None]
-            out = torch.where(chosen, m.combine(v_cond, v_uncond, gamma, action_dim, eps)[..., :action_dim].to(real.dtype), out)
+            combined = m.combine(v_cond, v_uncond, gamma, action_dim, eps)[..., :action_dim]
+            out = torch.where(chosen, combined.to(real.dtype), out)
     return torch.cat([out, v_cond[..., action_dim:]], dim=-1)
 
 
-MODE_NONE, MODE_OPG, MODE_CFG, MODE_ADD, MODE_SUB = (GUIDANCE_MODES[n].code for n in ("none", "opg", "cfg", "add", "sub"))
+MODE_NONE, MODE_OPG, MODE_CFG, MODE_ADD, MODE_SUB = (GUIDANCE_MODES[n].code
+                                                     for n in ("none", "opg", "cfg", "add", "sub"))

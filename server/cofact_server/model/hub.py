@@ -31,8 +31,13 @@ def snapshot(repo_id: str, revision: str | None = None, allow_patterns: list[str
              what: str = "checkpoint") -> Path:
     """The local snapshot directory of `repo_id` at `revision`, downloaded (with progress) unless cached."""
     from huggingface_hub import constants, snapshot_download
-    from huggingface_hub.errors import (GatedRepoError, HFValidationError, LocalEntryNotFoundError,
-                                        RepositoryNotFoundError, RevisionNotFoundError)
+    from huggingface_hub.errors import (
+        GatedRepoError,
+        HFValidationError,
+        LocalEntryNotFoundError,
+        RepositoryNotFoundError,
+        RevisionNotFoundError,
+    )
 
     at = f"{repo_id}@{revision}" if revision else repo_id
     try:

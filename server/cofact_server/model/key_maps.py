@@ -9,8 +9,8 @@ False, so no token attends to it). lerobot's own `empty_camera_N` features are a
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 STATE_FEATURE = "observation.state"
 EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -30,9 +31,16 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.model.counterfactual import (CCRRequest, CCRSettings, backbone_depth, backbone_head_dim,
-                                         default_ccr_layers, default_ccr_top_k, prefix_with_counterfactual,
-                                         select_rows)
+from cofact_server.model.counterfactual import (
+    CCRRequest,
+    CCRSettings,
+    backbone_depth,
+    backbone_head_dim,
+    default_ccr_layers,
+    default_ccr_top_k,
+    prefix_with_counterfactual,
+    select_rows,
+)
 from cofact_server.model.prompt_mask import task_token_mask
 
 GEMMA_FIELDS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")

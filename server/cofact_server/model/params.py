@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Any, Mapping
+from typing import Any
 
 from cofact_server.model import guidance
 
@@ -48,7 +49,7 @@ class CofactParams:
     def guides_actions(self) -> bool:
         return self.mode != "none"
 
-    def updated(self, overrides: Mapping[str, Any] | None) -> "CofactParams":
+    def updated(self, overrides: Mapping[str, Any] | None) -> CofactParams:
         """These parameters with the given fields replaced; unknown fields are an error."""
         if not overrides:
             return self

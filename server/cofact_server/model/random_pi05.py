@@ -32,7 +32,8 @@ from cofact_server.model.tiny import identity_quantile_stats
 from cofact_server.model.tokenizer import build_gemma_style_tokenizer, save_tokenizer
 
 # lerobot/pi05_base's cameras; LIBERO's state and action sizes.
-CAMERAS = ("observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb", "observation.images.right_wrist_0_rgb")
+CAMERAS = ("observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb",
+           "observation.images.right_wrist_0_rgb")
 STATE_DIM, ACTION_DIM = 8, 7
 SAFETENSORS_DTYPES = {torch.float32: "F32", torch.bfloat16: "BF16", torch.float16: "F16", torch.int64: "I64"}
 INIT_STD = 0.02  # transformers' initializer_range for Gemma and SigLIP
@@ -73,7 +74,8 @@ def write_random_safetensors(policy, path: Path, seed: int, progress=None) -> in
     header, offset = {}, 0
     for name, shape, dtype in entries:
         size = dtype.itemsize * int(torch.Size(shape).numel())
-        header[name] = {"dtype": SAFETENSORS_DTYPES[dtype], "shape": list(shape), "data_offsets": [offset, offset + size]}
+        header[name] = {"dtype": SAFETENSORS_DTYPES[dtype], "shape": list(shape),
+                        "data_offsets": [offset, offset + size]}
         offset += size
     header["__metadata__"] = {"format": "pt"}
     blob = json.dumps(header, separators=(",", ":")).encode()

@@ -76,7 +76,8 @@ def save_tokenizer(tokenizer: PreTrainedTokenizerFast, directory: Path) -> None:
 GEMMA_SPECIAL_TOKENS = ["<pad>", "<eos>", "<bos>", "<unk>", "<mask>"]
 BYTE_TOKENS = [f"<0x{i:02X}>" for i in range(256)]
 GEMMA_STYLE_CORPUS = [
-    "Task: pick up the black bowl between the plate and the ramekin and place it on the plate, State: 12 128 255 0;\nAction: ",
+    "Task: pick up the black bowl between the plate and the ramekin and place it on the plate, "
+    "State: 12 128 255 0;\nAction: ",
     "Task: open the top drawer and put the bowl inside., State: 3 44 200 17;\nAction: ",
     "Task: put the cream cheese in the bowl., State: 101 99 7;\nAction: ",
     "Task: turn on the stove, State: 64 32 16 8 4 2 1;\nAction: ",

@@ -9,25 +9,17 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
-import numpy as np
-
-from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.model.params import CofactParams
+from cofact_server.serving.backend import InferResult
+from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.schema import RequestError
 
 RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
-
-
-@dataclass
-class InferResult:
-    actions: np.ndarray
-    queue_s: float
-    compute_s: float
-    batch_size: int
 
 
 @dataclass
@@ -39,6 +31,8 @@ class _Pending:
 
 
 class DynamicBatcher:
+    """The in-process Backend (backend.py)."""
+
     def __init__(self, run_batch: RunBatch, max_batch: int = 16, max_wait_s: float = 0.005,
                  max_queue: int = 256, metrics: ServerMetrics | None = None):
         if max_batch < 1:
@@ -91,7 +85,7 @@ class DynamicBatcher:
         self.metrics.queued.set(self._queue.qsize())
         try:
             return await asyncio.wait_for(pending.future, timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise RequestError(f"no result within the request timeout of {timeout_s:.3g} s",
                                code="DEADLINE_EXCEEDED") from None
         finally:
@@ -114,7 +108,7 @@ class DynamicBatcher:
                 break
             try:
                 batch.append(await asyncio.wait_for(self._queue.get(), remaining))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
         return batch
 
@@ -130,7 +124,7 @@ class DynamicBatcher:
             try:
                 results = await loop.run_in_executor(self._executor, self.run_batch,
                                                      [p.observation for p in live], [p.params for p in live])
-            except Exception as exc:  # the worker isolates per-request failures; this is a worker bug
+            except Exception as exc:  # noqa: BLE001  (the worker isolates per-request failures; this is a worker bug)
                 results = [exc] * len(live)
             compute = time.perf_counter() - start
             self.metrics.compute_duration.observe(compute)
@@ -149,11 +143,11 @@ class DynamicBatcher:
         self._accepting = False
         try:
             await asyncio.wait_for(self._idle.wait(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
-    async def replica_status(self) -> dict[str, dict[str, Any]]:
-        return {}  # one process, no replicas
+    async def readiness(self) -> dict[str, Any]:
+        return {"queued": self.queued}  # one process, no replicas
 
     async def replica_metrics(self) -> dict[str, bytes]:
         return {}

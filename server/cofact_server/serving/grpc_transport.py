@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import logging
 import uuid
-from typing import Any, AsyncIterator
+from collections.abc import AsyncIterator
+from typing import Any
 
 import grpc
 
@@ -43,25 +44,23 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
 
     async def _check(self, context: grpc.aio.ServicerContext) -> None:
         headers = dict(context.invocation_metadata() or ())
-        if not self.service.authorized(headers.get("authorization")):
-            self.service.fail("grpc", "UNAUTHENTICATED")
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong api key")
+        try:
+            self.service.check_access(headers.get("authorization"), "grpc")
+        except RequestError as exc:
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
 
     async def _reply(self, request: policy_pb2.InferRequest, session: str | None = None) -> policy_pb2.InferResponse:
         """The response for one request, or a RequestError (counted in the metrics)."""
-        try:
+        with self.service.counted("grpc"):
             observation = request_to_observation(request)
-        except RequestError as exc:
-            self.service.fail("grpc", exc.code)
-            raise
         try:
-            reply = await self.service.infer(observation, "grpc", session)
+            reply = await self.service.infer(observation, "grpc", session)  # counts its own refusals
         except RequestError:
             raise
         except Exception as exc:  # a bug, not the caller's fault: log it, tell the caller only that it happened
             log.exception("gRPC request failed")
-            self.service.fail("grpc", "INTERNAL")
-            raise RequestError("internal error (logged by the server)", code="INTERNAL") from exc
+            with self.service.counted("grpc"):
+                raise RequestError("internal error (logged by the server)", code="INTERNAL") from exc
         timing = reply["server_timing"]
         return policy_pb2.InferResponse(
             actions=to_proto(reply["actions"]),
@@ -90,13 +89,14 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
                     yield policy_pb2.InferResponse(error=policy_pb2.Error(code=exc.code, message=str(exc)),
                                                    request_id=request.request_id)
         finally:
-            self.service.batcher.end_session(session)
+            self.service.end_session(session)
 
     async def GetMetadata(self, request, context):  # noqa: N802
         await self._check(context)
-        if not self.service.ready:
-            await context.abort(grpc.StatusCode.UNAVAILABLE, "the model is not ready yet")
-        meta = self.service.metadata
+        try:
+            meta = self.service.metadata_wire()
+        except RequestError as exc:
+            await context.abort(grpc.StatusCode.UNAVAILABLE, str(exc))
         d = meta["defaults"]
         return policy_pb2.Metadata(
             policy_type=meta["policy_type"], action_dim=meta["action_dim"], chunk_size=meta["chunk_size"],

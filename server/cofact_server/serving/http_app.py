@@ -27,28 +27,28 @@ def create_app(service: CofactService) -> FastAPI:
 
     @app.get("/readyz")
     async def readyz():
-        if service.ready:
-            replicas = await service.batcher.replica_status()
-            return {"status": "ready", "queued": service.batcher.queued, **({"replicas": replicas} if replicas else {})}
-        return JSONResponse({"status": "not ready"}, status_code=503)
+        body = await service.readiness()
+        return body if body is not None else JSONResponse({"status": "not ready"}, status_code=503)
 
-    def authorized(request: Request) -> bool:
-        return service.authorized(request.headers.get("authorization") or request.headers.get("x-api-key"))
+    def check_access(request: Request) -> None:
+        service.check_access(request.headers.get("authorization") or request.headers.get("x-api-key"), "http")
 
     @app.get("/metrics")
     async def metrics(request: Request):
-        if not service.metrics_public and not authorized(request):
-            service.fail("http", "UNAUTHENTICATED")
-            return PlainTextResponse("missing or wrong api key\n", status_code=401)
+        if not service.metrics_public:
+            try:
+                check_access(request)
+            except RequestError as exc:
+                return PlainTextResponse(f"{exc}\n", status_code=401)
         return Response(await service.metrics_text(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/v1/metadata")
     async def metadata(request: Request):
-        if not authorized(request):
-            return JSONResponse({"error": "missing or wrong api key"}, status_code=401)
-        if not service.ready:
-            return JSONResponse({"error": "the model is not ready yet"}, status_code=503)
-        return service.metadata
+        try:
+            check_access(request)
+            return service.metadata_wire()
+        except RequestError as exc:
+            return JSONResponse({"error": str(exc)}, status_code=401 if exc.code == "UNAUTHENTICATED" else 503)
 
     @app.websocket("/")
     async def websocket_policy(ws: WebSocket):
@@ -61,9 +61,10 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     """openpi's protocol: metadata frame, then one msgpack reply per msgpack request; an error
     is a text frame to this client only, and the session stays open. A session that sends nothing
     (or only part of a frame) for idle_timeout_s is closed with code 1001."""
-    if not service.authorized(ws.headers.get("authorization")):
-        service.fail("ws", "UNAUTHENTICATED")
-        await _deny(ws, 401, "UNAUTHENTICATED: missing or wrong api key")
+    try:
+        service.check_access(ws.headers.get("authorization"), "ws")
+    except RequestError as exc:
+        await _deny(ws, 401, f"{exc.code}: {exc}")
         return
     if not service.ready:
         await _deny(ws, 503, "UNAVAILABLE: the model is not ready yet")
@@ -71,7 +72,7 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     await ws.accept()
     session = uuid.uuid4().hex  # keeps this connection on one replica of a multi-replica backend
     try:
-        await ws.send_bytes(packb(service.metadata))
+        await ws.send_bytes(packb(service.metadata_wire()))
         idle_s = service.connections.idle_timeout_s
         while True:
             try:
@@ -89,7 +90,7 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     except (WebSocketDisconnect, RuntimeError):  # the client left; its pending result is dropped
         return
     finally:
-        service.batcher.end_session(session)
+        service.end_session(session)
 
 
 async def _deny(ws: WebSocket, status: int, text: str) -> None:
@@ -104,17 +105,14 @@ async def _answer(service: CofactService, message: dict, session: str) -> bytes 
     """The reply frame for one received frame: msgpack bytes, or an error text "<CODE>: <message>"."""
     data = message.get("bytes")
     try:
-        if data is None:
-            raise RequestError("expected a binary msgpack frame, got a text frame")
-        service.check_size(len(data))
-        try:
-            observation = unpackb(data)
-        except DecodeError as exc:
-            raise RequestError(str(exc)) from exc
-    except RequestError as exc:
-        service.fail("ws", exc.code)
-        return f"{exc.code}: {exc}"
-    try:
+        with service.counted("ws"):
+            if data is None:
+                raise RequestError("expected a binary msgpack frame, got a text frame")
+            service.check_size(len(data))
+            try:
+                observation = unpackb(data)
+            except DecodeError as exc:
+                raise RequestError(str(exc)) from exc
         return packb(await service.infer(observation, "ws", session))
     except RequestError as exc:  # counted by the service
         return f"{exc.code}: {exc}"

@@ -43,7 +43,7 @@ class LocalServer:
         except OSError:
             return False
 
-    def wait_ready(self, timeout_s: float = 300.0) -> "LocalServer":
+    def wait_ready(self, timeout_s: float = 300.0) -> LocalServer:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

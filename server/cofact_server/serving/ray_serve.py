@@ -15,18 +15,22 @@ cluster; what crosses the network to clients is still only msgpack and protobuf.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 import uuid
-from dataclasses import asdict
 from typing import Any
 
 import ray
 from ray import serve
 
-from cofact_server.serving.batcher import DynamicBatcher, InferResult
-from cofact_server.serving.metrics import ServerMetrics
+from cofact_client.metadata import ServerMetadata
 from cofact_server.model.params import CofactParams
-from cofact_server.serving.schema import RequestError
+from cofact_server.serving.backend import InferResult
+from cofact_server.serving.batcher import DynamicBatcher
+from cofact_server.serving.config import ServeConfig
+from cofact_server.serving.metrics import ServerMetrics
+from cofact_server.serving.schema import InputSpec, RequestError
+from cofact_server.serving.worker import build_worker
 
 BOARD_NAME, NAMESPACE = "cofact-metrics-board", "cofact"
 APP_NAME = "cofact"
@@ -49,9 +53,7 @@ class MetricsBoard:
 
 @serve.deployment(name="PolicyReplica")
 class PolicyReplica:
-    async def __init__(self, cfg) -> None:  # Serve runs it on the replica's event loop
-        from cofact_server.serving.server import build_worker
-
+    async def __init__(self, cfg: ServeConfig) -> None:  # Serve runs it on the replica's event loop
         self.worker = build_worker(cfg)
         self.metrics = ServerMetrics()
         self.replica_id = serve.get_replica_context().replica_id.unique_id
@@ -68,7 +70,7 @@ class PolicyReplica:
             self.board.post.remote(self.replica_id, True, self.metrics.render())
             await asyncio.sleep(1.0)
 
-    def describe(self) -> tuple[Any, dict[str, Any]]:
+    def describe(self) -> tuple[InputSpec, ServerMetadata]:
         return self.worker.spec, self.worker.metadata()
 
     @serve.multiplexed(max_num_models_per_replica=4096)
@@ -85,7 +87,7 @@ class PolicyReplica:
 
 
 class RayServeBackend:
-    """Stands where the local DynamicBatcher stands in CofactService."""
+    """The Backend (backend.py) whose model runs in Ray Serve replicas."""
 
     def __init__(self, handle, board, replicas: int, owns_cluster: bool):
         self.handle, self.board, self.replicas = handle, board, replicas
@@ -114,9 +116,10 @@ class RayServeBackend:
                     pin = self._sessions.setdefault(session, uuid.uuid4().hex)
                     handle = handle.options(multiplexed_model_id=pin)
                 try:
-                    out = await asyncio.wait_for(handle.infer.remote(features, asdict(params), timeout_s), timeout_s)
+                    out = await asyncio.wait_for(handle.infer.remote(features, dataclasses.asdict(params), timeout_s),
+                                                 timeout_s)
                     return InferResult(out["actions"], out["queue_s"], out["compute_s"], out["batch_size"])
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     raise RequestError(f"no result within the request timeout of {timeout_s:.3g} s",
                                        code="DEADLINE_EXCEEDED") from None
                 except RequestError:
@@ -146,11 +149,12 @@ class RayServeBackend:
         while self._inflight and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
 
-    async def replica_status(self) -> dict[str, dict[str, Any]]:
+    async def readiness(self) -> dict[str, Any]:
         snap = await self.board.snapshot.remote()
         now = time.time()
-        return {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2)}
-                for rid, s in snap.items()}
+        replicas = {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2)}
+                    for rid, s in snap.items()}
+        return {"queued": self.queued, "replicas": replicas}
 
     async def replica_metrics(self) -> dict[str, bytes]:
         snap = await self.board.snapshot.remote()
@@ -164,21 +168,23 @@ class RayServeBackend:
             ray.shutdown()
 
 
-def start_ray_backend(cfg) -> tuple[RayServeBackend, Any, dict[str, Any]]:
+def deploy(cfg: ServeConfig) -> tuple[RayServeBackend, InputSpec, ServerMetadata]:
     """Join (or start) Ray, deploy the replicas, wait until each has loaded and warmed its model."""
-    ray.init(address=cfg.ray_address, namespace=NAMESPACE, include_dashboard=False, log_to_driver=False,
+    r = cfg.ray
+    ray.init(address=r.address, namespace=NAMESPACE, include_dashboard=False, log_to_driver=False,
              ignore_reinit_error=True)
     board = MetricsBoard.options(name=BOARD_NAME, namespace=NAMESPACE, get_if_exists=True).remote()
-    options: dict[str, Any] = {"ray_actor_options": {"num_gpus": cfg.ray_num_gpus, "num_cpus": cfg.ray_num_cpus},
+    gpus = r.num_gpus_per_replica if r.num_gpus_per_replica is not None else float(str(cfg.device).startswith("cuda"))
+    options: dict[str, Any] = {"ray_actor_options": {"num_gpus": gpus, "num_cpus": r.num_cpus_per_replica},
                                "max_ongoing_requests": max(2 * cfg.max_batch, 8), "health_check_period_s": 2.0}
-    if cfg.ray_autoscale:
+    if r.autoscale:
         # Scale on requests waiting or running per replica: one full batch each is the target.
-        options["autoscaling_config"] = {"min_replicas": 1, "max_replicas": cfg.replicas,
+        options["autoscaling_config"] = {"min_replicas": 1, "max_replicas": r.replicas,
                                          "target_ongoing_requests": cfg.max_batch, "upscale_delay_s": 5,
                                          "downscale_delay_s": 60}
     else:
-        options["num_replicas"] = cfg.replicas
+        options["num_replicas"] = r.replicas
     handle = serve.run(PolicyReplica.options(**options).bind(cfg), name=APP_NAME, route_prefix=None)  # waits for all
     spec, metadata = handle.describe.remote().result(timeout_s=60)
-    metadata = {**metadata, "replicas": cfg.replicas, "backend": "ray-serve"}
-    return RayServeBackend(handle, board, cfg.replicas, owns_cluster=cfg.ray_address is None), spec, metadata
+    metadata = dataclasses.replace(metadata, extra={**metadata.extra, "replicas": r.replicas, "backend": "ray-serve"})
+    return RayServeBackend(handle, board, r.replicas, owns_cluster=r.address is None), spec, metadata

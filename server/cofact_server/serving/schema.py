@@ -6,8 +6,9 @@ request costs its sender an error and nobody else anything.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,7 @@ class InputSpec:
 
     @classmethod
     def for_checkpoint(cls, image_features: list[str], state_dim: int,
-                       wire_keys: Mapping[str, str | None] | None = None) -> "InputSpec":
+                       wire_keys: Mapping[str, str | None] | None = None) -> InputSpec:
         """From a key map (key_maps.py; None: a preset matching the checkpoint's cameras, else openpi's LIBERO
         keys onto its first cameras). Raises KeyMapError naming what does not fit."""
         mapping = wire_keys or key_maps.default_key_map(list(image_features))

@@ -1,58 +1,73 @@
-"""What every transport shares: auth, request checking, the batcher call, replies and metrics.
+"""What every transport shares: auth, request checking, the backend call, replies and metrics.
 
-Transports only translate between their wire format and `infer(observation dict) -> reply dict`.
+Transports only translate between their wire format and this service; they never see the backend,
+and every refusal is counted here (`counted`), once.
 """
 
 from __future__ import annotations
 
 import hmac
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
-from cofact_server.serving.batcher import DynamicBatcher
-from cofact_server.serving.metrics import ServerMetrics, merge_expositions
+from cofact_client.metadata import ServerMetadata
 from cofact_server.model.params import CofactParams
+from cofact_server.serving.backend import Backend, StartedBackend
+from cofact_server.serving.config import ConnectionLimits, Limits
+from cofact_server.serving.metrics import ServerMetrics, merge_expositions
 from cofact_server.serving.schema import InputSpec, RequestError, parse_request
 
 
-@dataclass
-class Limits:
-    max_message_bytes: int = 8 * 1024 * 1024
-    max_queue: int = 256
-    request_timeout_s: float = 30.0
-
-
-@dataclass(frozen=True)
-class ConnectionLimits:
-    handshake_timeout_s: float = 10.0  # accepted -> request head (websocket/HTTP) or HTTP/2 handshake (gRPC) done
-    idle_timeout_s: float = 300.0  # a websocket session, or a gRPC connection without calls, doing nothing
-    max_connections: int = 256  # concurrent websocket/HTTP connections; concurrent gRPC calls
-
-
 class CofactService:
-    def __init__(self, batcher: DynamicBatcher, spec: InputSpec, defaults: CofactParams,
-                 metadata: dict[str, Any], metrics: ServerMetrics, limits: Limits, api_key: str | None = None,
+    """Exists before the model does, so /healthz and /readyz answer while it loads; `attach` makes it ready."""
+
+    def __init__(self, defaults: CofactParams, metrics: ServerMetrics, limits: Limits, api_key: str | None = None,
                  connections: ConnectionLimits | None = None, metrics_public: bool = False):
-        self.batcher = batcher
-        self.spec = spec
         self.defaults = defaults
-        self.metadata = metadata
         self.metrics = metrics
         self.limits = limits
         self.api_key = api_key or None
         self.connections = connections or ConnectionLimits()
         self.metrics_public = metrics_public  # /metrics names the checkpoint: behind the api key by default
+        self._backend: Backend | None = None
+        self._spec: InputSpec | None = None
+        self._metadata: ServerMetadata | None = None
         self.ready = False
 
-    def authorized(self, presented: str | None) -> bool:
-        """With an api key set, `presented` must be "Api-Key <key>" (openpi's header) or the bare key."""
+    def attach(self, started: StartedBackend) -> None:
+        self._backend, self._spec, self._metadata = started.backend, started.spec, started.metadata
+        self.ready = True
+        self.metrics.ready.set(1)
+
+    @property
+    def metadata(self) -> ServerMetadata | None:
+        return self._metadata
+
+    def metadata_wire(self) -> dict[str, Any]:
+        if self._metadata is None:
+            raise RequestError("the model is not ready yet", code="UNAVAILABLE")
+        return self._metadata.to_wire()
+
+    @contextmanager
+    def counted(self, transport: str) -> Iterator[None]:
+        """Count a RequestError raised inside (a refused request) under its code, and let it through."""
+        try:
+            yield
+        except RequestError as exc:
+            self.metrics.request_failure.labels(transport, exc.code).inc()
+            raise
+
+    def check_access(self, presented: str | None, transport: str) -> None:
+        """With an api key set, `presented` must be "Api-Key <key>" (openpi's header) or the bare key;
+        else RequestError UNAUTHENTICATED (counted)."""
         if self.api_key is None:
-            return True
-        if not presented:
-            return False
-        token = presented.removeprefix("Api-Key ").strip()
-        return hmac.compare_digest(token.encode(), self.api_key.encode())
+            return
+        token = (presented or "").removeprefix("Api-Key ").strip()
+        if not presented or not hmac.compare_digest(token.encode(), self.api_key.encode()):
+            with self.counted(transport):
+                raise RequestError("missing or wrong api key", code="UNAUTHENTICATED")
 
     def check_size(self, n_bytes: int) -> None:
         if n_bytes > self.limits.max_message_bytes:
@@ -60,16 +75,13 @@ class CofactService:
                                code="RESOURCE_EXHAUSTED")
 
     async def infer(self, observation: Any, transport: str, session: str | None = None) -> dict[str, Any]:
-        """Serve one request: its reply, or a RequestError (already counted in the metrics)."""
+        """Serve one request: its reply, or a RequestError (counted)."""
         start = time.perf_counter()
-        try:
-            if not self.ready:
+        with self.counted(transport):
+            if not self.ready or self._backend is None:
                 raise RequestError("the model is not ready yet", code="UNAVAILABLE")
-            features, params = parse_request(self.spec, observation, self.defaults)
-            result = await self.batcher.submit(features, params, self.limits.request_timeout_s, session=session)
-        except RequestError as exc:
-            self.fail(transport, exc.code)
-            raise
+            features, params = parse_request(self._spec, observation, self.defaults)
+            result = await self._backend.submit(features, params, self.limits.request_timeout_s, session=session)
         total = time.perf_counter() - start
         self.metrics.request_success.labels(transport).inc()
         self.metrics.request_duration.labels(transport).observe(total)
@@ -80,13 +92,38 @@ class CofactService:
             "cofact": {"mode": params.mode, "gamma": params.gamma, "beta": params.beta, "seed": params.seed},
         }
 
+    def end_session(self, session: str) -> None:
+        if self._backend is not None:
+            self._backend.end_session(session)
+
+    async def readiness(self) -> dict[str, Any] | None:
+        """/readyz's body when ready, else None."""
+        if not self.ready or self._backend is None:
+            return None
+        body = await self._backend.readiness()
+        if not body.get("replicas"):
+            body.pop("replicas", None)
+        return {"status": "ready", **body}
+
+    @property
+    def inflight(self) -> int:
+        return self._backend.inflight if self._backend is not None else 0
+
+    async def drain(self, timeout_s: float) -> None:
+        """No new requests; those accepted get their answers (within timeout_s); then not ready."""
+        if self._backend is not None:
+            await self._backend.drain(timeout_s)
+        self.ready = False
+        self.metrics.ready.set(0)
+
+    async def close(self) -> None:
+        if self._backend is not None:
+            await self._backend.close()
+
     async def metrics_text(self) -> bytes:
         """This process's metrics plus, on a multi-replica backend, each replica's."""
         front = self.metrics.render()
-        replicas = await self.batcher.replica_metrics() if self.batcher is not None else {}
+        replicas = await self._backend.replica_metrics() if self._backend is not None else {}
         if not replicas:
             return front
         return merge_expositions(front, replicas)
-
-    def fail(self, transport: str, reason: str) -> None:
-        self.metrics.request_failure.labels(transport, reason).inc()

@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-from cofact_server.model.checkpoint import training_record
+from cofact_client.metadata import AppliedDefaults, ServerMetadata
+from cofact_server.model.checkpoint import load_policy, training_record
 from cofact_server.model.cofact_pi05 import CofactPI05
-from cofact_server.model.params import CofactParams
-from cofact_server.serving.schema import InputSpec
+from cofact_server.model.engine_options import EngineOptionError
+from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.model.params import MODE_CODES, CofactParams
+from cofact_server.serving.config import ServeConfig
+from cofact_server.serving.listeners import StartupError
+from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +45,7 @@ class PolicyWorker:
         """Run one request of each path (plain, counterfactual with CCR) so the first client pays nothing."""
         from cofact_server.model.demo import synthetic_observation
 
-        log.warning("warming up (one plain and one counterfactual + CCR request) ...")
+        log.info("warming up (one plain and one counterfactual + CCR request) ...")
         t0 = time.perf_counter()
         obs = synthetic_observation(self.engine, "warm up", 0)
         for feature in self.spec.empty_images:  # served empty: warm the path requests will take
@@ -48,24 +54,49 @@ class PolicyWorker:
                                          CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=0)])
         return time.perf_counter() - t0
 
-    def metadata(self) -> dict[str, Any]:
+    def metadata(self) -> ServerMetadata:
         cfg = self.engine.config
-        return {
-            "server": "cofact-serve",
-            "policy_type": cfg.type,
-            "checkpoint": str(self.engine.loaded.path),
-            "action_dim": self.engine.action_dim,
-            "chunk_size": cfg.chunk_size,
-            "state_dim": self.spec.state_dim,
-            "image_resolution": list(cfg.image_resolution),
-            "observation_keys": {**self.spec.wire_keys, "prompt": "task"},
-            "empty_images": list(self.spec.empty_images),
-            "action_space": getattr(cfg, "action_space", None),
-            "defaults": {"mode": self.defaults.mode, "gamma": self.defaults.gamma, "beta": self.defaults.beta},
-            "ccr": self.engine.ccr.describe(),  # layers, placement, top_k, eps, eps_mode, solver as applied
-            "modes": ["none", "opg", "cfg", "add", "sub"],
-            "device": str(self.engine.device),
-            "dtype": str(next(self.engine.policy.parameters()).dtype),
-            "trained_on": training_record(self.engine.loaded.path),
-        }
+        return ServerMetadata(
+            policy_type=cfg.type,
+            checkpoint=str(self.engine.loaded.path),
+            image_keys=tuple(self.spec.image_keys),
+            state_key=self.spec.state_key[0],
+            prompt_key=PROMPT_KEY,
+            cofact_key=COFACT_KEY,
+            action_dim=self.engine.action_dim,
+            chunk_size=cfg.chunk_size,
+            state_dim=self.spec.state_dim,
+            image_resolution=tuple(cfg.image_resolution),
+            defaults=AppliedDefaults(self.defaults.mode, self.defaults.gamma, self.defaults.beta),
+            modes=tuple(MODE_CODES),
+            image_features=dict(self.spec.image_keys),
+            empty_images=tuple(self.spec.empty_images),
+            action_space=getattr(cfg, "action_space", None),
+            ccr=self.engine.ccr.describe(),  # layers, placement, top_k, eps, eps_mode, solver as applied
+            device=str(self.engine.device),
+            dtype=str(next(self.engine.policy.parameters()).dtype),
+            trained_on=training_record(self.engine.loaded.path),
+        )
 
+
+def build_worker(cfg: ServeConfig) -> PolicyWorker:
+    """Load the checkpoint as the config says (torch threads, device, dtype, CCR overrides, key map)."""
+    import torch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, tokenizer=cfg.tokenizer)
+    try:
+        engine = CofactPI05(loaded, cfg.engine)
+    except EngineOptionError as exc:
+        raise StartupError(str(exc)) from exc
+    o = cfg.ccr
+    try:
+        engine.ccr = engine.ccr.overridden(placement=o.placement, eps_mode=o.eps_mode, eps=o.eps, top_k=o.top_k,
+                                           solver=o.solver, layers=o.layers).check_depth(engine.depth)
+    except ValueError as exc:
+        raise StartupError(f"--ccr-layers: {exc}") from exc
+    pc = loaded.policy.config
+    wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
+    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys)
+    return PolicyWorker(engine, spec, cfg.defaults)
