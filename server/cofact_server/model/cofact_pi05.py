@@ -46,6 +46,7 @@ from cofact_server.model.preparation import BatchPreparer, ModelInputs
 from cofact_server.model.vision_dtype import set_vision_dtype
 
 log = logging.getLogger(__name__)
+DEFAULT_OPTIONS = EngineOptions()
 
 
 @dataclass
@@ -73,7 +74,7 @@ class StepTimings:
 
 
 class CofactPI05:
-    def __init__(self, loaded: LoadedPolicy, options: EngineOptions = EngineOptions(), *,
+    def __init__(self, loaded: LoadedPolicy, options: EngineOptions = DEFAULT_OPTIONS, *,
                  ccr_settings: CCRSettings | None = None):
         self.loaded = loaded
         self.policy = loaded.policy
@@ -90,7 +91,8 @@ class CofactPI05:
                 ccr_settings = default_ccr_settings(self.model)
         self.ccr = ccr_settings.check_depth(self.depth)
         self.action_dim = self.config.output_features[ACTION].shape[0]
-        model_dtype = self.model.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype
+        backbone = self.model.paligemma_with_expert.paligemma.model.language_model
+        model_dtype = backbone.layers[0].self_attn.q_proj.weight.dtype
         self.vision_dtype = set_vision_dtype(self.model, options.vision_torch_dtype(self.device, model_dtype))
         self.preparer = BatchPreparer(loaded, self.device)
         self.euler = EulerRunner(ExpertStep(self.model, options.attention), self.action_dim, options)

@@ -92,8 +92,9 @@ class ExpertStep:
                                                   max_period=m.config.max_period, device=device).type(t.dtype)
             cond = F.silu(m.time_mlp_out(F.silu(m.time_mlp_in(emb))))  # [steps, width], as embed_suffix
             self._conditioning[steps] = [
-                StepConditioning([(_modulation(layer.input_layernorm, c), _modulation(layer.post_attention_layernorm, c))
-                                  for layer in self.layers], _modulation(self.expert.norm, c)[:2])
+                StepConditioning([(_modulation(layer.input_layernorm, c),
+                                   _modulation(layer.post_attention_layernorm, c)) for layer in self.layers],
+                                 _modulation(self.expert.norm, c)[:2])
                 for c in cond[:, None, :].unbind(0)]
         return self._conditioning[steps]
 

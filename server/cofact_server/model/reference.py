@@ -41,7 +41,8 @@ def reference_prepare(engine, observations: Sequence[Mapping[str, Any]]) -> Mode
     images, image_masks = engine.policy._preprocess_images(processed)  # noqa: SLF001
     tokens = processed[OBS_LANGUAGE_TOKENS]
     task_masks = task_token_mask(engine.loaded.tokenizer, processed["task"], tokens.shape[1], expected_ids=tokens)
-    return ModelInputs(images, image_masks, tokens, processed[OBS_LANGUAGE_ATTENTION_MASK], task_masks.to(tokens.device))
+    return ModelInputs(images, image_masks, tokens, processed[OBS_LANGUAGE_ATTENTION_MASK],
+                       task_masks.to(tokens.device))
 
 
 @torch.no_grad()
