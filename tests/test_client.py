@@ -8,13 +8,13 @@ import pytest
 from openpi_client import msgpack_numpy
 
 from cofact_client import codec
-from cofact_client.action_chunks import ActionChunkExecutor
+from cofact_client.runtime import ChunkBroker
 from cofact_client.errors import InvalidRequestError, OverloadedError, error_from_text
 
 
 def test_client_imports_no_torch_and_no_lerobot():
     code = ("import sys, cofact_client, cofact_client.websocket_policy, cofact_client.grpc_policy, "
-            "cofact_client.action_chunks, cofact_client.codec; "
+            "cofact_client.runtime, cofact_client.cli, cofact_client.codec; "
             "bad = [m for m in ('torch', 'lerobot', 'transformers') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -47,7 +47,7 @@ def test_error_frames_map_to_exceptions():
     assert "prompt: missing" in str(error_from_text("INVALID_ARGUMENT: prompt: missing"))
 
 
-def test_chunk_executor_replans_every_k_actions_against_the_server(server, make_libero_observation):
+def test_chunk_broker_replans_every_k_actions_against_the_server(server, make_libero_observation):
     from cofact_client.websocket_policy import WebsocketPolicy
 
     with WebsocketPolicy("127.0.0.1", server.port) as policy:
@@ -63,8 +63,8 @@ def test_chunk_executor_replans_every_k_actions_against_the_server(server, make_
             def close(self):
                 """The wrapped policy is closed by the with-block."""
 
-        executor = ActionChunkExecutor(Counting(), replan_steps=5, mode="none", seed=1)
-        actions = [executor.act(make_libero_observation()) for _ in range(12)]
+        broker = ChunkBroker(Counting(), replan_steps=5, cofact={"mode": "none", "seed": 1})
+        actions = [broker.infer(make_libero_observation())["actions"] for _ in range(12)]
         assert len(calls) == 3 and calls[0] == {"mode": "none", "seed": 1}
         assert all(a.shape == (7,) for a in actions)
         first = policy.infer(make_libero_observation(), mode="none", seed=1)["actions"]

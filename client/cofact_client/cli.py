@@ -1,41 +1,50 @@
-"""`cofact-client`: the client-side commands. Each subcommand imports its heavy dependencies
-(robosuite, the robot SDKs) only when it runs."""
+"""`cofact-client`: the client-side commands. Each subcommand is an entry point in the
+"cofact_client.subcommands" group naming a function that adds its subparser (and sets `run`); only
+the subcommand being run is loaded, so this module imports no simulator and no robot SDK."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+from importlib.metadata import EntryPoint, entry_points
 
-from cofact_client.tls import add_tls_arguments
+GROUP = "cofact_client.subcommands"
+
+
+def subcommands() -> dict[str, EntryPoint]:
+    """Every installed subcommand by name (a package adds one with an entry point in GROUP)."""
+    return {ep.name: ep for ep in sorted(entry_points(group=GROUP), key=lambda ep: ep.name)}
+
+
+def requested_command(argv: list[str]) -> str | None:
+    """The subcommand named on the command line, found without loading any of them."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--log-level")
+    pre.add_argument("command", nargs="?")
+    known, _ = pre.parse_known_args(argv)
+    return known.command
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser for this command line: the requested subcommand in full, the others by name only."""
+    parser = argparse.ArgumentParser(prog="cofact-client", description=__doc__)
+    parser.add_argument("--log-level", default="WARNING")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    wanted = requested_command(argv)
+    for name, ep in subcommands().items():
+        if name == wanted:
+            ep.load()(sub)
+        else:  # a placeholder: its own --help loads it
+            sub.add_parser(name, help=f"see `cofact-client {name} --help` ({ep.value.split(':')[0]})")
+    return parser
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="cofact-client", description=__doc__)
-    parser.add_argument("--log-level", default="WARNING")
-    sub = parser.add_subparsers(dest="command", required=True)
-    libero = sub.add_parser("libero", help="evaluate on LIBERO (robosuite, headless)")
-    from cofact_sim import libero_cli  # argument definitions only; the simulator loads in run()
-
-    libero_cli.add_arguments(libero)
-    reach = sub.add_parser("reach", help="evaluate in the confounded 2-D reaching world")
-    from cofact_sim import reach_cli
-
-    reach_cli.add_arguments(reach)
-    piper = sub.add_parser("piper", help="drive an AgileX PiPer with two RealSense cameras")
-    from cofact_piper import piper_cli
-
-    piper_cli.add_arguments(piper)
-    for subcommand in (libero, reach, piper):  # every subcommand reaches the server the same way
-        add_tls_arguments(subcommand)
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper())
-    if args.command == "libero":
-        sys.exit(libero_cli.run(args))
-    if args.command == "reach":
-        sys.exit(reach_cli.run(args))
-    if args.command == "piper":
-        sys.exit(piper_cli.run(args))
+    sys.exit(args.run(args))
 
 
 if __name__ == "__main__":

@@ -1,44 +1,122 @@
-"""Argument handling shared by the cofact-client subcommands."""
+"""Argument handling shared by the cofact-client subcommands: the flags every client takes (connection,
+intervention parameters, chunking, output and resume, episode pools), connecting from them, reading the
+server's metadata, and checking the parameters against it."""
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
-from typing import Any
+from typing import Any, Mapping
+
+from cofact_client.metadata import MetadataError, ServerMetadata
+
+PARAMETERS = ("mode", "gamma", "beta")
+SECRET_FLAGS = ("--api-key",)
 
 
-def cofact_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The CofactVLA parameters given on the command line (the server's defaults for the rest)."""
-    return {k: getattr(args, k) for k in ("mode", "gamma", "beta") if getattr(args, k, None) is not None}
+# ------------------------------------------------------------------ the flags
+def add_connection_arguments(p: argparse.ArgumentParser, wait_s: float = 60.0) -> None:
+    from cofact_client.tls import add_tls_arguments
+
+    p.add_argument("--host", default="127.0.0.1", help="policy server host")
+    p.add_argument("--port", type=int, default=None, help="server port (default 8000 for ws, 50051 for grpc)")
+    p.add_argument("--transport", default="ws", choices=["ws", "grpc"], help="websocket (openpi protocol) or gRPC")
+    p.add_argument("--api-key", default=None, help="the server's api key, if it has one (never written to disk)")
+    p.add_argument("--wait-s", type=float, default=wait_s, help="how long to wait for the server at start")
+    add_tls_arguments(p)
+
+
+def add_intervention_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", default=None, help="CofactVLA mode (default: the server's)")
+    p.add_argument("--gamma", type=float, default=None, help="guidance scale (default: the server's)")
+    p.add_argument("--beta", type=float, default=None, help="CCR strength (default: the server's)")
+
+
+def add_chunking_arguments(p: argparse.ArgumentParser, simulated_delay: bool = True) -> None:
+    p.add_argument("--replan-steps", type=int, default=5, help="actions executed from each chunk (openpi: 5)")
+    if simulated_delay:
+        p.add_argument("--simulated-delay-steps", type=int, default=0, metavar="D",
+                       help="simulate inference that takes D steps: the current chunk runs D more steps while the "
+                       "next is computed, which then starts at its action D (chunks need replan + 2D actions)")
+
+
+def add_output_arguments(p: argparse.ArgumentParser, default_out: str) -> None:
+    p.add_argument("--out", default=default_out, help="episode log, summary.json and plot go here; a rerun with "
+                   "the same settings resumes, one with other settings is refused")
+    p.add_argument("--retry-errors", action="store_true", help="on resume, run again the episodes that ended "
+                   "in an error (a failed policy call or environment)")
+
+
+def add_pool_arguments(p: argparse.ArgumentParser, workers_help: str, episodes_help: str = "episodes per condition",
+                       seed_help: str = "scene and request seed") -> None:
+    p.add_argument("--episodes", type=int, default=50, help=episodes_help)
+    p.add_argument("--workers", type=int, default=1, help=workers_help)
+    p.add_argument("--seed", type=int, default=7, help=seed_help)
+    p.add_argument("--ray", action="store_true", help="run episodes as Ray tasks (--workers: most in flight; "
+                   "default: the cluster's CPUs)")
+    p.add_argument("--ray-address", default=None, help='Ray cluster to join ("auto" for a running one); '
+                   "default: start a local instance")
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """--help with each option's default, except where there is none to show (None, False, [])."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (action.default in (None, False, [], argparse.SUPPRESS) or "%(default)" in text
+                or not action.option_strings):
+            return text
+        return f"{text} (default: %(default)s)".strip()
+
+
+# ------------------------------------------------------------------ connecting and the server's metadata
+def connect_from_args(args: argparse.Namespace, **kwargs: Any):
+    """A connected policy as the command line asks (raises PolicyError, or ValueError for a bad TLS flag)."""
+    from cofact_client import connect
+    from cofact_client.tls import tls_from_args
+
+    return connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s,
+                   tls=tls_from_args(args), **kwargs)
 
 
 def connect_or_report(args: argparse.Namespace, prog: str):
     """A connected policy, or None after printing why the server could not be reached."""
-    from cofact_client import PolicyError, connect
-    from cofact_client.tls import tls_from_args
+    from cofact_client import PolicyError
 
     try:
-        tls = tls_from_args(args)
+        return connect_from_args(args)
     except ValueError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
-        return None
-    try:
-        return connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s,
-                       tls=tls)
     except PolicyError as exc:
         print(f"{prog}: cannot reach the policy server: {exc}", file=sys.stderr)
+    return None
+
+
+def metadata_or_report(policy, prog: str) -> ServerMetadata | None:
+    """The server's typed metadata, or None after printing one line that says what it lacks."""
+    try:
+        return ServerMetadata.from_wire(policy.get_server_metadata())
+    except MetadataError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
         return None
 
 
-PARAMETERS = ("mode", "gamma", "beta")
+def _wire(meta: ServerMetadata | Mapping[str, Any]) -> Mapping[str, Any]:
+    return meta.to_wire() if isinstance(meta, ServerMetadata) else meta
 
 
-def check_params_against_metadata(cofact: dict[str, Any], meta: dict[str, Any]) -> str | None:
+# ------------------------------------------------------------------ the intervention parameters
+def cofact_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The CofactVLA parameters given on the command line (the server's defaults for the rest)."""
+    return {k: getattr(args, k) for k in PARAMETERS if getattr(args, k, None) is not None}
+
+
+def check_params_against_metadata(cofact: dict[str, Any], meta: ServerMetadata | Mapping[str, Any]) -> str | None:
     """Why the server would refuse these CofactVLA parameters (None when it would take them), judged from
     its metadata before any episode runs: the mode must be one of its "modes", gamma and beta finite
     non-negative numbers, inside its "parameter_ranges" ({"gamma": [lo, hi], ...}) where it publishes them."""
-    import math
-
+    meta = _wire(meta)
     modes = meta.get("modes")
     if "mode" in cofact and modes is not None and cofact["mode"] not in modes:
         return f"--mode {cofact['mode']!r} is not a mode this server has; expected one of {', '.join(modes)}"
@@ -54,13 +132,14 @@ def check_params_against_metadata(cofact: dict[str, Any], meta: dict[str, Any]) 
     return None
 
 
-def applied_defaults(cofact: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
+def applied_defaults(cofact: dict[str, Any], meta: ServerMetadata | Mapping[str, Any]) -> dict[str, Any]:
     """The parameters the server will apply: the command line's, else the server's published defaults."""
-    defaults = meta.get("defaults") or {}
+    defaults = _wire(meta).get("defaults") or {}
     return {k: cofact.get(k, defaults.get(k)) for k in PARAMETERS}
 
 
-def params_or_report(args: argparse.Namespace, meta: dict[str, Any], prog: str) -> dict[str, Any] | None:
+def params_or_report(args: argparse.Namespace, meta: ServerMetadata | Mapping[str, Any],
+                     prog: str) -> dict[str, Any] | None:
     """The command line's CofactVLA parameters when the server's metadata says it takes them; otherwise
     None after printing one line that says why (the caller exits 2 before running any episode)."""
     cofact = cofact_overrides(args)
@@ -71,9 +150,18 @@ def params_or_report(args: argparse.Namespace, meta: dict[str, Any], prog: str) 
     return cofact
 
 
-SECRET_FLAGS = ("--api-key",)
+def chunking_problem(args: argparse.Namespace, meta: ServerMetadata) -> str | None:
+    """Why --replan-steps/--simulated-delay-steps do not fit the server's chunks (None when they do)."""
+    k, d = args.replan_steps, getattr(args, "simulated_delay_steps", 0)
+    if k < 1 or d < 0:
+        return f"--replan-steps {k} must be >= 1 and --simulated-delay-steps {d} >= 0"
+    if d and k + 2 * d > meta.chunk_size:
+        return (f"--replan-steps {k} with --simulated-delay-steps {d} needs chunks of {k + 2 * d} actions; this "
+                f"server's have {meta.chunk_size}")
+    return None
 
 
+# ------------------------------------------------------------------ what is written to disk
 def recordable_run(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
     """The command line as it may be written to disk (run.json): secrets are left out of both the
     parsed options and the argv."""
@@ -93,14 +181,3 @@ def recordable_run(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         else:
             clean.append(token)
     return {"argv": clean, "config": config}
-
-
-class DefaultsHelpFormatter(argparse.HelpFormatter):
-    """--help with each option's default, except where there is none to show (None, False, [])."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        if (action.default in (None, False, [], argparse.SUPPRESS) or "%(default)" in text
-                or not action.option_strings):
-            return text
-        return f"{text} (default: %(default)s)".strip()

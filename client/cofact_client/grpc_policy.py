@@ -73,6 +73,10 @@ class GrpcPolicy:
     def metadata(self) -> dict[str, Any]:
         return self._metadata
 
+    def get_server_metadata(self) -> dict[str, Any]:
+        """The metadata document as sent (openpi's name); ServerMetadata.from_wire() reads it."""
+        return self._metadata
+
     @staticmethod
     def request(obs: dict[str, Any], request_id: str = "") -> policy_pb2.InferRequest:
         cofact = obs.get("cofact") or {}

@@ -17,4 +17,7 @@ class Policy(Protocol):
     def metadata(self) -> dict[str, Any]:
         """What the server said about its policy when the session opened."""
 
+    def get_server_metadata(self) -> dict[str, Any]:
+        """The same document (openpi's name for it); cofact_client.metadata.ServerMetadata.from_wire() types it."""
+
     def close(self) -> None: ...

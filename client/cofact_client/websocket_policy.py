@@ -53,6 +53,10 @@ class WebsocketPolicy:
     def metadata(self) -> dict[str, Any]:
         return self._metadata
 
+    def get_server_metadata(self) -> dict[str, Any]:
+        """The metadata document as sent (openpi's name); ServerMetadata.from_wire() reads it."""
+        return self._metadata
+
     def _connect(self) -> None:
         """Connect, waiting for the server with exponential backoff up to connect_timeout_s."""
         deadline = time.monotonic() + self._connect_timeout_s

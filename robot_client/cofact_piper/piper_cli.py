@@ -13,14 +13,20 @@ from pathlib import Path
 import numpy as np
 
 
+def add_subcommand(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("piper", help="drive an AgileX PiPer with two RealSense cameras", description=__doc__)
+    add_arguments(p)
+    p.set_defaults(run=run)
+    return p
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cofact_client import cli_args
+
     p.add_argument("--task", default=None, help="I, II, III, IV or A-1 .. A-9 (see --list-tasks)")
     p.add_argument("--instruction", default=None, help="free-text instruction instead of a task id")
     p.add_argument("--list-tasks", action="store_true")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=None)
-    p.add_argument("--transport", default="ws", choices=["ws", "grpc"])
-    p.add_argument("--api-key", default=None)
+    cli_args.add_connection_arguments(p, wait_s=30.0)
     p.add_argument("--can", default="can0", help="CAN interface of the arm")
     p.add_argument("--virtual-can", action="store_true",
                    help="talk to the arm over python-can's virtual bus (something else must play the arm there)")
@@ -32,13 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-playback", nargs=2, default=None, metavar=("TOP.npz", "WRIST.npz"),
                    help="play recorded frames instead of live cameras")
     p.add_argument("--hz", type=float, default=10.0)
-    p.add_argument("--replan-steps", type=int, default=5)
+    cli_args.add_chunking_arguments(p, simulated_delay=False)  # a robot's delay is real
     p.add_argument("--max-steps", type=int, default=600)
     p.add_argument("--action-space", default=None, choices=["joint", "eef"],
                    help="what the checkpoint's actions mean (default: the server's metadata, else joint)")
-    p.add_argument("--mode", default=None)
-    p.add_argument("--gamma", type=float, default=None)
-    p.add_argument("--beta", type=float, default=None)
+    cli_args.add_intervention_arguments(p)
     p.add_argument("--max-joint-speed", type=float, default=0.5, help="rad/s")
     p.add_argument("--max-gripper-speed", type=float, default=0.05, help="m/s")
     p.add_argument("--enable-timeout-s", type=float, default=5.0)
@@ -46,7 +50,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="run everything, send no motion command")
     p.add_argument("--estop-key", default=None, help="a key that, typed + Enter, sends the emergency stop")
     p.add_argument("--record", default=None, help="write steps.jsonl and report.json here")
-    p.add_argument("--wait-s", type=float, default=30.0, help="how long to wait for the server at start")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,38 +97,46 @@ def _cameras(args: argparse.Namespace):
     return open_cameras(args.top_camera, args.wrist_camera)
 
 
+def unsupported(meta, action_space: str | None) -> str | None:
+    """Why this client cannot drive the server's checkpoint (None when it can)."""
+    if (action_space or meta.action_space or "joint") != "joint":
+        return ("only the joint action space is driven by this client; the eef space needs an inverse-kinematics "
+                "step the PiPer SDK does not provide")
+    if meta.action_dim < 7:
+        return f"the checkpoint's actions have {meta.action_dim} dims; joint control needs 6 joints + gripper"
+    if len(meta.image_keys) != 2:
+        return (f"the server wants {len(meta.image_keys)} camera images ({', '.join(meta.image_keys)}); the PiPer "
+                "client sends two (top, wrist)")
+    return None
+
+
 def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
-    from cofact_client.cli_args import cofact_overrides, connect_or_report
+    from cofact_client.cli_args import cofact_overrides, connect_or_report, metadata_or_report
     from cofact_piper.arm import ArmError
     from cofact_piper.cameras import CameraError
     from cofact_piper.control_loop import ControlLoop, LoopConfig
     from cofact_piper.safety import SafetyFilter, SafetyLimits
     from cofact_piper.tasks import HOME_POSE
 
-    policy = connect_or_report(args, "cofact-client piper")
+    prog = "cofact-client piper"
+    policy = connect_or_report(args, prog)
     if policy is None:
         arm.close()
         return 2
-    meta = policy.metadata
-    action_space = args.action_space or meta.get("action_space") or "joint"
-    if action_space != "joint":
-        print("cofact-client piper: only the joint action space is driven by this client; the eef space needs "
-              "an inverse-kinematics step the PiPer SDK does not provide", file=sys.stderr)
+    meta = metadata_or_report(policy, prog)
+    problem = None if meta is None else unsupported(meta, args.action_space)
+    if meta is None or problem:
+        if problem:
+            print(f"{prog}: {problem}", file=sys.stderr)
+        arm.close()
+        policy.close()
         return 2
-    if meta.get("action_dim", 7) < 7:
-        print(f"cofact-client piper: the checkpoint's actions have {meta.get('action_dim')} dims; "
-              "joint control needs 6 joints + gripper", file=sys.stderr)
-        return 2
-    keys = {v: k for k, v in meta.get("observation_keys", {}).items()}
+    top_key, wrist_key = meta.image_keys
     cfg = LoopConfig(
         instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
-        dry_run=args.dry_run, image_size=int(meta.get("image_resolution", [224])[0]),
-        state_dim=int(meta.get("state_dim", 7)),
+        dry_run=args.dry_run, image_size=int(meta.image_resolution[0]), state_dim=meta.state_dim,
+        wire_keys={"top": top_key, "wrist": wrist_key, "state": meta.state_key, "prompt": meta.prompt_key},
         cofact=cofact_overrides(args))
-    if keys:  # wire keys: the server's first two cameras and its state
-        images = [w for w in meta["observation_keys"] if w not in ("prompt",) and "state" not in w]
-        cfg.wire_keys = {"top": images[0], "wrist": images[1], "state": keys.get("observation.state",
-                                                                                  "observation/state")}
     try:
         top, wrist = _cameras(args)
     except CameraError as exc:

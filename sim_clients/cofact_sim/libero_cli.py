@@ -9,40 +9,42 @@ import time
 from pathlib import Path
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cofact_client.cli_args import DefaultsHelpFormatter
+def add_subcommand(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("libero", help="evaluate on LIBERO (robosuite, headless)", description=__doc__)
+    add_arguments(p)
+    p.set_defaults(run=run)
+    return p
 
-    p.formatter_class = DefaultsHelpFormatter
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cofact_client import cli_args
+
+    p.formatter_class = cli_args.DefaultsHelpFormatter
     p.add_argument("--suite", default="goal", help="spatial, object, goal, 10 or 90; openpi's names (libero_goal, "
                    "...) and LIBERO-Pro's (libero_goal_swap, ...) too")
     p.add_argument("--pro", default=None, metavar="FAMILIES",
                    help="LIBERO-Pro variants of the suite, each its own condition: comma-separated families "
                    "(lan, object, swap, task, with_mug, with_milk, with_yellow_book, ...) or all")
-    p.add_argument("--host", default="127.0.0.1", help="policy server host")
-    p.add_argument("--port", type=int, default=None, help="server port (default 8000 for ws, 50051 for grpc)")
-    p.add_argument("--transport", default="ws", choices=["ws", "grpc"], help="websocket (openpi protocol) or gRPC")
-    p.add_argument("--api-key", default=None, help="the server's api key, if it has one (never written to disk)")
     p.add_argument("--tasks", default="all", help='task ids, e.g. "0,3,5" or "0-4", or "all"')
-    p.add_argument("--episodes", type=int, default=50, help="episodes per task (the benchmark has 50 initial states)")
-    p.add_argument("--workers", type=int, default=1, help="parallel environment processes, each its own connection")
-    p.add_argument("--mode", default=None, help="CofactVLA mode (default: the server's)")
-    p.add_argument("--gamma", type=float, default=None, help="guidance scale (default: the server's)")
-    p.add_argument("--beta", type=float, default=None, help="CCR strength (default: the server's)")
-    p.add_argument("--replan-steps", type=int, default=5, help="actions executed from each chunk (openpi: 5)")
-    p.add_argument("--seed", type=int, default=7, help="environment, global NumPy and perturbation seed (openpi: 7)")
     p.add_argument("--max-steps", type=int, default=None, help="per-episode step limit (default: the suite's)")
     p.add_argument("--perturb", action="append", default=[], metavar="CATEGORY[:SEVERITY]",
                    help="camera, robot, language, light, background, noise, layout, or all (repeatable)")
     p.add_argument("--video-dir", default=None, help="write an MP4 per episode here")
-    p.add_argument("--out", default="out/libero", help="episode log, summary.json and plot go here; a rerun "
-                   "with the same settings resumes, one with other settings is refused")
-    p.add_argument("--retry-errors", action="store_true", help="on resume, run again the episodes that ended "
-                   "in an error (a failed policy call or environment)")
-    p.add_argument("--wait-s", type=float, default=60.0, help="how long to wait for the server at start")
-    p.add_argument("--ray", action="store_true", help="run episodes as Ray tasks (--workers: most in flight; "
-                   "default: the cluster's CPUs)")
-    p.add_argument("--ray-address", default=None, help='Ray cluster to join ("auto" for a running one); '
-                   "default: start a local instance")
+    cli_args.add_pool_arguments(p, "parallel environment processes, each its own connection",
+                                "episodes per task (the benchmark has 50 initial states)",
+                                "environment, global NumPy and perturbation seed (openpi: 7)")
+    cli_args.add_connection_arguments(p)
+    cli_args.add_intervention_arguments(p)
+    cli_args.add_chunking_arguments(p)
+    cli_args.add_output_arguments(p, "out/libero")
+
+
+def wire_keys(meta) -> dict:
+    """RunConfig's wire keys from the server's metadata; a ValueError when LIBERO's two cameras cannot feed it."""
+    if not 1 <= len(meta.image_keys) <= 2:
+        raise ValueError(f"the server wants {len(meta.image_keys)} camera images ({', '.join(meta.image_keys)}); "
+                         "LIBERO has two (agent view, wrist)")
+    return {"image_keys": tuple(meta.image_keys), "state_key": meta.state_key, "prompt_key": meta.prompt_key}
 
 
 def parse_tasks(text: str, n_tasks: int) -> list[int]:
@@ -101,7 +103,15 @@ def run(args: argparse.Namespace) -> int:
     prog = "cofact-client libero"
     from tqdm import tqdm
 
-    from cofact_client.cli_args import applied_defaults, connect_or_report, params_or_report, recordable_run
+    from cofact_client.cli_args import (
+        chunking_problem,
+        connect_or_report,
+        metadata_or_report,
+        params_or_report,
+        recordable_run,
+    )
+    from cofact_client.tls import tls_from_args
+    from cofact_sim.evaluation import run_settings
     from cofact_sim.episode_log import EpisodeLog, SettingsMismatch, all_errors, summary_table, write_summary
     from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray
     from cofact_sim.libero_setup import RenderBackendError, check_render_backend
@@ -115,16 +125,25 @@ def run(args: argparse.Namespace) -> int:
     probe = connect_or_report(args, prog)  # fail early and clearly when nothing listens
     if probe is None:
         return 2
-    server_meta = probe.metadata
+    meta = metadata_or_report(probe, prog)
     probe.close()
-    cofact = params_or_report(args, server_meta, prog)  # a mode the server lacks fails here, not per episode
+    if meta is None:
+        return 2
+    cofact = params_or_report(args, meta, prog)  # a mode the server lacks fails here, not per episode
     if cofact is None:
+        return 2
+    try:
+        if problem := chunking_problem(args, meta):
+            raise ValueError(problem)
+        keys, tls = wire_keys(meta), tls_from_args(args)
+    except ValueError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     cfg = RunConfig(suite=suite, host=args.host, port=args.port, transport=args.transport,
                     api_key=args.api_key, replan_steps=args.replan_steps, seed=args.seed, max_steps=args.max_steps,
-                    cofact=cofact, video_dir=args.video_dir, connect_timeout_s=args.wait_s)
-    settings = {"suite": suite, "checkpoint": server_meta.get("checkpoint"), **applied_defaults(cofact, server_meta),
-                "max_steps": cfg.step_limit, "replan_steps": args.replan_steps, "seed": args.seed}
+                    cofact=cofact, video_dir=args.video_dir, connect_timeout_s=args.wait_s,
+                    delay_steps=args.simulated_delay_steps, tls=tls, **keys)
+    settings = run_settings(args, meta, cofact, {"suite": suite, "max_steps": cfg.step_limit})
     try:
         log = EpisodeLog(Path(args.out), settings)
     except SettingsMismatch as exc:
@@ -136,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = [EpisodeJob(t, e, spec, family) for spec, family in conditions for t in task_ids
             for e in range(args.episodes)]
     todo = [j for j in jobs if (j.condition, j.task_id, j.episode) not in done]
-    (Path(args.out) / "run.json").write_text(json.dumps({**recordable_run(args, sys.argv[1:]), "server": server_meta},
+    (Path(args.out) / "run.json").write_text(json.dumps({**recordable_run(args, sys.argv[1:]), "server": meta.to_wire()},
                                                         indent=2, default=str))
     where = "Ray" if args.ray else f"{args.workers} worker(s)"
     print(f"LIBERO-{args.suite}: {len(jobs)} episodes ({len(task_ids)} tasks x {args.episodes} x "
@@ -175,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     records = log.latest(wanted)
-    summary = write_summary(Path(args.out), records, f"LIBERO-{suite}", server_meta.get("checkpoint"))
+    summary = write_summary(Path(args.out), records, f"LIBERO-{suite}", meta.checkpoint)
     print(summary_table(summary))
     print(f"wrote {log.path}, {Path(args.out) / 'summary.json'} and {Path(args.out) / 'success_per_task.png'} "
           f"({time.perf_counter() - t0:.0f} s)")

@@ -4,24 +4,17 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
-import time
 import traceback
-from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
+from cofact_client.runtime import ChunkBroker, Runtime
 from cofact_sim import libero_env as le
-from cofact_sim.perturbations import (
-    PerturbationSpec,
-    apply_to_image,
-    apply_to_prompt,
-    apply_to_scene,
-    episode_rng,
-)
+from cofact_sim.episodes import error_record, run_recorded
+from cofact_sim.libero_environment import LiberoEnvironment
+from cofact_sim.perturbations import PerturbationSpec
 
 UNPERTURBED = "none"
 PRO_CONDITION_PREFIX = "pro:"
@@ -41,6 +34,12 @@ class RunConfig:
     video_dir: str | None = None
     connect_timeout_s: float = 60.0
     recv_timeout_s: float = 60.0
+    delay_steps: int = 0  # simulated inference delay, in steps (the runtime's ChunkBroker)
+    tls: Any = None  # a cofact_client.tls.ClientTLS, or None
+    # wire keys from the server's metadata: the agent view's, then the wrist camera's (openpi's by default)
+    image_keys: tuple[str, ...] = ("observation/image", "observation/wrist_image")
+    state_key: str = "observation/state"
+    prompt_key: str = "prompt"
 
     @property
     def step_limit(self) -> int:
@@ -64,79 +63,31 @@ class EpisodeJob:
 Progress = Callable[[EpisodeJob, int, int], None]  # (job, steps taken, step limit)
 
 
-class _Timed:
-    """Wraps sim.render to measure the time spent rendering cameras inside env.step."""
-
-    def __init__(self, fn: Callable):
-        self.fn, self.seconds = fn, 0.0
-
-    def __call__(self, *args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return self.fn(*args, **kwargs)
-        finally:
-            self.seconds += time.perf_counter() - t0
-
-
 def run_episode(env, task: le.LiberoTask, job: EpisodeJob, policy, cfg: RunConfig,
                 progress: Progress | None = None) -> dict[str, Any]:
-    """One episode with openpi's conventions; returns its log record (status success/failure/error).
-    The record's mode/gamma/beta are those the server applied (its replies' "cofact" map); `progress`
-    hears the step count at each policy call."""
-    t_start = time.perf_counter()
+    """One episode with openpi's conventions on the client runtime; returns its log record (status
+    success/failure/error). The record's mode/gamma/beta are those the server applied (its replies'
+    "cofact" map); `progress` hears the step count at each policy call."""
     spec = job.perturbation
-    rng = episode_rng(cfg.seed, job.task_id, job.episode, spec) if spec else None
-    prompt = apply_to_prompt(task.instruction, spec, rng) if spec else task.instruction
+    environment = LiberoEnvironment(env, task, job.episode, spec, cfg.seed, cfg.image_keys, cfg.state_key,
+                                    cfg.prompt_key, keep_frames=bool(cfg.video_dir))
+    broker = ChunkBroker(policy, cfg.replan_steps, cofact=cfg.cofact, delay_steps=cfg.delay_steps,
+                         on_request=(lambda step: progress(job, step, cfg.step_limit)) if progress else None)
     record: dict[str, Any] = {
         "suite": cfg.suite, "pro": job.pro, "task_id": job.task_id, "task": task.instruction,
         "episode": job.episode, "condition": job.condition, "perturbation": spec.category if spec else None,
-        "severity": spec.severity if spec else None, "prompt": prompt, "seed": cfg.seed,
+        "severity": spec.severity if spec else None, "prompt": environment.prompt, "seed": cfg.seed,
         "requested": dict(cfg.cofact), "mode": None, "gamma": None, "beta": None,
     }
-    env.reset()
-    obs = env.set_init_state(task.init_states[job.episode % len(task.init_states)])
-    if spec:
-        apply_to_scene(env, spec, rng)
-    render = _Timed(env.env.sim.render)
-    env.env.sim.render = render
-    plan: deque = deque()
-    frames: list[tuple[np.ndarray, np.ndarray]] = []
-    policy_s, steps, done, status, error = 0.0, 0, False, "failure", None
-    try:
-        for t in range(cfg.step_limit + le.NUM_WAIT_STEPS):
-            if t < le.NUM_WAIT_STEPS:  # let objects settle, as openpi does
-                obs, _, done, _ = env.step(le.WAIT_ACTION)
-                continue
-            agent, wrist = le.camera_images(obs)
-            if spec:
-                agent, wrist = apply_to_image(agent, spec, rng), apply_to_image(wrist, spec, rng)
-            if cfg.video_dir:
-                frames.append((agent, wrist))
-            if not plan:
-                if progress:
-                    progress(job, steps, cfg.step_limit)
-                t0 = time.perf_counter()
-                reply = policy.infer(le.policy_observation(agent, wrist, le.robot_state(obs), prompt), **cfg.cofact)
-                policy_s += time.perf_counter() - t0
-                plan.extend(np.asarray(reply["actions"])[: cfg.replan_steps])
-                if record["mode"] is None:
-                    record.update({k: (reply.get("cofact") or {}).get(k) for k in ("mode", "gamma", "beta")})
-            obs, _, done, _ = env.step(plan.popleft().tolist())
-            steps += 1
-            if done:
-                status = "success"
-                break
-    except Exception as exc:  # noqa: BLE001  (the policy call failed after the client's retries)
-        status, error = "error", f"{type(exc).__name__}: {exc}"
-    wall = time.perf_counter() - t_start
-    record.update(status=status, success=status == "success", steps=steps, wall_s=wall, policy_s=policy_s,
-                  render_s=render.seconds, error=error)
-    if cfg.video_dir and frames:
+    run_recorded(Runtime(environment, broker, cfg.step_limit), broker, record)
+    record["policy_s"] = broker.infer_s
+    if cfg.video_dir and environment.frames:
         from cofact_sim.video import annotate, write_mp4
 
         name = f"{cfg.suite}_task{job.task_id:02d}_ep{job.episode:03d}_{job.condition.replace(':', '-')}.mp4"
-        outcome = f"{status} after {steps} steps" + (f" ({error})" if error else "")
-        write_mp4(Path(cfg.video_dir) / name, annotate(frames, prompt, outcome))
+        outcome = f"{record['status']} after {record['steps']} steps" + (f" ({record['error']})" if record["error"]
+                                                                          else "")
+        write_mp4(Path(cfg.video_dir) / name, annotate(environment.frames, environment.prompt, outcome))
         record["video"] = str(Path(cfg.video_dir) / name)
     return record
 
@@ -151,7 +102,7 @@ class EpisodeWorker:
         self.cfg, self.progress = cfg, progress
         self._suites: dict[str | None, list[le.LiberoTask]] = {}
         self.policy = connect(cfg.host, cfg.port, cfg.transport, api_key=cfg.api_key,
-                              connect_timeout_s=cfg.connect_timeout_s, recv_timeout_s=cfg.recv_timeout_s)
+                              connect_timeout_s=cfg.connect_timeout_s, recv_timeout_s=cfg.recv_timeout_s, tls=cfg.tls)
         self._env, self._env_task = None, None
 
     def task(self, job: EpisodeJob) -> le.LiberoTask:
@@ -193,8 +144,7 @@ def _run_in_worker(job: EpisodeJob) -> dict[str, Any]:
     try:
         return _worker.run(job)
     except Exception:  # an environment failure: report it, keep the pool alive
-        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "pro": job.pro,
-                "status": "error", "success": False, "error": traceback.format_exc(limit=3)}
+        return error_record(job.condition, job.task_id, job.episode, traceback.format_exc(limit=3), pro=job.pro)
 
 
 def run_jobs(cfg: RunConfig, jobs: list[EpisodeJob], workers: int, on_record: Callable[[dict], None],
@@ -255,9 +205,8 @@ def run_jobs_on_ray(cfg: RunConfig, jobs: list[EpisodeJob], max_in_flight: int |
     """Episodes as Ray tasks across the cluster, each its own environment and connection."""
     from cofact_sim.ray_tasks import run_on_ray
 
-    def error_record(job_args: tuple, error: str) -> dict[str, Any]:
+    def failed(job_args: tuple, error: str) -> dict[str, Any]:
         job = job_args[1]
-        return {"task_id": job.task_id, "episode": job.episode, "condition": job.condition, "pro": job.pro,
-                "status": "error", "success": False, "error": error}
+        return error_record(job.condition, job.task_id, job.episode, error, pro=job.pro)
 
-    run_on_ray(_episode_as_ray_task, [(cfg, job) for job in jobs], max_in_flight, on_record, error_record, address)
+    run_on_ray(_episode_as_ray_task, [(cfg, job) for job in jobs], max_in_flight, on_record, failed, address)

@@ -1,0 +1,40 @@
+"""One recorded episode: an environment run on the client runtime, its outcome written into its log
+record. Also the one place error records are built, for an episode that raised and for one whose
+worker failed before it could say anything (a crashed process, a Ray task out of retries)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from cofact_client.runtime import ChunkBroker, Runtime
+
+PARAMETERS = ("mode", "gamma", "beta")
+
+
+def error_text(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def error_record(condition: str, task_id: int, episode: int, error: str, **fields: Any) -> dict[str, Any]:
+    """The log record of an episode that could not run (the rate counts it as a failure)."""
+    return {"condition": condition, "task_id": task_id, "episode": episode, **fields, "status": "error",
+            "success": False, "steps": 0, "error": error}
+
+
+def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) -> dict[str, Any]:
+    """Run one episode and add its outcome to `record`: status success/failure/error, steps, wall time, the
+    error, the parameters the server applied (its replies' "cofact" map; the record's own where none came
+    back) and the environment's own fields."""
+    t0 = time.perf_counter()
+    error = None
+    try:
+        status = "success" if runtime.run_episode().success else "failure"
+    except Exception as exc:  # noqa: BLE001  (the policy call failed after the client's retries)
+        status, error = "error", error_text(exc)
+    applied = (broker.last_reply or {}).get("cofact") or {}
+    record.update({k: applied.get(k, record.get(k)) for k in PARAMETERS})
+    record.update(status=status, success=status == "success", steps=runtime.steps, wall_s=time.perf_counter() - t0,
+                  error=error)
+    record.update(runtime.environment.record())
+    return record

@@ -1,0 +1,119 @@
+"""The confounded reaching world as a simulator client: one ReachEnvironment per episode, observed as
+the server's metadata says (the top-down image on every image key, resized with padding to the
+checkpoint's resolution; the gripper position, zero-padded, as the state). The first two action
+dimensions are the gripper's move. Episodes run to the step limit; success is judged at the end.
+Splits are the summary's conditions."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from cofact_client.metadata import ServerMetadata
+from cofact_sim import reach_world as rw
+from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
+
+
+def world_for(meta: dict[str, Any], args: argparse.Namespace) -> rw.WorldConfig:
+    """The checkpoint's training world (from the server's metadata) with the command line's overrides."""
+    settings = rw.world_settings((meta.get("trained_on") or {}).get("world"))
+    flags = {"n_objects": args.n_objects, "confounder": args.confounder, "salience": args.salience,
+             "image_size": args.image_size, "action_space": args.action_space, "n_colours": args.n_colours,
+             "layout": args.layout,
+             "colour_only": None if args.colour_and_shape is None else not args.colour_and_shape}
+    settings.update({k: v for k, v in flags.items() if v is not None})
+    return rw.WorldConfig(**settings)
+
+
+def request_seed(seed: int, split: str, episode: int, step: int) -> int:
+    """The noise seed of one request, from the episode and step alone: every intervention evaluated on an
+    episode meets the same scene and the same noise at the same step, so their differences are paired."""
+    return int(np.random.SeedSequence([seed, rw.SPLITS.index(split), episode, step]).generate_state(1)[0])
+
+
+class ReachEnvironment(SimulatorEnvironment):
+    name = "reach"
+    help = "evaluate in the confounded 2-D reaching world"
+    default_out = "out/reach"
+
+    @classmethod
+    def add_arguments(cls, p: argparse.ArgumentParser) -> None:
+        p.add_argument("--split", action="append", default=None, choices=[s for s in rw.SPLITS if s != "train"],
+                       help="evaluation split (repeatable; default: conflict)")
+        # The world: by default the one the checkpoint was trained on (its metadata's "trained_on"), else
+        # WorldConfig's defaults; each flag overrides one setting.
+        p.add_argument("--n-objects", type=int, default=None)
+        p.add_argument("--confounder", default=None, choices=rw.CONFOUNDERS)
+        p.add_argument("--salience", type=float, default=None)
+        p.add_argument("--image-size", type=int, default=None)
+        p.add_argument("--action-space", default=None, choices=rw.ACTION_SPACES)
+        p.add_argument("--n-colours", type=int, default=None)
+        p.add_argument("--layout", default=None, choices=rw.LAYOUTS)
+        p.add_argument("--colour-and-shape", action="store_true", default=None,
+                       help='instructions like "move to the red square"')
+
+    @classmethod
+    def prepare(cls, args: argparse.Namespace, meta: ServerMetadata) -> rw.WorldConfig:
+        return world_for({"trained_on": meta.trained_on}, args)
+
+    @classmethod
+    def settings(cls, world: rw.WorldConfig) -> dict[str, Any]:
+        return {"world": asdict(world)}
+
+    @classmethod
+    def episodes(cls, args: argparse.Namespace, world: rw.WorldConfig) -> list[EpisodeSpec]:
+        return [EpisodeSpec(split, 0, e) for split in args.split or ["conflict"] for e in range(args.episodes)]
+
+    @classmethod
+    def title(cls, world: rw.WorldConfig) -> str:
+        return f"reach ({world.confounder} confounder)"
+
+    def __init__(self, world: rw.WorldConfig, spec: EpisodeSpec, meta: ServerMetadata, seed: int):
+        super().__init__(world, spec, meta, seed)
+        self.world = world
+        self.reset()
+
+    def reset(self) -> None:
+        rng = np.random.default_rng([self.seed, ("aligned", "conflict", "ood", "paraphrase").index(self.spec.condition),
+                                     self.spec.episode])
+        self.scene = rw.sample_scene(self.world, self.spec.condition, rng)
+
+    @property
+    def max_steps(self) -> int:
+        return self.world.max_steps
+
+    @property
+    def prompt(self) -> str:
+        return self.scene.instruction
+
+    def request_kwargs(self, step: int) -> dict[str, Any]:
+        return {"seed": request_seed(self.seed, self.spec.condition, self.spec.episode, step)}
+
+    def observation(self) -> dict[str, Any]:
+        from cofact_client.image_tools import resize_with_pad
+
+        size = int(self.meta.image_resolution[0])
+        image = resize_with_pad(rw.render(self.scene, self.world), size, size)
+        state = np.zeros(self.meta.state_dim, np.float32)
+        state[:2] = self.scene.gripper
+        return {**{k: image for k in self.meta.image_keys}, self.meta.state_key: state,
+                self.meta.prompt_key: self.scene.instruction}
+
+    def apply_action(self, action: np.ndarray | None) -> None:
+        rw.step(self.scene, action, self.world)
+
+    def done(self) -> bool:
+        return self.scene.steps >= self.world.max_steps
+
+    def success(self) -> bool:
+        return rw.success(self.scene, self.world)
+
+    def record(self) -> dict[str, Any]:
+        scene, world = self.scene, self.world
+        return {"target_is_dominant": scene.target == scene.dominant,
+                "final_distance": float(np.linalg.norm(scene.gripper - scene.target_object.position)),
+                "ended_on_dominant": bool(np.linalg.norm(scene.gripper - scene.objects[scene.dominant].position)
+                                          <= world.success_radius)}
