@@ -19,7 +19,6 @@ from cofact_piper.arm import JOINT_LIMITS
 from cofact_piper.cameras import RecordedCamera
 from cofact_piper.control_loop import ControlLoop, LoopConfig
 from cofact_piper.fake_piper import FakePiper
-from cofact_piper.piper_arm import PiperArm
 from cofact_piper.safety import SafetyFilter, SafetyLimits
 
 
@@ -93,67 +92,115 @@ def test_sigint_stops_motion_and_holds_without_depowering(server, channel, recor
     assert fake.disable_count == 0 and not fake.estopped
 
 
-def enabled_arm(channel):
-    arm = PiperArm(channel, virtual=True)
-    arm.connect()
-    arm.enable(5.0)
-    return arm
+class ClockedArm:
+    """An arm in the loop's own (fake) time: it goes where it is commanded, and its feedback is stamped with
+    the fake clock unless paused. Every target it receives is kept as (time, joints)."""
+
+    def __init__(self, clock):
+        self.clock, self.joints, self.gripper = clock, np.array([0.0, 0.5, -0.5, 0.0, 0.0, 0.0]), 0.0
+        self.joint_targets: list[tuple[float, np.ndarray]] = []
+        self.paused_at: float | None = None
+
+    def pause_feedback(self, paused: bool) -> None:
+        self.paused_at = self.clock() if paused else None
+
+    def state(self):
+        from cofact_piper.arm import ArmState
+
+        stamp = self.paused_at if self.paused_at is not None else self.clock()
+        return ArmState(self.joints.copy(), self.gripper, stamp, ok=True, enabled=True, error_code=0)
+
+    def command(self, joints, gripper):
+        self.joints, self.gripper = np.asarray(joints, dtype=np.float64).copy(), float(gripper)
+        self.joint_targets.append((self.clock(), self.joints.copy()))
+
+    def hold(self):
+        self.command(self.joints, self.gripper)
+
+    def connect(self):
+        """Nothing to open."""
+
+    def enable(self, timeout_s):
+        """Always enabled."""
+
+    def emergency_stop(self):
+        raise AssertionError("no test here stops the arm")
+
+    def close(self):
+        """Nothing to release."""
 
 
-def make_loop(arm, server_port, **cfg):
+class FakeTime:
+    """The loop's clock and sleep: sleeping advances the clock at once. The request in flight is waited for
+    first, so the server answers within the tick it was asked in; `at(t, fn)` runs fn once the clock passes t."""
+
+    def __init__(self):
+        self.t, self.loop, self._events = 1000.0, None, []
+        self.start = self.t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def at(self, t: float, fn) -> None:
+        self._events.append((self.start + t, fn))
+
+    def sleep(self, dt: float) -> None:
+        assert self.loop.broker.wait_idle(10)
+        self.t += dt
+        for event in [e for e in self._events if e[0] <= self.t]:
+            self._events.remove(event)
+            event[1]()
+
+
+def make_loop(server_port, connect_timeout_s=2.0, **cfg):
     from cofact_client.websocket_policy import WebsocketPolicy
 
-    policy = WebsocketPolicy("127.0.0.1", server_port, connect_timeout_s=2.0, recv_timeout_s=5.0)
+    time_ = FakeTime()
+    arm = ClockedArm(time_)
+    policy = WebsocketPolicy("127.0.0.1", server_port, connect_timeout_s=connect_timeout_s, recv_timeout_s=5.0)
     frames = np.random.default_rng(1).integers(0, 256, (2, 240, 320, 3), dtype=np.uint8)
-    return ControlLoop(arm, RecordedCamera(frames), RecordedCamera(frames), policy,
+    loop = ControlLoop(arm, RecordedCamera(frames), RecordedCamera(frames), policy,
                        LoopConfig(instruction="pick the red cube into the yellow plate", state_dim=8, **cfg),
-                       SafetyFilter()), policy
+                       SafetyFilter(), clock=time_, sleep=time_.sleep)
+    time_.loop = loop
+    return loop, arm, time_, policy
 
 
-def test_watchdog_holds_when_the_server_dies(tmp_path, launch_server, channel):
+def test_watchdog_holds_when_the_server_dies(tmp_path, launch_server):
     srv = launch_server(tmp_path)
-    with FakePiper(channel) as fake:
-        arm = enabled_arm(channel)
-        loop, policy = make_loop(arm, srv.port, max_steps=60, action_deadline_s=0.6)
-        worker = threading.Thread(target=loop.run)
-        worker.start()
-        time.sleep(2.0)
+    # connect_timeout_s: once the server is gone, each retry gives up at once
+    loop, arm, time_, policy = make_loop(srv.port, connect_timeout_s=0.05, max_steps=40, action_deadline_s=0.6)
+    killed = []
+
+    def kill():
         assert loop.report.chunks >= 2
         srv.stop(signal.SIGKILL)
-        killed = time.monotonic()
-        time.sleep(2.0)
-        # held within the action deadline plus one control period, then nothing more was sent
-        recent = [t for t, _ in fake.joint_targets if t > killed]
-        assert not recent or max(recent) <= killed + 0.6 + 0.2
-        np.testing.assert_allclose(fake.joint_targets[-1][1], fake.joints, atol=0.02)
-        loop.stop_requested.set()
-        worker.join(10)
-        policy.close()
-        arm.close()
-    assert loop.report.held_for_stale_actions > 0
+        killed.append(time_())
+
+    time_.at(2.0, kill)
+    report = loop.run()
+    policy.close()
+    assert killed and report.steps == 40
+    # held within the action deadline plus one control period, then nothing more was sent
+    recent = [t for t, _ in arm.joint_targets if t > killed[0]]
+    assert recent and max(recent) <= killed[0] + 0.6 + 0.1 + 1e-9
+    np.testing.assert_allclose(arm.joint_targets[-1][1], arm.joints, atol=0.02)
+    assert report.held_for_stale_actions > 0 and report.policy_errors > 0
 
 
-def test_stale_feedback_stops_commands_until_fresh_again(server, channel):
-    with FakePiper(channel) as fake:
-        arm = enabled_arm(channel)
-        loop, policy = make_loop(arm, server.port, max_steps=80)
-        worker = threading.Thread(target=loop.run)
-        worker.start()
-        time.sleep(1.5)
-        fake.pause_feedback(True)
-        paused = time.monotonic()
-        time.sleep(1.5)
-        during = [t for t, _ in fake.joint_targets if paused + 0.25 + 0.15 < t]
-        fake.pause_feedback(False)
-        time.sleep(1.5)
-        resumed = [t for t, _ in fake.joint_targets if t > paused + 1.6]
-        loop.stop_requested.set()
-        worker.join(10)
-        policy.close()
-        arm.close()
+def test_stale_feedback_stops_commands_until_fresh_again(server):
+    loop, arm, time_, policy = make_loop(server.port, max_steps=45)
+    time_.at(1.5, lambda: arm.pause_feedback(True))
+    time_.at(3.0, lambda: arm.pause_feedback(False))
+    report = loop.run()
+    policy.close()
+    paused, resumed = time_.start + 1.5, time_.start + 3.0
+    during = [t for t, _ in arm.joint_targets if paused + 0.25 + 0.15 < t < resumed]
+    after = [t for t, _ in arm.joint_targets if t > resumed]
+    assert [t for t, _ in arm.joint_targets if t < paused]  # commands before the pause
     assert not during  # nothing sent on stale feedback
-    assert resumed  # commands resume once feedback is fresh
-    assert loop.report.held_for_stale_feedback > 0
+    assert after  # commands resume once feedback is fresh
+    assert report.held_for_stale_feedback >= 10
 
 
 def test_piper_client_imports_no_torch_and_no_lerobot():
@@ -213,15 +260,13 @@ def test_waiting_for_the_server_is_said_at_the_default_level(tmp_path):
     assert grpc_done.returncode == 2 and f"waiting for the policy server at 127.0.0.1:{port}" in grpc_done.stderr
 
 
-def test_stale_actions_are_counted_apart_from_the_wait_for_the_first_chunk(server, channel):
-    with FakePiper(channel) as fake:
-        arm = enabled_arm(channel)
-        loop, policy = make_loop(arm, server.port, max_steps=60)
-        report = loop.run()
-        policy.close()
-        arm.close()
+def test_stale_actions_are_counted_apart_from_the_wait_for_the_first_chunk(server):
+    loop, arm, _, policy = make_loop(server.port, max_steps=60)
+    report = loop.run()
+    policy.close()
     assert report.waiting_for_first_chunk >= 1 and report.chunks >= 1
     # every tick is accounted for exactly once
     assert (report.commands_sent + report.waiting_for_first_chunk + report.held_for_stale_actions
-            + report.held_for_stale_feedback) == report.steps
-    assert len(fake.joint_targets) >= report.commands_sent  # plus the holds
+            + report.held_for_stale_feedback) == report.steps == 60
+    assert len(arm.joint_targets) >= report.commands_sent  # plus the holds
+    assert report.missed_deadlines == 0  # in fake time no tick is late

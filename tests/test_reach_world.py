@@ -176,3 +176,28 @@ def test_a_world_flag_that_does_not_fit_is_a_clear_error(server, tmp_path):
     done = subprocess.run(reach_cmd(server, tmp_path / "bad", "--n-objects", "9"), capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 2 and "n_objects must be in" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_the_reach_observation_follows_the_servers_typed_metadata():
+    from cofact_client.metadata import AppliedDefaults, ServerMetadata
+    from cofact_sim.reach_env import ReachEnvironment
+    from cofact_sim.simulator import EpisodeSpec
+
+    # key names a guess by "state" in the name would get wrong
+    meta = ServerMetadata(policy_type="pi05", checkpoint="x", image_keys=("cam/top", "cam/statecam"),
+                          state_key="robot/proprio", prompt_key="instruction", cofact_key="cofact", action_dim=2,
+                          chunk_size=10, state_dim=4, image_resolution=(48, 48),
+                          defaults=AppliedDefaults("opg", 2.0, 0.15), modes=("none", "opg"))
+    env = ReachEnvironment(rw.WorldConfig(), EpisodeSpec("conflict", 0, 3), meta, seed=7)
+    obs = env.observation()
+    assert set(obs) == {"cam/top", "cam/statecam", "robot/proprio", "instruction"}
+    assert obs["cam/top"].shape == (48, 48, 3) and obs["robot/proprio"].shape == (4,)
+    np.testing.assert_allclose(obs["robot/proprio"][:2], env.scene.gripper)
+    assert obs["instruction"] == env.prompt == env.scene.instruction
+    assert env.request_kwargs(5)["seed"] == rw_request_seed(7, "conflict", 3, 5)
+
+
+def rw_request_seed(*args):
+    from cofact_sim.reach_cli import request_seed
+
+    return request_seed(*args)
