@@ -8,8 +8,8 @@ import pytest
 from openpi_client import msgpack_numpy
 
 from cofact_client import codec
-from cofact_client.runtime import ChunkBroker
 from cofact_client.errors import InvalidRequestError, OverloadedError, error_from_text
+from cofact_client.runtime import ChunkBroker
 
 
 def test_client_imports_no_torch_and_no_lerobot():

@@ -120,7 +120,8 @@ def test_language_paraphrases_deterministically_and_only_for_language():
     spec = PerturbationSpec("language", 1.0)
     outs = {apply_to_prompt(text, spec, episode_rng(7, 0, e, spec)) for e in range(8)}
     assert text not in outs and len(outs) > 1
-    assert apply_to_prompt(text, spec, episode_rng(7, 0, 3, spec)) == apply_to_prompt(text, spec, episode_rng(7, 0, 3, spec))
+    again = [apply_to_prompt(text, spec, episode_rng(7, 0, 3, spec)) for _ in range(2)]
+    assert again[0] == again[1]
     cam = PerturbationSpec("camera", 1.0)
     assert apply_to_prompt(text, cam, episode_rng(7, 0, 0, cam)) == text
 
@@ -281,7 +282,8 @@ def test_glfw_on_a_headless_machine_is_one_line(tmp_path):
 
 def test_openpi_suite_names_are_aliases_and_an_unknown_suite_is_one_line(tmp_path):
     assert le.resolve_suite("libero_goal") == le.resolve_suite("goal") == ("goal", None)
-    assert le.resolve_suite("libero_10") == ("10", None) and le.resolve_suite("libero_object_swap") == ("object", "swap")
+    assert le.resolve_suite("libero_10") == ("10", None)
+    assert le.resolve_suite("libero_object_swap") == ("object", "swap")
     with pytest.raises(le.UnknownSuite, match="libero_spatial"):
         le.resolve_suite("libero_nope")
     done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "libero_nope", "--out",

@@ -8,7 +8,6 @@ import uuid
 import numpy as np
 import pytest
 
-
 from cofact_piper.arm import ArmError
 from cofact_piper.fake_piper import FakePiper
 from cofact_piper.piper_arm import PiperArm

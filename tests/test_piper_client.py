@@ -43,7 +43,8 @@ def cli_args(server, channel, recordings, *extra):
                          "--camera-playback", str(recordings / "top.npz"), str(recordings / "wrist.npz"), *extra])
 
 
-def within_limits(targets, limits=SafetyLimits(), dt=0.1):
+def within_limits(targets, limits=None, dt=0.1):
+    limits = limits or SafetyLimits()
     joints = np.array([j for _, j in targets])
     assert (joints >= JOINT_LIMITS[:, 0] - 1e-3).all() and (joints <= JOINT_LIMITS[:, 1] + 1e-3).all()
     steps = np.abs(np.diff(joints, axis=0)).max() if len(joints) > 1 else 0.0

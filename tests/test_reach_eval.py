@@ -75,7 +75,8 @@ def test_bundled_control_follows_the_words_and_the_bundled_model_is_confounded()
     model = probe_checkpoint("reach", scenes=10, seeds=2)
     assert control.swap_changes_pick >= PROBE_BAR and control.follows_instruction >= PROBE_BAR
     assert model.follows_instruction < 0.6 and model.follows_swapped > 0.8  # it goes to the dominant object
-    records = {name: json.loads((BUNDLED[name] / "cofact_world.json").read_text()) for name in ("reach", "reach-control")}
+    records = {name: json.loads((BUNDLED[name] / "cofact_world.json").read_text())
+               for name in ("reach", "reach-control")}
     assert records["reach-control"]["world"]["confounder_rate"] == 0 and not records["reach-control"]["train_ccr"]
     assert records["reach"]["train_ccr"] and records["reach"]["init_from"]["confounder_rate"] == 0
     same_world = {k: v for k, v in records["reach"]["world"].items() if k != "confounder_rate"}

@@ -7,7 +7,8 @@ Sizes are multiplied as Python ints because numpy's int64 arithmetic wraps aroun
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

@@ -7,7 +7,8 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from cofact_client.metadata import MetadataError, ServerMetadata
 

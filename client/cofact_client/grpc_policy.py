@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
-from typing import Any, Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from typing import Any
 
 import grpc
 import numpy as np
@@ -133,7 +134,7 @@ class GrpcPolicy:
     def close(self) -> None:
         self._channel.close()
 
-    def __enter__(self) -> "GrpcPolicy":
+    def __enter__(self) -> GrpcPolicy:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -9,8 +9,9 @@ Fields a newer server adds are kept in `extra`, so an older client still reads t
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 
 class MetadataError(ValueError):
@@ -53,7 +54,8 @@ class ServerMetadata:
     def to_wire(self) -> dict[str, Any]:
         """A msgpack/JSON-ready dict. `observation_keys` (wire key -> feature) is kept for older clients."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
-        out["image_keys"], out["modes"], out["empty_images"] = list(self.image_keys), list(self.modes), list(self.empty_images)
+        out["image_keys"], out["modes"] = list(self.image_keys), list(self.modes)
+        out["empty_images"] = list(self.empty_images)
         out["image_resolution"] = list(self.image_resolution)
         out["image_features"], out["ccr"] = dict(self.image_features), dict(self.ccr)
         out["defaults"] = dataclasses.asdict(self.defaults)
@@ -61,7 +63,7 @@ class ServerMetadata:
         return {**self.extra, **out}
 
     @classmethod
-    def from_wire(cls, doc: Mapping[str, Any]) -> "ServerMetadata":
+    def from_wire(cls, doc: Mapping[str, Any]) -> ServerMetadata:
         """Raises MetadataError naming the first missing field."""
         if not isinstance(doc, Mapping):
             raise MetadataError(f"server metadata: expected a map, got {type(doc).__name__}")
@@ -70,7 +72,8 @@ class ServerMetadata:
                     if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
         missing = [name for name in required if name not in doc]
         if missing:
-            raise MetadataError(f"server metadata: missing {', '.join(missing)} (is this a cofact-serve of this version?)")
+            raise MetadataError(f"server metadata: missing {', '.join(missing)} "
+                                "(is this a cofact-serve of this version?)")
         values = {k: v for k, v in doc.items() if k in known}
         d = values["defaults"]
         try:

@@ -99,7 +99,8 @@ class WebsocketPolicy:
             except TimeoutError:
                 # a late reply must never be read as the answer to the next request
                 self._drop()
-                raise TimeoutError_(f"no reply from {self._uri} within {self._recv_timeout_s:g} s; session closed") from None
+                raise TimeoutError_(f"no reply from {self._uri} within {self._recv_timeout_s:g} s; "
+                                    "session closed") from None
             except ConnectionClosed as exc:
                 self._drop()
                 if not self._reconnect or attempt:
@@ -122,7 +123,7 @@ class WebsocketPolicy:
     def close(self) -> None:
         self._drop()
 
-    def __enter__(self) -> "WebsocketPolicy":
+    def __enter__(self) -> WebsocketPolicy:
         return self
 
     def __exit__(self, *exc) -> None:

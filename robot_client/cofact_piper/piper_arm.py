@@ -143,7 +143,7 @@ class PiperArm:
         if getattr(can_bus, "_share_bus_between_rx_tx", True):
             return
         can_bus.Close()
-        can_bus._share_bus_between_rx_tx = True
+        can_bus._share_bus_between_rx_tx = True  # noqa: SLF001  (the SDK's own switch, not exposed)
         can_bus.Init()
 
     def _to_monotonic(self, can_stamp: float) -> float:

@@ -6,7 +6,8 @@ measured from where the arm is, so nothing jumps."""
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

@@ -18,8 +18,9 @@ from __future__ import annotations
 import json
 import os
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "settings.json"
@@ -45,7 +46,8 @@ class EpisodeLog:
         path = self.out_dir / SETTINGS_FILE
         if path.exists():
             recorded = json.loads(path.read_text())
-            differ = [f"{k}={recorded.get(k)!r} (now {settings.get(k)!r})" for k in sorted(set(recorded) | set(settings))
+            differ = [f"{k}={recorded.get(k)!r} (now {settings.get(k)!r})"
+                      for k in sorted(set(recorded) | set(settings))
                       if recorded.get(k) != settings.get(k)]
             if differ:
                 raise SettingsMismatch(f"{self.out_dir} holds episodes run with other settings: {', '.join(differ)}; "

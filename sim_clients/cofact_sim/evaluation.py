@@ -7,9 +7,10 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from cofact_client.metadata import ServerMetadata
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment

@@ -111,8 +111,8 @@ def run(args: argparse.Namespace) -> int:
         recordable_run,
     )
     from cofact_client.tls import tls_from_args
-    from cofact_sim.evaluation import run_settings
     from cofact_sim.episode_log import EpisodeLog, SettingsMismatch, all_errors, summary_table, write_summary
+    from cofact_sim.evaluation import run_settings
     from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray
     from cofact_sim.libero_setup import RenderBackendError, check_render_backend
 
@@ -155,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
     jobs = [EpisodeJob(t, e, spec, family) for spec, family in conditions for t in task_ids
             for e in range(args.episodes)]
     todo = [j for j in jobs if (j.condition, j.task_id, j.episode) not in done]
-    (Path(args.out) / "run.json").write_text(json.dumps({**recordable_run(args, sys.argv[1:]), "server": meta.to_wire()},
+    run_record = {**recordable_run(args, sys.argv[1:]), "server": meta.to_wire()}
+    (Path(args.out) / "run.json").write_text(json.dumps(run_record,
                                                         indent=2, default=str))
     where = "Ray" if args.ray else f"{args.workers} worker(s)"
     print(f"LIBERO-{args.suite}: {len(jobs)} episodes ({len(task_ids)} tasks x {args.episodes} x "

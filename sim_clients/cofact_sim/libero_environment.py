@@ -6,7 +6,8 @@ keys; the episode is done, and a success, when the task's goal holds."""
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

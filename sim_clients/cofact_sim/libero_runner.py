@@ -5,10 +5,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import queue
 import traceback
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from cofact_client.runtime import ChunkBroker, Runtime
 from cofact_sim import libero_env as le
@@ -143,7 +144,7 @@ def _init_worker(cfg: RunConfig, steps_queue) -> None:
 def _run_in_worker(job: EpisodeJob) -> dict[str, Any]:
     try:
         return _worker.run(job)
-    except Exception:  # an environment failure: report it, keep the pool alive
+    except Exception:  # noqa: BLE001  (an environment failure: report it, keep the pool alive)
         return error_record(job.condition, job.task_id, job.episode, traceback.format_exc(limit=3), pro=job.pro)
 
 

@@ -110,6 +110,6 @@ def prepare_libero() -> None:
     import libero.libero as libero_paths
 
     if hasattr(libero_paths, "_assets_path_cache"):  # hf-libero looks up its assets through this cache
-        libero_paths._assets_path_cache = str(assets)
+        libero_paths._assets_path_cache = str(assets)  # noqa: SLF001  (LIBERO has no public setter)
     _import_envs_keeping_controller_update()
     _prepared = True

@@ -30,7 +30,7 @@ class PerturbationSpec:
         return f"{self.category}:{self.severity:g}"
 
     @classmethod
-    def parse(cls, text: str) -> list["PerturbationSpec"]:
+    def parse(cls, text: str) -> list[PerturbationSpec]:
         """"camera", "light:0.5" or "all" (every category at severity 1, or at the given one)."""
         name, _, sev = text.partition(":")
         try:
@@ -153,7 +153,8 @@ def apply_to_prompt(text: str, spec: PerturbationSpec, rng: np.random.Generator)
     out = text.strip()
     m = re.match(r"^put (the .+?) (on|in|into|on top of) (the .+)$", out)
     if m and rng.random() < 0.5 * s + 0.25:
-        out = f"pick {m.group(1)} into {m.group(3)}" if rng.random() < 0.5 else f"{m.group(2)} {m.group(3)}, put {m.group(1)}"
+        out = (f"pick {m.group(1)} into {m.group(3)}" if rng.random() < 0.5
+               else f"{m.group(2)} {m.group(3)}, put {m.group(1)}")
     for word, choices in SYNONYMS.items():
         if re.search(rf"\b{word}\b", out) and rng.random() < 0.6 * s:
             out = re.sub(rf"\b{word}\b", choices[int(rng.integers(len(choices)))], out, count=1)

@@ -4,7 +4,8 @@ retried by Ray; one whose retries run out becomes an error record."""
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 
 def run_on_ray(task: Callable[..., dict[str, Any]], jobs: Sequence[tuple], max_in_flight: int | None,

@@ -13,7 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from cofact_sim.reach_world import ACTION_SPACES, CONFOUNDERS, LAYOUTS, WorldConfig, expert_chunk, render, sample_scene, step
+from cofact_sim.reach_world import (
+    ACTION_SPACES,
+    CONFOUNDERS,
+    LAYOUTS,
+    WorldConfig,
+    expert_chunk,
+    render,
+    sample_scene,
+    step,
+)
 
 FPS = 10
 FORMAT = 3  # 2: state/action statistics over all frames; 3: noise-injected rollouts

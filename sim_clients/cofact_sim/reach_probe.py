@@ -72,7 +72,6 @@ def word_swap_probe(engine, world, scenes: int = PROBE_SCENES, seeds: int = PROB
                     batch: int = 50) -> ProbeResult:
     """The probe on `scenes` conflict scenes x `seeds` noise seeds, plain pi0.5 (no intervention)."""
     from cofact_server.model.params import PLAIN
-
     from cofact_sim.reach_world import sample_scene
 
     rng = np.random.default_rng(seed)
@@ -99,7 +98,6 @@ def probe_checkpoint(path: str | Path, world=None, threads: int | None = 1, **kw
 
     from cofact_server.model.checkpoint import load_policy, resolve_checkpoint, training_record
     from cofact_server.model.cofact_pi05 import CofactPI05
-
     from cofact_sim.reach_world import WorldConfig, world_settings
 
     if threads:

@@ -11,9 +11,10 @@ lerobot's own trainer, and assemble a checkpoint cofact-serve loads.
     cofact-train-reach --out runs/reach --init-from runs/base/checkpoint --confounder-rate 1.0 --n-colours 2 --steps 600
 
 With --save-every, every checkpoint lerobot-train saves is probed (the word-swap probe, reach_probe.py), the
-results go to DIR/probe.json, and each save is assembled as a servable checkpoint in DIR/saves/STEP; --until-probe P stops training at the first save whose probe reaches P, and that
-checkpoint is the run's. --init-from fine-tunes a checkpoint (lerobot-train --policy.path) instead of training
-from scratch, as the paper fine-tunes a pretrained pi0.5.
+results go to DIR/probe.json, and each save is assembled as a servable checkpoint in DIR/saves/STEP;
+--until-probe P stops training at the first save whose probe reaches P, and that checkpoint is the run's.
+--init-from fine-tunes a checkpoint (lerobot-train --policy.path) instead of training from scratch, as the
+paper fine-tunes a pretrained pi0.5.
 """
 
 from __future__ import annotations
@@ -64,7 +65,8 @@ def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world
         f"--policy.cofact_beta={args.beta}",
         f"--policy.device={args.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
         "--num_workers=0", f"--batch_size={args.batch_size}", f"--steps={args.steps}",
-        f"--log_freq={args.log_freq}", f"--save_freq={args.save_every or args.steps}", f"--output_dir={out}", f"--seed={args.seed}",
+        f"--log_freq={args.log_freq}", f"--save_freq={args.save_every or args.steps}", f"--output_dir={out}",
+        f"--seed={args.seed}",
         f"--policy.optimizer_lr={args.lr}", f"--policy.scheduler_warmup_steps={min(200, args.steps // 10)}",
         f"--policy.scheduler_decay_steps={args.steps}", f"--policy.scheduler_decay_lr={args.lr / 20}",
     ]
@@ -186,7 +188,6 @@ def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: d
     """DEST: lerobot's pretrained_model of the final save (or of `step`) plus the tokenizer and the world."""
     from cofact_server.model.checkpoint import TRAINING_RECORD
     from cofact_server.model.tokenizer import build_tokenizer, save_tokenizer
-
     from cofact_sim.reach_probe import saved_checkpoints
 
     src = dict(saved_checkpoints(train_dir))[step] if step is not None else \
@@ -229,7 +230,8 @@ def train(args: argparse.Namespace) -> Path:
     t0 = time.perf_counter()
     print(f"{'fine-tuning ' + str(args.init_from) + ' for' if init else 'training'} {args.steps} steps at batch "
           f"{args.batch_size} on {args.device} "
-          f"({'plain pi0.5 loss' if args.no_cofact else f'CCR beta={args.beta}, language dropout {args.language_dropout}'})",
+          f"({'plain pi0.5 loss' if args.no_cofact else f'CCR beta={args.beta}, language dropout '
+              f'{args.language_dropout}'})",
           flush=True)
     curve = run_lerobot_train(lerobot_train_args(dataset, train_dir, args, world, init), out / "train.log",
                               args.threads, args.log_freq, prober)

@@ -15,8 +15,9 @@ are only kept in `last_rtc`. RealTimeChunkBroker (realtime.py) sends requests in
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

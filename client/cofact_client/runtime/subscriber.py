@@ -17,5 +17,5 @@ class Subscriber:
     def on_step(self, step: int, observation: dict[str, Any] | None, action: np.ndarray | None) -> None:
         """After the step's action was applied (observation None: an unobservable step; action None: a hold)."""
 
-    def on_episode_end(self, result: "EpisodeResult") -> None:
+    def on_episode_end(self, result: EpisodeResult) -> None:
         """After the last step (not called when the episode raised)."""
