@@ -18,6 +18,7 @@ Requests with mode "none" and beta 0 add no rows at all. `reference.py` keeps th
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -95,6 +96,7 @@ class CofactPI05:
         model_dtype = backbone.layers[0].self_attn.q_proj.weight.dtype
         self.vision_dtype = set_vision_dtype(self.model, options.vision_torch_dtype(self.device, model_dtype))
         self.preparer = BatchPreparer(loaded, self.device)
+        self._preparing = threading.Lock()  # one batch's host work at a time (the preparer's steps keep state)
         self.euler = EulerRunner(ExpertStep(self.model, options.attention), self.action_dim, options)
         self.profile = False
         self.timings = StepTimings()
@@ -121,13 +123,15 @@ class CofactPI05:
         observations leave out is an empty camera (padded and masked, as lerobot does). Safe to run on
         another thread than the model's (one preparing thread at a time).
         """
-        inputs = self.preparer(observations)
-        if params is None:
-            return PreparedBatch(**vars(inputs))
-        if len(params) != len(observations):
+        if params is not None and len(params) != len(observations):
             raise ValueError(f"{len(params)} parameter sets for {len(observations)} observations")
+        with self._preparing:
+            inputs = self.preparer(observations)
+            if params is None:
+                return PreparedBatch(**vars(inputs))
+            noise = self.noise_for(params)
         plan = plan_rows(params, self.options, self.device)
-        return PreparedBatch(**vars(inputs), params=list(params), noise=self.noise_for(params), plan=plan,
+        return PreparedBatch(**vars(inputs), params=list(params), noise=noise, plan=plan,
                              ccr_request=self._ccr_request(len(params), plan.cf_of, params))
 
     def noise_for(self, params: Sequence[CofactParams]) -> torch.Tensor:

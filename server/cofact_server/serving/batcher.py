@@ -1,8 +1,11 @@
 """DynamicBatcher: one queue for every connection and transport, one model worker.
 
 A batch closes when it holds max_batch requests or when its oldest request has waited
-max_wait (Triton's max_queue_delay). The model runs in a single worker thread, so the event
-loop keeps serving connections while a batch computes, and the next batch fills meanwhile.
+max_wait (Triton's max_queue_delay); while the model computes, the next batch keeps filling
+until the model is free or the batch is full. The model runs in a single worker thread, so the
+event loop keeps serving connections while a batch computes. When run_batch is the bound method
+of a worker that also has prepare_batch and run_prepared (PolicyWorker), a batch's host work runs
+on a preparation thread of its own, overlapping the previous batch's compute.
 """
 
 from __future__ import annotations
@@ -44,6 +47,10 @@ class DynamicBatcher:
         self.metrics = metrics or ServerMetrics()
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
+        worker = getattr(run_batch, "__self__", None)
+        self._staged = worker if hasattr(worker, "prepare_batch") and hasattr(worker, "run_prepared") else None
+        self._prepare_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-preparation")
+        self._held = 0  # requests of the batch prepared ahead, out of the queue but not yet computing
         self._task: asyncio.Task | None = None
         self._accepting = True
         self._inflight = 0
@@ -55,7 +62,7 @@ class DynamicBatcher:
 
     @property
     def queued(self) -> int:
-        return self._queue.qsize()
+        return self._queue.qsize() + self._held
 
     @property
     def inflight(self) -> int:
@@ -75,8 +82,8 @@ class DynamicBatcher:
         """
         if not self._accepting:
             raise RequestError("the server is shutting down", code="UNAVAILABLE")
-        if self._queue.qsize() >= self.max_queue:
-            raise RequestError(f"overloaded: {self._queue.qsize()} requests already queued", code="RESOURCE_EXHAUSTED")
+        if self.queued >= self.max_queue:
+            raise RequestError(f"overloaded: {self.queued} requests already queued", code="RESOURCE_EXHAUSTED")
         pending = _Pending(observation, params, asyncio.get_running_loop().create_future())
         self._inflight += 1
         self._idle.clear()
@@ -94,7 +101,7 @@ class DynamicBatcher:
             if self._inflight == 0:
                 self._idle.set()
 
-    async def _next_batch(self) -> list[_Pending]:
+    async def _next_batch(self, computing: asyncio.Task | None = None) -> list[_Pending]:
         batch = [await self._queue.get()]
         deadline = batch[0].enqueued + self.max_wait_s
         while len(batch) < self.max_batch:
@@ -103,6 +110,12 @@ class DynamicBatcher:
                 continue
             except asyncio.QueueEmpty:
                 pass
+            if computing is not None and not computing.done():  # the model is busy: keep filling meanwhile
+                getter = asyncio.ensure_future(self._queue.get())
+                await asyncio.wait({getter, computing}, return_when=asyncio.FIRST_COMPLETED)
+                if getter.done() or not getter.cancel():
+                    batch.append(getter.result())
+                continue
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 break
@@ -114,29 +127,53 @@ class DynamicBatcher:
 
     async def _loop(self) -> None:
         loop = asyncio.get_running_loop()
-        while True:
-            batch = await self._next_batch()
-            self.metrics.queued.set(self._queue.qsize())
-            live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
-            if not live:
-                continue
-            start = time.perf_counter()
-            try:
-                results = await loop.run_in_executor(self._executor, self.run_batch,
-                                                     [p.observation for p in live], [p.params for p in live])
-            except Exception as exc:  # noqa: BLE001  (the worker isolates per-request failures; this is a worker bug)
-                results = [exc] * len(live)
-            compute = time.perf_counter() - start
-            self.metrics.compute_duration.observe(compute)
-            self.metrics.batch_size.observe(len(live))
-            for p, result in zip(live, results):
-                self.metrics.queue_duration.observe(start - p.enqueued)
-                if p.future.done():
+        computing: asyncio.Task | None = None
+        try:
+            while True:
+                if self._staged is None and computing is not None:  # nothing to do ahead: let the batch fill
+                    await computing
+                batch = await self._next_batch(computing)
+                self._held = len(batch)
+                self.metrics.queued.set(self.queued)
+                live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
+                if not live:
+                    self._held = 0
                     continue
-                if isinstance(result, BaseException):
-                    p.future.set_exception(RequestError(f"inference failed: {result}", code="INTERNAL"))
-                else:
-                    p.future.set_result(InferResult(result, start - p.enqueued, compute, len(live)))
+                observations, params = [p.observation for p in live], [p.params for p in live]
+                prepared = None
+                if self._staged is not None:  # host work while the previous batch still computes
+                    prepared = await loop.run_in_executor(self._prepare_executor, self._staged.prepare_batch,
+                                                          observations, params)
+                if computing is not None:
+                    await computing
+                self._held = 0
+                computing = loop.create_task(self._compute(live, observations, params, prepared))
+        finally:
+            if computing is not None and not computing.done():
+                computing.cancel()
+
+    async def _compute(self, live: list[_Pending], observations: list, params: list, prepared: Any) -> None:
+        loop = asyncio.get_running_loop()
+        start = time.perf_counter()
+        try:
+            if self._staged is not None:
+                results = await loop.run_in_executor(self._executor, self._staged.run_prepared, prepared,
+                                                     observations, params)
+            else:
+                results = await loop.run_in_executor(self._executor, self.run_batch, observations, params)
+        except Exception as exc:  # noqa: BLE001  (the worker isolates per-request failures; this is a worker bug)
+            results = [exc] * len(live)
+        compute = time.perf_counter() - start
+        self.metrics.compute_duration.observe(compute)
+        self.metrics.batch_size.observe(len(live))
+        for p, result in zip(live, results):
+            self.metrics.queue_duration.observe(start - p.enqueued)
+            if p.future.done():
+                continue
+            if isinstance(result, BaseException):
+                p.future.set_exception(RequestError(f"inference failed: {result}", code="INTERNAL"))
+            else:
+                p.future.set_result(InferResult(result, start - p.enqueued, compute, len(live)))
 
     async def drain(self, timeout_s: float = 30.0) -> None:
         """Stop accepting, then wait until everything accepted has been answered."""
@@ -163,3 +200,4 @@ class DynamicBatcher:
             except asyncio.CancelledError:
                 pass
         self._executor.shutdown(wait=True)
+        self._prepare_executor.shutdown(wait=True)

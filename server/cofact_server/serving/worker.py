@@ -41,6 +41,28 @@ class PolicyWorker:
             log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), exc)
             return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
 
+    def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> Any:
+        """The batch's host work (the batcher runs it on its preparation thread while the model computes the
+        previous batch): the prepared batch, or the exception preparing it raised."""
+        try:
+            return self.engine.prepare(observations, params)
+        except Exception as exc:  # noqa: BLE001  (run_prepared isolates the culprit)
+            return exc
+
+    def run_prepared(self, prepared: Any, observations: Sequence[dict[str, Any]],
+                     params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
+        """run_batch for a batch prepare_batch made: one result per request, a failure isolated as run_batch does."""
+        if not isinstance(prepared, Exception):
+            try:
+                return self.engine.run_prepared(prepared)
+            except Exception as exc:  # noqa: BLE001
+                prepared = exc
+        if len(observations) == 1:
+            log.error("inference failed: %s", prepared)
+            return [prepared]
+        log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), prepared)
+        return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
+
     def warmup(self) -> float:
         """Run one request of each path (plain, counterfactual with CCR) so the first client pays nothing."""
         from cofact_server.model.demo import synthetic_observation
@@ -98,5 +120,6 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
         raise StartupError(f"--ccr-layers: {exc}") from exc
     pc = loaded.policy.config
     wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
-    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys)
+    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys, engine.action_dim,
+                                    engine.config.chunk_size)
     return PolicyWorker(engine, spec, cfg.defaults)

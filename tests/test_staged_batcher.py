@@ -1,0 +1,91 @@
+"""DynamicBatcher with a worker that has a preparation stage: the next batch's host work overlaps the model's."""
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+
+from cofact_server.model.params import CofactParams
+from cofact_server.serving.batcher import DynamicBatcher
+
+
+class StagedWorker:
+    def __init__(self, compute_s=0.3):
+        self.compute_s = compute_s
+        self.spans: list[tuple[str, str, float, float]] = []  # (stage, thread, start, end)
+
+    def run_batch(self, observations, params):
+        return self.run_prepared(self.prepare_batch(observations, params), observations, params)
+
+    def prepare_batch(self, observations, params):
+        start = time.perf_counter()
+        time.sleep(0.05)
+        self.spans.append(("prepare", threading.current_thread().name, start, time.perf_counter()))
+        return [o["x"] for o in observations]
+
+    def run_prepared(self, prepared, observations, params):
+        start = time.perf_counter()
+        time.sleep(self.compute_s)
+        self.spans.append(("compute", threading.current_thread().name, start, time.perf_counter()))
+        return [np.full((2, 2), x, np.float32) for x in prepared]
+
+
+def test_the_next_batch_is_prepared_on_its_own_thread_while_the_model_computes():
+    worker = StagedWorker()
+
+    async def main():
+        b = DynamicBatcher(worker.run_batch, max_batch=2, max_wait_s=0.0)
+        b.start()
+        results = await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(4)))
+        await b.close()
+        return results
+
+    results = asyncio.run(main())
+    assert [float(r.actions[0, 0]) for r in results] == [0, 1, 2, 3] and [r.batch_size for r in results] == [2] * 4
+    prepares = [s for s in worker.spans if s[0] == "prepare"]
+    computes = [s for s in worker.spans if s[0] == "compute"]
+    assert len(prepares) == len(computes) == 2
+    assert {s[1] for s in prepares}.isdisjoint({s[1] for s in computes})  # two threads, the model on one
+    assert prepares[0][3] <= computes[0][2] and prepares[1][3] < computes[0][3]  # batch 2 prepared during batch 1
+    assert computes[1][2] >= computes[0][3]  # one batch on the model at a time
+
+
+def test_a_failed_preparation_fails_only_its_batch():
+    class Failing(StagedWorker):
+        def prepare_batch(self, observations, params):
+            return ValueError("bad image") if any(o["x"] == 1 for o in observations) else super().prepare_batch(
+                observations, params)
+
+        def run_prepared(self, prepared, observations, params):
+            if isinstance(prepared, Exception):
+                return [prepared] * len(observations)
+            return super().run_prepared(prepared, observations, params)
+
+    async def main():
+        b = DynamicBatcher(Failing(0.01).run_batch, max_batch=1, max_wait_s=0.0)
+        b.start()
+        results = await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(3)), return_exceptions=True)
+        await b.close()
+        return results
+
+    ok, failed, ok2 = asyncio.run(main())
+    assert float(ok.actions[0, 0]) == 0 and float(ok2.actions[0, 0]) == 2
+    assert "bad image" in str(failed) and failed.code == "INTERNAL"
+
+
+def test_policy_worker_stages_give_run_batch_results_and_isolate_a_bad_request(tiny_engine, make_observations):
+    from cofact_server.serving.worker import PolicyWorker
+
+    worker = PolicyWorker(tiny_engine, None, CofactParams())
+    obs, params = make_observations(tiny_engine, 3, seed=4), [CofactParams(seed=i) for i in range(3)]
+    staged = worker.run_prepared(worker.prepare_batch(obs, params), obs, params)
+    for a, b in zip(staged, worker.run_batch(obs, params)):
+        np.testing.assert_array_equal(a, b)
+    broken = [obs[0], {k: v for k, v in obs[1].items() if k != "observation.state"}, obs[2]]
+    prepared = worker.prepare_batch(broken, params)
+    assert isinstance(prepared, Exception)
+    results = worker.run_prepared(prepared, broken, params)
+    assert isinstance(results[1], Exception)
+    np.testing.assert_array_equal(results[0], staged[0])
+    np.testing.assert_array_equal(results[2], staged[2])
