@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16\x63ofact/v1/policy.proto\x12\tcofact.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x80\x01\n\x0c\x43ofactParams\x12\x11\n\x04mode\x18\x01 \x01(\tH\x00\x88\x01\x01\x12\x12\n\x05gamma\x18\x02 \x01(\x01H\x01\x88\x01\x01\x12\x11\n\x04\x62\x65ta\x18\x03 \x01(\x01H\x02\x88\x01\x01\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x03\x88\x01\x01\x42\x07\n\x05_modeB\x08\n\x06_gammaB\x07\n\x05_betaB\x07\n\x05_seed\"\xe1\x01\n\x0cInferRequest\x12=\n\x0bobservation\x18\x01 \x03(\x0b\x32(.cofact.v1.InferRequest.ObservationEntry\x12\x0e\n\x06prompt\x18\x02 \x01(\t\x12\'\n\x06\x63ofact\x18\x03 \x01(\x0b\x32\x17.cofact.v1.CofactParams\x12\x12\n\nrequest_id\x18\x04 \x01(\t\x1a\x45\n\x10ObservationEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.cofact.v1.Tensor:\x02\x38\x01\"X\n\x0cServerTiming\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x10\n\x08infer_ms\x18\x02 \x01(\x01\x12\x10\n\x08total_ms\x18\x03 \x01(\x01\x12\x12\n\nbatch_size\x18\x04 \x01(\r\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\"\xd0\x01\n\rInferResponse\x12$\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x11.cofact.v1.TensorH\x00\x12!\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x10.cofact.v1.ErrorH\x00\x12.\n\rserver_timing\x18\x02 \x01(\x0b\x32\x17.cofact.v1.ServerTiming\x12\x12\n\nrequest_id\x18\x03 \x01(\t\x12(\n\x07\x61pplied\x18\x04 \x01(\x0b\x32\x17.cofact.v1.CofactParamsB\x08\n\x06result\"\x11\n\x0fMetadataRequest\"\x8f\x02\n\x08Metadata\x12\x13\n\x0bpolicy_type\x18\x01 \x01(\t\x12\x12\n\naction_dim\x18\x02 \x01(\r\x12\x12\n\nchunk_size\x18\x03 \x01(\r\x12\x11\n\tstate_dim\x18\x04 \x01(\r\x12\x42\n\x10observation_keys\x18\x05 \x03(\x0b\x32(.cofact.v1.Metadata.ObservationKeysEntry\x12)\n\x08\x64\x65\x66\x61ults\x18\x06 \x01(\x0b\x32\x17.cofact.v1.CofactParams\x12\x0c\n\x04json\x18\x07 \x01(\t\x1a\x36\n\x14ObservationKeysEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x32\xca\x01\n\x06Policy\x12:\n\x05Infer\x12\x17.cofact.v1.InferRequest\x1a\x18.cofact.v1.InferResponse\x12\x44\n\x0bStreamInfer\x12\x17.cofact.v1.InferRequest\x1a\x18.cofact.v1.InferResponse(\x01\x30\x01\x12>\n\x0bGetMetadata\x12\x1a.cofact.v1.MetadataRequest\x1a\x13.cofact.v1.Metadatab\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16\x63ofact/v1/policy.proto\x12\tcofact.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xa3\x01\n\x0c\x43ofactParams\x12\x11\n\x04mode\x18\x01 \x01(\tH\x00\x88\x01\x01\x12\x12\n\x05gamma\x18\x02 \x01(\x01H\x01\x88\x01\x01\x12\x11\n\x04\x62\x65ta\x18\x03 \x01(\x01H\x02\x88\x01\x01\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x03\x88\x01\x01\x12!\n\x03rtc\x18\x05 \x01(\x0b\x32\x14.cofact.v1.RTCInputsB\x07\n\x05_modeB\x08\n\x06_gammaB\x07\n\x05_betaB\x07\n\x05_seed\"V\n\tRTCInputs\x12)\n\x0eprefix_actions\x18\x01 \x01(\x0b\x32\x11.cofact.v1.Tensor\x12\r\n\x05\x64\x65lay\x18\x02 \x01(\r\x12\x0f\n\x07horizon\x18\x03 \x01(\r\"\xe1\x01\n\x0cInferRequest\x12=\n\x0bobservation\x18\x01 \x03(\x0b\x32(.cofact.v1.InferRequest.ObservationEntry\x12\x0e\n\x06prompt\x18\x02 \x01(\t\x12\'\n\x06\x63ofact\x18\x03 \x01(\x0b\x32\x17.cofact.v1.CofactParams\x12\x12\n\nrequest_id\x18\x04 \x01(\t\x1a\x45\n\x10ObservationEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.cofact.v1.Tensor:\x02\x38\x01\"X\n\x0cServerTiming\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x10\n\x08infer_ms\x18\x02 \x01(\x01\x12\x10\n\x08total_ms\x18\x03 \x01(\x01\x12\x12\n\nbatch_size\x18\x04 \x01(\r\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\"\xd0\x01\n\rInferResponse\x12$\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x11.cofact.v1.TensorH\x00\x12!\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x10.cofact.v1.ErrorH\x00\x12.\n\rserver_timing\x18\x02 \x01(\x0b\x32\x17.cofact.v1.ServerTiming\x12\x12\n\nrequest_id\x18\x03 \x01(\t\x12(\n\x07\x61pplied\x18\x04 \x01(\x0b\x32\x17.cofact.v1.CofactParamsB\x08\n\x06result\"\x11\n\x0fMetadataRequest\"\x8f\x02\n\x08Metadata\x12\x13\n\x0bpolicy_type\x18\x01 \x01(\t\x12\x12\n\naction_dim\x18\x02 \x01(\r\x12\x12\n\nchunk_size\x18\x03 \x01(\r\x12\x11\n\tstate_dim\x18\x04 \x01(\r\x12\x42\n\x10observation_keys\x18\x05 \x03(\x0b\x32(.cofact.v1.Metadata.ObservationKeysEntry\x12)\n\x08\x64\x65\x66\x61ults\x18\x06 \x01(\x0b\x32\x17.cofact.v1.CofactParams\x12\x0c\n\x04json\x18\x07 \x01(\t\x1a\x36\n\x14ObservationKeysEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x32\xca\x01\n\x06Policy\x12:\n\x05Infer\x12\x17.cofact.v1.InferRequest\x1a\x18.cofact.v1.InferResponse\x12\x44\n\x0bStreamInfer\x12\x17.cofact.v1.InferRequest\x1a\x18.cofact.v1.InferResponse(\x01\x30\x01\x12>\n\x0bGetMetadata\x12\x1a.cofact.v1.MetadataRequest\x1a\x13.cofact.v1.Metadatab\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -38,23 +38,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_TENSOR']._serialized_start=37
   _globals['_TENSOR']._serialized_end=89
   _globals['_COFACTPARAMS']._serialized_start=92
-  _globals['_COFACTPARAMS']._serialized_end=220
-  _globals['_INFERREQUEST']._serialized_start=223
-  _globals['_INFERREQUEST']._serialized_end=448
-  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_start=379
-  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_end=448
-  _globals['_SERVERTIMING']._serialized_start=450
-  _globals['_SERVERTIMING']._serialized_end=538
-  _globals['_ERROR']._serialized_start=540
-  _globals['_ERROR']._serialized_end=578
-  _globals['_INFERRESPONSE']._serialized_start=581
-  _globals['_INFERRESPONSE']._serialized_end=789
-  _globals['_METADATAREQUEST']._serialized_start=791
-  _globals['_METADATAREQUEST']._serialized_end=808
-  _globals['_METADATA']._serialized_start=811
-  _globals['_METADATA']._serialized_end=1082
-  _globals['_METADATA_OBSERVATIONKEYSENTRY']._serialized_start=1028
-  _globals['_METADATA_OBSERVATIONKEYSENTRY']._serialized_end=1082
-  _globals['_POLICY']._serialized_start=1085
-  _globals['_POLICY']._serialized_end=1287
+  _globals['_COFACTPARAMS']._serialized_end=255
+  _globals['_RTCINPUTS']._serialized_start=257
+  _globals['_RTCINPUTS']._serialized_end=343
+  _globals['_INFERREQUEST']._serialized_start=346
+  _globals['_INFERREQUEST']._serialized_end=571
+  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_start=502
+  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_end=571
+  _globals['_SERVERTIMING']._serialized_start=573
+  _globals['_SERVERTIMING']._serialized_end=661
+  _globals['_ERROR']._serialized_start=663
+  _globals['_ERROR']._serialized_end=701
+  _globals['_INFERRESPONSE']._serialized_start=704
+  _globals['_INFERRESPONSE']._serialized_end=912
+  _globals['_METADATAREQUEST']._serialized_start=914
+  _globals['_METADATAREQUEST']._serialized_end=931
+  _globals['_METADATA']._serialized_start=934
+  _globals['_METADATA']._serialized_end=1205
+  _globals['_METADATA_OBSERVATIONKEYSENTRY']._serialized_start=1151
+  _globals['_METADATA_OBSERVATIONKEYSENTRY']._serialized_end=1205
+  _globals['_POLICY']._serialized_start=1208
+  _globals['_POLICY']._serialized_end=1410
 # @@protoc_insertion_point(module_scope)

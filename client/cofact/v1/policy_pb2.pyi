@@ -17,16 +17,28 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class CofactParams(_message.Message):
-    __slots__ = ("mode", "gamma", "beta", "seed")
+    __slots__ = ("mode", "gamma", "beta", "seed", "rtc")
     MODE_FIELD_NUMBER: _ClassVar[int]
     GAMMA_FIELD_NUMBER: _ClassVar[int]
     BETA_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
+    RTC_FIELD_NUMBER: _ClassVar[int]
     mode: str
     gamma: float
     beta: float
     seed: int
-    def __init__(self, mode: _Optional[str] = ..., gamma: _Optional[float] = ..., beta: _Optional[float] = ..., seed: _Optional[int] = ...) -> None: ...
+    rtc: RTCInputs
+    def __init__(self, mode: _Optional[str] = ..., gamma: _Optional[float] = ..., beta: _Optional[float] = ..., seed: _Optional[int] = ..., rtc: _Optional[_Union[RTCInputs, _Mapping]] = ...) -> None: ...
+
+class RTCInputs(_message.Message):
+    __slots__ = ("prefix_actions", "delay", "horizon")
+    PREFIX_ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    DELAY_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    prefix_actions: Tensor
+    delay: int
+    horizon: int
+    def __init__(self, prefix_actions: _Optional[_Union[Tensor, _Mapping]] = ..., delay: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
 
 class InferRequest(_message.Message):
     __slots__ = ("observation", "prompt", "cofact", "request_id")

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from cofact_server.model import guidance
+from cofact_server.model.rtc import InvalidRTC, RTCInputs
 
 # Action-level modes (registered in guidance.py). "none" is plain pi0.5; CCR is independent of the
 # mode (beta > 0 turns it on).
@@ -28,6 +29,7 @@ class CofactParams:
     gamma: float = 2.0
     beta: float = 0.15
     seed: int | None = None
+    rtc: RTCInputs | None = field(default=None, compare=False)  # real-time chunking inputs (rtc.py)
 
     def __post_init__(self) -> None:
         if self.mode not in MODE_CODES:
@@ -53,10 +55,15 @@ class CofactParams:
         """These parameters with the given fields replaced; unknown fields are an error."""
         if not overrides:
             return self
-        unknown = set(overrides) - {"mode", "gamma", "beta", "seed"}
+        unknown = set(overrides) - {"mode", "gamma", "beta", "seed", "rtc"}
         if unknown:
-            raise InvalidParams(f"cofact: unknown field(s) {sorted(unknown)}; expected mode, gamma, beta, seed")
+            raise InvalidParams(f"cofact: unknown field(s) {sorted(unknown)}; expected mode, gamma, beta, seed, rtc")
         values = dict(overrides)
+        if values.get("rtc") is not None and not isinstance(values["rtc"], RTCInputs):
+            try:
+                values["rtc"] = RTCInputs.from_wire(values["rtc"])
+            except InvalidRTC as exc:
+                raise InvalidParams(str(exc)) from None
         for name in ("gamma", "beta"):
             if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
                 values[name] = float(values[name])

@@ -27,15 +27,23 @@ def request_to_observation(request: policy_pb2.InferRequest) -> dict[str, Any]:
         except TensorError as exc:
             raise RequestError(str(exc)) from exc
     obs[PROMPT_KEY] = request.prompt
-    cofact = {name: getattr(request.cofact, name) for name in ("mode", "gamma", "beta", "seed")
-              if request.HasField("cofact") and request.cofact.HasField(name)}
+    cofact: dict[str, Any] = {name: getattr(request.cofact, name) for name in ("mode", "gamma", "beta", "seed")
+                              if request.HasField("cofact") and request.cofact.HasField(name)}
+    if request.HasField("cofact") and request.cofact.HasField("rtc"):
+        rtc = request.cofact.rtc
+        try:
+            prefix = from_proto(rtc.prefix_actions, "cofact.rtc.prefix_actions")
+        except TensorError as exc:
+            raise RequestError(str(exc)) from exc
+        cofact["rtc"] = {"prefix_actions": prefix, "delay": rtc.delay, "horizon": rtc.horizon}
     if cofact:
         obs[COFACT_KEY] = cofact
     return obs
 
 
 def params_to_proto(params: dict[str, Any]) -> policy_pb2.CofactParams:
-    return policy_pb2.CofactParams(**{k: v for k, v in params.items() if v is not None})
+    """The applied mode/gamma/beta/seed (RTC inputs are the caller's own and not echoed)."""
+    return policy_pb2.CofactParams(**{k: v for k, v in params.items() if v is not None and k != "rtc"})
 
 
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):

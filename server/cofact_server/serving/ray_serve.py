@@ -25,6 +25,7 @@ from ray import serve
 
 from cofact_client.metadata import ServerMetadata
 from cofact_server.model.params import CofactParams
+from cofact_server.model.rtc import RTCInputs
 from cofact_server.serving.backend import InferResult
 from cofact_server.serving.batcher import DynamicBatcher
 from cofact_server.serving.config import ServeConfig
@@ -81,7 +82,9 @@ class PolicyReplica:
         session = serve.get_multiplexed_model_id()
         if session:
             await self.pin(session)
-        result = await self.batcher.submit(features, CofactParams(**params), timeout_s)
+        rtc = params.pop("rtc", None)  # dataclasses.asdict made it a dict
+        result = await self.batcher.submit(features, CofactParams(**params, rtc=RTCInputs(**rtc) if rtc else None),
+                                           timeout_s)
         return {"actions": result.actions, "queue_s": result.queue_s, "compute_s": result.compute_s,
                 "batch_size": result.batch_size, "replica": self.replica_id}
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from cofact_server.model import key_maps
 from cofact_server.model.params import CofactParams, InvalidParams
+from cofact_server.model.rtc import InvalidRTC
 
 PROMPT_KEY = "prompt"
 COFACT_KEY = "cofact"
@@ -37,6 +38,8 @@ class InputSpec:
     state_key: tuple[str, str]  # (wire key, feature key)
     state_dim: int
     empty_images: tuple[str, ...] = ()  # image features no request feeds: padded and masked as lerobot does
+    action_dim: int = 0  # what RTC prefix actions are checked against (0: not known, RTC inputs are refused)
+    chunk_size: int = 0
 
     @property
     def wire_keys(self) -> dict[str, str]:
@@ -44,12 +47,13 @@ class InputSpec:
 
     @classmethod
     def for_checkpoint(cls, image_features: list[str], state_dim: int,
-                       wire_keys: Mapping[str, str | None] | None = None) -> InputSpec:
+                       wire_keys: Mapping[str, str | None] | None = None, action_dim: int = 0,
+                       chunk_size: int = 0) -> InputSpec:
         """From a key map (key_maps.py; None: a preset matching the checkpoint's cameras, else openpi's LIBERO
         keys onto its first cameras). Raises KeyMapError naming what does not fit."""
         mapping = wire_keys or key_maps.default_key_map(list(image_features))
         images, empty, state = key_maps.split_key_map(mapping, list(image_features))
-        return cls(images, state, state_dim, empty)
+        return cls(images, state, state_dim, empty, action_dim, chunk_size)
 
 
 def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[dict[str, Any], CofactParams]:
@@ -64,10 +68,12 @@ def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[di
     out["task"] = _prompt(obs.get(PROMPT_KEY))
     overrides = obs.get(COFACT_KEY)
     if overrides is not None and not isinstance(overrides, Mapping):
-        raise RequestError(f"{COFACT_KEY}: expected a map of mode/gamma/beta/seed, got {type(overrides).__name__}")
+        raise RequestError(f"{COFACT_KEY}: expected a map of mode/gamma/beta/seed/rtc, got {type(overrides).__name__}")
     try:
         params = defaults.updated(overrides)
-    except (InvalidParams, TypeError) as exc:
+        if params.rtc is not None:
+            params.rtc.check(spec.action_dim, spec.chunk_size)
+    except (InvalidParams, InvalidRTC, TypeError) as exc:
         raise RequestError(str(exc)) from exc
     return out, params
 

@@ -89,7 +89,8 @@ class CofactService:
             "actions": result.actions,
             "server_timing": {"infer_ms": result.compute_s * 1e3, "queue_ms": result.queue_s * 1e3,
                               "total_ms": total * 1e3, "batch_size": result.batch_size},
-            "cofact": {"mode": params.mode, "gamma": params.gamma, "beta": params.beta, "seed": params.seed},
+            "cofact": {"mode": params.mode, "gamma": params.gamma, "beta": params.beta, "seed": params.seed,
+                       **({"rtc": params.rtc.describe()} if params.rtc is not None else {})},
         }
 
     def end_session(self, session: str) -> None:
