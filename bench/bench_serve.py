@@ -3,9 +3,12 @@
 For 1, 4, 8 and 16 concurrent clients sending LIBERO-shaped observations (two 224x224x3 uint8
 images, 8-dim state, prompt), prints throughput, p50/p99 latency and mean batch size for both
 servers, measured in the same run, then the transport overhead at batch 1 (websocket and gRPC
-round trip minus the in-process model call). Writes JSON and a PNG to --out.
+round trip minus the in-process model call), and the batched server's throughput at
+--fraction-clients (8) as a fraction of the in-process batch of that size (predict on the same
+checkpoint in this process: the batching limit). Writes JSON and a PNG to --out.
 
     python bench/bench_serve.py [--device cuda] [--threads 1] [--seconds 6]
+    python bench/bench_serve.py --fraction-only     # just the server at 8 clients against in-process batch 8
 """
 
 from __future__ import annotations
@@ -86,20 +89,64 @@ def load(port: int, clients: int, seconds: float, warmup_s: float = 1.0) -> dict
             "mean_batch": float(np.mean(batch_sizes))}
 
 
-def transport_overhead(server: Server, args, repeats: int) -> dict:
-    """Round trip at batch 1 minus the model call made in this process on the same checkpoint."""
+def local_engine(args):
     import torch
 
     from cofact_server.model.checkpoint import load_policy
     from cofact_server.model.cofact_pi05 import CofactPI05
-    from cofact_server.model.params import CofactParams
 
     torch.set_num_threads(args.threads)
-    engine = CofactPI05(load_policy(args.ckpt, device=args.device))
+    return CofactPI05(load_policy(args.ckpt, device=args.device))
+
+
+def engine_observation(obs: dict) -> dict:
+    return {"observation.images.image": obs["observation/image"],
+            "observation.images.wrist_image": obs["observation/wrist_image"],
+            "observation.state": obs["observation/state"], "task": obs["prompt"]}
+
+
+def in_process_throughput(engine, batch: int, seconds: float) -> dict:
+    """Requests/s of engine.predict on batches of `batch` (the server's default parameters, each request its seed),
+    looped for `seconds` after one warm-up call: what batching can at best give on this machine."""
+    from cofact_server.model.params import CofactParams
+
+    obs = [engine_observation(observation(i)) for i in range(batch)]
+    params = [CofactParams(seed=i) for i in range(batch)]  # the server's defaults: opg, gamma 2, beta 0.15
+    engine.predict(obs, params)
+    calls, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        engine.predict(obs, params)
+        calls += 1
+    elapsed = time.perf_counter() - t0
+    return {"batch": batch, "calls": calls, "throughput_rps": calls * batch / elapsed,
+            "batch_ms": elapsed / calls * 1e3}
+
+
+def server_fraction(args, server=None) -> dict:
+    """The batched server's throughput at --fraction-clients over the in-process batch of that size, one run."""
+    n = args.fraction_clients
+    own = server is None
+    server = Server(16, args) if own else server
+    try:
+        served = load(server.port, n, args.seconds)
+    finally:
+        if own:
+            server.stop()
+    local = in_process_throughput(local_engine(args), n, args.seconds)
+    fraction = served["throughput_rps"] / local["throughput_rps"]
+    print(f"server at {n} clients: {served['throughput_rps']:.2f} req/s (mean batch {served['mean_batch']:.2f}) = "
+          f"{fraction:.1%} of in-process batch {n}: {local['throughput_rps']:.2f} req/s "
+          f"({local['batch_ms']:.1f} ms per batch)  [target >= 85%]", flush=True)
+    return {"clients": n, "server": served, "in_process": local, "fraction": fraction}
+
+
+def transport_overhead(server: Server, args, repeats: int) -> dict:
+    """Round trip at batch 1 minus the model call made in this process on the same checkpoint."""
+    from cofact_server.model.params import CofactParams
+
+    engine = local_engine(args)
     obs = observation(0)
-    local_obs = {"observation.images.image": obs["observation/image"],
-                 "observation.images.wrist_image": obs["observation/wrist_image"],
-                 "observation.state": obs["observation/state"], "task": obs["prompt"]}
+    local_obs = engine_observation(obs)
     params = [CofactParams(seed=0)]
 
     wire = {"ws": [], "grpc": []}  # per call: round trip minus the server's own time for it
@@ -141,15 +188,28 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--overhead-repeats", type=int, default=15)
     parser.add_argument("--ray-replicas", action="store_true",
                         help="instead: 2 Ray Serve replicas against 1 (both --max-batch 16) at --clients")
+    parser.add_argument("--fraction-clients", type=int, default=8,
+                        help="clients at which the server is compared with the in-process batch of that size")
+    parser.add_argument("--fraction-only", action="store_true", help="only that comparison")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     args = parser.parse_args(argv)
     if args.ray_replicas:
         return compare_replicas(args)
+    if args.fraction_only:
+        import torch
+
+        print(f"cofact-serve against in-process batching: device {args.device}, torch threads {args.threads} "
+              f"(machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f})", flush=True)
+        fraction = server_fraction(args)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "bench_serve_fraction.json").write_text(json.dumps(
+            {"device": args.device, "threads": args.threads, "torch": torch.__version__, **fraction}, indent=2))
+        return None
     counts = [int(c) for c in args.clients.split(",")]
     print(f"cofact-serve load test: device {args.device}, server torch threads {args.threads}, "
           f"{args.seconds:g} s per point, clients {counts}", flush=True)
     results: dict[str, list[dict]] = {}
-    overhead = None
+    overhead = fraction = None
     for max_batch in (16, 1):
         server = Server(max_batch, args)
         try:
@@ -160,6 +220,8 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"  max-batch {max_batch:>2} | {n:>2} clients | {row['throughput_rps']:6.2f} req/s | "
                       f"p50 {row['p50_ms']:7.1f} ms | p99 {row['p99_ms']:7.1f} ms | mean batch {row['mean_batch']:.2f}",
                       flush=True)
+            if max_batch == 16:
+                fraction = server_fraction(args, server)
             if max_batch == 1:
                 overhead = transport_overhead(server, args, args.overhead_repeats)
         finally:
@@ -177,7 +239,8 @@ def main(argv: list[str] | None = None) -> None:
           f"gRPC {overhead['grpc_wire_ms']:.2f} ms")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_serve.json").write_text(json.dumps({"device": args.device, "threads": args.threads,
-                                                           "results": results, "overhead": overhead}, indent=2))
+                                                           "results": results, "overhead": overhead,
+                                                           "in_process_fraction": fraction}, indent=2))
     _plot(results, args.out / "bench_serve.png", args)
     print(f"wrote {args.out / 'bench_serve.json'} and bench_serve.png")
 

@@ -18,6 +18,7 @@ from cofact_server.model import guidance
 from cofact_server.model.engine_options import EngineOptions
 from cofact_server.model.expert_step import ExpertStep, StaticPrefixCache, StepConditioning
 from cofact_server.model.params import MODE_CODES, CofactParams
+from cofact_server.model.rtc import RTCGuide
 
 
 @dataclass
@@ -63,13 +64,18 @@ def plan_rows(params: Sequence[CofactParams], options: EngineOptions, device: to
 
 def euler_loop(velocity, x: torch.Tensor, conditioning: Sequence[StepConditioning], static: StaticPrefixCache,
                source: torch.Tensor, uncond: torch.Tensor, modes: torch.Tensor, gammas: torch.Tensor,
-               action_dim: int) -> torch.Tensor:
-    """lerobot's Euler integration (x <- x + dt v, t from 1 to 0) of every row at once; x [R, L, A] is the noise."""
+               action_dim: int, rtc: RTCGuide | None = None) -> torch.Tensor:
+    """lerobot's Euler integration (x <- x + dt v, t from 1 to 0) of every row at once; x [R, L, A] is the noise.
+
+    RTC (rtc.py) corrects the velocity a request integrates, so it acts after OPG/CFG: the pull toward the
+    previous chunk is then not scaled or projected away by the guidance, and the seam stays continuous."""
     dt = -1.0 / len(conditioning)
     x = x.index_select(0, source)
-    for step in conditioning:
+    for k, step in enumerate(conditioning):
         v = velocity(x, step, static)
         v = guidance.guided_velocity(v, v.index_select(0, uncond), modes, gammas, action_dim)
+        if rtc is not None:
+            v = rtc(x, v, 1.0 + k * dt)
         x = (x + dt * v).index_select(0, source)
     return x
 
@@ -90,8 +96,10 @@ class EulerRunner:
         return static
 
     @torch.no_grad()
-    def run(self, cache, pad_masks: torch.Tensor, noise: torch.Tensor, plan: RowPlan) -> torch.Tensor:
-        """Actions [B, L, A] from the filled backbone cache (rows B + len(cf_of)), its pad masks and the noise [B]."""
+    def run(self, cache, pad_masks: torch.Tensor, noise: torch.Tensor, plan: RowPlan,
+            rtc: RTCGuide | None = None) -> torch.Tensor:
+        """Actions [B, L, A] from the filled backbone cache (rows B + len(cf_of)), its pad masks and the noise [B].
+        A batch with RTC rows runs eagerly (RTC's per-step work is host-driven, not capturable)."""
         cache_rows = cache
         if plan.keep_rows is not None:  # counterfactual rows only CCR needed are left out of the loop
             cache_rows, pad_masks = _select(cache, plan.keep_rows), pad_masks.index_select(0, plan.keep_rows)
@@ -99,16 +107,18 @@ class EulerRunner:
         self.expert.fill(static, cache_rows, pad_masks)
         x0 = torch.zeros((plan.padded_rows, *noise.shape[1:]), dtype=noise.dtype, device=noise.device)
         x0[:plan.requests] = noise
+        if rtc is not None:
+            return self.loop(static, x0, plan.source, plan.uncond, plan.modes, plan.gammas, rtc)[:plan.requests]
         if self.options.cuda_graphs:
             graph = self._graphs.get(plan.padded_rows)
-            if graph is None:
+            if graph is None or graph.static is not static:  # captured on this bucket's buffers only
                 graph = self._graphs[plan.padded_rows] = CapturedEulerLoop(self, static, x0, plan)
             return graph.replay(x0, plan)[:plan.requests].clone()
         return self.loop(static, x0, plan.source, plan.uncond, plan.modes, plan.gammas)[:plan.requests]
 
-    def loop(self, static, x0, source, uncond, modes, gammas) -> torch.Tensor:
+    def loop(self, static, x0, source, uncond, modes, gammas, rtc: RTCGuide | None = None) -> torch.Tensor:
         return euler_loop(self.velocity, x0, self.expert.conditioning(), static, source, uncond, modes, gammas,
-                          self.action_dim)
+                          self.action_dim, rtc)
 
 
 def _select(cache, rows: torch.Tensor):
@@ -132,6 +142,7 @@ class CapturedEulerLoop:
     place before each replay), the noise and the plan's index tensors, copied into the graph's own tensors."""
 
     def __init__(self, runner: EulerRunner, static: StaticPrefixCache, x0: torch.Tensor, plan: RowPlan):
+        self.static = static
         self.x0 = x0.clone()
         self.index = [t.clone() for t in (plan.source, plan.uncond, plan.modes, plan.gammas)]
         runner.expert.conditioning()  # computed before capture: the graph reads it, never builds it

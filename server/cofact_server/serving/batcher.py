@@ -115,6 +115,8 @@ class DynamicBatcher:
                 await asyncio.wait({getter, computing}, return_when=asyncio.FIRST_COMPLETED)
                 if getter.done() or not getter.cancel():
                     batch.append(getter.result())
+                if computing.done():  # the finished batch's clients get max_wait to come back and join this one
+                    deadline = max(deadline, time.perf_counter() + self.max_wait_s)
                 continue
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
