@@ -104,3 +104,88 @@ def test_the_pull_is_toward_the_prefix(reach_loaded):
     before = (x - time * v)[0, :3, :2]
     after = (x - time * guide(x, v, time))[0, :3, :2]
     assert (after - target).norm() < (before - target).norm()
+
+
+def _engine_obs(to_engine_observation, make_libero_observation, seed):
+    return to_engine_observation(make_libero_observation(seed=seed))
+
+
+def test_a_mixed_batch_gives_each_request_what_it_gets_alone(tiny_engine, make_libero_observation,
+                                                             to_engine_observation):
+    rng = np.random.default_rng(3)
+    prev = [rng.normal(0, 0.5, (n, 7)).astype(np.float32) for n in (8, 6, 10)]
+    params = [CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=1, rtc=RTCInputs(prev[0], 2, 6)),
+              CofactParams(mode="none", gamma=0.0, beta=0.0, seed=2),
+              CofactParams(mode="cfg", gamma=1.5, beta=0.0, seed=3, rtc=RTCInputs(prev[1], 3, 5)),
+              CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=4),
+              CofactParams(mode="none", gamma=0.0, beta=0.0, seed=5, rtc=RTCInputs(prev[2], 1, 8))]
+    obs = [_engine_obs(to_engine_observation, make_libero_observation, i) for i in range(len(params))]
+    together = tiny_engine.predict(obs, params)
+    for i, p in enumerate(params):
+        alone = tiny_engine.predict([obs[i]], [p])[0]
+        np.testing.assert_allclose(together[i], alone, atol=1e-5, rtol=1e-5)
+    # RTC changed the requests that asked for it, and nothing else
+    plain = tiny_engine.predict(obs, [CofactParams(p.mode, p.gamma, p.beta, p.seed) for p in params])
+    for i, p in enumerate(params):
+        assert (p.rtc is None) == np.array_equal(together[i], plain[i])
+
+
+def test_the_new_chunk_starts_where_the_old_one_leaves_off(tiny_engine, make_libero_observation,
+                                                           to_engine_observation):
+    """The seam: the new chunk's actions over the delay follow the previous chunk's, in the robot's units."""
+    obs = [_engine_obs(to_engine_observation, make_libero_observation, 7)]
+    for mode, beta in (("none", 0.0), ("opg", 0.15)):
+        free = tiny_engine.predict(obs, [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=0)])[0]
+        prev = free[::-1].copy()  # a previous chunk unlike what the model would do now
+        guided = tiny_engine.predict(obs, [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=0,
+                                                        rtc=RTCInputs(prev, 3, 6))])[0]
+        d = 3
+        gap_free = np.abs(free[:d] - prev[:d]).mean()
+        gap_rtc = np.abs(guided[:d] - prev[:d]).mean()
+        assert gap_rtc < 0.25 * gap_free, (mode, gap_rtc, gap_free)
+
+
+def test_rtc_over_the_wire_and_bad_inputs_answered_to_that_caller_only(server, make_libero_observation):
+    from cofact_client import InvalidRequestError
+    from cofact_client.websocket_policy import WebsocketPolicy
+
+    prev = np.random.default_rng(0).normal(0, 0.3, (7, 7)).astype(np.float32)
+    with WebsocketPolicy("127.0.0.1", server.port) as client:
+        obs = make_libero_observation(seed=2)
+        plain = client.infer(obs, mode="none", beta=0.0, seed=9)
+        reply = client.infer(obs, mode="none", beta=0.0, seed=9, rtc={"prefix_actions": prev, "delay": 2, "horizon": 5})
+        assert reply["cofact"]["rtc"] == {"prefix_len": 7, "delay": 2, "horizon": 5}
+        assert reply["actions"].shape == (10, 7) and not np.allclose(reply["actions"], plain["actions"])
+        bad = [({"prefix_actions": prev[:, :3], "delay": 2, "horizon": 5},
+                "cofact.rtc.prefix_actions: expected \\[n, 7\\]"),
+               ({"prefix_actions": np.full((7, 7), np.nan, np.float32), "delay": 2, "horizon": 5}, "contains NaN"),
+               ({"prefix_actions": prev, "delay": 6, "horizon": 5}, "cofact.rtc.delay: 6 is outside"),
+               ({"prefix_actions": prev, "delay": 12, "horizon": 10}, "not shorter than this checkpoint's chunk of 10")]
+        for rtc, message in bad:
+            with pytest.raises(InvalidRequestError, match=message):
+                client.infer(obs, rtc=rtc)
+        again = client.infer(obs, mode="none", beta=0.0, seed=9, rtc={"prefix_actions": prev, "delay": 2, "horizon": 5})
+        np.testing.assert_array_equal(again["actions"], reply["actions"])  # the same session, the same answer
+
+
+def test_rtc_over_grpc_is_the_same_request(server, make_libero_observation):
+    import grpc
+
+    from cofact.v1 import policy_pb2, policy_pb2_grpc
+    from cofact_client.tensors import from_proto, to_proto
+    from cofact_client.websocket_policy import WebsocketPolicy
+
+    prev = np.random.default_rng(1).normal(0, 0.3, (5, 7)).astype(np.float32)
+    obs = make_libero_observation(seed=4)
+    with WebsocketPolicy("127.0.0.1", server.port) as client:
+        ws = client.infer(obs, mode="opg", seed=3, rtc={"prefix_actions": prev, "delay": 1, "horizon": 4})["actions"]
+    arrays = {k: to_proto(np.asarray(v)) for k, v in obs.items() if k != "prompt"}
+    request = policy_pb2.InferRequest(observation=arrays, prompt=obs["prompt"], cofact=policy_pb2.CofactParams(
+        mode="opg", seed=3, rtc=policy_pb2.RTCInputs(prefix_actions=to_proto(prev), delay=1, horizon=4)))
+    with grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}") as channel:
+        stub = policy_pb2_grpc.PolicyStub(channel)
+        np.testing.assert_allclose(from_proto(stub.Infer(request, timeout=60).actions), ws, atol=1e-6)
+        request.cofact.rtc.delay = 9
+        with pytest.raises(grpc.RpcError) as err:
+            stub.Infer(request, timeout=60)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "cofact.rtc.delay" in err.value.details()

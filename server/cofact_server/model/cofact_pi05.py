@@ -44,6 +44,7 @@ from cofact_server.model.expert_step import ExpertStep
 from cofact_server.model.lerobot_policy import CofactPI05Config
 from cofact_server.model.params import CofactParams
 from cofact_server.model.preparation import BatchPreparer, ModelInputs
+from cofact_server.model.rtc import RTCGuide, RTCPlanner
 from cofact_server.model.vision_dtype import set_vision_dtype
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,7 @@ class PreparedBatch(ModelInputs):
     noise: torch.Tensor | None = None
     plan: RowPlan | None = None
     ccr_request: CCRRequest | None = None
+    rtc: RTCGuide | None = None  # real-time chunking for the requests that asked for it
 
     def __len__(self) -> int:
         return self.tokens.shape[0]
@@ -97,6 +99,7 @@ class CofactPI05:
         self.vision_dtype = set_vision_dtype(self.model, options.vision_torch_dtype(self.device, model_dtype))
         self.preparer = BatchPreparer(loaded, self.device)
         self._preparing = threading.Lock()  # one batch's host work at a time (the preparer's steps keep state)
+        self.rtc = RTCPlanner(loaded.postprocessor, self.action_dim, self.config.chunk_size, self.device)
         self.euler = EulerRunner(ExpertStep(self.model, options.attention), self.action_dim, options)
         self.profile = False
         self.timings = StepTimings()
@@ -132,7 +135,8 @@ class CofactPI05:
             noise = self.noise_for(params)
         plan = plan_rows(params, self.options, self.device)
         return PreparedBatch(**vars(inputs), params=list(params), noise=noise, plan=plan,
-                             ccr_request=self._ccr_request(len(params), plan.cf_of, params))
+                             ccr_request=self._ccr_request(len(params), plan.cf_of, params),
+                             rtc=self.rtc.plan([p.rtc for p in params]))
 
     def noise_for(self, params: Sequence[CofactParams]) -> torch.Tensor:
         """Each request's own noise: from its seed when given, so batch-mates cannot change it."""
@@ -157,16 +161,17 @@ class CofactPI05:
             raise ValueError(f"{len(params)} parameter sets for {len(batch)} observations")
         self.timings = StepTimings()
         if prepared and batch.plan is not None:
-            plan, ccr_request = batch.plan, batch.ccr_request
+            plan, ccr_request, rtc = batch.plan, batch.ccr_request, batch.rtc
             noise = batch.noise if noise is None else noise
         else:
             plan = plan_rows(params, self.options, self.device)
             ccr_request = self._ccr_request(len(params), plan.cf_of, params)
+            rtc = self.rtc.plan([p.rtc for p in params])
         noise = self.noise_for(params) if noise is None else noise
         with self._timed("prefix"):  # includes "ccr"
             pad_masks, cache = self._prefix(batch, plan.cf_of, ccr_request)
         with self._timed("denoise"):
-            return self.euler.run(cache, pad_masks, noise, plan)
+            return self.euler.run(cache, pad_masks, noise, plan, rtc)
 
     def _prefix(self, batch: ModelInputs, cf_of: list[int],
                 ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
