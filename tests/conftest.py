@@ -3,8 +3,14 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+import subprocess
+import urllib.request
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
+
+from cofact_server.serving import launch
 
 
 def pytest_configure(config):
@@ -49,11 +55,6 @@ def make_observations():
 
 
 # ------------------------------------------------------------------ a real cofact-serve on loopback
-import subprocess
-import urllib.request
-from dataclasses import dataclass
-
-from cofact_server.serving import launch
 
 
 @dataclass

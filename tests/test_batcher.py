@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from cofact_server.serving.batcher import DynamicBatcher
 from cofact_server.model.params import CofactParams
+from cofact_server.serving.batcher import DynamicBatcher
 from cofact_server.serving.schema import RequestError
 
 
@@ -49,10 +49,19 @@ def test_max_batch_one_is_serial():
     assert calls == [1] * 5
 
 
+async def until(condition, timeout_s: float = 10.0) -> None:
+    """Yield to the event loop until condition() holds (the batcher's own pace, not a guessed sleep)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached"
+        await asyncio.sleep(0.001)
+
+
 def test_full_queue_answers_overloaded_at_once():
-    release = threading.Event()
+    release, computing = threading.Event(), threading.Event()
 
     def blocked(observations, params):
+        computing.set()
         release.wait(10)
         return [np.zeros(1)] * len(observations)
 
@@ -60,13 +69,12 @@ def test_full_queue_answers_overloaded_at_once():
         b = DynamicBatcher(blocked, max_batch=1, max_wait_s=0.0, max_queue=2)
         b.start()
         first = asyncio.ensure_future(b.submit({"x": 0}, CofactParams()))
-        await asyncio.sleep(0.05)  # first is computing
+        await until(computing.is_set)
         queued = [asyncio.ensure_future(b.submit({"x": i}, CofactParams())) for i in (1, 2)]
-        await asyncio.sleep(0.01)
-        t0 = time.perf_counter()
-        with pytest.raises(RequestError) as err:
-            await b.submit({"x": 3}, CofactParams())
-        assert err.value.code == "RESOURCE_EXHAUSTED" and time.perf_counter() - t0 < 0.05
+        await until(lambda: b.queued == 2)
+        with pytest.raises(RequestError) as err:  # while the model is still blocked: the answer cannot wait for it
+            await asyncio.wait_for(b.submit({"x": 3}, CofactParams()), 5.0)
+        assert err.value.code == "RESOURCE_EXHAUSTED" and not release.is_set()
         release.set()
         await asyncio.gather(first, *queued)
         await b.close()
@@ -81,16 +89,17 @@ def test_timed_out_request_is_dropped_before_it_reaches_the_model():
         b = DynamicBatcher(echo_run(0.2, calls), max_batch=1, max_wait_s=0.0)
         b.start()
         first = asyncio.ensure_future(b.submit({"x": 0}, CofactParams()))
-        await asyncio.sleep(0.02)
+        await until(lambda: calls == [1])  # the first is computing
         with pytest.raises(RequestError) as err:
             await b.submit({"x": 1}, CofactParams(), timeout_s=0.05)
         assert err.value.code == "DEADLINE_EXCEEDED"
         await first
-        await asyncio.sleep(0.3)
+        last = await b.submit({"x": 2}, CofactParams())  # queued after the timed-out one, so it passed it by
+        assert float(last.actions[0, 0]) == 2
         await b.close()
 
     asyncio.run(main())
-    assert calls == [1]  # the timed-out request never ran
+    assert calls == [1, 1]  # the timed-out request never ran
 
 
 def test_one_bad_request_fails_alone():
@@ -112,7 +121,7 @@ def test_drain_stops_accepting_and_waits_for_in_flight():
         b = DynamicBatcher(echo_run(0.1), max_batch=2, max_wait_s=0.0)
         b.start()
         pending = [asyncio.ensure_future(b.submit({"x": i}, CofactParams())) for i in range(3)]
-        await asyncio.sleep(0.01)
+        await until(lambda: b.inflight == 3)
         await b.drain(5)
         assert all(p.done() and not p.exception() for p in pending)
         with pytest.raises(RequestError) as err:

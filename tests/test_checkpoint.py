@@ -9,8 +9,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from cofact_server.model.checkpoint import BUNDLED_TINY, CheckpointError, build_policy, load_policy
-from cofact_server.model.counterfactual import default_ccr_layers, default_ccr_top_k
 from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.counterfactual import default_ccr_layers, default_ccr_top_k
 from cofact_server.model.params import CofactParams
 from cofact_server.model.tiny import make_tiny_checkpoint
 

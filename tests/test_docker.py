@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-
-from cofact_server.serving.cli import API_KEY_ENV, CKPT_ENV, parser as serve_parser
+from cofact_server.serving.cli import parser as serve_parser
+from cofact_server.serving.config import API_KEY_ENV, CKPT_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILES = ["docker/server.Dockerfile", "docker/client.Dockerfile"]

@@ -16,10 +16,11 @@ import threading
 
 import pytest
 
-from cofact_server.serving import cli; from cofact_server.model import hub
+from cofact_server.model import hub
 from cofact_server.model.checkpoint import BUNDLED_TINY, CheckpointError, resolve_checkpoint
 from cofact_server.model.random_pi05 import full_size_config
 from cofact_server.model.tiny import make_tiny_checkpoint
+from cofact_server.serving import cli
 
 REV = "0123456789abcdef0123456789abcdef01234567"
 

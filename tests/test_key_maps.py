@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cofact_server.model.key_maps import (PRESETS, KeyMapError, default_key_map, parse_key_map, preset_for,
-                                    split_key_map)
+from cofact_server.model.key_maps import PRESETS, KeyMapError, default_key_map, parse_key_map, preset_for, split_key_map
 from cofact_server.model.params import CofactParams
 from cofact_server.serving.schema import InputSpec, RequestError, parse_request
 

@@ -96,7 +96,8 @@ def test_every_setting_is_a_flag_and_every_flag_a_setting():
     assert all(f.metadata["help"] for f, _ in leaves(ServeConfig))
     cfg = from_args(p.parse_args(["--ccr-top-k", "3", "--tls-cert", "c.pem", "--tls-key", "k.pem", "--replicas", "2",
                                   "--ray", "--mode", "cfg", "--max-message-mb", "1", "--attention", "eager"]))
-    assert (cfg.ccr.top_k, cfg.tls.cert, cfg.tls.key, cfg.ray.replicas, cfg.ray.enabled) == (3, "c.pem", "k.pem", 2, True)
+    assert (cfg.ccr.top_k, cfg.tls.cert, cfg.tls.key) == (3, "c.pem", "k.pem")
+    assert (cfg.ray.replicas, cfg.ray.enabled) == (2, True)
     assert cfg.defaults.mode == "cfg" and cfg.limits.max_message_bytes == 1024 * 1024
     assert cfg.engine.attention == "eager"
 
