@@ -7,7 +7,15 @@ placements' actions are apart as a share of CCR's own effect, how many bias dire
 threshold rule keeps on the checkpoint's K/V, and the eigen-solve alone at the checkpoint's
 shapes and at pi0.5's (batch x 2 layers x K/V x 256 x 256). Writes JSON (and a PNG plot) to --out.
 
+--compare instead times the hot path against the reference path it replaced (model/reference.py:
+lerobot's denoise_step with its per-step cache copies, eager expert attention, guidance by index;
+images one at a time and two tokenisations), in the same process and interleaved: preparation,
+prefix, CCR and denoise per mode at each batch size, with the ratios; --compile adds the hot path
+with torch.compile of the expert step; it also prints how far bfloat16 vision moves the actions.
+
     python bench/bench_model.py [--ckpt DIR] [--device cuda] [--threads 1] [--ccr-layers 2,3]
+    python bench/bench_model.py --compare [--compile] [--batches 1,4,8]
+    python bench/bench_model.py --compare --cuda-graphs --device cuda --dtype bfloat16 --ckpt DIR --batches 1,8,16
 """
 
 from __future__ import annotations
@@ -29,7 +37,9 @@ from cofact_server.model import ccr
 from cofact_server.model.checkpoint import default_device, load_policy
 from cofact_server.model.cofact_pi05 import CofactPI05
 from cofact_server.model.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
+from cofact_server.model.engine_options import EngineOptions
 from cofact_server.model.params import CofactParams
+from cofact_server.model.reference import reference_prepare, reference_sample_actions
 
 MODES = {
     "none": CofactParams(mode="none", gamma=0.0, beta=0.0),
@@ -130,6 +140,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batches", default="1,4,8")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--ccr-layers", default=None, help="comma-separated CCR layers (default: the checkpoint's)")
+    parser.add_argument("--compare", action="store_true", help="hot path against the reference path (see above)")
+    parser.add_argument("--compile", action="store_true", help="with --compare: also the compiled expert step")
+    parser.add_argument("--cuda-graphs", action="store_true", help="with --compare: also the Euler loop as CUDA graphs")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -137,7 +150,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.ccr_layers:
         engine.ccr = engine.ccr.overridden(layers=tuple(int(x) for x in args.ccr_layers.split(","))).check_depth(
             engine.depth)
-    engines = {placement: CofactPI05(engine.loaded, engine.ccr.overridden(placement=placement))
+    if args.compare:
+        return compare(engine, args)
+    engines = {placement: CofactPI05(engine.loaded, ccr_settings=engine.ccr.overridden(placement=placement))
                for placement in ccr.PLACEMENTS}
     device_name = torch.cuda.get_device_name() if engine.device.type == "cuda" else f"cpu, {args.threads} thread(s)"
     print(f"checkpoint {engine.loaded.path}  device {device_name}  dtype {next(engine.policy.parameters()).dtype}  "
@@ -187,6 +202,103 @@ def main(argv: list[str] | None = None) -> None:
     (args.out / "bench_model.json").write_text(json.dumps(result, indent=2))
     _plot(rows, batch_sizes, args.out / "bench_model.png", device_name)
     print(f"wrote {args.out / 'bench_model.json'} and bench_model.png")
+
+
+PHASES = ("preparation", "prefix", "ccr", "denoise")
+
+
+def _phases(engine: CofactPI05, run) -> dict[str, float]:
+    """Seconds per phase of one call of run() with the engine profiling (prefix includes ccr)."""
+    engine.profile = True
+    try:
+        run()
+    finally:
+        engine.profile = False
+    return dict(engine.timings.seconds)
+
+
+def _time(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def compare_point(engine: CofactPI05, variants: dict[str, CofactPI05], obs: list[dict], params: list[CofactParams],
+                  repeats: int) -> dict[str, dict[str, float]]:
+    """Median ms per phase for the reference path ("before"), the hot path ("after") and its variants (compiled,
+    CUDA graphs), runs interleaved so that drift in the machine's load hits them alike."""
+    paths = {"before": (engine, lambda: reference_prepare(engine, obs),
+                        lambda b: reference_sample_actions(engine, b, params))}
+    for name, eng in {"after": engine, **variants}.items():
+        paths[name] = (eng, lambda e=eng: e.prepare(obs, params), lambda b, e=eng: e.sample_actions(b))
+    samples: dict[str, list[dict[str, float]]] = {name: [] for name in paths}
+    for r in range(repeats + 1):  # the first round warms up
+        for name, (eng, prepare, sample) in paths.items():
+            box = {}
+            prep = _time(lambda: box.setdefault("batch", prepare()))  # noqa: B023
+            phases = _phases(eng, lambda: sample(box["batch"]))  # noqa: B023
+            if r:
+                samples[name].append({"preparation": prep, **phases})
+    return {name: {ph: statistics.median(s.get(ph, 0.0) for s in rows) * 1e3 for ph in PHASES}
+            for name, rows in samples.items()}
+
+
+def vision_dtype_gap(engine: CofactPI05, args) -> float:
+    """max |a_bf16-vision - a_f32-vision| over a batch of 4 opg+ccr requests, relative to max |a|."""
+    loaded = load_policy(args.ckpt, device=args.device, dtype=args.dtype)  # its own weights: the cast is in place
+    bf16 = CofactPI05(loaded, EngineOptions(vision_dtype="bfloat16"), ccr_settings=engine.ccr)
+    obs = observations(engine, 4)
+    params = [CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=i) for i in range(4)]
+    ref = engine.sample_actions(engine.prepare(obs, params))
+    return float((bf16.sample_actions(bf16.prepare(obs, params)) - ref).abs().max() / ref.abs().max())
+
+
+def compare(engine: CofactPI05, args) -> None:
+    variants = {}
+    if args.compile:
+        variants["compiled"] = CofactPI05(engine.loaded, EngineOptions(compile=True), ccr_settings=engine.ccr)
+    if args.cuda_graphs:
+        variants["graphs"] = CofactPI05(engine.loaded, EngineOptions(cuda_graphs=True), ccr_settings=engine.ccr)
+    threads, load = torch.get_num_threads(), os.getloadavg()
+    print(f"hot path against the reference path: checkpoint {engine.loaded.path}, device {engine.device}, "
+          f"dtype {next(engine.policy.parameters()).dtype}, torch {torch.__version__}, {threads} torch thread(s), "
+          f"{os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, median of {args.repeats}")
+    first = observations(engine, 1)
+    for name, eng in variants.items():
+        t = _time(lambda e=eng: e.sample_actions(e.prepare(first, [MODES["opg+ccr"]])))
+        print(f"{name}: first call (compiling or capturing bucket 2) {t:.1f} s; every bucket does so once, "
+              "in the warm-up round below")
+    cols = ["before", "after", *variants]
+    header = f"{'batch':>5} {'mode':>8} {'phase':>11} " + " ".join(f"{c + ' ms':>12}" for c in cols)
+    print(header + "".join(f" {'before/' + c:>15}" for c in cols[1:]))
+    rows = []
+    for b in (int(x) for x in args.batches.split(",")):
+        obs = observations(engine, b)
+        for mode, p in MODES.items():
+            params = [CofactParams(p.mode, p.gamma, p.beta, seed=i) for i in range(b)]
+            ms = compare_point(engine, variants, obs, params, args.repeats)
+            for phase in PHASES:
+                if phase == "ccr" and not p.beta:
+                    continue
+                line = f"{b:>5} {mode:>8} {phase:>11} " + " ".join(f"{ms[c][phase]:12.1f}" for c in cols)
+                line += "".join(f" {ms['before'][phase] / ms[c][phase]:14.2f}x" for c in cols[1:])
+                print(line, flush=True)
+                rows.append({"batch": b, "mode": mode, "phase": phase, **{c: ms[c][phase] for c in cols}})
+    gap = vision_dtype_gap(engine, args)
+    print(f"bfloat16 vision against float32 vision (opg+ccr, batch 4): max |difference| of the actions "
+          f"= {gap:.2e} of max |action|")
+    denoise = {r["batch"]: [] for r in rows}
+    for r in rows:
+        if r["phase"] == "denoise":
+            denoise[r["batch"]].append(r["before"] / r["after"])
+    for b, ratios in denoise.items():
+        print(f"denoise before/after at batch {b}: {min(ratios):.2f}x to {max(ratios):.2f}x over the modes "
+              "(target >= 1.3x)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_model_compare.json").write_text(json.dumps(
+        {"threads": threads, "load_average": load, "device": str(engine.device), "rows": rows,
+         "vision_bfloat16_gap": gap, "argv": sys.argv[1:]}, indent=2))
+    print(f"wrote {args.out / 'bench_model_compare.json'}")
 
 
 def _plot(rows, batch_sizes, path: Path, title: str) -> None:
