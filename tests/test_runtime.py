@@ -81,7 +81,7 @@ def test_the_rtc_inputs_are_the_unexecuted_actions_the_delay_and_the_horizon():
     rtc = policy.calls[1]["rtc"]
     np.testing.assert_array_equal(rtc["prefix_actions"], [[0, i] for i in range(4, 10)])
     assert (rtc["delay"], rtc["horizon"]) == (2, 4) and rtc["prefix_actions"].dtype == np.float32
-    assert policy.calls[0]["rtc"]["prefix_actions"].shape == (0, 0) and policy.calls[0]["rtc"]["delay"] == 0
+    assert "rtc" not in policy.calls[0]  # an episode's first request has no chunk to continue
     quiet = ChunkServer()
     broker = ChunkBroker(quiet, replan_steps=4, delay_steps=2)  # RTC off: kept, not sent
     answered(broker, 5)
@@ -352,3 +352,13 @@ def test_a_simulated_delay_runs_and_is_part_of_the_settings(server, tmp_path):
     assert record["status"] in ("success", "failure") and record["steps"] == 7
     assert json.loads((out / "settings.json").read_text())["simulated_delay_steps"] == 2
     assert grey_room(argv[:-4] + ["--out", str(out)]) == 2  # the same --out without the delay is refused
+
+
+def test_the_rtc_inputs_reach_a_real_server_and_it_answers(server, make_libero_observation):
+    from cofact_client.websocket_policy import WebsocketPolicy
+
+    with WebsocketPolicy("127.0.0.1", server.port) as policy:
+        broker = ChunkBroker(policy, replan_steps=4, delay_steps=2, send_rtc=True)
+        actions = [broker.infer(make_libero_observation(t))["actions"] for t in range(14)]
+    assert broker.requests == 3 and all(a.shape == (7,) for a in actions)
+    assert broker.last_rtc.prefix_actions.shape == (4, 7) and broker.last_rtc.delay == 2

@@ -8,8 +8,9 @@ takes over at once: nothing runs while it is computed. Each chunk then needs rep
 
 Every request can carry what real-time chunking (RTC) needs, `RtcInputs`: the current chunk's actions
 not yet executed, the delay in steps and the horizon. With `send_rtc` they travel in the request's
-cofact map as `rtc: {prefix_actions, delay, horizon}` (for a server that takes them); without it they
-are only kept in `last_rtc`. RealTimeChunkBroker (realtime.py) sends requests in the background instead.
+cofact map as `rtc: {prefix_actions, delay, horizon}` (cofact-serve takes them); without it they are
+only kept in `last_rtc`. A request with no chunk to continue (an episode's first) carries none.
+RealTimeChunkBroker (realtime.py) sends requests in the background instead.
 """
 
 from __future__ import annotations
@@ -88,15 +89,17 @@ class ChunkBroker:
         c = self.chunk
         return c is None or c.index >= len(c.actions) or c.executed >= self.replan_steps
 
-    def rtc_inputs(self, delay: int) -> RtcInputs:
-        """What the request about to go out would hand RTC: the current chunk's unexecuted actions."""
-        prefix = self.chunk.remaining.copy() if self.chunk is not None else np.zeros((0, 0), np.float32)
-        return RtcInputs(prefix, delay, self.replan_steps)
+    def rtc_inputs(self, delay: int) -> RtcInputs | None:
+        """What the request about to go out hands RTC: the current chunk's unexecuted actions (None when
+        there are none, as for an episode's first request: there is no previous chunk to continue)."""
+        if self.chunk is None or len(self.chunk.remaining) == 0:
+            return None
+        return RtcInputs(self.chunk.remaining.copy(), delay, self.replan_steps)
 
     def request_args(self, delay: int) -> dict[str, Any]:
         kwargs = {**self.cofact, **(self.request_kwargs(self.step) if self.request_kwargs else {})}
         self.last_rtc = self.rtc_inputs(delay)
-        if self.send_rtc:
+        if self.send_rtc and self.last_rtc is not None:
             kwargs["rtc"] = self.last_rtc.to_wire()
         if self.on_request:
             self.on_request(self.step)
