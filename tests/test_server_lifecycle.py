@@ -61,8 +61,8 @@ def test_sigterm_finishes_in_flight_work_then_exits_and_clients_reconnect(tmp_pa
     threads = [threading.Thread(target=steady, args=(i,)) for i in range(6)]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 30  # until a request is queued or computing (or all were answered already)
-    while first.metric("cofact_inflight_requests") < 1 and len(answered) < 6 and time.monotonic() < deadline:
+    deadline = time.monotonic() + 30  # until the server has accepted all six (queued, computing or answered)
+    while first.metric("cofact_inflight_requests") + len(answered) < 6 and time.monotonic() < deadline:
         time.sleep(0.01)
     first.proc.send_signal(signal.SIGTERM)
     for t in threads:

@@ -246,8 +246,8 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     verify_weights(policy, weights)
     n = sum(p.numel() for p in policy.parameters())
     size = f"{n / 1e9:.2f} B" if n >= 1e8 else f"{n / 1e6:.1f} M"  # the reach model is 1.2 M, pi0.5 4.14 B
-    log.warning("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
-                device)
+    log.info("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
+             device)
     load_weights(policy, weights)
     policy.to(device).eval()
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device},

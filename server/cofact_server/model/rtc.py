@@ -15,14 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from lerobot.policies.rtc.configuration_rtc import RTCConfig
-from lerobot.policies.rtc.modeling_rtc import RTCProcessor
-from lerobot.processor import PolicyProcessorPipeline, UnnormalizerProcessorStep
-from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-from lerobot.processor.normalize_processor import NormalizerProcessorStep
+
+if TYPE_CHECKING:  # lerobot is imported where it is used: RTCInputs travels with every request's parameters
+    from lerobot.policies.rtc.modeling_rtc import RTCProcessor
+    from lerobot.processor import PolicyProcessorPipeline
 
 
 class InvalidRTC(ValueError):
@@ -89,6 +89,10 @@ class ActionNormalizer:
     with the postprocessor's own statistics, so normalise then unnormalise is the identity."""
 
     def __init__(self, postprocessor: PolicyProcessorPipeline, device: torch.device):
+        from lerobot.processor import PolicyProcessorPipeline, UnnormalizerProcessorStep
+        from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+        from lerobot.processor.normalize_processor import NormalizerProcessorStep
+
         steps = postprocessor.steps
         unnorm = next((s for s in steps if isinstance(s, UnnormalizerProcessorStep)), None)
         if unnorm is None:
@@ -139,6 +143,9 @@ class RTCPlanner:
 
     def __init__(self, postprocessor: PolicyProcessorPipeline, action_dim: int, chunk_size: int,
                  device: torch.device, max_guidance_weight: float = 10.0):
+        from lerobot.policies.rtc.configuration_rtc import RTCConfig
+        from lerobot.policies.rtc.modeling_rtc import RTCProcessor
+
         self.action_dim, self.chunk_size, self.device = action_dim, chunk_size, device
         self._postprocessor = postprocessor
         self._normalizer: ActionNormalizer | None = None

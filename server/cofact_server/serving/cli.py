@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> None:
         cfg = from_args(args)
     except EngineOptionError as exc:
         _fail(str(exc))
-    logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        force=True)  # libraries imported on the way may have configured the root logger
     cfg.device = cfg.device or _default_device()
     _check_combinations(cfg)
     if cfg.check:

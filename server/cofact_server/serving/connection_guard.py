@@ -28,14 +28,18 @@ class GuardedH11Protocol(H11Protocol):
         super().connection_made(transport)
         self._head_timer: asyncio.TimerHandle | None = None
         self._upgraded = False
-        if len(self.connections) > self.limits.max_connections:
-            body = f"too many connections (limit {self.limits.max_connections})".encode()
-            transport.write(BUSY_RESPONSE % (len(body), body))
-            transport.close()
-            return
+        # Beyond the limit the 503 goes out once the peer has sent its request: closing before reading it
+        # would reset the connection under a client still writing, which then never sees the status.
+        self._refused = len(self.connections) > self.limits.max_connections
         self._arm_head_timer()
 
     def data_received(self, data: bytes) -> None:
+        if self._refused:
+            if not self.transport.is_closing():
+                body = f"too many connections (limit {self.limits.max_connections})".encode()
+                self.transport.write(BUSY_RESPONSE % (len(body), body))
+                self.transport.close()
+            return
         super().data_received(data)
         if self._upgraded or self._request_in_progress():
             self._cancel_head_timer()
