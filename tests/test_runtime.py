@@ -80,7 +80,7 @@ def test_the_rtc_inputs_are_the_unexecuted_actions_the_delay_and_the_horizon():
     answered(broker, 5)  # the second request goes out at step 4
     rtc = policy.calls[1]["rtc"]
     np.testing.assert_array_equal(rtc["prefix_actions"], [[0, i] for i in range(4, 10)])
-    assert (rtc["delay"], rtc["horizon"]) == (2, 4) and rtc["prefix_actions"].dtype == np.float32
+    assert (rtc["delay"], rtc["horizon"]) == (2, 6) and rtc["prefix_actions"].dtype == np.float32
     assert "rtc" not in policy.calls[0]  # an episode's first request has no chunk to continue
     quiet = ChunkServer()
     broker = ChunkBroker(quiet, replan_steps=4, delay_steps=2)  # RTC off: kept, not sent

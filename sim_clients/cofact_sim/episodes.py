@@ -1,13 +1,16 @@
 """One recorded episode: an environment run on the client runtime, its outcome written into its log
 record. Also the one place error records are built, for an episode that raised and for one whose
-worker failed before it could say anything (a crashed process, a Ray task out of retries)."""
+worker failed before it could say anything (a crashed process, a Ray task out of retries). Every
+record carries the smoothness of what ran (cofact_client.runtime.smoothness: the chunk seams and the
+mean jerk; the environment's `smoothness_dims` and `jerk_order` say which action dims and which
+difference, by default all dims and the second, for velocity-like actions)."""
 
 from __future__ import annotations
 
 import time
 from typing import Any
 
-from cofact_client.runtime import ChunkBroker, Runtime
+from cofact_client.runtime import ChunkBroker, Runtime, SmoothnessMeter
 
 PARAMETERS = ("mode", "gamma", "beta")
 
@@ -26,6 +29,9 @@ def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) 
     """Run one episode and add its outcome to `record`: status success/failure/error, steps, wall time, the
     error, the parameters the server applied (its replies' "cofact" map; the record's own where none came
     back) and the environment's own fields."""
+    env = runtime.environment
+    meter = SmoothnessMeter(broker, getattr(env, "jerk_order", 2), getattr(env, "smoothness_dims", None))
+    runtime.subscribers.append(meter)
     t0 = time.perf_counter()
     error = None
     try:
@@ -36,5 +42,6 @@ def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) 
     record.update({k: applied.get(k, record.get(k)) for k in PARAMETERS})
     record.update(status=status, success=status == "success", steps=runtime.steps, wall_s=time.perf_counter() - t0,
                   error=error)
-    record.update(runtime.environment.record())
+    record.update(meter.figures())
+    record.update(env.record())
     return record

@@ -31,6 +31,9 @@ class _Timed:
 
 
 class LiberoEnvironment(Environment):
+    smoothness_dims = 7  # the end-effector delta (6) and the gripper: LIBERO's action, velocity-like
+    jerk_order = 2
+
     def __init__(self, env, task: le.LiberoTask, episode: int, spec: PerturbationSpec | None, seed: int,
                  image_keys: tuple[str, ...], state_key: str, prompt_key: str, keep_frames: bool = False):
         """`image_keys`: the agent view's wire key, then the wrist camera's (if the server takes one)."""

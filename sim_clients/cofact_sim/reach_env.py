@@ -38,6 +38,7 @@ class ReachEnvironment(SimulatorEnvironment):
     name = "reach"
     help = "evaluate in the confounded 2-D reaching world"
     default_out = "out/reach"
+    smoothness_dims = 2  # the gripper's move per step (a velocity); the rest is padding
 
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:

@@ -28,6 +28,8 @@ class SimulatorEnvironment(Environment):
     name: ClassVar[str]  # the subcommand, and the records' "suite"
     help: ClassVar[str] = ""
     default_out: ClassVar[str] = "out/sim"
+    smoothness_dims: ClassVar[int | None] = None  # the leading action dims the seams and jerk are measured on
+    jerk_order: ClassVar[int] = 2  # actions are velocities: jerk is their second difference
 
     def __init__(self, setup: Any, spec: EpisodeSpec, meta: ServerMetadata, seed: int):
         """One episode's environment. `setup` is what prepare() made, shared by every episode (picklable)."""

@@ -2,13 +2,15 @@
 done/success) runs on one episode loop (Runtime) with an agent that answers one action per step. The
 agent is a chunk broker wrapping the server's Policy: ChunkBroker (replan every k, an optional
 simulated inference delay) or RealTimeChunkBroker (the next request in the background, for robots).
-Subscribers hear the episode's start, steps and end. Imports no simulator and no torch."""
+Subscribers hear the episode's start, steps and end; SmoothnessMeter measures the chunk seams
+and the jerk of what ran. Imports no simulator and no torch."""
 
 from cofact_client.runtime.broker import Chunk, ChunkBroker, ChunkExhaustedError, RtcInputs
 from cofact_client.runtime.environment import Environment
 from cofact_client.runtime.loop import Agent, EpisodeResult, FixedRate, Runtime
 from cofact_client.runtime.realtime import RealTimeChunkBroker
+from cofact_client.runtime.smoothness import SmoothnessMeter, smoothness
 from cofact_client.runtime.subscriber import Subscriber
 
 __all__ = ["Agent", "Chunk", "ChunkBroker", "ChunkExhaustedError", "Environment", "EpisodeResult", "FixedRate",
-           "RealTimeChunkBroker", "RtcInputs", "Runtime", "Subscriber"]
+           "RealTimeChunkBroker", "RtcInputs", "Runtime", "SmoothnessMeter", "Subscriber", "smoothness"]

@@ -7,7 +7,10 @@ chunk takes over at its action D (its first D actions are already in the past). 
 takes over at once: nothing runs while it is computed. Each chunk then needs replan_steps + 2D actions.
 
 Every request can carry what real-time chunking (RTC) needs, `RtcInputs`: the current chunk's actions
-not yet executed, the delay in steps and the horizon. With `send_rtc` they travel in the request's
+not yet executed (n of them: the new chunk's action i runs when the old chunk's remaining action i would
+have), the delay in steps (at most n) and the horizon, n: the prefix weights fall to 0 at the end of
+the overlap, as in Black et al. 2025 (their H - s), so the guidance covers every action the two chunks
+share and a delay longer than replan_steps still fits. With `send_rtc` they travel in the request's
 cofact map as `rtc: {prefix_actions, delay, horizon}` (cofact-serve takes them); without it they are
 only kept in `last_rtc`. A request with no chunk to continue (an episode's first) carries none.
 RealTimeChunkBroker (realtime.py) sends requests in the background instead.
@@ -31,7 +34,7 @@ class ChunkExhaustedError(RuntimeError):
 class RtcInputs:
     prefix_actions: np.ndarray  # [n, D]: the current chunk's actions not yet executed when the request goes out
     delay: int  # steps that pass before the new chunk takes over: its first `delay` actions are then in the past
-    horizon: int  # steps the new chunk runs before the next request (replan_steps)
+    horizon: int  # where the prefix weights reach 0: the overlap, n (the paper's H - s)
 
     def to_wire(self) -> dict[str, Any]:
         return {"prefix_actions": np.asarray(self.prefix_actions, np.float32), "delay": int(self.delay),
@@ -94,7 +97,8 @@ class ChunkBroker:
         there are none, as for an episode's first request: there is no previous chunk to continue)."""
         if self.chunk is None or len(self.chunk.remaining) == 0:
             return None
-        return RtcInputs(self.chunk.remaining.copy(), delay, self.replan_steps)
+        prefix = self.chunk.remaining.copy()
+        return RtcInputs(prefix, min(max(0, int(delay)), len(prefix)), len(prefix))
 
     def request_args(self, delay: int) -> dict[str, Any]:
         kwargs = {**self.cofact, **(self.request_kwargs(self.step) if self.request_kwargs else {})}

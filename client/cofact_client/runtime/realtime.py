@@ -33,6 +33,8 @@ class RealTimeChunkBroker(ChunkBroker):
         super().reset()
         self.errors = 0
         self.delay_estimate = 0  # steps the last reply took to arrive: RTC's delay for the next request
+        self.latencies_s: list[float] = []  # each reply's round trip, from its observation to its arrival
+        self.delays: list[int] = []  # each reply's take-over index: the steps that passed while it was computed
         self._arrived: tuple[float, dict[str, Any]] | None = None
         self._error: Exception | None = None
 
@@ -89,6 +91,8 @@ class RealTimeChunkBroker(ChunkBroker):
             self.last_reply = reply
             skip = self.steps_since(observed_at, now)
             self.delay_estimate = max(0, math.ceil((now - observed_at) / self.period_s - STEP_EPS))
+            self.latencies_s.append(now - observed_at)
+            self.delays.append(skip)
             self.take_over(np.asarray(reply["actions"]), skip, observed_at)
         if self.needs_chunk() and not self.busy:
             self._request(obs, now)
