@@ -40,6 +40,9 @@ def add_chunking_arguments(p: argparse.ArgumentParser, simulated_delay: bool = T
         p.add_argument("--simulated-delay-steps", type=int, default=0, metavar="D",
                        help="simulate inference that takes D steps: the current chunk runs D more steps while the "
                        "next is computed, which then starts at its action D (chunks need replan + 2D actions)")
+    p.add_argument("--rtc", action="store_true",
+                   help="real-time chunking: each request carries the current chunk's actions not yet executed and "
+                   "the delay, and the server denoises the new chunk to continue them (a smooth seam)")
 
 
 def add_output_arguments(p: argparse.ArgumentParser, default_out: str) -> None:

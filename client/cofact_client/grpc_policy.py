@@ -79,11 +79,24 @@ class GrpcPolicy:
         return self._metadata
 
     @staticmethod
+    def cofact_params(cofact: dict[str, Any]) -> policy_pb2.CofactParams:
+        """The request's cofact map as the proto's CofactParams; `rtc` {prefix_actions, delay, horizon} becomes
+        the typed RTCInputs (prefix_actions as a float32 Tensor)."""
+        cofact = dict(cofact)
+        rtc = cofact.pop("rtc", None)
+        params = policy_pb2.CofactParams(**cofact)
+        if rtc is not None:
+            params.rtc.CopyFrom(policy_pb2.RTCInputs(
+                prefix_actions=to_proto(np.asarray(rtc["prefix_actions"], np.float32)), delay=int(rtc["delay"]),
+                horizon=int(rtc["horizon"])))
+        return params
+
+    @staticmethod
     def request(obs: dict[str, Any], request_id: str = "") -> policy_pb2.InferRequest:
         cofact = obs.get("cofact") or {}
         arrays = {k: to_proto(np.asarray(v)) for k, v in obs.items() if k not in ("prompt", "cofact")}
         return policy_pb2.InferRequest(observation=arrays, prompt=str(obs.get("prompt", "")),
-                                       cofact=policy_pb2.CofactParams(**cofact), request_id=request_id)
+                                       cofact=GrpcPolicy.cofact_params(cofact), request_id=request_id)
 
     @staticmethod
     def reply(resp: policy_pb2.InferResponse) -> dict[str, Any]:

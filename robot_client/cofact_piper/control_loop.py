@@ -5,7 +5,15 @@ Chunk seam: when k actions (replan_steps) of the current chunk have been execute
 requested in the background from the observation of that moment, while the remaining actions keep
 running. When it arrives the broker *switches*: the rest of the old chunk is dropped and the new chunk
 starts at the action matching the time that has passed since its observation was taken (so a slow
-reply does not replay the past). The safety layer's rate limit smooths the seam.
+reply does not replay the past). The safety layer's rate limit smooths the seam. With `rtc` each
+request also carries the actions of the current chunk not yet executed and the delay estimated from the
+last reply's round trip, and the server denoises the new chunk to continue them (real-time chunking),
+so the seam is smooth before the rate limit sees it.
+
+The report measures the seams (the jump in joint targets, rad, between the last executed action of a
+chunk and the first of the next), the mean jerk of the joint targets (third difference, rad/step^3;
+cofact_client.runtime.smoothness) and counts the commands the safety layer limited (clamped,
+rate-limited or rejected).
 
 Watchdog: actions of a chunk whose observation is older than `action_deadline_s` are not executed
 (server slow): the arm holds; a failed request (server gone) drops the plan at once. Stale feedback
@@ -24,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from cofact_client.runtime import FixedRate, RealTimeChunkBroker, Runtime, Subscriber
-from cofact_piper.arm import Arm, ArmError, ArmState
+from cofact_client.runtime import FixedRate, RealTimeChunkBroker, Runtime, SmoothnessMeter, Subscriber
+from cofact_piper.arm import N_JOINTS, Arm, ArmError, ArmState
 from cofact_piper.cameras import Camera
 from cofact_piper.piper_env import PiperEnvironment
 from cofact_piper.safety import SafetyFilter
@@ -47,6 +55,7 @@ class LoopConfig:
     wire_keys: dict[str, str] = field(default_factory=lambda: {
         "top": "observation/image", "wrist": "observation/wrist_image", "state": "observation/state"})
     cofact: dict[str, Any] = field(default_factory=dict)
+    rtc: bool = False  # send real-time chunking inputs (leftover actions, the measured delay) with each request
 
 
 @dataclass
@@ -58,9 +67,18 @@ class LoopReport:
     waiting_for_first_chunk: int = 0  # ticks held before the first chunk arrived (start-up, not staleness)
     held_for_stale_actions: int = 0  # ticks held later: the plan ran out or grew too old
     held_for_stale_feedback: int = 0
-    limited_commands: int = 0
+    policy_commands: int = 0  # ticks that executed a policy action (through the safety layer)
+    limited_commands: int = 0  # of those, the ones the safety layer clamped, rate-limited or rejected
     policy_errors: int = 0
     stopped_by: str = "max_steps"
+    rtc: bool = False
+    latency_ms_mean: float | None = None  # round trip of the requests, observation to reply
+    delay_steps_mean: float | None = None  # steps between a chunk's observation and its take-over
+    seams: int = 0  # chunk switches (the first chunk is none)
+    seam_mean: float | None = None  # ||first joint target of the new chunk - last executed of the old||, rad
+    seam_max: float | None = None
+    step_mean: float | None = None  # the same jump between consecutive targets of one chunk, for scale
+    jerk_mean: float | None = None  # mean ||third difference|| of the executed joint targets, rad/step^3
 
 
 class ActionWatchdog:
@@ -110,6 +128,7 @@ class ControlLoop:
         self.report = LoopReport()
         self.environment = PiperEnvironment(arm, top, wrist, cfg, self.safety, self.report, recorder, clock)
         self.broker = RealTimeChunkBroker(policy, cfg.replan_steps, 1.0 / cfg.hz, clock=clock, cofact=cfg.cofact,
+                                          send_rtc=cfg.rtc,
                                           on_error=lambda exc: log.warning("policy request failed: %s", exc))
 
     def feedback_fresh(self, state: ArmState, now: float) -> bool:
@@ -137,11 +156,24 @@ class ControlLoop:
     def run(self) -> LoopReport:
         rep = self.report
         pace = FixedRate(self.cfg.hz, self.clock, self.sleep)
+        meter = SmoothnessMeter(self.broker, order=3, dims=N_JOINTS)
         runtime = Runtime(self.environment, ActionWatchdog(self.broker, self.cfg.action_deadline_s, rep),
-                          self.cfg.max_steps, [StepCounter(rep)], pace, self.stop_requested)
+                          self.cfg.max_steps, [StepCounter(rep), meter], pace, self.stop_requested)
         try:
             result = runtime.run_episode()
         finally:
             rep.missed_deadlines = pace.missed
+            self._measured(meter)
         rep.stopped_by = "signal" if result.stopped else "max_steps"
         return rep
+
+    def _measured(self, meter: SmoothnessMeter) -> None:
+        rep, broker = self.report, self.broker
+        rep.rtc = self.cfg.rtc
+        figures = meter.figures()
+        for name in ("seams", "seam_mean", "seam_max", "step_mean", "jerk_mean"):
+            setattr(rep, name, figures[name])
+        if broker.latencies_s:
+            rep.latency_ms_mean = 1e3 * sum(broker.latencies_s) / len(broker.latencies_s)
+        if broker.delays:
+            rep.delay_steps_mean = sum(broker.delays) / len(broker.delays)

@@ -136,7 +136,7 @@ def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
         instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
         dry_run=args.dry_run, image_size=int(meta.image_resolution[0]), state_dim=meta.state_dim,
         wire_keys={"top": top_key, "wrist": wrist_key, "state": meta.state_key, "prompt": meta.prompt_key},
-        cofact=cofact_overrides(args))
+        cofact=cofact_overrides(args), rtc=args.rtc)
     try:
         top, wrist = _cameras(args)
     except CameraError as exc:

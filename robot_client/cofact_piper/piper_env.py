@@ -81,6 +81,7 @@ class PiperEnvironment(Environment):
         state = self._state
         cmd = self.safety.joint_command(action[:N_JOINTS], float(action[N_JOINTS]), state.joints, state.gripper,
                                         self.period)
+        self.report.policy_commands += 1
         self.report.limited_commands += cmd.limited
         self.send(cmd.joints, cmd.gripper)
         if self.recorder:

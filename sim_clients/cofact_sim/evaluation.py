@@ -30,14 +30,16 @@ def add_evaluation_arguments(p: argparse.ArgumentParser, cls: type[SimulatorEnvi
 
 def run_settings(args: argparse.Namespace, meta: ServerMetadata, cofact: dict[str, Any],
                  extra: dict[str, Any]) -> dict[str, Any]:
-    """What decides a run's results; a resume must match them. The simulated delay only when there is one,
-    so logs written before it existed still resume."""
+    """What decides a run's results; a resume must match them. The simulated delay and --rtc only when set,
+    so logs written before they existed still resume."""
     from cofact_client.cli_args import applied_defaults
 
     out = {"checkpoint": meta.checkpoint, **applied_defaults(cofact, meta), **extra,
            "replan_steps": args.replan_steps, "seed": args.seed}
     if getattr(args, "simulated_delay_steps", 0):
         out["simulated_delay_steps"] = args.simulated_delay_steps
+    if getattr(args, "rtc", False):
+        out["rtc"] = True
     return out
 
 
@@ -51,7 +53,7 @@ def run_episode(cls: type[SimulatorEnvironment], setup: Any, spec: EpisodeSpec, 
     env = cls(setup, spec, meta, args.seed)
     cofact = cofact_overrides(args)
     broker = ChunkBroker(policy, args.replan_steps, cofact=cofact, request_kwargs=env.request_kwargs,
-                         delay_steps=getattr(args, "simulated_delay_steps", 0))
+                         delay_steps=getattr(args, "simulated_delay_steps", 0), send_rtc=getattr(args, "rtc", False))
     record = {"suite": cls.name, "task_id": spec.task_id, "task": cls.title(setup), "episode": spec.episode,
               "condition": spec.condition, "prompt": env.prompt, "seed": args.seed,
               **{k: cofact.get(k) for k in ("mode", "gamma", "beta")}}
