@@ -1,0 +1,347 @@
+"""Real-time chunking under inference delay, in the reaching world and on the fake PiPer.
+
+Reach: one cofact-serve on the checkpoint (`--ckpt reach`), closed loop through `cofact-client reach`'s
+episode runner with `--simulated-delay-steps D` (the current chunk runs D more steps while the next is
+computed; the new chunk takes over at its action D). For D in --delays, three variants:
+
+    naive    no RTC inputs: the broker jumps to the new chunk (mode none, beta 0)
+    rtc      --rtc: the new chunk is denoised to continue the old one's leftover (mode none, beta 0)
+    rtc+opg+ccr  --rtc with the paper's defaults (mode opg, gamma 2, beta 0.15)
+
+Every cell has the same replan_steps (chunks of 10 cover replan_steps + 2D up to D = 4 at replan 2), the
+same episodes and the same per-request noise seeds, so at one D the variants differ only in what is
+sent: the figures are paired episode by episode. Per cell: success (Wilson 95%), the mean seam
+discontinuity and the mean jerk (cofact_client.runtime.smoothness: per episode, then the mean over
+episodes with a t 95% interval), and against naive at the same D the paired differences (success:
+bootstrap over episodes and McNemar; seam and jerk: the mean per-episode difference, bootstrap 95%).
+
+PiPer: `cofact-client piper --fake-arm --fake-cameras` against cofact-serve on the bundled tiny
+checkpoint at 10 Hz, without and with --rtc, --piper-runs each, interleaved (so both see the same load):
+the seam discontinuity of the joint targets, the jerk, the safety layer's limited commands, and the
+round trip the delay was estimated from.
+
+Writes --json (default docs/rtc_reach.json) and --plot (docs/rtc_reach.png), prints markdown tables.
+Episode logs go under --out and resume.
+
+    python bench/bench_rtc.py --episodes 120 --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+GAMMA, BETA = 2.0, 0.15  # the paper's defaults
+# name -> (mode, gamma, beta, rtc)
+VARIANTS = {
+    "naive": ("none", 0.0, 0.0, False),
+    "rtc": ("none", 0.0, 0.0, True),
+    "rtc+opg+ccr": ("opg", GAMMA, BETA, True),
+}
+METRICS = ("seam_mean", "jerk_mean")
+
+
+# ------------------------------------------------------------------ statistics
+def mean_ci(values: list[float]) -> dict:
+    """Mean with a t 95% interval (over episodes)."""
+    from scipy import stats
+
+    x = np.asarray([v for v in values if v is not None], np.float64)
+    if len(x) == 0:
+        return {"mean": None, "ci95": [None, None], "n": 0}
+    if len(x) == 1:
+        return {"mean": float(x[0]), "ci95": [float(x[0]), float(x[0])], "n": 1}
+    half = float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+    return {"mean": float(x.mean()), "ci95": [float(x.mean() - half), float(x.mean() + half)], "n": int(len(x))}
+
+
+def paired_mean_difference(a: dict[int, float], b: dict[int, float], resamples: int = 2000, seed: int = 0) -> dict:
+    """b - a over the episodes both measured: the mean per-episode difference, bootstrap 95% over episodes."""
+    shared = sorted(e for e in set(a) & set(b) if a[e] is not None and b[e] is not None)
+    if not shared:
+        return {"difference": None, "ci95": [None, None], "episodes": 0}
+    x = np.array([b[e] - a[e] for e in shared], np.float64)
+    boot = x[np.random.default_rng(seed).integers(0, len(x), (resamples, len(x)))].mean(axis=1)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return {"difference": float(x.mean()), "ci95": [float(lo), float(hi)], "episodes": len(shared),
+            "relative": float(x.mean() / np.mean([a[e] for e in shared])) if np.mean([a[e] for e in shared]) else None}
+
+
+def paired_success(a: dict[int, bool], b: dict[int, bool]) -> dict:
+    from cofact_sim.paired_stats import paired_difference
+
+    d = paired_difference(a, b)
+    return {"difference": d.difference, "ci95": list(d.ci95), "only_naive": d.only_a, "only_this": d.only_b,
+            "p_value": d.p_value}
+
+
+# ------------------------------------------------------------------ the reach cells
+def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
+    """Run (or resume) one cell through cofact-client reach; its statistics and per-episode figures."""
+    from cofact_sim.episode_log import EpisodeLog
+    from cofact_sim.paired_stats import wilson
+    from cofact_sim.reach_cli import add_arguments, run
+
+    mode, gamma, beta, rtc = VARIANTS[variant]
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    argv = ["--split", args.split, "--episodes", str(args.episodes), "--port", str(port), "--workers",
+            str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta), "--seed", str(args.seed),
+            "--replan-steps", str(args.replan_steps), "--simulated-delay-steps", str(delay), "--out", str(out)]
+    ns = p.parse_args(argv + (["--rtc"] if rtc else []))
+    with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
+        saved, sys.stdout = sys.stdout, quiet
+        try:
+            rc = run(ns)
+        finally:
+            sys.stdout = saved
+    if rc != 0:
+        raise RuntimeError(f"cofact-client reach exited {rc} for {out}")
+    records = [r for r in EpisodeLog(out).records() if r["condition"] == args.split and r["episode"] < args.episodes]
+    errors = [r for r in records if r["status"] == "error"]
+    if errors:
+        raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
+    n, k = len(records), sum(r["success"] for r in records)
+    cell = {"delay": delay, "variant": variant, "mode": mode, "gamma": gamma, "beta": beta, "rtc": rtc,
+            "episodes": n, "successes": k, "success": k / n, "success_ci95": list(wilson(k, n)),
+            "seams_per_episode": float(np.mean([r["seams"] for r in records])),
+            "outcomes": {str(r["episode"]): bool(r["success"]) for r in records}}
+    for m in (*METRICS, "seam_max", "step_mean"):
+        cell[m] = mean_ci([r.get(m) for r in records])
+        cell[f"{m}_per_episode"] = {str(r["episode"]): r.get(m) for r in records}
+    return cell
+
+
+def compare(naive: dict, other: dict) -> dict:
+    ints = lambda d: {int(k): v for k, v in d.items()}  # noqa: E731
+    return {"success": paired_success(ints(naive["outcomes"]), ints(other["outcomes"])),
+            **{m: paired_mean_difference(ints(naive[f"{m}_per_episode"]), ints(other[f"{m}_per_episode"]))
+               for m in METRICS}}
+
+
+def serve(ckpt: str, args):
+    from cofact_server.serving.launch import start_server
+
+    return start_server("--ckpt", ckpt, "--device", args.device, "--threads", str(args.threads),
+                        "--max-batch", "8", "--max-wait-ms", "2", stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL).wait_ready(300)
+
+
+def run_reach(args, results: dict) -> None:
+    out = Path(args.out) / "reach"
+    server = serve(args.ckpt, args)
+    t0 = time.perf_counter()
+    try:
+        for delay in args.delays:
+            row = results["reach"].setdefault(str(delay), {})
+            for variant in VARIANTS:
+                c = reach_cell(server.port, out / f"d{delay}" / variant, delay, variant, args)
+                if variant != "naive":
+                    c["vs_naive"] = compare(row["naive"], c)
+                row[variant] = c
+                print(f"D={delay} {variant:<12} success {fmt_rate(c)}  seam {fmt_mean(c['seam_mean'])}  "
+                      f"jerk {fmt_mean(c['jerk_mean'])}  ({time.perf_counter() - t0:.0f} s, load "
+                      f"{os.getloadavg()[0]:.1f})", flush=True)
+    finally:
+        server.stop()
+    results["reach_s"] = time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------ the fake PiPer
+def piper_run(port: int, rtc: bool, args, out: Path) -> dict:
+    from cofact_piper import piper_cli
+
+    p = argparse.ArgumentParser()
+    piper_cli.add_arguments(p)
+    argv = ["--task", "IV", "--port", str(port), "--fake-arm", "--fake-cameras", "--can",
+            f"vcan-{uuid.uuid4().hex[:8]}", "--max-steps", str(args.piper_steps), "--hz", "10",
+            "--replan-steps", str(args.piper_replan_steps), "--record", str(out)]
+    ns = p.parse_args(argv + (["--rtc"] if rtc else []))
+    with open(os.devnull, "w") as quiet:
+        saved, sys.stdout = sys.stdout, quiet
+        try:
+            rc = piper_cli.run(ns)
+        finally:
+            sys.stdout = saved
+    if rc != 0:
+        raise RuntimeError(f"cofact-client piper exited {rc}")
+    return json.loads((out / "report.json").read_text())
+
+
+def run_piper(args, results: dict) -> None:
+    server = serve("tiny", args)
+    t0 = time.perf_counter()
+    runs: dict[str, list[dict]] = {"naive": [], "rtc": []}
+    try:
+        for i in range(args.piper_runs):
+            for name in ("naive", "rtc"):  # interleaved: run i of both under the same load
+                r = piper_run(server.port, name == "rtc", args, Path(args.out) / "piper" / f"{name}_{i}")
+                runs[name].append(r)
+                print(f"piper {name:<5} run {i}: seam {r['seam_mean']:.4f} rad (max {r['seam_max']:.4f}), limited "
+                      f"{r['limited_commands']}/{r['policy_commands']}, latency {r['latency_ms_mean']:.0f} ms "
+                      f"({r['delay_steps_mean']:.2f} steps)  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    finally:
+        server.stop()
+    keys = ("seam_mean", "seam_max", "step_mean", "jerk_mean", "limited_commands", "policy_commands", "seams",
+            "latency_ms_mean", "delay_steps_mean", "missed_deadlines", "held_for_stale_actions")
+    summary = {name: {k: mean_ci([r[k] for r in rs]) for k in keys} for name, rs in runs.items()}
+    paired = {k: paired_mean_difference({i: r[k] for i, r in enumerate(runs["naive"])},
+                                        {i: r[k] for i, r in enumerate(runs["rtc"])})
+              for k in ("seam_mean", "seam_max", "jerk_mean", "limited_commands")}
+    results["piper"] = {"runs": runs, "summary": summary, "rtc_vs_naive": paired, "steps": args.piper_steps,
+                        "replan_steps": args.piper_replan_steps, "hz": 10, "checkpoint": "tiny",
+                        "seconds": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------ output
+def fmt_rate(c: dict) -> str:
+    return f"{100 * c['success']:.0f}% [{100 * c['success_ci95'][0]:.0f}, {100 * c['success_ci95'][1]:.0f}]"
+
+
+def fmt_mean(m: dict, scale: float = 1.0, digits: int = 4) -> str:
+    if m["mean"] is None:
+        return "-"
+    return f"{scale * m['mean']:.{digits}f} [{scale * m['ci95'][0]:.{digits}f}, {scale * m['ci95'][1]:.{digits}f}]"
+
+
+def fmt_diff(d: dict, percent: bool = False, digits: int = 4) -> str:
+    if d["difference"] is None:
+        return "-"
+    if percent:
+        return f"{100 * d['difference']:+.0f} pts [{100 * d['ci95'][0]:+.0f}, {100 * d['ci95'][1]:+.0f}]"
+    rel = f" ({100 * d['relative']:+.0f}%)" if d.get("relative") is not None else ""
+    return f"{d['difference']:+.{digits}f} [{d['ci95'][0]:+.{digits}f}, {d['ci95'][1]:+.{digits}f}]{rel}"
+
+
+def tables_markdown(results: dict) -> str:
+    lines = []
+    if results.get("reach"):
+        lines += ["| D | variant | success [95% CI] | seam discontinuity [95% CI] | mean jerk [95% CI] |",
+                  "|---|---|---|---|---|"]
+        for d, row in results["reach"].items():
+            for v, c in row.items():
+                lines.append(f"| {d} | {v} | {fmt_rate(c)} | {fmt_mean(c['seam_mean'])} | {fmt_mean(c['jerk_mean'])} |")
+        lines += ["", "Paired against naive at the same D (this - naive, 95% bootstrap over episodes; success also "
+                  "McNemar's p):", "",
+                  "| D | variant | success | seam discontinuity | mean jerk |", "|---|---|---|---|---|"]
+        for d, row in results["reach"].items():
+            for v, c in row.items():
+                if "vs_naive" not in c:
+                    continue
+                s = c["vs_naive"]
+                lines.append(f"| {d} | {v} | {fmt_diff(s['success'], percent=True)} (p={s['success']['p_value']:.2g})"
+                             f" | {fmt_diff(s['seam_mean'])} | {fmt_diff(s['jerk_mean'])} |")
+    pip = results.get("piper")
+    if pip:
+        s = pip["summary"]
+        lines += ["", f"Fake PiPer, tiny checkpoint, 10 Hz, {pip['steps']} steps, replan {pip['replan_steps']}, "
+                  f"{len(pip['runs']['naive'])} runs each (mean [95% t CI] over runs):", "",
+                  "| | round trip (ms) | delay (steps) | seams | seam discontinuity (rad) | seam max (rad) | "
+                  "jerk (rad/step³) | limited commands |", "|---|---|---|---|---|---|---|---|"]
+        for name in ("naive", "rtc"):
+            m = s[name]
+            lines.append(f"| {name} | {fmt_mean(m['latency_ms_mean'], digits=0)} | "
+                         f"{fmt_mean(m['delay_steps_mean'], digits=2)} | {fmt_mean(m['seams'], digits=1)} | "
+                         f"{fmt_mean(m['seam_mean'])} | {fmt_mean(m['seam_max'])} | {fmt_mean(m['jerk_mean'])} | "
+                         f"{fmt_mean(m['limited_commands'], digits=1)} of {m['policy_commands']['mean']:.0f} |")
+        p = pip["rtc_vs_naive"]
+        lines += ["", "rtc - naive, paired by run index (bootstrap 95%): seam " + fmt_diff(p["seam_mean"]) +
+                  ", seam max " + fmt_diff(p["seam_max"]) + ", jerk " + fmt_diff(p["jerk_mean"]) +
+                  ", limited commands " + fmt_diff(p["limited_commands"], digits=1)]
+    return "\n".join(lines)
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    reach = results["reach"]
+    delays = [int(d) for d in reach]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for i, v in enumerate(VARIANTS):
+        cells = [reach[str(d)][v] for d in delays if v in reach[str(d)]]
+        xs = np.array(delays[:len(cells)]) + (i - 1) * 0.08
+        ys = [100 * c["success"] for c in cells]
+        err = [[100 * (c["success"] - c["success_ci95"][0]) for c in cells],
+               [100 * (c["success_ci95"][1] - c["success"]) for c in cells]]
+        axes[0].errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=v)
+        for ax, m in ((axes[1], "seam_mean"), (axes[2], "jerk_mean")):
+            ms = [c[m] for c in cells]
+            ax.errorbar(xs, [x["mean"] for x in ms], yerr=[[x["mean"] - x["ci95"][0] for x in ms],
+                                                            [x["ci95"][1] - x["mean"] for x in ms]],
+                        marker="o", capsize=3, label=v)
+    axes[0].set(xlabel="inference delay D (steps)", ylabel="success (%), Wilson 95%", title="success")
+    axes[1].set(xlabel="inference delay D (steps)", ylabel="||a_new - a_old|| at a seam", title="seam discontinuity")
+    axes[2].set(xlabel="inference delay D (steps)", ylabel="mean ||Δ² a|| (per step³)", title="mean jerk")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.set_xticks(delays)
+    axes[1].set_ylim(bottom=0)
+    axes[2].set_ylim(bottom=0)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"reach ({results['split']}), checkpoint {results['checkpoint']}, replan {results['replan_steps']}, "
+                 f"{results['episodes_per_cell']} paired episodes per cell", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", default="reach", help="the reach checkpoint (a bundled name or a path)")
+    p.add_argument("--episodes", type=int, default=120, help="episodes per reach cell")
+    p.add_argument("--split", default="aligned", help="the reach split")
+    p.add_argument("--delays", type=int, nargs="*", default=[0, 1, 2, 3, 4])
+    p.add_argument("--replan-steps", type=int, default=2, help="the same for every D (chunks need replan + 2D)")
+    p.add_argument("--workers", type=int, default=2, help="concurrent reach episodes (connections)")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1, help="server torch threads")
+    p.add_argument("--piper-runs", type=int, default=4, help="fake-PiPer runs without and with --rtc (0: none)")
+    p.add_argument("--piper-steps", type=int, default=150, help="steps per fake-PiPer run (10 Hz)")
+    p.add_argument("--piper-replan-steps", type=int, default=5)
+    p.add_argument("--skip-reach", action="store_true", help="only the fake PiPer (the reach part of --json kept)")
+    p.add_argument("--out", default="bench/results/rtc", help="episode logs and PiPer records (resumable)")
+    p.add_argument("--json", default="docs/rtc_reach.json")
+    p.add_argument("--plot", default="docs/rtc_reach.png")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    results: dict = {"checkpoint": args.ckpt, "split": args.split, "episodes_per_cell": args.episodes,
+                     "replan_steps": args.replan_steps, "delays": args.delays, "seed": args.seed,
+                     "device": args.device, "server_threads": args.threads, "workers": args.workers,
+                     "variants": {k: dict(zip(("mode", "gamma", "beta", "rtc"), v)) for k, v in VARIANTS.items()},
+                     "cpus": os.cpu_count(), "load_at_start": os.getloadavg(), "reach": {}}
+    if args.skip_reach and Path(args.json).exists():
+        results["reach"] = json.loads(Path(args.json).read_text()).get("reach", {})
+    elif not args.skip_reach:
+        run_reach(args, results)
+    if args.piper_runs:
+        run_piper(args, results)
+    results["load_at_end"] = os.getloadavg()
+    results["seconds"] = time.perf_counter() - t0
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(results, indent=1))
+    if results["reach"]:
+        plot(results, Path(args.plot))
+    print(tables_markdown(results))
+    print(f"\nwrote {args.json}{' and ' + args.plot if results['reach'] else ''} ({results['seconds']:.0f} s, load "
+          f"{results['load_at_start'][0]:.1f} -> {results['load_at_end'][0]:.1f}, {os.cpu_count()} CPUs, server "
+          f"threads {args.threads})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
