@@ -47,6 +47,7 @@ def test_error_frames_map_to_exceptions():
     assert "prompt: missing" in str(error_from_text("INVALID_ARGUMENT: prompt: missing"))
 
 
+@pytest.mark.slow
 def test_chunk_broker_replans_every_k_actions_against_the_server(server, make_libero_observation):
     from cofact_client.websocket_policy import WebsocketPolicy
 

@@ -31,7 +31,7 @@ def engine(tiny_engine, **options):
 
 
 # ------------------------------------------------------------------ unchanged results
-@pytest.mark.parametrize("attention", ["sdpa", "eager"])
+@pytest.mark.parametrize("attention", ["sdpa", pytest.param("eager", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("placement, layers", [("forward", None), ("forward", (1, 3)), ("cache", (1, 3))])
 def test_mixed_batch_matches_the_reference_path(tiny_engine, make_observations, attention, placement, layers):
     eng = engine(tiny_engine, attention=attention, ccr={"placement": placement, "layers": layers})
@@ -44,7 +44,7 @@ def test_mixed_batch_matches_the_reference_path(tiny_engine, make_observations, 
 
 @pytest.mark.parametrize("mode, gamma", [("none", 0.0), ("opg", 2.0), ("cfg", 1.5), ("add", 0.5), ("sub", 0.7)])
 @pytest.mark.parametrize("beta", [0.0, 0.3])
-@pytest.mark.parametrize("b", [1, 3, 4])
+@pytest.mark.parametrize("b", [1, pytest.param(3, marks=pytest.mark.slow), 4])
 def test_every_mode_matches_the_reference_path(tiny_engine, make_observations, mode, gamma, beta, b):
     obs, params = make_observations(tiny_engine, b, seed=b), params_of([(mode, gamma, beta)] * b, seed=40)
     batch = tiny_engine.prepare(obs, params)
@@ -69,6 +69,7 @@ def test_padding_to_a_bucket_changes_no_row(tiny_engine, make_observations):
     torch.testing.assert_close(padded.sample_actions(batch), exact.sample_actions(batch), atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_compiled_expert_step_matches_on_the_cpu(tiny_engine, make_observations):
     obs, params = make_observations(tiny_engine, 2, seed=6), params_of(MIXED[1:3])
     batch = tiny_engine.prepare(obs, params)

@@ -22,6 +22,8 @@ from cofact_server.model.random_pi05 import full_size_config
 from cofact_server.model.tiny import make_tiny_checkpoint
 from cofact_server.serving import cli
 
+pytestmark = pytest.mark.slow
+
 REV = "0123456789abcdef0123456789abcdef01234567"
 
 

@@ -13,6 +13,7 @@ import pytest
 SERVER = Path(__file__).resolve().parents[1] / "server" / "cofact_server"
 
 
+@pytest.mark.slow
 def test_the_method_imports_without_fastapi_uvicorn_grpc_or_ray():
     code = ("import sys, cofact_server.model.cofact_pi05, cofact_server.model.lerobot_policy, "
             "cofact_server.model.checkpoint, cofact_server.model.check, cofact_server.model.guidance\n"
@@ -61,6 +62,7 @@ def test_no_module_of_the_server_imports_in_a_circle():
                 for d in deps if d.startswith("cofact_server.serving")]
 
 
+@pytest.mark.ray
 def test_both_backends_implement_the_backend_contract():
     from cofact_server.serving.backend import Backend
     from cofact_server.serving.batcher import DynamicBatcher
@@ -102,6 +104,7 @@ def test_every_setting_is_a_flag_and_every_flag_a_setting():
     assert cfg.engine.attention == "eager"
 
 
+@pytest.mark.slow
 def test_a_registered_guidance_mode_reaches_the_flags_and_the_request_checks():
     """Adding a mode is one register_mode call in guidance.py: choices, checks and metadata follow."""
     code = ("from cofact_server.model import guidance\n"

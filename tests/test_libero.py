@@ -20,6 +20,8 @@ from cofact_sim.perturbations import (
     episode_rng,
 )
 
+pytestmark = pytest.mark.libero
+
 
 # ------------------------------------------------------------------ conventions (openpi examples/libero)
 def test_suite_constants_follow_openpi():

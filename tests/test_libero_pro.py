@@ -11,6 +11,8 @@ import pytest
 
 from cofact_sim import libero_env as le
 
+pytestmark = pytest.mark.libero
+
 
 def bddl_objects(task: le.LiberoTask) -> set[str]:
     from libero.libero.envs.bddl_utils import robosuite_parse_problem

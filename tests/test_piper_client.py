@@ -21,6 +21,8 @@ from cofact_piper.control_loop import ControlLoop, LoopConfig
 from cofact_piper.fake_piper import FakePiper
 from cofact_piper.safety import SafetyFilter, SafetyLimits
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture
 def channel():

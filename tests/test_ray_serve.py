@@ -13,6 +13,8 @@ from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.websocket_policy import WebsocketPolicy
 from cofact_server.model.params import CofactParams
 
+pytestmark = pytest.mark.ray
+
 
 def replica_processes():
     return [p for p in psutil.process_iter(["cmdline"])

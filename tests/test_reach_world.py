@@ -81,6 +81,7 @@ def reach_cmd(server, out, *extra):
             "--split", "aligned", "--episodes", "2", "--out", str(out), "--wait-s", "30", *extra]
 
 
+@pytest.mark.slow
 def test_reach_cli_runs_closed_loop_through_the_server_and_resumes(server, tmp_path):
     import json
     import subprocess
@@ -101,6 +102,7 @@ def test_reach_cli_runs_closed_loop_through_the_server_and_resumes(server, tmp_p
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
 
 
+@pytest.mark.ray
 def test_reach_on_ray_writes_the_same_log(server, tmp_path):
     import json
     import subprocess

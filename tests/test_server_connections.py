@@ -10,6 +10,8 @@ from websockets.exceptions import InvalidStatus
 
 from cofact_client.websocket_policy import WebsocketPolicy
 
+pytestmark = pytest.mark.slow
+
 KEY = "k3y"
 HANDSHAKE_S, IDLE_S, MAX_CONNECTIONS = 1.0, 3.0, 6
 

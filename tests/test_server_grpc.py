@@ -134,6 +134,7 @@ def test_huge_shapes_are_refused_in_python_integers(server, make_libero_observat
     assert "Unexpected" not in err.value.details()
 
 
+@pytest.mark.slow
 def test_a_second_server_on_a_busy_port_is_refused_in_one_line(server, make_libero_observation):
     from cofact_server.serving.launch import free_port
 

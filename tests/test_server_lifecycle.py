@@ -11,6 +11,8 @@ from cofact_client import ServerUnavailableError, UnauthenticatedError
 from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.websocket_policy import WebsocketPolicy
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def keyed_server(tmp_path_factory, launch_server):

@@ -18,6 +18,8 @@ from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.tls import ClientTLS, add_tls_arguments
 from cofact_client.websocket_policy import WebsocketPolicy
 
+pytestmark = pytest.mark.slow
+
 
 def _name(common_name):
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])

@@ -9,6 +9,8 @@ from contextlib import contextmanager
 import pytest
 import torch
 
+pytestmark = pytest.mark.train
+
 
 def reach_batch(policy, preprocessor, n=4, seed=0, tasks=None):
     g = torch.Generator().manual_seed(seed)
