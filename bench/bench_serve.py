@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ckpt", default=None)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of the server (and of the in-process call)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads of the server (and of the in-process call)")
     parser.add_argument("--clients", default="1,4,8,16")
     parser.add_argument("--seconds", type=float, default=6.0, help="measured seconds per point")
     parser.add_argument("--max-wait-ms", type=float, default=5.0)
@@ -235,7 +236,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\ntransport overhead at batch 1 (median): in-process model call {overhead['in_process_ms']:.1f} ms, "
           f"websocket round trip {overhead['ws_rtt_ms']:.1f} ms (+{overhead['ws_overhead_ms']:.1f} ms), "
           f"gRPC round trip {overhead['grpc_rtt_ms']:.1f} ms (+{overhead['grpc_overhead_ms']:.1f} ms)\n"
-          f"per call, round trip minus the server's own time (codec + wire): websocket {overhead['ws_wire_ms']:.2f} ms, "
+          "per call, round trip minus the server's own time (codec + wire): "
+          f"websocket {overhead['ws_wire_ms']:.2f} ms, "
           f"gRPC {overhead['grpc_wire_ms']:.2f} ms")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_serve.json").write_text(json.dumps({"device": args.device, "threads": args.threads,
@@ -259,7 +261,8 @@ def compare_replicas(args) -> None:
             print(f"  {replicas} replica(s) | {row['clients']:>2} clients | {row['throughput_rps']:6.2f} req/s | "
                   f"p50 {row['p50_ms']:7.1f} ms | p99 {row['p99_ms']:7.1f} ms | mean batch {row['mean_batch']:.2f}")
     for one, two in zip(rows[1], rows[2]):
-        print(f"{one['clients']} clients: 2 replicas / 1 replica = {two['throughput_rps'] / one['throughput_rps']:.2f}x")
+        ratio = two["throughput_rps"] / one["throughput_rps"]
+        print(f"{one['clients']} clients: 2 replicas / 1 replica = {ratio:.2f}x")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_serve_ray.json").write_text(json.dumps({"rows": rows, "device": args.device}, indent=2))
 
