@@ -2,18 +2,21 @@
 
 Reach: one cofact-serve on the checkpoint (`--ckpt reach`), closed loop through `cofact-client reach`'s
 episode runner with `--simulated-delay-steps D` (the current chunk runs D more steps while the next is
-computed; the new chunk takes over at its action D). For D in --delays, three variants:
+computed; the new chunk takes over at its action D). For D in --delays, four variants:
 
-    naive    no RTC inputs: the broker jumps to the new chunk (mode none, beta 0)
-    rtc      --rtc: the new chunk is denoised to continue the old one's leftover (mode none, beta 0)
-    rtc+opg+ccr  --rtc with the paper's defaults (mode opg, gamma 2, beta 0.15)
+    naive        no RTC inputs: the broker jumps to the new chunk (mode none, beta 0)
+    rtc          --rtc: the new chunk is denoised to continue the old one's leftover (mode none, beta 0)
+    opg+ccr      naive switching with the paper's defaults (mode opg, gamma 2, beta 0.15): the control
+                 that separates what RTC does to opg+ccr from what opg+ccr does at this replan_steps
+    rtc+opg+ccr  --rtc with the paper's defaults
 
-Every cell has the same replan_steps (chunks of 10 cover replan_steps + 2D up to D = 4 at replan 2), the
-same episodes and the same per-request noise seeds, so at one D the variants differ only in what is
-sent: the figures are paired episode by episode. Per cell: success (Wilson 95%), the mean seam
+Every cell has the same replan_steps (chunks of 10 cover replan_steps + 2D up to D = 4 at replan 2),
+the same episodes and the same per-request noise seeds, so at one D the variants differ only in what
+is sent: the figures are paired episode by episode. Per cell: success (Wilson 95%), the mean seam
 discontinuity and the mean jerk (cofact_client.runtime.smoothness: per episode, then the mean over
-episodes with a t 95% interval), and against naive at the same D the paired differences (success:
-bootstrap over episodes and McNemar; seam and jerk: the mean per-episode difference, bootstrap 95%).
+episodes with a t 95% interval); against naive at the same D (and rtc+opg+ccr against opg+ccr) the
+paired differences (success: bootstrap over episodes and McNemar; seam and jerk: the mean
+per-episode difference, bootstrap 95%).
 
 PiPer: `cofact-client piper --fake-arm --fake-cameras` against cofact-serve on the bundled tiny
 checkpoint at 10 Hz, without and with --rtc, --piper-runs each, interleaved (so both see the same load):
@@ -46,6 +49,7 @@ GAMMA, BETA = 2.0, 0.15  # the paper's defaults
 VARIANTS = {
     "naive": ("none", 0.0, 0.0, False),
     "rtc": ("none", 0.0, 0.0, True),
+    "opg+ccr": ("opg", GAMMA, BETA, False),
     "rtc+opg+ccr": ("opg", GAMMA, BETA, True),
 }
 METRICS = ("seam_mean", "jerk_mean")
@@ -148,6 +152,8 @@ def run_reach(args, results: dict) -> None:
                 c = reach_cell(server.port, out / f"d{delay}" / variant, delay, variant, args)
                 if variant != "naive":
                     c["vs_naive"] = compare(row["naive"], c)
+                if variant == "rtc+opg+ccr":
+                    c["vs_opg+ccr"] = compare(row["opg+ccr"], c)
                 row[variant] = c
                 print(f"D={delay} {variant:<12} success {fmt_rate(c)}  seam {fmt_mean(c['seam_mean'])}  "
                       f"jerk {fmt_mean(c['jerk_mean'])}  ({time.perf_counter() - t0:.0f} s, load "
@@ -231,16 +237,17 @@ def tables_markdown(results: dict) -> str:
         for d, row in results["reach"].items():
             for v, c in row.items():
                 lines.append(f"| {d} | {v} | {fmt_rate(c)} | {fmt_mean(c['seam_mean'])} | {fmt_mean(c['jerk_mean'])} |")
-        lines += ["", "Paired against naive at the same D (this - naive, 95% bootstrap over episodes; success also "
-                  "McNemar's p):", "",
-                  "| D | variant | success | seam discontinuity | mean jerk |", "|---|---|---|---|---|"]
+        lines += ["", "Paired at the same D (this - baseline, 95% bootstrap over episodes; success also McNemar's p):",
+                  "", "| D | variant | vs | success | seam discontinuity | mean jerk |", "|---|---|---|---|---|---|"]
         for d, row in results["reach"].items():
             for v, c in row.items():
-                if "vs_naive" not in c:
-                    continue
-                s = c["vs_naive"]
-                lines.append(f"| {d} | {v} | {fmt_diff(s['success'], percent=True)} (p={s['success']['p_value']:.2g})"
-                             f" | {fmt_diff(s['seam_mean'])} | {fmt_diff(s['jerk_mean'])} |")
+                for base in ("naive", "opg+ccr"):
+                    if f"vs_{base}" not in c:
+                        continue
+                    s = c[f"vs_{base}"]
+                    lines.append(f"| {d} | {v} | {base} | {fmt_diff(s['success'], percent=True)} "
+                                 f"(p={s['success']['p_value']:.2g}) | {fmt_diff(s['seam_mean'])} | "
+                                 f"{fmt_diff(s['jerk_mean'])} |")
     pip = results.get("piper")
     if pip:
         s = pip["summary"]
@@ -272,7 +279,7 @@ def plot(results: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
     for i, v in enumerate(VARIANTS):
         cells = [reach[str(d)][v] for d in delays if v in reach[str(d)]]
-        xs = np.array(delays[:len(cells)]) + (i - 1) * 0.08
+        xs = np.array(delays[:len(cells)]) + (i - 1.5) * 0.07
         ys = [100 * c["success"] for c in cells]
         err = [[100 * (c["success"] - c["success_ci95"][0]) for c in cells],
                [100 * (c["success_ci95"][1] - c["success"]) for c in cells]]
