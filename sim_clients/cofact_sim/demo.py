@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -59,8 +60,9 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--max-steps", type=int, default=40)
     p.add_argument("--reach-episodes", type=int, default=40)
-    p.add_argument("--out", default="out/demo")
+    p.add_argument("--out", default="out/demo", help="emptied first: every demo starts afresh")
     args = p.parse_args(argv)
+    shutil.rmtree(args.out, ignore_errors=True)  # the clients resume a folder; a demo should not
     rc = libero_episode(args)
     if rc == 0 and BUNDLED["reach"].is_dir():
         rc = reach_conflict(args)
