@@ -18,6 +18,9 @@ episodes with a t 95% interval); against naive at the same D (and rtc+opg+ccr ag
 paired differences (success: bootstrap over episodes and McNemar; seam and jerk: the mean
 per-episode difference, bootstrap 95%).
 
+--diagnose D adds, at that D, opg and ccr alone with and without RTC (opg, rtc+opg, rtc+ccr), to
+tell which half of opg+ccr a change under RTC comes from.
+
 PiPer: `cofact-client piper --fake-arm --fake-cameras` against cofact-serve on the bundled tiny
 checkpoint at 10 Hz, without and with --rtc, --piper-runs each, interleaved (so both see the same load):
 the seam discontinuity of the joint targets, the jerk, the safety layer's limited commands, and the
@@ -51,6 +54,12 @@ VARIANTS = {
     "rtc": ("none", 0.0, 0.0, True),
     "opg+ccr": ("opg", GAMMA, BETA, False),
     "rtc+opg+ccr": ("opg", GAMMA, BETA, True),
+}
+# --diagnose: each half of opg+ccr, with and without RTC
+DIAGNOSTIC = {
+    "opg": ("opg", GAMMA, 0.0, False),
+    "rtc+opg": ("opg", GAMMA, 0.0, True),
+    "rtc+ccr": ("none", 0.0, BETA, True),
 }
 METRICS = ("seam_mean", "jerk_mean")
 
@@ -96,7 +105,7 @@ def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
     from cofact_sim.paired_stats import wilson
     from cofact_sim.reach_cli import add_arguments, run
 
-    mode, gamma, beta, rtc = VARIANTS[variant]
+    mode, gamma, beta, rtc = {**VARIANTS, **DIAGNOSTIC}[variant]
     p = argparse.ArgumentParser()
     add_arguments(p)
     argv = ["--split", args.split, "--episodes", str(args.episodes), "--port", str(port), "--workers",
@@ -158,6 +167,16 @@ def run_reach(args, results: dict) -> None:
                 print(f"D={delay} {variant:<12} success {fmt_rate(c)}  seam {fmt_mean(c['seam_mean'])}  "
                       f"jerk {fmt_mean(c['jerk_mean'])}  ({time.perf_counter() - t0:.0f} s, load "
                       f"{os.getloadavg()[0]:.1f})", flush=True)
+        for delay in args.diagnose:
+            row, diag = results["reach"][str(delay)], results.setdefault("diagnosis", {}).setdefault(str(delay), {})
+            for variant in DIAGNOSTIC:
+                c = reach_cell(server.port, out / f"d{delay}" / variant, delay, variant, args)
+                c["vs_naive"] = compare(row["naive"], c)
+                if variant == "rtc+opg":
+                    c["vs_opg"] = compare(diag["opg"], c)
+                diag[variant] = c
+                print(f"D={delay} {variant:<12} success {fmt_rate(c)}  seam {fmt_mean(c['seam_mean'])}  "
+                      f"jerk {fmt_mean(c['jerk_mean'])}  ({time.perf_counter() - t0:.0f} s)", flush=True)
     finally:
         server.stop()
     results["reach_s"] = time.perf_counter() - t0
@@ -241,11 +260,22 @@ def tables_markdown(results: dict) -> str:
                   "", "| D | variant | vs | success | seam discontinuity | mean jerk |", "|---|---|---|---|---|---|"]
         for d, row in results["reach"].items():
             for v, c in row.items():
-                for base in ("naive", "opg+ccr"):
+                for base in ("naive", "opg+ccr", "opg"):
                     if f"vs_{base}" not in c:
                         continue
                     s = c[f"vs_{base}"]
                     lines.append(f"| {d} | {v} | {base} | {fmt_diff(s['success'], percent=True)} "
+                                 f"(p={s['success']['p_value']:.2g}) | {fmt_diff(s['seam_mean'])} | "
+                                 f"{fmt_diff(s['jerk_mean'])} |")
+    for d, diag in (results.get("diagnosis") or {}).items():
+        lines += ["", f"Each half of opg+ccr at D={d} (this - baseline, paired):", "",
+                  "| variant | success [95% CI] | vs | success difference | seam discontinuity | mean jerk |",
+                  "|---|---|---|---|---|---|"]
+        for v, c in diag.items():
+            for base in ("naive", "opg"):
+                if f"vs_{base}" in c:
+                    s = c[f"vs_{base}"]
+                    lines.append(f"| {v} | {fmt_rate(c)} | {base} | {fmt_diff(s['success'], percent=True)} "
                                  f"(p={s['success']['p_value']:.2g}) | {fmt_diff(s['seam_mean'])} | "
                                  f"{fmt_diff(s['jerk_mean'])} |")
     pip = results.get("piper")
@@ -320,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--piper-runs", type=int, default=4, help="fake-PiPer runs without and with --rtc (0: none)")
     p.add_argument("--piper-steps", type=int, default=150, help="steps per fake-PiPer run (10 Hz)")
     p.add_argument("--piper-replan-steps", type=int, default=5)
+    p.add_argument("--diagnose", type=int, nargs="*", default=[], metavar="D",
+                   help="also opg, rtc+opg and rtc+ccr at these D (each half of opg+ccr)")
     p.add_argument("--skip-reach", action="store_true", help="only the fake PiPer (the reach part of --json kept)")
     p.add_argument("--out", default="bench/results/rtc", help="episode logs and PiPer records (resumable)")
     p.add_argument("--json", default="docs/rtc_reach.json")
@@ -337,6 +369,8 @@ def main(argv: list[str] | None = None) -> int:
         run_reach(args, results)
     if args.piper_runs:
         run_piper(args, results)
+    elif Path(args.json).exists():  # keep the fake PiPer's figures from the last run that measured them
+        results["piper"] = json.loads(Path(args.json).read_text()).get("piper")
     results["load_at_end"] = os.getloadavg()
     results["seconds"] = time.perf_counter() - t0
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
