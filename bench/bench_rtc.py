@@ -19,7 +19,9 @@ paired differences (success: bootstrap over episodes and McNemar; seam and jerk:
 per-episode difference, bootstrap 95%).
 
 --diagnose D adds, at that D, opg and ccr alone with and without RTC (opg, rtc+opg, rtc+ccr), to
-tell which half of opg+ccr a change under RTC comes from.
+tell which half of opg+ccr a change under RTC comes from, and rtc and rtc+opg with --rtc-horizon
+--replan-steps (rtc_h, rtc+opg_h: only the new chunk's first max(D, replan_steps) actions are guided
+instead of the whole overlap).
 
 PiPer: `cofact-client piper --fake-arm --fake-cameras` against cofact-serve on the bundled tiny
 checkpoint at 10 Hz, without and with --rtc, --piper-runs each, interleaved (so both see the same load):
@@ -60,7 +62,10 @@ DIAGNOSTIC = {
     "opg": ("opg", GAMMA, 0.0, False),
     "rtc+opg": ("opg", GAMMA, 0.0, True),
     "rtc+ccr": ("none", 0.0, BETA, True),
+    "rtc_h": ("none", 0.0, 0.0, True),
+    "rtc+opg_h": ("opg", GAMMA, 0.0, True),
 }
+SHORT_HORIZON = ("rtc_h", "rtc+opg_h")  # --rtc-horizon replan_steps
 METRICS = ("seam_mean", "jerk_mean")
 
 
@@ -111,7 +116,9 @@ def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
     argv = ["--split", args.split, "--episodes", str(args.episodes), "--port", str(port), "--workers",
             str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta), "--seed", str(args.seed),
             "--replan-steps", str(args.replan_steps), "--simulated-delay-steps", str(delay), "--out", str(out)]
-    ns = p.parse_args(argv + (["--rtc"] if rtc else []))
+    argv += ["--rtc"] if rtc else []
+    argv += ["--rtc-horizon", str(args.replan_steps)] if variant in SHORT_HORIZON else []
+    ns = p.parse_args(argv)
     with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
         saved, sys.stdout = sys.stdout, quiet
         try:
@@ -126,6 +133,7 @@ def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
         raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
     n, k = len(records), sum(r["success"] for r in records)
     cell = {"delay": delay, "variant": variant, "mode": mode, "gamma": gamma, "beta": beta, "rtc": rtc,
+            "rtc_horizon": args.replan_steps if variant in SHORT_HORIZON else ("overlap" if rtc else None),
             "episodes": n, "successes": k, "success": k / n, "success_ci95": list(wilson(k, n)),
             "seams_per_episode": float(np.mean([r["seams"] for r in records])),
             "outcomes": {str(r["episode"]): bool(r["success"]) for r in records}}
@@ -172,7 +180,7 @@ def run_reach(args, results: dict) -> None:
             for variant in DIAGNOSTIC:
                 c = reach_cell(server.port, out / f"d{delay}" / variant, delay, variant, args)
                 c["vs_naive"] = compare(row["naive"], c)
-                if variant == "rtc+opg":
+                if variant in ("rtc+opg", "rtc+opg_h"):
                     c["vs_opg"] = compare(diag["opg"], c)
                 diag[variant] = c
                 print(f"D={delay} {variant:<12} success {fmt_rate(c)}  seam {fmt_mean(c['seam_mean'])}  "
@@ -268,7 +276,8 @@ def tables_markdown(results: dict) -> str:
                                  f"(p={s['success']['p_value']:.2g}) | {fmt_diff(s['seam_mean'])} | "
                                  f"{fmt_diff(s['jerk_mean'])} |")
     for d, diag in (results.get("diagnosis") or {}).items():
-        lines += ["", f"Each half of opg+ccr at D={d} (this - baseline, paired):", "",
+        lines += ["", f"Each half of opg+ccr at D={d}, and a short RTC horizon (_h: --rtc-horizon "
+                  f"{results['replan_steps']}) (this - baseline, paired):", "",
                   "| variant | success [95% CI] | vs | success difference | seam discontinuity | mean jerk |",
                   "|---|---|---|---|---|---|"]
         for v, c in diag.items():

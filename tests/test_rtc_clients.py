@@ -53,6 +53,25 @@ def test_the_meter_reads_the_chunk_switches_from_the_broker():
     assert f["seams"] == 2 and f["seam_mean"] == pytest.approx(8.0) and f["step_mean"] == pytest.approx(1.0)
 
 
+def test_a_shorter_rtc_horizon_guides_fewer_actions_but_never_fewer_than_the_delay():
+    class Chunks:
+        def infer(self, obs, **kwargs):
+            self.last = kwargs
+            return {"actions": np.zeros((10, 2), np.float32)}
+
+    sent = []
+    for horizon in (None, 3, 1):
+        policy = Chunks()
+        broker = ChunkBroker(policy, 2, delay_steps=2, send_rtc=True, rtc_horizon=horizon)
+        for _ in range(3):
+            broker.infer({})
+        rtc = policy.last["rtc"]  # the second request: 8 actions left of the first chunk
+        sent.append((len(rtc["prefix_actions"]), rtc["delay"], rtc["horizon"]))
+    assert sent == [(8, 2, 8), (8, 2, 3), (8, 2, 2)]
+    with pytest.raises(ValueError, match="rtc_horizon"):
+        ChunkBroker(Chunks(), 2, rtc_horizon=0)
+
+
 # ------------------------------------------------------------------ reach --rtc on a real server
 @pytest.fixture(scope="module")
 def reach_server(tmp_path_factory):
@@ -96,6 +115,10 @@ def test_reach_rtc_is_sent_recorded_and_changes_the_seams(reach_server, tmp_path
     # the same scenes and noise seeds: only the RTC inputs differ, and the server used them
     assert [r["seam_mean"] for r in a] != [r["seam_mean"] for r in b]
     assert reach(reach_server, rtc, "--simulated-delay-steps", "4") == 2  # the same --out without --rtc: refused
+    short = tmp_path / "short"
+    assert reach(reach_server, short, "--simulated-delay-steps", "2", "--rtc", "--rtc-horizon", "2") == 0
+    assert json.loads((short / "settings.json").read_text())["rtc_horizon"] == 2
+    assert reach(reach_server, tmp_path / "no-rtc", "--rtc-horizon", "2") == 2  # a horizon without --rtc
 
 
 @pytest.mark.parametrize("transport", ["ws", "grpc"])

@@ -43,6 +43,9 @@ def add_chunking_arguments(p: argparse.ArgumentParser, simulated_delay: bool = T
     p.add_argument("--rtc", action="store_true",
                    help="real-time chunking: each request carries the current chunk's actions not yet executed and "
                    "the delay, and the server denoises the new chunk to continue them (a smooth seam)")
+    p.add_argument("--rtc-horizon", type=int, default=None, metavar="H",
+                   help="with --rtc: guide only the new chunk's first H actions toward the current chunk (at least "
+                   "the delay; default: every action the two chunks share)")
 
 
 def add_output_arguments(p: argparse.ArgumentParser, default_out: str) -> None:
@@ -159,6 +162,9 @@ def chunking_problem(args: argparse.Namespace, meta: ServerMetadata) -> str | No
     k, d = args.replan_steps, getattr(args, "simulated_delay_steps", 0)
     if k < 1 or d < 0:
         return f"--replan-steps {k} must be >= 1 and --simulated-delay-steps {d} >= 0"
+    h = getattr(args, "rtc_horizon", None)
+    if h is not None and (h < 1 or not getattr(args, "rtc", False)):
+        return f"--rtc-horizon {h} needs --rtc and must be >= 1"
     if d and k + 2 * d > meta.chunk_size:
         return (f"--replan-steps {k} with --simulated-delay-steps {d} needs chunks of {k + 2 * d} actions; this "
                 f"server's have {meta.chunk_size}")

@@ -56,6 +56,7 @@ class LoopConfig:
         "top": "observation/image", "wrist": "observation/wrist_image", "state": "observation/state"})
     cofact: dict[str, Any] = field(default_factory=dict)
     rtc: bool = False  # send real-time chunking inputs (leftover actions, the measured delay) with each request
+    rtc_horizon: int | None = None  # guide only this many of the new chunk's actions (None: the whole overlap)
 
 
 @dataclass
@@ -128,7 +129,7 @@ class ControlLoop:
         self.report = LoopReport()
         self.environment = PiperEnvironment(arm, top, wrist, cfg, self.safety, self.report, recorder, clock)
         self.broker = RealTimeChunkBroker(policy, cfg.replan_steps, 1.0 / cfg.hz, clock=clock, cofact=cfg.cofact,
-                                          send_rtc=cfg.rtc,
+                                          send_rtc=cfg.rtc, rtc_horizon=cfg.rtc_horizon,
                                           on_error=lambda exc: log.warning("policy request failed: %s", exc))
 
     def feedback_fresh(self, state: ArmState, now: float) -> bool:

@@ -63,6 +63,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"cofact-client piper: {exc}", file=sys.stderr)
         return 2
+    if args.rtc_horizon is not None and (args.rtc_horizon < 1 or not args.rtc):
+        print(f"cofact-client piper: --rtc-horizon {args.rtc_horizon} needs --rtc and must be >= 1", file=sys.stderr)
+        return 2
     from cofact_piper.arm import ArmError
     from cofact_piper.piper_arm import PiperArm
 
@@ -136,7 +139,7 @@ def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
         instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
         dry_run=args.dry_run, image_size=int(meta.image_resolution[0]), state_dim=meta.state_dim,
         wire_keys={"top": top_key, "wrist": wrist_key, "state": meta.state_key, "prompt": meta.prompt_key},
-        cofact=cofact_overrides(args), rtc=args.rtc)
+        cofact=cofact_overrides(args), rtc=args.rtc, rtc_horizon=args.rtc_horizon)
     try:
         top, wrist = _cameras(args)
     except CameraError as exc:

@@ -40,6 +40,8 @@ def run_settings(args: argparse.Namespace, meta: ServerMetadata, cofact: dict[st
         out["simulated_delay_steps"] = args.simulated_delay_steps
     if getattr(args, "rtc", False):
         out["rtc"] = True
+    if getattr(args, "rtc_horizon", None) is not None:
+        out["rtc_horizon"] = args.rtc_horizon
     return out
 
 
@@ -53,7 +55,8 @@ def run_episode(cls: type[SimulatorEnvironment], setup: Any, spec: EpisodeSpec, 
     env = cls(setup, spec, meta, args.seed)
     cofact = cofact_overrides(args)
     broker = ChunkBroker(policy, args.replan_steps, cofact=cofact, request_kwargs=env.request_kwargs,
-                         delay_steps=getattr(args, "simulated_delay_steps", 0), send_rtc=getattr(args, "rtc", False))
+                         delay_steps=getattr(args, "simulated_delay_steps", 0), send_rtc=getattr(args, "rtc", False),
+                         rtc_horizon=getattr(args, "rtc_horizon", None))
     record = {"suite": cls.name, "task_id": spec.task_id, "task": cls.title(setup), "episode": spec.episode,
               "condition": spec.condition, "prompt": env.prompt, "seed": args.seed,
               **{k: cofact.get(k) for k in ("mode", "gamma", "beta")}}

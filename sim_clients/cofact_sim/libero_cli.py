@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = RunConfig(suite=suite, host=args.host, port=args.port, transport=args.transport,
                     api_key=args.api_key, replan_steps=args.replan_steps, seed=args.seed, max_steps=args.max_steps,
                     cofact=cofact, video_dir=args.video_dir, connect_timeout_s=args.wait_s,
-                    delay_steps=args.simulated_delay_steps, rtc=args.rtc, tls=tls, **keys)
+                    delay_steps=args.simulated_delay_steps, rtc=args.rtc, rtc_horizon=args.rtc_horizon, tls=tls, **keys)
     settings = run_settings(args, meta, cofact, {"suite": suite, "max_steps": cfg.step_limit})
     try:
         log = EpisodeLog(Path(args.out), settings)

@@ -37,6 +37,7 @@ class RunConfig:
     recv_timeout_s: float = 60.0
     delay_steps: int = 0  # simulated inference delay, in steps (the runtime's ChunkBroker)
     rtc: bool = False  # send real-time chunking inputs with every request that continues a chunk
+    rtc_horizon: int | None = None  # guide only this many of the new chunk's actions (None: the whole overlap)
     tls: Any = None  # a cofact_client.tls.ClientTLS, or None
     # wire keys from the server's metadata: the agent view's, then the wrist camera's (openpi's by default)
     image_keys: tuple[str, ...] = ("observation/image", "observation/wrist_image")
@@ -74,7 +75,7 @@ def run_episode(env, task: le.LiberoTask, job: EpisodeJob, policy, cfg: RunConfi
     environment = LiberoEnvironment(env, task, job.episode, spec, cfg.seed, cfg.image_keys, cfg.state_key,
                                     cfg.prompt_key, keep_frames=bool(cfg.video_dir))
     broker = ChunkBroker(policy, cfg.replan_steps, cofact=cfg.cofact, delay_steps=cfg.delay_steps,
-                         send_rtc=cfg.rtc,
+                         send_rtc=cfg.rtc, rtc_horizon=cfg.rtc_horizon,
                          on_request=(lambda step: progress(job, step, cfg.step_limit)) if progress else None)
     record: dict[str, Any] = {
         "suite": cfg.suite, "pro": job.pro, "task_id": job.task_id, "task": task.instruction,

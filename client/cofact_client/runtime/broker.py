@@ -10,7 +10,10 @@ Every request can carry what real-time chunking (RTC) needs, `RtcInputs`: the cu
 not yet executed (n of them: the new chunk's action i runs when the old chunk's remaining action i would
 have), the delay in steps (at most n) and the horizon, n: the prefix weights fall to 0 at the end of
 the overlap, as in Black et al. 2025 (their H - s), so the guidance covers every action the two chunks
-share and a delay longer than replan_steps still fits. With `send_rtc` they travel in the request's
+share and a delay longer than replan_steps still fits. `rtc_horizon` H shortens it to min(H, n), never
+below the delay: fewer of the old chunk's actions constrain the new one (on the reach world the whole
+overlap makes the smoothest seams, but with OPG at gamma 2 it costs success; see bench/bench_rtc.py).
+With `send_rtc` they travel in the request's
 cofact map as `rtc: {prefix_actions, delay, horizon}` (cofact-serve takes them); without it they are
 only kept in `last_rtc`. A request with no chunk to continue (an episode's first) carries none.
 RealTimeChunkBroker (realtime.py) sends requests in the background instead.
@@ -63,13 +66,17 @@ def chunk_of(reply: dict[str, Any]) -> np.ndarray:
 class ChunkBroker:
     def __init__(self, policy, replan_steps: int = 5, *, cofact: dict[str, Any] | None = None,
                  request_kwargs: Callable[[int], dict[str, Any]] | None = None, delay_steps: int = 0,
-                 send_rtc: bool = False, on_request: Callable[[int], None] | None = None):
+                 send_rtc: bool = False, rtc_horizon: int | None = None,
+                 on_request: Callable[[int], None] | None = None):
         """`cofact`: mode/gamma/beta for every request; `request_kwargs(step)`: more for the request made at
         `step` (a noise seed per step); `on_request(step)`: told before each request (progress)."""
         if replan_steps < 1:
             raise ValueError("replan_steps must be >= 1")
         if delay_steps < 0:
             raise ValueError("delay_steps must be >= 0")
+        if rtc_horizon is not None and rtc_horizon < 1:
+            raise ValueError("rtc_horizon must be >= 1")
+        self.rtc_horizon = rtc_horizon
         self.policy, self.replan_steps, self.delay_steps = policy, replan_steps, delay_steps
         self.cofact = dict(cofact or {})
         self.request_kwargs, self.send_rtc, self.on_request = request_kwargs, send_rtc, on_request
@@ -98,7 +105,9 @@ class ChunkBroker:
         if self.chunk is None or len(self.chunk.remaining) == 0:
             return None
         prefix = self.chunk.remaining.copy()
-        return RtcInputs(prefix, min(max(0, int(delay)), len(prefix)), len(prefix))
+        delay = min(max(0, int(delay)), len(prefix))
+        horizon = len(prefix) if self.rtc_horizon is None else max(delay, min(self.rtc_horizon, len(prefix)))
+        return RtcInputs(prefix, delay, horizon)
 
     def request_args(self, delay: int) -> dict[str, Any]:
         kwargs = {**self.cofact, **(self.request_kwargs(self.step) if self.request_kwargs else {})}

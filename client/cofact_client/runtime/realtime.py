@@ -22,11 +22,13 @@ STEP_EPS = 1e-6  # elapsed / period is a float: 0.3 s at 10 Hz must be 3 steps, 
 class RealTimeChunkBroker(ChunkBroker):
     def __init__(self, policy, replan_steps: int, period_s: float, *, clock: Callable[[], float] = time.monotonic,
                  cofact: dict[str, Any] | None = None, request_kwargs: Callable[[int], dict[str, Any]] | None = None,
-                 send_rtc: bool = False, on_error: Callable[[Exception], None] | None = None):
+                 send_rtc: bool = False, rtc_horizon: int | None = None,
+                 on_error: Callable[[Exception], None] | None = None):
         self.period_s, self.clock, self.on_error = period_s, clock, on_error
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
-        super().__init__(policy, replan_steps, cofact=cofact, request_kwargs=request_kwargs, send_rtc=send_rtc)
+        super().__init__(policy, replan_steps, cofact=cofact, request_kwargs=request_kwargs, send_rtc=send_rtc,
+                         rtc_horizon=rtc_horizon)
 
     def reset(self) -> None:
         self.wait_idle()
