@@ -101,6 +101,7 @@ def records(out):
                   key=lambda r: r["episode"])
 
 
+@pytest.mark.slow  # a reach server of its own, or the fake arm's real-time loop
 def test_reach_rtc_is_sent_recorded_and_changes_the_seams(reach_server, tmp_path):
     naive, rtc = tmp_path / "naive", tmp_path / "rtc"
     assert reach(reach_server, naive, "--simulated-delay-steps", "4") == 0
@@ -121,6 +122,7 @@ def test_reach_rtc_is_sent_recorded_and_changes_the_seams(reach_server, tmp_path
     assert reach(reach_server, tmp_path / "no-rtc", "--rtc-horizon", "2") == 2  # a horizon without --rtc
 
 
+@pytest.mark.slow  # a reach server of its own, or the fake arm's real-time loop
 @pytest.mark.parametrize("transport", ["ws", "grpc"])
 def test_the_broker_rtc_inputs_reach_the_server_on_both_transports(reach_server, transport):
     from cofact_client import connect
@@ -155,6 +157,7 @@ def test_the_broker_rtc_inputs_reach_the_server_on_both_transports(reach_server,
     assert not np.allclose(chunks[False][1], chunks[True][1])  # the second is guided toward the leftover
 
 
+@pytest.mark.slow  # a reach server of its own, or the fake arm's real-time loop
 def test_grpc_rtc_bad_input_is_one_line_naming_the_field(reach_server):
     from cofact_client import InvalidRequestError
     from cofact_client.grpc_policy import GrpcPolicy
@@ -173,6 +176,7 @@ def test_grpc_rtc_bad_input_is_one_line_naming_the_field(reach_server):
 
 
 # ------------------------------------------------------------------ piper --rtc on the fake arm
+@pytest.mark.slow  # a reach server of its own, or the fake arm's real-time loop
 def test_piper_rtc_on_the_fake_arm_reports_seams_and_clamps(server, tmp_path):
     from cofact_piper import piper_cli
 
