@@ -67,6 +67,7 @@ def test_mismatched_dimensions_are_a_clear_error(fresh_tiny, tmp_path):
         load_policy(broken, device="cpu")
 
 
+@pytest.mark.slow
 def test_checkpoint_without_dimensions_does_not_load_tiny_weights(fresh_tiny, tmp_path):
     # a tiny checkpoint relabelled as stock pi05 would build the full-size model: refuse, do not run it
     broken = tmp_path / "broken"

@@ -44,7 +44,7 @@ def test_mixed_batch_matches_the_reference_path(tiny_engine, make_observations, 
 
 @pytest.mark.parametrize("mode, gamma", [("none", 0.0), ("opg", 2.0), ("cfg", 1.5), ("add", 0.5), ("sub", 0.7)])
 @pytest.mark.parametrize("beta", [0.0, 0.3])
-@pytest.mark.parametrize("b", [1, pytest.param(3, marks=pytest.mark.slow), 4])
+@pytest.mark.parametrize("b", [pytest.param(1, marks=pytest.mark.slow), pytest.param(3, marks=pytest.mark.slow), 4])
 def test_every_mode_matches_the_reference_path(tiny_engine, make_observations, mode, gamma, beta, b):
     obs, params = make_observations(tiny_engine, b, seed=b), params_of([(mode, gamma, beta)] * b, seed=40)
     batch = tiny_engine.prepare(obs, params)

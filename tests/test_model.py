@@ -138,6 +138,7 @@ def test_ccr_changes_actions_and_mode_none_with_ccr_differs_from_plain(tiny_engi
     assert (plain - cleaned).abs().max() > 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("placement, layers", [("forward", None), ("forward", (1, 3)), ("cache", (1, 3))])
 def test_mixed_batch_gives_each_request_its_result_alone(tiny_engine, make_observations, placement, layers):
     eng = engine_with(tiny_engine, placement=placement, layers=layers)

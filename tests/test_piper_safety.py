@@ -1,6 +1,7 @@
 """The PiPer safety layer: no sequence of policy outputs gets a command outside the limits."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -12,6 +13,7 @@ wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e6,
 action = st.tuples(st.lists(wild, min_size=6, max_size=6), wild)
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(st.lists(action, min_size=1, max_size=40), st.lists(st.floats(-1, 1), min_size=6, max_size=6))
 def test_no_policy_output_leaves_the_limits_or_exceeds_the_speed(actions, start_offsets):
