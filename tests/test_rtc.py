@@ -189,3 +189,18 @@ def test_rtc_over_grpc_is_the_same_request(server, make_libero_observation):
         with pytest.raises(grpc.RpcError) as err:
             stub.Infer(request, timeout=60)
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "cofact.rtc.delay" in err.value.details()
+
+
+def test_rtc_order_matters_only_for_guided_requests(tiny_engine, make_libero_observation, to_engine_observation):
+    import dataclasses
+
+    from cofact_server.model.cofact_pi05 import CofactPI05
+
+    before = CofactPI05(tiny_engine.loaded, dataclasses.replace(tiny_engine.options, rtc_order="before-guidance"),
+                        ccr_settings=tiny_engine.ccr)
+    obs = [_engine_obs(to_engine_observation, make_libero_observation, 11)]
+    prev = np.random.default_rng(2).normal(0, 0.5, (8, 7)).astype(np.float32)
+    for mode, beta, same in (("none", 0.0, True), ("opg", 0.15, False)):
+        p = [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=3, rtc=RTCInputs(prev, 2, 6))]
+        a, b = tiny_engine.predict(obs, p), before.predict(obs, p)
+        assert np.allclose(a, b, atol=1e-6) == same, mode

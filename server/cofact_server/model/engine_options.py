@@ -13,6 +13,9 @@ import torch
 
 ATTENTION_KINDS = ("sdpa", "eager")
 VISION_DTYPES = ("float32", "bfloat16", "float16")
+# Where real-time chunking corrects a guided request's velocity (euler_loop.py): after the guidance (the
+# velocity the request integrates) or on v_cond before it.
+RTC_ORDERS = ("after-guidance", "before-guidance")
 # Row counts the Euler loop pads its batch to, so shapes repeat (a CUDA graph or a compiled step per bucket).
 DEFAULT_ROW_BUCKETS = (1, 2, 4, 8, 16, 32)
 
@@ -47,6 +50,10 @@ class EngineOptions:
         "help": "dtype of the SigLIP vision tower; unset: the model's dtype on CUDA, float32 (as lerobot) "
                 "on the CPU",
         "choices": VISION_DTYPES})
+    rtc_order: str = field(default="after-guidance", metadata={
+        "help": "where real-time chunking corrects a guided request's velocity: after OPG/CFG (the velocity it "
+                "integrates: smooth seams) or on v_cond before them (the guidance may undo part of the pull)",
+        "choices": RTC_ORDERS})
     row_buckets: tuple[int, ...] = field(default=DEFAULT_ROW_BUCKETS, metadata={
         "help": "row counts (factual + counterfactual rows) the Euler loop pads a batch to, so its shapes "
                 "repeat; a batch above the largest runs unpadded", "parse": row_bucket_list})
@@ -54,6 +61,8 @@ class EngineOptions:
     def __post_init__(self) -> None:
         if self.attention not in ATTENTION_KINDS:
             raise EngineOptionError(f"--attention: {self.attention!r} is not one of {', '.join(ATTENTION_KINDS)}")
+        if self.rtc_order not in RTC_ORDERS:
+            raise EngineOptionError(f"--rtc-order: {self.rtc_order!r} is not one of {', '.join(RTC_ORDERS)}")
         if self.vision_dtype is not None and self.vision_dtype not in VISION_DTYPES:
             raise EngineOptionError(f"--vision-dtype: {self.vision_dtype!r} is not one of {', '.join(VISION_DTYPES)}")
         buckets = tuple(self.row_buckets)

@@ -64,17 +64,21 @@ def plan_rows(params: Sequence[CofactParams], options: EngineOptions, device: to
 
 def euler_loop(velocity, x: torch.Tensor, conditioning: Sequence[StepConditioning], static: StaticPrefixCache,
                source: torch.Tensor, uncond: torch.Tensor, modes: torch.Tensor, gammas: torch.Tensor,
-               action_dim: int, rtc: RTCGuide | None = None) -> torch.Tensor:
+               action_dim: int, rtc: RTCGuide | None = None, rtc_first: bool = False) -> torch.Tensor:
     """lerobot's Euler integration (x <- x + dt v, t from 1 to 0) of every row at once; x [R, L, A] is the noise.
 
-    RTC (rtc.py) corrects the velocity a request integrates, so it acts after OPG/CFG: the pull toward the
-    previous chunk is then not scaled or projected away by the guidance, and the seam stays continuous."""
+    RTC (rtc.py) corrects, by default, the velocity a request integrates, after OPG/CFG: the pull toward the
+    previous chunk is then not scaled or projected away by the guidance, and the seam stays continuous.
+    `rtc_first` corrects v_cond before the guidance instead (on the reach world it keeps OPG's success but
+    smooths the seams far less; README, "Real-time chunking")."""
     dt = -1.0 / len(conditioning)
     x = x.index_select(0, source)
     for k, step in enumerate(conditioning):
         v = velocity(x, step, static)
+        if rtc is not None and rtc_first:  # --rtc-order before-guidance: on the factual rows' v_cond
+            v = rtc(x, v, 1.0 + k * dt)
         v = guidance.guided_velocity(v, v.index_select(0, uncond), modes, gammas, action_dim)
-        if rtc is not None:
+        if rtc is not None and not rtc_first:
             v = rtc(x, v, 1.0 + k * dt)
         x = (x + dt * v).index_select(0, source)
     return x
@@ -118,7 +122,7 @@ class EulerRunner:
 
     def loop(self, static, x0, source, uncond, modes, gammas, rtc: RTCGuide | None = None) -> torch.Tensor:
         return euler_loop(self.velocity, x0, self.expert.conditioning(), static, source, uncond, modes, gammas,
-                          self.action_dim, rtc)
+                          self.action_dim, rtc, self.options.rtc_order == "before-guidance")
 
 
 def _select(cache, rows: torch.Tensor):
