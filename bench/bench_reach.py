@@ -47,17 +47,15 @@ BETA_SWEEP = (0.0, 0.05, 0.1, 0.15, 0.2)
 CALIBRATION_BAR = 0.8
 
 
-def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float, args) -> dict:
-    """Run (or resume) one cell's episodes through cofact-client reach; returns its statistics and outcomes."""
+def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[str]) -> list[dict]:
+    """Run (or resume) one cell's episodes through cofact-client reach (its own summary silenced); its records.
+    Raises RuntimeError when the client fails or an episode ended in an error."""
     from cofact_sim.episode_log import EpisodeLog
-    from cofact_sim.paired_stats import wilson
     from cofact_sim.reach_cli import add_arguments, run
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    argv = ["--split", split, "--episodes", str(args.episodes), "--port", str(port), "--workers", str(args.workers),
-            "--mode", mode, "--gamma", str(gamma), "--beta", str(beta), "--seed", str(args.seed), "--out", str(out)]
-    ns = p.parse_args(argv)
+    ns = p.parse_args(["--split", split, "--episodes", str(episodes), "--port", str(port), "--out", str(out), *flags])
     with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
         saved, sys.stdout = sys.stdout, quiet
         try:
@@ -66,10 +64,20 @@ def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float,
             sys.stdout = saved
     if rc != 0:
         raise RuntimeError(f"cofact-client reach exited {rc} for {out}")
-    records = [r for r in EpisodeLog(out).records() if r["condition"] == split and r["episode"] < args.episodes]
+    records = [r for r in EpisodeLog(out).records() if r["condition"] == split and r["episode"] < episodes]
     errors = [r for r in records if r["status"] == "error"]
     if errors:
         raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
+    return records
+
+
+def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float, args) -> dict:
+    """Run (or resume) one cell's episodes through cofact-client reach; returns its statistics and outcomes."""
+    from cofact_sim.paired_stats import wilson
+
+    records = reach_records(port, out, split, args.episodes,
+                            ["--workers", str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta),
+                             "--seed", str(args.seed)])
     n, k = len(records), sum(r["success"] for r in records)
     on_dominant = sum(bool(r.get("ended_on_dominant")) for r in records)
     return {"episodes": n, "successes": k, "success": k / n, "ci95": list(wilson(k, n)),

@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_reach import reach_records  # same directory
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 GAMMA, BETA = 2.0, 0.15  # the paper's defaults
@@ -106,31 +108,14 @@ def paired_success(a: dict[int, bool], b: dict[int, bool]) -> dict:
 # ------------------------------------------------------------------ the reach cells
 def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
     """Run (or resume) one cell through cofact-client reach; its statistics and per-episode figures."""
-    from cofact_sim.episode_log import EpisodeLog
     from cofact_sim.paired_stats import wilson
-    from cofact_sim.reach_cli import add_arguments, run
 
     mode, gamma, beta, rtc = {**VARIANTS, **DIAGNOSTIC}[variant]
-    p = argparse.ArgumentParser()
-    add_arguments(p)
-    argv = ["--split", args.split, "--episodes", str(args.episodes), "--port", str(port), "--workers",
-            str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta), "--seed", str(args.seed),
-            "--replan-steps", str(args.replan_steps), "--simulated-delay-steps", str(delay), "--out", str(out)]
-    argv += ["--rtc"] if rtc else []
-    argv += ["--rtc-horizon", str(args.replan_steps)] if variant in SHORT_HORIZON else []
-    ns = p.parse_args(argv)
-    with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
-        saved, sys.stdout = sys.stdout, quiet
-        try:
-            rc = run(ns)
-        finally:
-            sys.stdout = saved
-    if rc != 0:
-        raise RuntimeError(f"cofact-client reach exited {rc} for {out}")
-    records = [r for r in EpisodeLog(out).records() if r["condition"] == args.split and r["episode"] < args.episodes]
-    errors = [r for r in records if r["status"] == "error"]
-    if errors:
-        raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
+    flags = ["--workers", str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta),
+             "--seed", str(args.seed), "--replan-steps", str(args.replan_steps), "--simulated-delay-steps", str(delay)]
+    flags += ["--rtc"] if rtc else []
+    flags += ["--rtc-horizon", str(args.replan_steps)] if variant in SHORT_HORIZON else []
+    records = reach_records(port, out, args.split, args.episodes, flags)
     n, k = len(records), sum(r["success"] for r in records)
     cell = {"delay": delay, "variant": variant, "mode": mode, "gamma": gamma, "beta": beta, "rtc": rtc,
             "rtc_horizon": args.replan_steps if variant in SHORT_HORIZON else ("overlap" if rtc else None),
