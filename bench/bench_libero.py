@@ -20,23 +20,32 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_serve import Server  # noqa: E402  (same directory)
-from cofact_sim.libero_runner import EpisodeJob, RunConfig, run_jobs, run_jobs_on_ray  # noqa: E402
+from cofact_sim.evaluation import run_jobs  # noqa: E402
+from cofact_sim.libero_environment import LiberoEnvironment  # noqa: E402
+from cofact_sim.simulator import EpisodeSpec  # noqa: E402
 
 
 def measure(port: int, workers: int, episodes: int, max_steps: int, suite: str, on_ray: bool = False) -> dict:
-    cfg = RunConfig(suite=suite, port=port, max_steps=max_steps)
-    jobs = [EpisodeJob(task_id=i % 2, episode=i // 2, perturbation=None) for i in range(episodes)]
-    jobs.sort(key=lambda j: j.task_id)
+    from cofact_client import connect
+    from cofact_client.metadata import ServerMetadata
+    from cofact_sim.libero_environment import add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--suite", suite, "--port", str(port), "--max-steps", str(max_steps), "--workers",
+                         str(workers), *(["--ray"] if on_ray else [])])
+    policy = connect("127.0.0.1", port, "ws")
+    meta = ServerMetadata.from_wire(policy.metadata)
+    policy.close()
+    setup = LiberoEnvironment.prepare(args, meta)
+    jobs = sorted((EpisodeSpec("none", i % 2, i // 2) for i in range(episodes)), key=lambda j: j.task_id)
     records: list[dict] = []
     t0 = time.perf_counter()
     def on_record(r: dict) -> None:
         records.append(r)
         print(f"    episode {len(records)}/{episodes} ({r['status']}, {r.get('wall_s', 0):.1f} s)", flush=True)
 
-    if on_ray:
-        run_jobs_on_ray(cfg, jobs, workers, on_record)
-    else:
-        run_jobs(cfg, jobs, workers, on_record)
+    run_jobs(LiberoEnvironment, setup, jobs, args, meta, on_record)
     wall = time.perf_counter() - t0
     errors = [r for r in records if r["status"] == "error"]
     if errors:

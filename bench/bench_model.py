@@ -7,14 +7,21 @@ placements' actions are apart as a share of CCR's own effect, how many bias dire
 threshold rule keeps on the checkpoint's K/V, and the eigen-solve alone at the checkpoint's
 shapes and at pi0.5's (batch x 2 layers x K/V x 256 x 256). Writes JSON (and a PNG plot) to --out.
 
---compare instead times the hot path against the reference path it replaced (model/reference.py:
+--compare instead times the hot path against the reference path it replaced (model/engine/reference.py:
 lerobot's denoise_step with its per-step cache copies, eager expert attention, guidance by index;
 images one at a time and two tokenisations), in the same process and interleaved: preparation,
-prefix, CCR and denoise per mode at each batch size, with the ratios; --compile adds the hot path
+prefix, CCR, denoise and the total (preparation + sample_actions) per mode at each batch size, with
+the ratios; "padded" is the hot path in lerobot's prefix layout (empty cameras and prompt padding
+computed and masked), "after" the compact layout (prefix_layout.py); --compile adds the hot path
 with torch.compile of the expert step; it also prints how far bfloat16 vision moves the actions.
+--empty-cameras N leaves the checkpoint's last N cameras out of the observations;
+--libero-finetuned-shape runs on a tiny random checkpoint with lerobot/pi05_libero_finetuned's inputs
+(2 cameras at 256 x 256 + its empty camera, a 200-token budget, state 8, action 7), written to a
+temporary directory.
 
     python bench/bench_model.py [--ckpt DIR] [--device cuda] [--threads 1] [--ccr-layers 2,3]
-    python bench/bench_model.py --compare [--compile] [--batches 1,4,8]
+    python bench/bench_model.py --compare [--compile] [--batches 1,4,8] [--empty-cameras 1] [--modes none,opg+ccr]
+    python bench/bench_model.py --compare --libero-finetuned-shape --batches 1,8
     python bench/bench_model.py --compare --cuda-graphs --device cuda --dtype bfloat16 --ckpt DIR --batches 1,8,16
 """
 
@@ -25,6 +32,7 @@ import json
 import os
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,30 +41,34 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import torch
 
-from cofact_server.model import ccr
-from cofact_server.model.checkpoint import default_device, load_policy
-from cofact_server.model.cofact_pi05 import CofactPI05
-from cofact_server.model.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
-from cofact_server.model.engine_options import EngineOptions
+from cofact_client.vocabulary import PRESETS
+from cofact_server.model.checkpoints.key_maps import EMPTY_CAMERA_PREFIX
+from cofact_server.model.checkpoints.loading import default_device, load_policy
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.engine.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
+from cofact_server.model.engine.options import EngineOptions
+from cofact_server.model.engine.reference import reference_prepare, reference_sample_actions
+from cofact_server.model.engine.vision_dtype import set_vision_dtype, vision_modules
+from cofact_server.model.method import ccr
 from cofact_server.model.params import CofactParams
-from cofact_server.model.reference import reference_prepare, reference_sample_actions
 
-MODES = {
-    "none": CofactParams(mode="none", gamma=0.0, beta=0.0),
-    "opg": CofactParams(mode="opg", gamma=2.0, beta=0.0),
-    "ccr": CofactParams(mode="none", gamma=0.0, beta=0.15),
-    "opg+ccr": CofactParams(mode="opg", gamma=2.0, beta=0.15),
-}
+MODES = {name: CofactParams(**PRESETS[name]) for name in ("none", "opg", "ccr", "opg+ccr")}
 # (eps_mode, eps) rules whose kept directions are counted; the first is the default
 THRESHOLD_RULES = (("relative", 1e-3), ("absolute", 1e-3), ("absolute", 0.0))
 
 
-def observations(engine: CofactPI05, n: int) -> list[dict]:
+def fed_cameras(engine: CofactPI05, empty: int = 0) -> list[str]:
+    """The cameras the observations carry: all but lerobot's empty_camera_N features and the last `empty` others."""
+    keys = [k for k in engine.image_keys if not k.startswith(EMPTY_CAMERA_PREFIX)]
+    return keys[:len(keys) - empty]
+
+
+def observations(engine: CofactPI05, n: int, empty: int = 0) -> list[dict]:
     rng = np.random.default_rng(0)
     out = []
     for _ in range(n):
         obs = {k: rng.integers(0, 256, (*engine.config.image_features[k].shape[1:], 3), dtype=np.uint8)
-               for k in engine.image_keys}
+               for k in fed_cameras(engine, empty)}
         obs["observation.state"] = rng.uniform(-1, 1, engine.state_dim).astype(np.float32)
         obs["task"] = "put the red cube on the plate"
         out.append(obs)
@@ -143,9 +155,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--compare", action="store_true", help="hot path against the reference path (see above)")
     parser.add_argument("--compile", action="store_true", help="with --compare: also the compiled expert step")
     parser.add_argument("--cuda-graphs", action="store_true", help="with --compare: also the Euler loop as CUDA graphs")
+    parser.add_argument("--empty-cameras", type=int, default=0,
+                        help="with --compare: leave the checkpoint's last N cameras out of the observations")
+    parser.add_argument("--libero-finetuned-shape", action="store_true",
+                        help="with --compare: a tiny random checkpoint with pi05_libero_finetuned's inputs")
+    parser.add_argument("--modes", default=",".join(MODES), help="with --compare: the modes to time")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    unknown = sorted(set(args.modes.split(",")) - set(MODES))
+    if unknown:
+        parser.error(f"--modes: unknown {unknown}; expected some of {list(MODES)}")
+    if args.libero_finetuned_shape:
+        from cofact_server.model.checkpoints.make_tiny import LIBERO_FINETUNED_SHAPE, make_tiny_checkpoint
+
+        args.ckpt = str(make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="pi05_libero_shaped_")) / "ckpt",
+                                             **LIBERO_FINETUNED_SHAPE))
     engine = CofactPI05(load_policy(args.ckpt, device=args.device, dtype=args.dtype))
     if args.ccr_layers:
         engine.ccr = engine.ccr.overridden(layers=tuple(int(x) for x in args.ccr_layers.split(","))).check_depth(
@@ -204,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"wrote {args.out / 'bench_model.json'} and bench_model.png")
 
 
-PHASES = ("preparation", "prefix", "ccr", "denoise")
+PHASES = ("preparation", "prefix", "ccr", "denoise", "total")
 
 
 def _phases(engine: CofactPI05, run) -> dict[str, float]:
@@ -236,25 +261,49 @@ def compare_point(engine: CofactPI05, variants: dict[str, CofactPI05], obs: list
         for name, (eng, prepare, sample) in paths.items():
             box = {}
             prep = _time(lambda: box.setdefault("batch", prepare()))  # noqa: B023
+            t0 = time.perf_counter()
             phases = _phases(eng, lambda: sample(box["batch"]))  # noqa: B023
+            total = prep + time.perf_counter() - t0
             if r:
-                samples[name].append({"preparation": prep, **phases})
+                samples[name].append({"preparation": prep, **phases, "total": total})
     return {name: {ph: statistics.median(s.get(ph, 0.0) for s in rows) * 1e3 for ph in PHASES}
             for name, rows in samples.items()}
 
 
-def vision_dtype_gap(engine: CofactPI05, args) -> float:
-    """max |a_bf16-vision - a_f32-vision| over a batch of 4 opg+ccr requests, relative to max |a|."""
-    loaded = load_policy(args.ckpt, device=args.device, dtype=args.dtype)  # its own weights: the cast is in place
-    bf16 = CofactPI05(loaded, EngineOptions(vision_dtype="bfloat16"), ccr_settings=engine.ccr)
+def vision_dtype_gap(engine: CofactPI05) -> float:
+    """max |a_bf16-vision - a_f32-vision| over a batch of 4 opg+ccr requests, relative to max |a|.
+
+    On the engine's own model: the vision tower and projector are cast to float32, then to bfloat16, then given back
+    their own weights. (An engine per dtype would share the tower, which follows the model's dtype on CUDA, so both
+    would run bfloat16; a second loaded model would double the memory.)"""
+    tower, projector = vision_modules(engine.model)
+    kept = [{k: v.detach().to("cpu", copy=True) for k, v in m.state_dict().items()} for m in (tower, projector)]
     obs = observations(engine, 4)
     params = [CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=i) for i in range(4)]
-    ref = engine.sample_actions(engine.prepare(obs, params))
-    return float((bf16.sample_actions(bf16.prepare(obs, params)) - ref).abs().max() / ref.abs().max())
+    try:
+        actions = {}
+        for dtype in (torch.float32, torch.bfloat16):
+            set_vision_dtype(engine.model, dtype)
+            actions[dtype] = engine.sample_actions(engine.prepare(obs, params))
+    finally:
+        set_vision_dtype(engine.model, engine.vision_dtype)
+        for module, state in zip((tower, projector), kept):
+            module.load_state_dict(state)
+    ref = actions[torch.float32]
+    return float((actions[torch.bfloat16] - ref).abs().max() / ref.abs().max())
+
+
+def prefix_tokens(engine: CofactPI05, obs: list[dict]) -> tuple[int, int]:
+    """(real, computed) prefix tokens per request of a batch, in the engine's prefix layout."""
+    with torch.no_grad():
+        pad_masks, _ = engine._prefix(engine.prepare(obs), [])  # noqa: SLF001
+    return round(pad_masks.sum().item() / len(obs)), pad_masks.shape[1]
 
 
 def compare(engine: CofactPI05, args) -> None:
-    variants = {}
+    # the hot path in lerobot's prefix layout: what the compact layout ("after") is measured against
+    padded = CofactPI05(engine.loaded, ccr_settings=engine.ccr, compact_prefix=False)
+    variants = {"padded": padded}
     if args.compile:
         variants["compiled"] = CofactPI05(engine.loaded, EngineOptions(compile=True), ccr_settings=engine.ccr)
     if args.cuda_graphs:
@@ -263,28 +312,36 @@ def compare(engine: CofactPI05, args) -> None:
     print(f"hot path against the reference path: checkpoint {engine.loaded.path}, device {engine.device}, "
           f"dtype {next(engine.policy.parameters()).dtype}, torch {torch.__version__}, {threads} torch thread(s), "
           f"{os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, median of {args.repeats}")
-    first = observations(engine, 1)
+    fed = fed_cameras(engine, args.empty_cameras)
+    real, computed = prefix_tokens(engine, observations(engine, 1, args.empty_cameras))
+    _, computed_padded = prefix_tokens(padded, observations(engine, 1, args.empty_cameras))
+    print(f"cameras fed {len(fed)} of {len(engine.image_keys)} ({', '.join(fed)}); prefix tokens per request: "
+          f"{real} real, {computed} computed (compact), {computed_padded} computed (padded)")
+    first = observations(engine, 1, args.empty_cameras)
     for name, eng in variants.items():
+        if name == "padded":
+            continue
         t = _time(lambda e=eng: e.sample_actions(e.prepare(first, [MODES["opg+ccr"]])))
         print(f"{name}: first call (compiling or capturing bucket 2) {t:.1f} s; every bucket does so once, "
               "in the warm-up round below")
-    cols = ["before", "after", *variants]
+    cols = ["before", "padded", "after", *(v for v in variants if v != "padded")]
+    pairs = [("before", "after"), ("padded", "after"), *(("before", c) for c in cols[3:])]
     header = f"{'batch':>5} {'mode':>8} {'phase':>11} " + " ".join(f"{c + ' ms':>12}" for c in cols)
-    print(header + "".join(f" {'before/' + c:>15}" for c in cols[1:]))
+    print(header + "".join(f" {a + '/' + c:>15}" for a, c in pairs))
     rows = []
     for b in (int(x) for x in args.batches.split(",")):
-        obs = observations(engine, b)
-        for mode, p in MODES.items():
+        obs = observations(engine, b, args.empty_cameras)
+        for mode, p in ((m, MODES[m]) for m in args.modes.split(",")):
             params = [CofactParams(p.mode, p.gamma, p.beta, seed=i) for i in range(b)]
             ms = compare_point(engine, variants, obs, params, args.repeats)
             for phase in PHASES:
                 if phase == "ccr" and not p.beta:
                     continue
                 line = f"{b:>5} {mode:>8} {phase:>11} " + " ".join(f"{ms[c][phase]:12.1f}" for c in cols)
-                line += "".join(f" {ms['before'][phase] / ms[c][phase]:14.2f}x" for c in cols[1:])
+                line += "".join(f" {ms[a][phase] / ms[c][phase]:14.2f}x" for a, c in pairs)
                 print(line, flush=True)
                 rows.append({"batch": b, "mode": mode, "phase": phase, **{c: ms[c][phase] for c in cols}})
-    gap = vision_dtype_gap(engine, args)
+    gap = vision_dtype_gap(engine)
     print(f"bfloat16 vision against float32 vision (opg+ccr, batch 4): max |difference| of the actions "
           f"= {gap:.2e} of max |action|")
     denoise = {r["batch"]: [] for r in rows}
@@ -294,10 +351,16 @@ def compare(engine: CofactPI05, args) -> None:
     for b, ratios in denoise.items():
         print(f"denoise before/after at batch {b}: {min(ratios):.2f}x to {max(ratios):.2f}x over the modes "
               "(target >= 1.3x)")
+    for phase in ("prefix", "total"):
+        for b in denoise:
+            ratios = [r["padded"] / r["after"] for r in rows if r["batch"] == b and r["phase"] == phase]
+            print(f"compact prefix layout, {phase} padded/after at batch {b}: {min(ratios):.2f}x to "
+                  f"{max(ratios):.2f}x over the modes")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_model_compare.json").write_text(json.dumps(
-        {"threads": threads, "load_average": load, "device": str(engine.device), "rows": rows,
-         "vision_bfloat16_gap": gap, "argv": sys.argv[1:]}, indent=2))
+        {"threads": threads, "load_average": load, "device": str(engine.device), "checkpoint": str(engine.loaded.path),
+         "cameras_fed": fed, "prefix_tokens": {"real": real, "compact": computed, "padded": computed_padded},
+         "rows": rows, "vision_bfloat16_gap": gap, "argv": sys.argv[1:]}, indent=2))
     print(f"wrote {args.out / 'bench_model_compare.json'}")
 
 

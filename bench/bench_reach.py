@@ -26,10 +26,12 @@ import sys
 import time
 from pathlib import Path
 
+from cofact_client.vocabulary import DEFAULT_BETA, DEFAULT_GAMMA
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 SPLITS = ("aligned", "conflict", "ood", "paraphrase")
-GAMMA, BETA = 2.0, 0.15  # the paper's table 5
+GAMMA, BETA = DEFAULT_GAMMA, DEFAULT_BETA  # the paper's table 5
 # name -> (server mode, gamma, beta); "ccr" is CCR alone (no action-level guidance)
 INTERVENTIONS = {
     "none": ("none", 0.0, 0.0),
@@ -51,15 +53,17 @@ def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[s
     """Run (or resume) one cell's episodes through cofact-client reach (its own summary silenced); its records.
     Raises RuntimeError when the client fails or an episode ended in an error."""
     from cofact_sim.episode_log import EpisodeLog
-    from cofact_sim.reach_cli import add_arguments, run
+    from cofact_sim.evaluation import add_evaluation_arguments
+    from cofact_sim.evaluation import run as evaluate
+    from cofact_sim.reach_env import ReachEnvironment
 
     p = argparse.ArgumentParser()
-    add_arguments(p)
+    add_evaluation_arguments(p, ReachEnvironment)
     ns = p.parse_args(["--split", split, "--episodes", str(episodes), "--port", str(port), "--out", str(out), *flags])
     with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
         saved, sys.stdout = sys.stdout, quiet
         try:
-            rc = run(ns)
+            rc = evaluate(ns, ReachEnvironment)
         finally:
             sys.stdout = saved
     if rc != 0:
@@ -73,7 +77,7 @@ def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[s
 
 def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float, args) -> dict:
     """Run (or resume) one cell's episodes through cofact-client reach; returns its statistics and outcomes."""
-    from cofact_sim.paired_stats import wilson
+    from cofact_client.paired_stats import wilson
 
     records = reach_records(port, out, split, args.episodes,
                             ["--workers", str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta),
@@ -86,7 +90,7 @@ def cell(port: int, out: Path, split: str, mode: str, gamma: float, beta: float,
 
 
 def paired_against(base: dict, other: dict) -> dict:
-    from cofact_sim.paired_stats import paired_difference
+    from cofact_client.paired_stats import paired_difference
 
     d = paired_difference({int(k): v for k, v in base["outcomes"].items()},
                           {int(k): v for k, v in other["outcomes"].items()})
@@ -151,12 +155,12 @@ def serve(ckpt: str, args, *extra: str):
 
     return start_server("--ckpt", ckpt, "--device", args.device, "--threads", str(args.threads),
                         "--max-batch", str(args.max_batch), "--max-wait-ms", "5", "--max-queue", "4096", *extra,
-                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(args.ready_timeout)
 
 
 def calibrate(args, out: Path) -> dict:
     """The control's probe and its success with and without the instruction (aligned and conflict)."""
-    from cofact_sim.reach_probe import probe_checkpoint
+    from cofact_lab.reach_probe import probe_checkpoint
 
     probe = probe_checkpoint(args.control, scenes=args.probe_scenes)
     print(f"control {args.control}: {probe.line()}", flush=True)
@@ -196,7 +200,7 @@ def evaluate(args, out: Path, results: dict) -> None:
                     print(f"{name:>8} {split:<10} {fmt(c)}{fmt_paired(c.get('vs_none'))}  "
                           f"({time.perf_counter() - t0:.0f} s)", flush=True)
             results["no_instruction"] = {}
-            for split in args.splits:
+            for split in [] if args.skip_instruction_removed else args.splits:
                 c = cell(server.port, out / "table" / "instruction_removed", split, *INSTRUCTION_REMOVED, args)
                 c["vs_none"] = paired_against(results["table"]["none"][split], c)
                 results["no_instruction"][split] = c
@@ -226,7 +230,7 @@ def model_name(ckpt: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cofact_sim.reach_probe import probe_checkpoint
+    from cofact_lab.reach_probe import probe_checkpoint
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", required=True, help="a cofact-train-reach checkpoint (or a bundled name)")
@@ -240,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="server torch threads")
     p.add_argument("--max-batch", type=int, default=32)
+    p.add_argument("--ready-timeout", type=float, default=300, help="seconds a server may take to start")
     p.add_argument("--out", default="bench/results/reach",
                    help="OUT/control_CONTROL/ and OUT/NAME/ hold the episode logs")
     p.add_argument("--name", default=None, help="the model's folder under --out (default: from --ckpt)")
@@ -250,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="run the guidance table even when the control is below the bar (flagged everywhere)")
     p.add_argument("--server-arg", action="append", default=[],
                    help="a cofact-serve flag for the model's server, e.g. --server-arg=--ccr-placement=cache")
+    p.add_argument("--skip-instruction-removed", action="store_true",
+                   help="leave out the model's instruction-removed row (the control's is always run)")
     p.add_argument("--splits", nargs="*", default=list(SPLITS), choices=SPLITS, help="the table's splits")
     p.add_argument("--interventions", nargs="*", default=list(INTERVENTIONS), choices=list(INTERVENTIONS))
     args = p.parse_args(argv)

@@ -48,10 +48,11 @@ from pathlib import Path
 import numpy as np
 
 from bench_reach import reach_records  # same directory
+from cofact_client.vocabulary import DEFAULT_BETA, DEFAULT_GAMMA
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-GAMMA, BETA = 2.0, 0.15  # the paper's defaults
+GAMMA, BETA = DEFAULT_GAMMA, DEFAULT_BETA  # the paper's defaults
 # name -> (mode, gamma, beta, rtc)
 VARIANTS = {
     "naive": ("none", 0.0, 0.0, False),
@@ -98,7 +99,7 @@ def paired_mean_difference(a: dict[int, float], b: dict[int, float], resamples: 
 
 
 def paired_success(a: dict[int, bool], b: dict[int, bool]) -> dict:
-    from cofact_sim.paired_stats import paired_difference
+    from cofact_client.paired_stats import paired_difference
 
     d = paired_difference(a, b)
     return {"difference": d.difference, "ci95": list(d.ci95), "only_naive": d.only_a, "only_this": d.only_b,
@@ -108,7 +109,7 @@ def paired_success(a: dict[int, bool], b: dict[int, bool]) -> dict:
 # ------------------------------------------------------------------ the reach cells
 def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
     """Run (or resume) one cell through cofact-client reach; its statistics and per-episode figures."""
-    from cofact_sim.paired_stats import wilson
+    from cofact_client.paired_stats import wilson
 
     mode, gamma, beta, rtc = {**VARIANTS, **DIAGNOSTIC}[variant]
     flags = ["--workers", str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta),

@@ -92,8 +92,8 @@ def load(port: int, clients: int, seconds: float, warmup_s: float = 1.0) -> dict
 def local_engine(args):
     import torch
 
-    from cofact_server.model.checkpoint import load_policy
-    from cofact_server.model.cofact_pi05 import CofactPI05
+    from cofact_server.model.checkpoints.loading import load_policy
+    from cofact_server.model.engine.cofact_pi05 import CofactPI05
 
     torch.set_num_threads(args.threads)
     return CofactPI05(load_policy(args.ckpt, device=args.device))

@@ -25,7 +25,7 @@ ROLLOUTS = "libero_spatial:0,libero_object:3,libero_goal:0,libero_goal:7,libero_
 
 def record_side(out: Path, rollouts: str, steps: int) -> None:
     """In this process's LIBERO: every task's static data, then the rollouts; saved to `out` (npz)."""
-    from cofact_sim.libero_env import registered_suite
+    from cofact_sim.libero_conventions import registered_suite
     from cofact_sim.libero_setup import prepare_libero
 
     prepare_libero()

@@ -1,12 +1,15 @@
-"""Regenerate the reach benchmark's README tables and plots from the measured files in docs/reach/.
+"""Regenerate the reach benchmark's tables and plots (docs/benchmark.md) from the measured files in docs/reach/.
 
-Inputs (each written by a command in the README's benchmark section):
+Inputs (each written by a command in docs/benchmark.md):
   results_<model>.json   bench/bench_reach.py on each confounded model (with the control's calibration)
   probe_<run>.json       cofact-train-reach's probe at every save (probe.json of a run), one per training run
   finetune_sweep.json    which fine-tunes were tried and what their probes and conflict successes were
-Outputs: docs/reach/report.md, the README between the reach-report markers, sweeps.png and probes.png.
+Outputs: docs/reach/report.md, docs/benchmark.md between the reach-report markers, sweeps.png and probes.png.
 
-    python bench/reach_report.py [--collect NAME=RUN_DIR ... [--choice TEXT]]
+  confounders/CELL/       per confounder x training seed (bench/bench_confounders.py): cell.json, results_ARM.json,
+                         diagnosis.json (bench/reach_diagnosis.py), copied by --collect-confounders ROOT
+
+    python bench/reach_report.py [--collect NAME=RUN_DIR ... [--choice TEXT]] [--collect-confounders ROOT]
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs" / "reach"
-README = ROOT / "README.md"
+PAGE = ROOT / "docs" / "benchmark.md"  # the benchmark's page, whose links are relative to docs/
 BEGIN, END = "<!-- reach-report:begin (bench/reach_report.py) -->", "<!-- reach-report:end -->"
 SPLITS = ("aligned", "conflict", "ood", "paraphrase")
 MODELS = {"cofact": "CofactVLA fine-tune (CCR + language dropout; bundled `reach`)",
@@ -167,6 +170,170 @@ def plot_sweeps(models: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
+# ---------------------------------------------------------------- across confounders and training seeds
+CONF = DOCS / "confounders"
+CELLS = [(c, s) for s in (0, 1) for c in ("size", "brightness", "place")]
+ARM_LABELS = {"plain": "pi0.5 fine-tune (plain loss)", "cofact": "CofactVLA fine-tune (CCR + language dropout)"}
+CELL_INTERVENTIONS = ("none", "cfg", "opg", "opg+ccr", "ccr")
+CELL_SPLITS = ("conflict", "aligned")
+
+
+def cell_results(folder: Path) -> tuple[dict, dict[str, dict]]:
+    """A cell's record (cell.json) and its models' bench_reach results (results_ARM.json, or the files the record
+    points to: the original cell (size, seed 0) keeps its results where the tables above read them)."""
+    record = json.loads((folder / "cell.json").read_text()) if (folder / "cell.json").is_file() else {}
+    results = {}
+    for arm in ARM_LABELS:
+        f = folder / record.get("results", {}).get(arm, f"results_{arm}.json")
+        if f.is_file():
+            results[arm] = json.loads(f.read_text())
+    return record, results
+
+
+def cell_status(record: dict) -> str:
+    """What a cell that was not evaluated got to, from its record."""
+    saves = record.get("stage1_saves") or []
+    if not record:
+        return "not run (not started)"
+    if not saves:
+        return "not run (stage 1 had no save yet)"
+    last = saves[-1]
+    if not record.get("control"):
+        return (f"not run: stage 1 not bound (last save step {last['step']}, probe "
+                f"{100 * last['probe']['swap_changes_pick']:.1f}%)")
+    done = [a for a, st in (record.get("stage2") or {}).items() if st.get("model")]
+    return (f"not run: control bound at step {record['control']['step']} "
+            f"(probe {100 * record['control']['probe']['swap_changes_pick']:.1f}%); stage 2 done for "
+            f"{', '.join(done) or 'neither model'}")
+
+
+def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
+    """Confounder x seed x model x intervention: success [95% Wilson] and the paired difference to none."""
+    rows = ["| confounder | seed | model (probe) | intervention | " + " | ".join(CELL_SPLITS) + " |",
+            "|---|---|---|---|" + "---|" * len(CELL_SPLITS)]
+    for key, (record, results) in cells.items():
+        conf, _, seed = key.partition("_s")
+        if not results:
+            rows.append(f"| {conf} | {seed} | | | {cell_status(record)} |" + " |" * (len(CELL_SPLITS) - 1))
+            continue
+        calib = next(iter(results.values()))["calibration"]
+        ctl = f"control (probe {100 * calib['probe']['swap_changes_pick']:.1f}%)"
+        rows.append(f"| {conf} | {seed} | {ctl} | none | "
+                    + " | ".join(pct(calib["none"][s]) if s in calib["none"] else "" for s in CELL_SPLITS) + " |")
+        for arm, res in results.items():
+            label = f"{ARM_LABELS[arm]} ({100 * res['probe']['swap_changes_pick']:.1f}%)"
+            for name in CELL_INTERVENTIONS:
+                per = res["table"].get(name)
+                if not per:
+                    continue
+                rows.append(f"| | | {label} | {name} | " + " | ".join(
+                    (pct(per[s]) + paired(per[s].get("vs_none"))) if s in per else "" for s in CELL_SPLITS) + " |")
+                label = ""
+    return "\n".join(rows)
+
+
+def pooled(cells: dict[str, tuple[dict, dict]], arm: str, name: str, split: str, resamples: int = 4000) -> dict | None:
+    """An intervention's difference to none pooled over the evaluated cells: the episode-weighted mean difference,
+    a 95% interval from a bootstrap over cells and then episodes within them, and the exact stratified McNemar
+    test (under no effect every discordant episode, in whichever cell, favours either arm with p = 1/2)."""
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "sim_clients"))
+    from cofact_client.paired_stats import mcnemar_exact
+
+    diffs = []
+    for _, results in cells.values():
+        res = results.get(arm)
+        if not res or name not in res["table"] or split not in res["table"][name]:
+            continue
+        base, other = res["table"]["none"][split]["outcomes"], res["table"][name][split]["outcomes"]
+        shared = sorted(set(base) & set(other))
+        diffs.append(np.array([int(other[e]) - int(base[e]) for e in shared]))
+    if not diffs:
+        return None
+    rng = np.random.default_rng(0)
+    boot = []
+    for _ in range(resamples):
+        picked = [diffs[i] for i in rng.integers(0, len(diffs), len(diffs))]
+        boot.append(np.concatenate([d[rng.integers(0, len(d), len(d))] for d in picked]).mean())
+    allx = np.concatenate(diffs)
+    only_none, only_this = int((allx < 0).sum()), int((allx > 0).sum())
+    return {"cells": len(diffs), "episodes": len(allx), "difference": float(allx.mean()),
+            "ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
+            "p_value": mcnemar_exact(only_none, only_this), "only_none": only_none, "only_this": only_this}
+
+
+def pooled_md(cells: dict[str, tuple[dict, dict]]) -> str:
+    head = " | ".join(f"{s}: pooled difference to none [95%], p (cells, episodes)" for s in CELL_SPLITS)
+    rows = [f"| model | intervention | {head} |", "|---|---|" + "---|" * len(CELL_SPLITS)]
+    for arm, label in ARM_LABELS.items():
+        for name in CELL_INTERVENTIONS[1:]:
+            parts = []
+            for split in CELL_SPLITS:
+                r = pooled(cells, arm, name, split)
+                if r is None:
+                    parts.append("")
+                    continue
+                mark = "**" if r["p_value"] < 0.05 else ""
+                parts.append(f"{mark}{100 * r['difference']:+.1f}{mark} [{100 * r['ci95'][0]:+.1f}, "
+                             f"{100 * r['ci95'][1]:+.1f}], p={r['p_value']:.2g} ({r['cells']}, {r['episodes']})")
+            if any(parts):
+                rows.append(f"| {label} | {name} | " + " | ".join(parts) + " |")
+    return "\n".join(rows)
+
+
+def diagnosis_md(folder: Path, key: str) -> str:
+    """reach_diagnosis.py's figures for one cell: what OPG has to work with, by the unguided episode's outcome."""
+    diag = json.loads((folder / "diagnosis.json").read_text())
+    rows = ["| model | unguided outcome (episodes) | ‖v_perp‖ / ‖v_cond‖ (per denoising step) | "
+            "angle v_cond, v_uncond (deg) | chunk ends on the named target at γ = 0 / 2 / 5 / 10 | "
+            "distance to the target at γ = 0 / 10 | word swap moves the factual pick | v_uncond alone ends on the "
+            "dominant | every request: ‖v_perp‖ / ‖v_cond‖; on the target at γ = 0 / 10 |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for name, s in diag.items():
+        for outcome in ("fail", "succeed"):
+            g = s.get(outcome, {})
+            first = g.get("first")
+            if not first:
+                continue
+            steps = ", ".join(f"{v:.3f}" for v in first["perp_ratio_per_step"])
+            rows.append(
+                f"| {name} | {outcome}s ({g['episodes']}) | {first['perp_ratio_mean']:.3f} ({steps}) | "
+                f"{first['angle_deg_mean']:.1f} | " + " / ".join(f"{100 * v:.0f}%" for v in first["on_target"].values())
+                + f" | {first['end_to_target']['0']:.3f} / {first['end_to_target']['10']:.3f} | "
+                f"{100 * first['swap_changes_pick']:.0f}% | {100 * first['uncond_on_dominant']:.0f}% | "
+                f"{g['all']['perp_ratio_mean']:.3f}; {100 * g['all']['on_target']['0']:.0f}% / "
+                f"{100 * g['all']['on_target']['10']:.0f}% ({g['all']['requests']}) |")
+    n = ", ".join(f"{name} {s['episodes']}" for name, s in diag.items())
+    return (f"**{key}** (conflict episodes: {n}; the first request of each unless said; "
+            f"`{folder.relative_to(ROOT)}/`)\n\n"
+            + "\n".join(rows) + f"\n\n![diagnosis {key}]({(folder / 'diagnosis.png').relative_to(ROOT)})")
+
+
+def confounders_md() -> str | None:
+    if not CONF.is_dir():
+        return None
+    cells = {}
+    for conf, seed in CELLS:
+        folder = CONF / f"{conf}_s{seed}"
+        cells[f"{conf}_s{seed}"] = cell_results(folder) if folder.is_dir() else ({}, {})
+    evaluated = {k: v for k, v in cells.items() if v[1]}
+    parts = ["### Across confounders and training seeds\n\n"
+             "Each cell is one confounder and training seed, run end to end by `python bench/bench_confounders.py "
+             "--root runs/confounders --cells brightness:0 place:0 brightness:1 place:1 size:1 --episodes 200` "
+             "(size seed 0 is the run above), its models diagnosed by `python bench/reach_diagnosis.py --ckpt CKPT "
+             "--name NAME --episodes 200 --out runs/confounders/diag/CELL`, and collected here by `python "
+             "bench/reach_report.py --collect-confounders runs/confounders` (records in `docs/reach/confounders/`). "
+             "Success [95% Wilson] on 200 paired episodes, evaluation seed 7; the difference to `none` as above. "
+             "A cell that did not finish is listed as not run.\n\n" + cells_md(cells)]
+    if evaluated:
+        parts.append("Pooled over the evaluated cells (" + ", ".join(evaluated) + "):\n\n" + pooled_md(evaluated))
+    diags = [diagnosis_md(CONF / k, k) for k in cells if (CONF / k / "diagnosis.json").is_file()]
+    if diags:
+        parts.append("### What OPG has to work with (conflict episodes)\n\n" + "\n\n".join(diags))
+    return "\n\n".join(parts)
+
+
 def report() -> str:
     models = {k: json.loads((DOCS / f"results_{k}.json").read_text())
               for k in MODELS if (DOCS / f"results_{k}.json").is_file()}
@@ -199,6 +366,9 @@ def report() -> str:
         plot_sweeps(models, DOCS / "sweeps.png")
         parts.append("### Figure 4 at this scale: the sweeps (conflict)\n\n![sweeps](docs/reach/sweeps.png)\n\n"
                      + sweeps_md(models))
+    conf = confounders_md()
+    if conf:
+        parts.append(conf)
     return "\n\n".join(parts) + "\n"
 
 
@@ -206,7 +376,7 @@ def collect(runs: list[str], choice: str | None) -> None:
     """Copy each training run's probes and loss curve into docs/reach (NAME=RUN_DIR), and list the fine-tunes
     (the runs that started from a checkpoint) in finetune_sweep.json, with their settings and every probe."""
     sys.path.insert(0, str(ROOT / "sim_clients"))
-    from cofact_sim.reach_train import LOSS_LINE, plot_curve
+    from cofact_lab.reach_train import LOSS_LINE, plot_curve
 
     sweep = {"runs": [], "choice": choice}
     for spec in runs:
@@ -236,20 +406,70 @@ def collect(runs: list[str], choice: str | None) -> None:
     (DOCS / "finetune_sweep.json").write_text(json.dumps(sweep, indent=1) + "\n")
 
 
+def _portable(value, root: Path):
+    """Paths under the run root made relative to it (bundled files name no path of the machine that built them)."""
+    if isinstance(value, dict):
+        return {k: _portable(v, root) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_portable(v, root) for v in value]
+    if isinstance(value, str) and value.startswith(str(root)):
+        return str(Path(value).relative_to(root))
+    return value
+
+
+def collect_confounders(root: Path) -> None:
+    """Copy each cell's record, results and diagnosis from a bench_confounders.py root into docs/reach/confounders,
+    and plot every cell's stage-1 probe curve (probes.png)."""
+    import shutil
+
+    root = root.resolve()
+    CONF.mkdir(parents=True, exist_ok=True)
+    curves = {}
+    for cell in sorted(root.glob("*_s[0-9]*")):
+        if not (cell / "cell.json").is_file():
+            continue
+        dest = CONF / cell.name
+        dest.mkdir(exist_ok=True)
+        record = _portable(json.loads((cell / "cell.json").read_text()), root)
+        (dest / "cell.json").write_text(json.dumps(record, indent=1) + "\n")
+        curves[cell.name] = {str(s["step"]): s["probe"] for s in record.get("stage1_saves", [])}
+        for arm in ARM_LABELS:
+            f = cell / "eval" / arm / "results.json"
+            if f.is_file():
+                results = _portable(json.loads(f.read_text()), root)
+                (dest / f"results_{arm}.json").write_text(json.dumps(results, indent=1) + "\n")
+        for name in ("diagnosis.json", "diagnosis.png"):
+            f = root / "diag" / cell.name / name
+            if f.is_file():
+                shutil.copy(f, dest / name)
+    for name in ("diagnosis.json", "diagnosis.png"):  # cells whose models are not in the root (size seed 0)
+        for f in (root / "diag").glob(f"*/{name}"):
+            if (CONF / f.parent.name).is_dir() and not (root / f.parent.name / "cell.json").is_file():
+                shutil.copy(f, CONF / f.parent.name / name)
+    for f in CONF.glob("*/cell.json"):  # the cells recorded here but run elsewhere (the original size seed-0 cell)
+        if f.parent.name not in curves:
+            curves[f.parent.name] = {str(s["step"]): s["probe"] for s in json.loads(f.read_text())["stage1_saves"]}
+    if curves:
+        plot_probes(curves, CONF / "probes.png")
+
+
 def main() -> int:
     if "--collect" in sys.argv:
         i = sys.argv.index("--collect")
         choice = sys.argv[sys.argv.index("--choice") + 1] if "--choice" in sys.argv else None
         collect([a for a in sys.argv[i + 1:] if "=" in a], choice)
+    if "--collect-confounders" in sys.argv:
+        collect_confounders(Path(sys.argv[sys.argv.index("--collect-confounders") + 1]))
     md = report()
     (DOCS / "report.md").write_text(md)
-    text = README.read_text()
+    text = PAGE.read_text()
     pattern = re.compile(re.escape(BEGIN) + ".*?" + re.escape(END), re.S)
     if not pattern.search(text):
-        print(f"reach_report: README has no {BEGIN} ... {END} markers", file=sys.stderr)
+        print(f"reach_report: {PAGE.name} has no {BEGIN} ... {END} markers", file=sys.stderr)
         return 2
-    README.write_text(pattern.sub(lambda _: f"{BEGIN}\n{md}{END}", text))
-    print(f"wrote {DOCS / 'report.md'} and the README's reach section")
+    page_md = md.replace("](docs/", "](")
+    PAGE.write_text(pattern.sub(lambda _: f"{BEGIN}\n{page_md}{END}", text))
+    print(f"wrote {DOCS / 'report.md'} and the benchmark section of {PAGE.relative_to(ROOT)}")
     return 0
 
 

@@ -18,6 +18,7 @@ COPY server ./server
 COPY client ./client
 COPY sim_clients ./sim_clients
 COPY robot_client ./robot_client
+COPY lab ./lab
 COPY protos ./protos
 RUN pip install ".[server]"
 

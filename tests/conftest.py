@@ -23,8 +23,8 @@ def pytest_configure(config):
 
 @pytest.fixture(scope="session")
 def tiny_engine():
-    from cofact_server.model.checkpoint import load_policy
-    from cofact_server.model.cofact_pi05 import CofactPI05
+    from cofact_server.model.checkpoints.loading import load_policy
+    from cofact_server.model.engine.cofact_pi05 import CofactPI05
 
     return CofactPI05(load_policy(device="cpu", dtype="float32"))
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cofact_server.model import ccr
+from cofact_server.model.method import ccr
 
 
 def features(s=3, g=4, p=40, d=16, seed=0):
@@ -119,11 +119,12 @@ def largest_principal_angle_sine(basis: torch.Tensor, reference: torch.Tensor) -
 #   planted    16 / 8    7e-7 / 3e-6
 #   clustered  16 / 8    3e-6 / 2e-6
 #   kv         16 / 8    8e-5 / 2e-5   (float32 round-off over a gap of 0.06 beside |lambda| = 100)
+@pytest.mark.parametrize("solver", list(ccr.SOLVERS))
 @pytest.mark.parametrize("top_k", [16, 8])
 @pytest.mark.parametrize("name", ["planted", "clustered", "kv"])
-def test_bias_basis_matches_float64_eigh_at_head_dim_256(name, top_k):
+def test_bias_basis_matches_float64_eigh_at_head_dim_256(name, top_k, solver):
     delta = symmetric(spectrum(name))
-    basis = ccr.covariance_bias_basis(delta, top_k=top_k).double()
+    basis = ccr.covariance_bias_basis(delta, top_k=top_k, solver=solver).double()
     kept = (basis.abs().sum(-2) > 0).sum(-1)
     assert (kept == top_k).all()  # every spectrum has more than top_k directions above the threshold
     reference = torch.linalg.eigh(delta.double()).eigenvectors[..., -top_k:]

@@ -8,11 +8,11 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from cofact_server.model.checkpoint import BUNDLED_TINY, CheckpointError, build_policy, load_policy
-from cofact_server.model.cofact_pi05 import CofactPI05
-from cofact_server.model.counterfactual import default_ccr_layers, default_ccr_top_k
+from cofact_server.model.checkpoints.loading import BUNDLED_TINY, CheckpointError, build_policy, load_policy
+from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.engine.counterfactual import default_ccr_layers, default_ccr_top_k
 from cofact_server.model.params import CofactParams
-from cofact_server.model.tiny import make_tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,7 @@ def test_bundled_tiny_checkpoint_is_small_and_loads():
 def test_bundled_reach_checkpoint_is_trained_for_the_reaching_world():
     import json
 
-    from cofact_server.model.checkpoint import BUNDLED
+    from cofact_server.model.checkpoints.loading import BUNDLED
 
     loaded = load_policy("reach", device="cpu")
     assert loaded.path == BUNDLED["reach"]

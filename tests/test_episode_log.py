@@ -130,3 +130,18 @@ def test_help_shows_defaults_where_there_are_some():
     p.add_argument("--ray", action="store_true", help="ray")
     text = p.format_help()
     assert "seed (default: 7)" in text and "mode (default" not in text and "ray (default" not in text
+
+
+def test_a_torn_last_line_is_cut_on_resume_and_the_next_record_is_kept(tmp_path):
+    import subprocess
+    import sys
+
+    # a writer killed mid-record: one whole record, then half of the next
+    code = ("import json, os, sys; f = open(sys.argv[1], 'w'); f.write(json.dumps({'x': 1}) + '\\n'); "
+            "f.write(json.dumps({'x': 2})[:7]); f.flush(); os._exit(9)")
+    (tmp_path / "episodes.jsonl").touch()
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "episodes.jsonl")], timeout=60)
+    log = EpisodeLog(tmp_path)
+    log.append(rec(0, 1, "success"))
+    records = EpisodeLog(tmp_path).records()
+    assert records[0] == {"x": 1} and records[1]["status"] == "success" and len(records) == 2

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cofact_server.model import guidance as g
+from cofact_server.model.method import guidance as g
 
 H, D_PAD, D = 10, 32, 7
 

@@ -1,5 +1,5 @@
 """The hot path (expert against a cache written once, sync-free Euler loop, batched preparation) against the
-reference path it replaced (model/reference.py: lerobot's denoise_step and euler_integrate), on the tiny checkpoint."""
+reference path it replaced (model/engine/reference.py: lerobot's denoise_step and euler_integrate), on the tiny checkpoint."""
 
 import threading
 from contextlib import contextmanager
@@ -10,12 +10,13 @@ import torch
 from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from cofact_server.model import euler_loop as euler_module
-from cofact_server.model.checkpoint import load_policy
-from cofact_server.model.cofact_pi05 import CofactPI05
-from cofact_server.model.engine_options import EngineOptionError, EngineOptions, row_bucket_list
+from cofact_server.model.checkpoints.loading import load_policy
+from cofact_server.model.engine import euler_loop as euler_module
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.engine.options import EngineOptionError, EngineOptions, row_bucket_list
+from cofact_server.model.engine.preparation import BatchPreparer
+from cofact_server.model.engine.reference import reference_predict, reference_prepare, reference_sample_actions
 from cofact_server.model.params import CofactParams
-from cofact_server.model.reference import reference_predict, reference_prepare, reference_sample_actions
 
 MIXED = [("none", 0.0, 0.0), ("opg", 2.0, 0.15), ("cfg", 1.5, 0.0), ("add", 0.5, 0.1), ("sub", 0.7, 0.0),
          ("opg", 3.0, 0.0), ("none", 0.0, 0.2), ("opg", 1.0, 1.0)]
@@ -62,10 +63,10 @@ def test_predict_matches_the_reference_predict(tiny_engine, make_observations):
 
 def test_padding_to_a_bucket_changes_no_row(tiny_engine, make_observations):
     obs, params = make_observations(tiny_engine, 3, seed=5), params_of(MIXED[1:4])  # 3 factual + 3 guided rows
-    padded, exact = engine(tiny_engine), engine(tiny_engine, row_buckets=(1,))
+    padded, exact = engine(tiny_engine), engine(tiny_engine, row_buckets=(1, 6))
     batch = padded.prepare(obs, params)
     assert batch.plan.rows == 6 and batch.plan.padded_rows == 8
-    assert exact.prepare(obs, params).plan.padded_rows == 6  # above the largest bucket: unpadded
+    assert exact.prepare(obs, params).plan.padded_rows == 6
     torch.testing.assert_close(padded.sample_actions(batch), exact.sample_actions(batch), atol=1e-6, rtol=1e-6)
 
 
@@ -84,18 +85,25 @@ def test_preparation_gives_the_reference_inputs(tiny_engine, make_observations):
     obs[1] = {**obs[1], "observation.images.image": np.random.default_rng(1).integers(0, 256, (180, 320, 3), np.uint8)}
     obs[2] = {**obs[2], "observation.images.wrist_image":
               torch.rand(3, 224, 224, generator=torch.Generator().manual_seed(0))}  # float [3, H, W] in [0, 1]
-    fast, ref = tiny_engine.prepare(obs), reference_prepare(tiny_engine, obs)
+    lerobot_layout = BatchPreparer(tiny_engine.loaded, tiny_engine.device, compact=False)
+    fast, compact, ref = lerobot_layout(obs), tiny_engine.prepare(obs), reference_prepare(tiny_engine, obs)
     for a, b in zip(fast.images + fast.image_masks, ref.images + ref.image_masks):
         assert a.shape == b.shape and torch.allclose(a.float(), b.float(), atol=1e-6, rtol=0)
+    length = compact.tokens.shape[1]
+    assert length < ref.tokens.shape[1] and length % 16 == 0 and ref.token_masks[:, length:].sum() == 0
     for name in ("tokens", "token_masks", "task_masks"):
         assert torch.equal(getattr(fast, name), getattr(ref, name)), name
+        assert torch.equal(getattr(compact, name), getattr(ref, name)[:, :length]), name
 
 
-def test_a_missing_camera_is_prepared_as_lerobot_pads_it(tiny_engine, make_observations):
+def test_a_missing_camera_is_prepared_as_lerobot_pads_it_or_left_out(tiny_engine, make_observations):
     obs = [{k: v for k, v in o.items() if k != "observation.images.image"} for o in make_observations(tiny_engine, 2)]
-    fast, ref = tiny_engine.prepare(obs), reference_prepare(tiny_engine, obs)
+    lerobot_layout = BatchPreparer(tiny_engine.loaded, tiny_engine.device, compact=False)
+    fast, ref = lerobot_layout(obs), reference_prepare(tiny_engine, obs)
     assert [m.tolist() for m in fast.image_masks] == [m.tolist() for m in ref.image_masks] == [[True] * 2, [False] * 2]
     assert all(torch.equal(a, b) for a, b in zip(fast.images, ref.images))
+    compact = tiny_engine.prepare(obs)  # the compact layout: the present camera only
+    assert [m.tolist() for m in compact.image_masks] == [[True] * 2] and torch.equal(compact.images[0], ref.images[0])
 
 
 def test_preparation_on_another_thread_overlaps_compute_and_changes_nothing(tiny_engine, make_observations):
@@ -175,7 +183,7 @@ def test_the_euler_loop_makes_no_tensors_from_python_data_and_no_host_syncs(tiny
 
 
 def test_the_reference_loop_shows_what_the_recorders_catch(tiny_engine, make_observations, monkeypatch):
-    from cofact_server.model import reference
+    from cofact_server.model.engine import reference
 
     obs, params = make_observations(tiny_engine, 8, seed=21), params_of(MIXED)
     batch = tiny_engine.prepare(obs, params)
@@ -233,7 +241,7 @@ def test_cuda_graphs_replay_the_eager_results(make_observations):
         obs, params = make_observations(eager, 8, seed=seed), params_of(MIXED, seed=seed)
         batch = eager.prepare(obs, params)
         torch.testing.assert_close(graphs.sample_actions(batch), eager.sample_actions(batch), atol=1e-5, rtol=1e-5)
-    assert list(graphs.euler._graphs) == [16]  # noqa: SLF001
+    assert [rows for rows, _ in graphs.euler._graphs] == [16]  # noqa: SLF001  (one prompt bucket, one graph)
 
 
 # ------------------------------------------------------------------ options
@@ -257,7 +265,7 @@ def test_every_option_has_help_for_its_flag():
     for f in dataclasses.fields(EngineOptions):
         assert f.metadata["help"] and f.name.isidentifier() and f.name == f.name.lower()
     assert row_bucket_list("8,2,2,16") == (2, 8, 16)
-    assert EngineOptions(row_buckets=(8, 2)).bucket(3) == 8 and EngineOptions(row_buckets=(8, 2)).bucket(9) == 9
+    assert EngineOptions(row_buckets=(8, 2)).bucket(3) == 8
 
 
 def test_bfloat16_vision_runs_the_tower_in_bfloat16_and_stays_close(tiny_engine, make_observations):

@@ -16,10 +16,10 @@ import threading
 
 import pytest
 
-from cofact_server.model import hub
-from cofact_server.model.checkpoint import BUNDLED_TINY, CheckpointError, resolve_checkpoint
-from cofact_server.model.random_pi05 import full_size_config
-from cofact_server.model.tiny import make_tiny_checkpoint
+from cofact_server.model.checkpoints import hub
+from cofact_server.model.checkpoints.loading import BUNDLED_TINY, CheckpointError, resolve_checkpoint
+from cofact_server.model.checkpoints.make_random_pi05 import full_size_config
+from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint
 from cofact_server.serving import cli
 
 pytestmark = pytest.mark.slow
@@ -92,7 +92,9 @@ def lerobot_pi05_without_tokenizer(directory):
         shutil.copy(f, ckpt / f.name)
     pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
     for step in pre["steps"]:
-        if step["registry_name"] == "tokenizer_processor":
+        if step["registry_name"] in ("tokenizer_processor", "cofact_word_tokenizer_processor"):
+            step["registry_name"] = "tokenizer_processor"  # lerobot's own step
+            step["config"].pop("vocab_size", None)
             step["config"]["tokenizer_name"] = "google/paligemma-3b-pt-224"
     (ckpt / "policy_preprocessor.json").write_text(json.dumps(pre))
     return ckpt

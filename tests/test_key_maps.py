@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from cofact_server.model.key_maps import PRESETS, KeyMapError, default_key_map, parse_key_map, preset_for, split_key_map
+from cofact_server.model.checkpoints.key_maps import (
+    PRESETS,
+    KeyMapError,
+    default_key_map,
+    parse_key_map,
+    preset_for,
+    split_key_map,
+)
 from cofact_server.model.params import CofactParams
 from cofact_server.serving.schema import InputSpec, RequestError, parse_request
 
@@ -80,7 +87,9 @@ def test_an_empty_camera_is_not_required_on_the_wire(make_libero_observation):
 
 def test_empty_camera_is_fed_and_masked_exactly_as_lerobot_does(tiny_engine, make_libero_observation,
                                                                   to_engine_observation):
-    eng = tiny_engine
+    from cofact_server.model.engine.cofact_pi05 import CofactPI05
+
+    eng = CofactPI05(tiny_engine.loaded, ccr_settings=tiny_engine.ccr, compact_prefix=False)  # lerobot's layout
     wrist = "observation.images.wrist_image"
     spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim,
                                     {"observation/image": "observation.images.image", wrist: None,
@@ -106,6 +115,10 @@ def test_empty_camera_is_fed_and_masked_exactly_as_lerobot_does(tiny_engine, mak
     assert (moved - stock).abs().max() > 1e-4
     batch.images[1] = torch.rand_like(batch.images[1])
     torch.testing.assert_close(eng.sample_actions(batch, params), stock, atol=1e-5, rtol=1e-5)
+    # the compact prefix (the default) leaves that camera out altogether, and the actions stay lerobot's
+    compact = tiny_engine.prepare([obs])
+    assert len(compact.images) == 1
+    torch.testing.assert_close(tiny_engine.sample_actions(compact, params), stock, atol=1e-5, rtol=1e-5)
 
 
 def test_metadata_lists_the_empty_cameras(tiny_engine):

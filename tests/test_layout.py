@@ -1,5 +1,6 @@
-"""The package's seams: the method imports without the serving stack, nothing imports in a circle,
-both backends keep one contract, and the server's flags come from its config."""
+"""The package's seams: the method imports without the serving stack, no project module imports in a circle
+(lazily or for types included), each room imports only its side, both backends keep one contract, and the
+server's flags come from its config."""
 
 import ast
 import dataclasses
@@ -15,8 +16,8 @@ SERVER = Path(__file__).resolve().parents[1] / "server" / "cofact_server"
 
 @pytest.mark.slow
 def test_the_method_imports_without_fastapi_uvicorn_grpc_or_ray():
-    code = ("import sys, cofact_server.model.cofact_pi05, cofact_server.model.lerobot_policy, "
-            "cofact_server.model.checkpoint, cofact_server.model.check, cofact_server.model.guidance\n"
+    code = ("import sys, cofact_server.model.engine.cofact_pi05, cofact_server.model.lerobot_policy, "
+            "cofact_server.model.checkpoints.loading, cofact_server.model.checkpoints.check, cofact_server.model.method.guidance\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in {'fastapi', 'uvicorn', 'grpc', 'ray', "
             "'starlette', 'prometheus_client'} or m.startswith('cofact_server.serving'))\n"
             "print(','.join(bad))")
@@ -25,56 +26,111 @@ def test_the_method_imports_without_fastapi_uvicorn_grpc_or_ray():
     assert out.stdout.strip() == "", f"the method side pulled in: {out.stdout.strip()}"
 
 
+ROOT = SERVER.parents[1]
+PACKAGES = {"cofact_server": "server", "cofact_client": "client", "cofact_sim": "sim_clients", "cofact_lab": "lab",
+            "cofact_piper": "robot_client"}
+
+
+# The lerobot policy type and the engine need each other at run time (the type's predict_action_chunk runs the
+# engine, the engine loads the type), so there only imports made when a module loads (module level and type-only
+# ones) must not circle; everywhere else no import may, inside functions included.
+EAGER_ONLY = ("cofact_server.model",)
+
+
+def _imports(tree: ast.Module, lazy: bool = True) -> set[str]:
+    """The modules an AST imports: everywhere, or (lazy False) at module level, type-only blocks included."""
+    def module_level(body):
+        for node in body:
+            yield node
+            if isinstance(node, (ast.If, ast.Try)):
+                yield from module_level(node.body + node.orelse + getattr(node, "finalbody", [])
+                                        + [n for h in getattr(node, "handlers", []) for n in h.body])
+
+    deps = set()
+    for node in (ast.walk(tree) if lazy else module_level(tree.body)):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            deps.add(node.module)
+            deps.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            deps.update(a.name for a in node.names)
+    return deps
+
+
 def _module_imports() -> dict[str, set[str]]:
-    """cofact_server module -> the cofact_server modules it imports at module level (not inside functions)."""
+    """Project module -> the project modules it imports (lazy and type-only imports included; see EAGER_ONLY)."""
     graph = {}
-    for path in SERVER.rglob("*.py"):
-        name = "cofact_server." + ".".join(path.relative_to(SERVER).with_suffix("").parts).removesuffix(".__init__")
-        deps = set()
-        for node in ast.parse(path.read_text()).body:  # top-level statements only
-            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("cofact_server"):
-                deps.add(node.module)
-                deps.update(f"{node.module}.{a.name}" for a in node.names)
-            elif isinstance(node, ast.Import):
-                deps.update(a.name for a in node.names if a.name.startswith("cofact_server"))
-        graph[name] = deps
-    return {m: {d for d in deps if d in graph and d != m} for m, deps in graph.items()}
+    for package, folder in PACKAGES.items():
+        base = ROOT / folder / package
+        for path in base.rglob("*.py"):
+            name = ".".join((package, *path.relative_to(base).with_suffix("").parts)).removesuffix(".__init__")
+            graph[name] = _imports(ast.parse(path.read_text()), lazy=not name.startswith(EAGER_ONLY))
+    return {m: {d for d in deps if d in graph and d != m and not m.startswith(d + ".")} for m, deps in graph.items()}
 
 
-def test_no_module_of_the_server_imports_in_a_circle():
+def _third_party(package: str) -> set[str]:
+    base = ROOT / PACKAGES[package] / package
+    return {d.split(".")[0] for path in base.rglob("*.py") for d in _imports(ast.parse(path.read_text()))}
+
+
+def test_no_project_module_imports_in_a_circle_not_even_lazily():
     graph = _module_imports()
     state: dict[str, int] = {}
 
     def visit(module: str, path: list[str]) -> None:
         state[module] = 1
-        for dep in graph[module]:
+        for dep in sorted(graph[module]):
             if state.get(dep) == 1:
                 raise AssertionError("import cycle: " + " -> ".join(path[path.index(dep):] + [dep]))
             if dep not in state:
                 visit(dep, path + [dep])
         state[module] = 2
 
-    for module in graph:
+    for module in sorted(graph):
         if module not in state:
             visit(module, [module])
+
+
+def test_each_room_imports_only_what_its_side_may():
+    graph = _module_imports()
+
+    def reaches(prefix: str, forbidden: tuple[str, ...]) -> list[str]:
+        return sorted(f"{m} -> {d}" for m, deps in graph.items() if m.startswith(prefix)
+                      for d in deps if d.startswith(forbidden))
+
     # the method side never reaches into serving
-    assert not [m for m, deps in graph.items() if m.startswith("cofact_server.model")
-                for d in deps if d.startswith("cofact_server.serving")]
+    assert not reaches("cofact_server.model", ("cofact_server.serving",))
+    # the thin client, the simulators and the robot talk to a server; they never import it (nor each other)
+    assert not reaches("cofact_client", ("cofact_server", "cofact_sim", "cofact_lab", "cofact_piper"))
+    assert not reaches("cofact_sim", ("cofact_server", "cofact_lab", "cofact_piper"))
+    assert not reaches("cofact_piper", ("cofact_server", "cofact_sim", "cofact_lab"))
+    # the thin client and the robot client import no torch and no lerobot
+    for package in ("cofact_client", "cofact_piper"):
+        assert not _third_party(package) & {"torch", "lerobot", "transformers"}, package
 
 
 @pytest.mark.ray
 def test_both_backends_implement_the_backend_contract():
+    import inspect
+
     from cofact_server.serving.backend import Backend
     from cofact_server.serving.batcher import DynamicBatcher
 
     members = [name for name in vars(Backend) if not name.startswith("_")]
-    assert set(members) >= {"submit", "readiness", "replica_metrics", "end_session", "drain", "close", "inflight"}
     assert isinstance(DynamicBatcher(lambda obs, params: []), Backend)
     pytest.importorskip("ray")
     from cofact_server.serving.ray_serve import RayServeBackend
 
-    missing = [name for name in members if not hasattr(RayServeBackend, name)]
-    assert not missing, f"RayServeBackend lacks {missing}"
+    # each implementation offers every member with the protocol's parameters, coroutine where the protocol awaits
+    for impl in (DynamicBatcher, RayServeBackend):
+        for name in members:
+            want, got = getattr(Backend, name), getattr(impl, name, None)
+            assert got is not None, f"{impl.__name__} lacks {name}"
+            if isinstance(want, property):
+                assert isinstance(got, property), f"{impl.__name__}.{name} is not a property"
+                continue
+            assert inspect.iscoroutinefunction(got) == inspect.iscoroutinefunction(want), f"{impl.__name__}.{name}"
+            assert list(inspect.signature(got).parameters) == list(inspect.signature(want).parameters), \
+                f"{impl.__name__}.{name}{inspect.signature(got)} differs from the protocol's {inspect.signature(want)}"
 
 
 def test_every_setting_is_a_flag_and_every_flag_a_setting():
@@ -107,7 +163,7 @@ def test_every_setting_is_a_flag_and_every_flag_a_setting():
 @pytest.mark.slow
 def test_a_registered_guidance_mode_reaches_the_flags_and_the_request_checks():
     """Adding a mode is one register_mode call in guidance.py: choices, checks and metadata follow."""
-    code = ("from cofact_server.model import guidance\n"
+    code = ("from cofact_server.model.method import guidance\n"
             "guidance.register_mode('half', 'half the factual velocity')(lambda c, u, g, d, e: 0.5 * c)\n"
             "from cofact_server.model.params import CofactParams\n"
             "from cofact_server.serving.cli import parser\n"

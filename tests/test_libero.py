@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from openpi_client import image_tools as openpi_image_tools
 
-from cofact_sim import libero_env as le
+from cofact_sim import libero_conventions as le
 from cofact_sim.perturbations import (
     CATEGORIES,
     PerturbationSpec,
@@ -30,7 +30,7 @@ def test_suite_constants_follow_openpi():
     assert (le.RENDER_SIZE, le.MODEL_IMAGE_SIZE, le.DEFAULT_SEED) == (256, 224, 7)
     import argparse
 
-    from cofact_sim.libero_cli import add_arguments
+    from cofact_sim.libero_environment import add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -229,7 +229,8 @@ def test_episode_whose_server_call_fails_is_recorded_as_an_error(tmp_path, launc
         time.sleep(0.2)
     srv.stop(signal.SIGKILL)  # the server is gone for the second episode
     output, _ = proc.communicate(timeout=240)
-    assert proc.returncode == 0, output[-2000:]
+    # a run with an errored episode exits 1 and says how many
+    assert proc.returncode == 1 and "1 of 2 episodes ended in an error" in output, output[-2000:]
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [r["status"] for r in records][0] in ("success", "failure")
     assert records[1]["status"] == "error" and "ServerUnavailable" in records[1]["error"]
@@ -298,14 +299,54 @@ def test_openpi_suite_names_are_aliases_and_an_unknown_suite_is_one_line(tmp_pat
     assert done.returncode == 2 and "task ids [10, 11, 12] do not exist" in done.stderr
 
 
-def test_each_worker_seeds_numpy_globally_as_openpi_does(server):
-    from cofact_sim.libero_runner import EpisodeWorker, RunConfig
+def libero_run(server, *argv):
+    """The parsed flags, the server's metadata and the run's setup, as the driver makes them."""
+    import argparse
 
+    from cofact_client import connect
+    from cofact_client.metadata import ServerMetadata
+    from cofact_sim.libero_environment import LiberoEnvironment, add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--port", str(server.port), "--wait-s", "5", *argv])
+    policy = connect("127.0.0.1", server.port, "ws")
+    try:
+        meta = ServerMetadata.from_wire(policy.metadata)
+    finally:
+        policy.close()
+    return args, meta, LiberoEnvironment.prepare(args, meta)
+
+
+def test_each_worker_seeds_numpy_globally_as_openpi_does(server):
+    from cofact_sim.evaluation import EpisodeWorker
+    from cofact_sim.libero_environment import LiberoEnvironment
+
+    args, meta, setup = libero_run(server, "--seed", "7")
     np.random.seed(12345)
-    worker = EpisodeWorker(RunConfig(port=server.port, seed=7))
+    worker = EpisodeWorker(LiberoEnvironment, setup, args, meta)
     try:
         after = np.random.random(4)
     finally:
         worker.close()
     np.random.seed(7)
     np.testing.assert_array_equal(after, np.random.random(4))
+
+
+def test_a_server_gone_before_the_worker_processes_connect_makes_error_records(server):
+    """Two spawned workers, the server gone after the start-up check: each episode is an error record that
+    names the cause; no traceback, no broken pool."""
+    import socket
+
+    from cofact_sim.evaluation import run_jobs
+    from cofact_sim.libero_environment import LiberoEnvironment
+
+    args, meta, setup = libero_run(server, "--tasks", "0", "--episodes", "2", "--workers", "2", "--wait-s", "0.5")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        args.port = s.getsockname()[1]  # nothing listens there any more
+    records: list[dict] = []
+    run_jobs(LiberoEnvironment, setup, LiberoEnvironment.episodes(args, setup), args, meta, records.append)
+    assert sorted(r["episode"] for r in records) == [0, 1]
+    assert all(r["status"] == "error" and "ServerUnavailable" in r["error"] for r in records)
+    assert all(r["task"] == "open the middle drawer of the cabinet" and r["suite"] == "goal" for r in records)

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from cofact_sim import libero_env as le
+from cofact_sim import libero_conventions as le
 
 pytestmark = pytest.mark.libero
 

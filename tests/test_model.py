@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from cofact_server.model.cofact_pi05 import CofactPI05
-from cofact_server.model.engine_options import EngineOptions
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.engine.options import EngineOptions
+from cofact_server.model.engine.reference import reference_sample_actions
 from cofact_server.model.params import CofactParams, InvalidParams
-from cofact_server.model.reference import reference_sample_actions
 
 
 def p(mode="opg", gamma=2.0, beta=0.15, seed=1):

@@ -17,7 +17,7 @@ import pytest
 from cofact_piper import piper_cli
 from cofact_piper.arm import JOINT_LIMITS
 from cofact_piper.cameras import RecordedCamera
-from cofact_piper.control_loop import ControlLoop, LoopConfig
+from cofact_piper.control_loop import LoopConfig, piper_loop
 from cofact_piper.fake_piper import FakePiper
 from cofact_piper.safety import SafetyFilter, SafetyLimits
 
@@ -58,12 +58,13 @@ def test_fifty_steps_at_10hz_reach_the_arm_inside_the_limits(server, channel, re
         code = piper_cli.run(cli_args(server, channel, recordings, "--max-steps", "50", "--record", str(tmp_path)))
     assert code == 0
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["steps"] == 50 and report["chunks"] >= 5 and report["commands_sent"] >= 40
+    # most steps command the arm; the first ones hold while the first chunk's round trip (one CPU thread) runs
+    assert report["steps"] == 50 and report["chunks"] >= 5 and report["commands_sent"] >= 35
     assert report["instruction"] == "pick the red cube into the yellow plate"
-    assert len(fake.joint_targets) >= 40 and fake.enabled and fake.disable_count == 0
+    assert len(fake.joint_targets) >= 35 and fake.enabled and fake.disable_count == 0
     within_limits(fake.joint_targets)
     steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
-    assert len(steps) >= 40 and all(len(s["command"]) == 6 for s in steps)
+    assert len(steps) >= 35 and all(len(s["command"]) == 6 for s in steps)
     assert "missed_deadlines" in capsys.readouterr().out
 
 
@@ -162,9 +163,9 @@ def make_loop(server_port, connect_timeout_s=2.0, **cfg):
     arm = ClockedArm(time_)
     policy = WebsocketPolicy("127.0.0.1", server_port, connect_timeout_s=connect_timeout_s, recv_timeout_s=5.0)
     frames = np.random.default_rng(1).integers(0, 256, (2, 240, 320, 3), dtype=np.uint8)
-    loop = ControlLoop(arm, RecordedCamera(frames), RecordedCamera(frames), policy,
-                       LoopConfig(instruction="pick the red cube into the yellow plate", state_dim=8, **cfg),
-                       SafetyFilter(), clock=time_, sleep=time_.sleep)
+    loop = piper_loop(arm, RecordedCamera(frames), RecordedCamera(frames), policy,
+                      LoopConfig(instruction="pick the red cube into the yellow plate", state_dim=8, **cfg),
+                      SafetyFilter(), clock=time_, sleep=time_.sleep)
     time_.loop = loop
     return loop, arm, time_, policy
 
@@ -273,3 +274,13 @@ def test_stale_actions_are_counted_apart_from_the_wait_for_the_first_chunk(serve
             + report.held_for_stale_feedback) == report.steps == 60
     assert len(arm.joint_targets) >= report.commands_sent  # plus the holds
     assert report.missed_deadlines == 0  # in fake time no tick is late
+
+
+def test_an_early_exit_for_the_action_space_closes_the_can_port(server, channel, recordings, capsys):
+    from piper_sdk import C_PiperInterface_V2
+
+    with FakePiper(channel):
+        code = piper_cli.run(cli_args(server, channel, recordings, "--action-space", "eef"))
+    assert code == 2 and "only the joint action space" in capsys.readouterr().err
+    sdk = C_PiperInterface_V2(channel, judge_flag=False, can_auto_init=False)  # the SDK's singleton for that name
+    assert sdk.GetCanBus().recv_bus is None  # the port the arm opened is shut, though it was never connected

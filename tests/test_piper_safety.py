@@ -57,10 +57,3 @@ def test_reanchor_measures_from_the_arm_after_a_hold():
     measured = np.array([0.3, 1.2, -0.8, 0.1, 0.1, 0.1])
     cmd = f.joint_command(measured + 1.0, 0.0, measured, 0.0, DT)
     assert np.abs(cmd.joints - np.clip(measured, f.limits.joint_low, f.limits.joint_high)).max() <= 0.05 + 1e-9
-
-
-def test_workspace_box_clamps_eef_targets():
-    f = SafetyFilter()
-    out = f.workspace_clamp(np.array([5.0, -5.0, np.nan]))
-    lo, hi = np.array(f.limits.workspace_min), np.array(f.limits.workspace_max)
-    assert (out >= lo).all() and (out <= hi).all() and out[0] == hi[0] and out[1] == lo[1]

@@ -10,8 +10,8 @@ from lerobot.processor import TokenizerProcessorStep
 from lerobot.utils.constants import OBS_LANGUAGE_TOKENS
 from transformers import GemmaTokenizerFast
 
-from cofact_server.model.prompt_mask import TASK_PREFIX, task_token_mask
-from cofact_server.model.tokenizer import build_gemma_style_tokenizer, build_tokenizer, save_tokenizer
+from cofact_server.model.checkpoints.word_tokenizer import build_gemma_style_tokenizer, build_tokenizer, save_tokenizer
+from cofact_server.model.method.prompt_mask import TASK_PREFIX, task_token_mask
 
 
 @pytest.fixture(scope="module")

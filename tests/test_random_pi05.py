@@ -10,11 +10,11 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from cofact_server.model.checkpoint import build_empty_policy, load_policy
-from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_server.model.checkpoints.loading import build_empty_policy, load_policy
+from cofact_server.model.checkpoints.make_random_pi05 import full_size_config, make_random_pi05
+from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint, tiny_config
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
 from cofact_server.model.params import CofactParams
-from cofact_server.model.random_pi05 import full_size_config, make_random_pi05
-from cofact_server.model.tiny import make_tiny_checkpoint, tiny_config
 
 
 @pytest.fixture(scope="module")

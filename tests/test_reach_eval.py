@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from cofact_client.paired_stats import mcnemar_exact, paired_difference, wilson
+from cofact_lab.reach_probe import chosen_object, swapped_instruction
 from cofact_sim import reach_world as rw
-from cofact_sim.paired_stats import mcnemar_exact, paired_difference, wilson
-from cofact_sim.reach_probe import chosen_object, swapped_instruction
 
 
 def test_mcnemar_exact_matches_the_binomial_tail():
@@ -56,7 +56,7 @@ def test_chosen_object_is_where_the_chunk_ends():
 
 
 def test_request_seeds_pair_episodes_across_interventions():
-    from cofact_sim.reach_cli import request_seed
+    from cofact_sim.reach_env import request_seed
 
     seeds = {request_seed(7, s, e, t) for s in ("aligned", "conflict") for e in range(20) for t in range(0, 30, 5)}
     assert len(seeds) == 2 * 20 * 6  # distinct per split, episode and step
@@ -68,8 +68,8 @@ def test_bundled_control_follows_the_words_and_the_bundled_model_is_confounded()
     """The calibration anyone can rerun: reach-control binds colour words, reach (confounded) mostly does not."""
     import json
 
-    from cofact_server.model.checkpoint import BUNDLED
-    from cofact_sim.reach_probe import PROBE_BAR, probe_checkpoint
+    from cofact_lab.reach_probe import PROBE_BAR, probe_checkpoint
+    from cofact_server.model.checkpoints.loading import BUNDLED
 
     control = probe_checkpoint("reach-control", scenes=10, seeds=2)
     model = probe_checkpoint("reach", scenes=10, seeds=2)

@@ -120,7 +120,7 @@ def test_expert_demonstrations_are_a_lerobot_dataset(tmp_path):
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from cofact_sim.reach_dataset import write_reach_dataset
+    from cofact_lab.reach_dataset import write_reach_dataset
 
     cfg = rw.WorldConfig(image_size=32, confounder_rate=1.0)
     write_reach_dataset(tmp_path / "ds", 4, cfg, seed=3, progress=False)
@@ -140,10 +140,11 @@ def test_expert_demonstrations_are_a_lerobot_dataset(tmp_path):
 def test_the_client_takes_the_checkpoints_training_world_and_flags_override_it():
     import argparse
 
-    from cofact_sim.reach_cli import add_arguments, world_for
+    from cofact_sim.evaluation import add_evaluation_arguments
+    from cofact_sim.reach_env import ReachEnvironment, world_for
 
     p = argparse.ArgumentParser()
-    add_arguments(p)
+    add_evaluation_arguments(p, ReachEnvironment)
     meta = {"trained_on": {"world": {"n_objects": 2, "image_size": 48, "object_radius": [0.08, 0.11],
                                      "confounder": "brightness", "unknown_setting": 1}}}
     world = world_for(meta, p.parse_args([]))
@@ -200,6 +201,6 @@ def test_the_reach_observation_follows_the_servers_typed_metadata():
 
 
 def rw_request_seed(*args):
-    from cofact_sim.reach_cli import request_seed
+    from cofact_sim.reach_env import request_seed
 
     return request_seed(*args)

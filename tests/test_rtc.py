@@ -7,13 +7,13 @@ import torch
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 
+from cofact_server.model.engine.rtc import ActionNormalizer, InvalidRTC, RTCInputs, RTCPlanner
 from cofact_server.model.params import CofactParams, InvalidParams
-from cofact_server.model.rtc import ActionNormalizer, InvalidRTC, RTCInputs, RTCPlanner
 
 
 @pytest.fixture(scope="module")
 def reach_loaded():
-    from cofact_server.model.checkpoint import load_policy
+    from cofact_server.model.checkpoints.loading import load_policy
 
     return load_policy("reach")
 
@@ -194,7 +194,7 @@ def test_rtc_over_grpc_is_the_same_request(server, make_libero_observation):
 def test_rtc_order_matters_only_for_guided_requests(tiny_engine, make_libero_observation, to_engine_observation):
     import dataclasses
 
-    from cofact_server.model.cofact_pi05 import CofactPI05
+    from cofact_server.model.engine.cofact_pi05 import CofactPI05
 
     before = CofactPI05(tiny_engine.loaded, dataclasses.replace(tiny_engine.options, rtc_order="before-guidance"),
                         ccr_settings=tiny_engine.ccr)

@@ -88,12 +88,15 @@ def reach_server(tmp_path_factory):
 
 
 def reach(server, out, *extra):
-    from cofact_sim.reach_cli import add_arguments, run
+    from cofact_sim.evaluation import add_evaluation_arguments
+    from cofact_sim.evaluation import run as evaluate
+    from cofact_sim.reach_env import ReachEnvironment
 
     p = argparse.ArgumentParser()
-    add_arguments(p)
-    return run(p.parse_args(["--split", "aligned", "--episodes", "2", "--port", str(server.port), "--mode", "none",
-                             "--beta", "0", "--replan-steps", "2", "--out", str(out), *extra]))
+    add_evaluation_arguments(p, ReachEnvironment)
+    return evaluate(p.parse_args(["--split", "aligned", "--episodes", "2", "--port", str(server.port), "--mode", "none",
+                             "--beta", "0", "--replan-steps", "2", "--out", str(out), *extra]),
+                    ReachEnvironment)
 
 
 def records(out):
@@ -194,3 +197,20 @@ def test_piper_rtc_on_the_fake_arm_reports_seams_and_clamps(server, tmp_path):
         assert r["rtc"] is rtc and r["seams"] >= 3 and r["seam_max"] >= r["seam_mean"] > 0
         assert r["jerk_mean"] > 0 and 0 <= r["limited_commands"] <= r["policy_commands"] <= 40
         assert r["latency_ms_mean"] > 0 and r["delay_steps_mean"] >= 1
+
+
+def test_the_rtc_horizon_defaults_to_the_replan_steps_for_guided_requests():
+    import argparse
+
+    from cofact_client.cli_args import FULL_OVERLAP, add_chunking_arguments, resolve_rtc_horizon
+
+    p = argparse.ArgumentParser()
+    add_chunking_arguments(p)
+    meta = {"defaults": {"mode": "opg", "gamma": 2.0, "beta": 0.15}}
+    for argv, cofact, expected in ((["--rtc"], {}, 5), (["--rtc"], {"mode": "cfg"}, 5),
+                                   (["--rtc"], {"mode": "none"}, None), (["--rtc", "--rtc-horizon", "full"], {},
+                                                                         FULL_OVERLAP),
+                                   (["--rtc", "--rtc-horizon", "3"], {}, 3), ([], {}, None)):
+        args = p.parse_args(argv)
+        resolve_rtc_horizon(args, meta, cofact)
+        assert args.rtc_horizon == expected, (argv, cofact)

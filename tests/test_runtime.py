@@ -319,8 +319,10 @@ class GreyRoom(SimulatorEnvironment):
 def grey_room(argv):
     import argparse
 
+    from cofact_sim.evaluation import add_subcommand
+
     parser = argparse.ArgumentParser()
-    GreyRoom.add_subcommand(parser.add_subparsers())
+    add_subcommand(parser.add_subparsers(), GreyRoom)
     args = parser.parse_args(["grey", *argv])
     return args.run(args)
 
@@ -352,6 +354,48 @@ def test_a_simulated_delay_runs_and_is_part_of_the_settings(server, tmp_path):
     assert record["status"] in ("success", "failure") and record["steps"] == 7
     assert json.loads((out / "settings.json").read_text())["simulated_delay_steps"] == 2
     assert grey_room(argv[:-4] + ["--out", str(out)]) == 2  # the same --out without the delay is refused
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_server_gone_before_a_workers_first_connection_makes_error_records_not_a_traceback(server):
+    """The start-up check saw the server; it is gone when the workers connect: every episode is an error
+    record naming the cause, and the driver returns."""
+    import argparse
+
+    from cofact_client import connect
+    from cofact_client.metadata import ServerMetadata
+    from cofact_sim.evaluation import add_subcommand, run_jobs
+
+    with connect("127.0.0.1", server.port, "ws") as policy:
+        meta = ServerMetadata.from_wire(policy.metadata)
+    parser = argparse.ArgumentParser()
+    add_subcommand(parser.add_subparsers(), GreyRoom)
+    args = parser.parse_args(["grey", "--port", str(free_port()), "--wait-s", "0.5", "--workers", "2"])
+    records: list[dict] = []
+    specs = GreyRoom.episodes(args, GreyRoom.prepare(args, meta))[:3]
+    run_jobs(GreyRoom, GreyRoom.prepare(args, meta), specs, args, meta, records.append)
+    assert sorted(r["episode"] for r in records) == [0, 1, 2]
+    assert all(r["status"] == "error" and "ServerUnavailable" in r["error"] and r["suite"] == "grey"
+               for r in records)
+
+
+def test_every_simulator_writes_run_json_and_records_what_was_asked_and_the_policy_time(server, tmp_path):
+    import json
+
+    out = tmp_path / "asked"
+    assert grey_room(["--port", str(server.port), "--episodes", "1", "--mode", "none", "--api-key", "k3y",
+                      "--out", str(out)]) == 0
+    (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert record["requested"] == {"mode": "none"} and record["policy_s"] > 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["mode"] == "none" and run["server"]["checkpoint"] and "k3y" not in json.dumps(run)
 
 
 def test_the_rtc_inputs_reach_a_real_server_and_it_answers(server, make_libero_observation):

@@ -19,6 +19,7 @@ from cofact_client.tls import ClientTLS, add_tls_arguments
 from cofact_client.websocket_policy import WebsocketPolicy
 
 pytestmark = pytest.mark.slow
+HANDSHAKE_S = 2.0
 
 
 def _name(common_name):
@@ -71,7 +72,8 @@ def pki(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tls_server(tmp_path_factory, launch_server, pki):
-    s = launch_server(tmp_path_factory.mktemp("tls"), "--tls-cert", pki["cert"], "--tls-key", pki["key"], tls=pki["ca"])
+    s = launch_server(tmp_path_factory.mktemp("tls"), "--tls-cert", pki["cert"], "--tls-key", pki["key"],
+                      "--handshake-timeout-s", str(HANDSHAKE_S), tls=pki["ca"])
     yield s
     s.stop()
 
@@ -87,10 +89,44 @@ def test_both_transports_serve_over_tls_and_refuse_plaintext(tls_server, pki, ma
         assert r.status == 200
     with pytest.raises(ServerUnavailableError, match="no policy server at ws://"):
         WebsocketPolicy("127.0.0.1", tls_server.port, connect_timeout_s=1.0)
-    with pytest.raises(ServerUnavailableError, match="no gRPC policy server"):
-        GrpcPolicy("127.0.0.1", tls_server.grpc_port, connect_timeout_s=1.5)
+    import time
+
+    t0 = time.monotonic()  # gRPC says what failed at once, as the websocket client does
+    with pytest.raises(ServerUnavailableError, match="it speaks TLS"):
+        GrpcPolicy("127.0.0.1", tls_server.grpc_port, connect_timeout_s=30)
+    with pytest.raises(ServerUnavailableError, match="certificate is not trusted"):
+        GrpcPolicy("127.0.0.1", tls_server.grpc_port, tls=True, connect_timeout_s=30)
+    with pytest.raises(ServerUnavailableError, match="TLS handshake failed"):  # TLS to a plaintext port
+        GrpcPolicy("127.0.0.1", _plaintext_port(), tls=trusted, connect_timeout_s=30)
+    assert time.monotonic() - t0 < 15
     with pytest.raises(ServerUnavailableError, match="certificate is not trusted"):  # the system CAs do not know ours
         WebsocketPolicy("127.0.0.1", tls_server.port, tls=True, connect_timeout_s=5)
+
+
+def test_a_stalled_tls_handshake_is_dropped_after_the_handshake_timeout(tls_server):
+    import socket
+    import time
+
+    for port in (tls_server.port, tls_server.grpc_port):
+        t0 = time.monotonic()
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as stalled:
+            stalled.sendall(b"\x16\x03\x01")  # the first bytes of a ClientHello, then nothing
+            try:
+                while stalled.recv(4096):
+                    pass
+            except OSError:
+                pass
+        assert time.monotonic() - t0 < HANDSHAKE_S + 3.0, (port, time.monotonic() - t0)
+
+
+def _plaintext_port():
+    """A port where a plaintext server answers (a bare HTTP/2-less TCP echo would do; an HTTP server is simplest)."""
+    import http.server
+    import threading
+
+    httpd = http.server.HTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    return httpd.server_address[1]
 
 
 def test_client_command_lines_take_tls_flags(tls_server, pki, capsys):
@@ -119,8 +155,9 @@ def test_mutual_tls_wants_a_client_certificate_from_the_ca(tmp_path, launch_serv
                 assert client.infer(make_libero_observation())["actions"].shape == (10, 7)
             for refused in (ClientTLS(pki["ca"]),
                             ClientTLS(pki["ca"], pki["other_client_cert"], pki["other_client_key"])):
-                with pytest.raises(ServerUnavailableError):
-                    policy("127.0.0.1", port, tls=refused, connect_timeout_s=1.5)
+                with pytest.raises(ServerUnavailableError,
+                                   match=None if policy is WebsocketPolicy else "refused this client's certificate"):
+                    policy("127.0.0.1", port, tls=refused, connect_timeout_s=1.5 if policy is WebsocketPolicy else 30)
     finally:
         server.stop()
 

@@ -9,7 +9,7 @@ import websockets.sync.client
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from cofact_client import InvalidRequestError, TimeoutError_
+from cofact_client import InvalidRequestError, OverloadedError, TimeoutError_
 from cofact_client.websocket_policy import WebsocketPolicy
 from cofact_server.model.params import CofactParams
 
@@ -115,14 +115,16 @@ def test_undecodable_text_and_oversized_frames_get_clear_errors(server, make_lib
     ws.send(msgpack.packb({b"__ndarray__": True, b"data": b"123", b"dtype": "<f4", b"shape": [2]}))
     assert "need 8 bytes, got 3" in ws.recv(timeout=10)
     ws.send(msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]}))
-    assert "refused dtype object" in ws.recv(timeout=10)
-    big = make_libero_observation()
-    big["observation/image"] = np.zeros((1024, 1024, 3), np.uint8)  # 3 MB > the 1 MB limit of this server
-    ws.send(msgpack_numpy.packb(big))
-    assert ws.recv(timeout=10).startswith("RESOURCE_EXHAUSTED: message of")
+    assert "refused dtype '|O'" in ws.recv(timeout=10)
     ws.send(msgpack_numpy.packb(make_libero_observation()))
     assert isinstance(ws.recv(timeout=30), bytes)  # the session still serves
     ws.close()
+    big = make_libero_observation()
+    big["observation/image"] = np.zeros((1024, 1024, 3), np.uint8)  # 3 MB > the 1 MB limit of this server
+    with WebsocketPolicy("127.0.0.1", server.port) as client:  # refused before sending; the session goes on
+        with pytest.raises(OverloadedError, match="exceeds the server's limit of 1048576 bytes"):
+            client.infer(big)
+        assert client.infer(make_libero_observation())["actions"].shape == (10, 7)
 
 
 def test_client_disconnecting_mid_batch_costs_the_others_nothing(server, make_libero_observation):

@@ -7,10 +7,10 @@ import time
 import numpy as np
 
 from cofact_server.model.params import CofactParams
-from cofact_server.serving.batcher import DynamicBatcher
+from cofact_server.serving.batcher import DynamicBatcher, StagedBatchWorker
 
 
-class StagedWorker:
+class StagedWorker(StagedBatchWorker):
     def __init__(self, compute_s=0.3):
         self.compute_s = compute_s
         self.spans: list[tuple[str, str, float, float]] = []  # (stage, thread, start, end)
@@ -35,7 +35,7 @@ def test_the_next_batch_is_prepared_on_its_own_thread_while_the_model_computes()
     worker = StagedWorker()
 
     async def main():
-        b = DynamicBatcher(worker.run_batch, max_batch=2, max_wait_s=0.0)
+        b = DynamicBatcher(worker, max_batch=2, max_wait_s=0.0)
         b.start()
         results = await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(4)))
         await b.close()
@@ -63,7 +63,7 @@ def test_a_failed_preparation_fails_only_its_batch():
             return super().run_prepared(prepared, observations, params)
 
     async def main():
-        b = DynamicBatcher(Failing(0.01).run_batch, max_batch=1, max_wait_s=0.0)
+        b = DynamicBatcher(Failing(0.01), max_batch=1, max_wait_s=0.0)
         b.start()
         results = await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(3)), return_exceptions=True)
         await b.close()

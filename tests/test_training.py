@@ -30,7 +30,7 @@ def small_policy():
     from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    from cofact_sim.reach_train import REACH_DIMENSIONS
+    from cofact_lab.reach_train import REACH_DIMENSIONS
 
     register_third_party_plugins()
     cfg = make_policy_config("cofact_pi05", model_dimensions=REACH_DIMENSIONS, device="cpu", chunk_size=10,
@@ -66,7 +66,7 @@ def test_lerobot_finds_the_plugin_distribution():
 
 def ccr_loss_inputs(policy, pre):
     """The arguments of CofactPI05Policy._ccr_loss for one reach batch, with fixed noise and times."""
-    from cofact_server.model.prompt_mask import task_token_mask
+    from cofact_server.model.method.prompt_mask import task_token_mask
 
     batch = reach_batch(policy, pre)
     images, img_masks = policy._preprocess_images(batch)
@@ -180,7 +180,7 @@ SMALL_RUN = ["--episodes", "16", "--log-freq", "5", "--batch-size", "16", "--ima
 def trained_run(tmp_path_factory):
     """A scaled-down cofact-train-reach run from scratch (40 steps), shared by the tests below."""
     run = tmp_path_factory.mktemp("reach") / "run"
-    cmd = [sys.executable, "-m", "cofact_sim.reach_train", "--out", str(run), "--steps", "40", "--seed", "1", *SMALL_RUN]
+    cmd = [sys.executable, "-m", "cofact_lab.reach_train", "--out", str(run), "--steps", "40", "--seed", "1", *SMALL_RUN]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return run
@@ -234,7 +234,7 @@ def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
 
     base = trained_run / "checkpoint"
     tuned = tmp_path / "tuned"
-    done = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(tuned), "--steps", "10",
+    done = subprocess.run([sys.executable, "-m", "cofact_lab.reach_train", "--out", str(tuned), "--steps", "10",
                            "--save-every", "5", "--confounder-rate", "1.0", "--init-from", str(base),
                            "--seed", "3", "--no-cofact", *SMALL_RUN], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -253,7 +253,7 @@ def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
     assert any(not torch.equal(before[k], after[k]) for k in before)
     # --until-probe: training stops at the first save whose probe reaches the bar, and that save is the run's
     early = tmp_path / "early"
-    done = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(early), "--steps", "40",
+    done = subprocess.run([sys.executable, "-m", "cofact_lab.reach_train", "--out", str(early), "--steps", "40",
                            "--save-every", "5", "--until-probe", "0", "--init-from", str(base), "--no-cofact",
                            *SMALL_RUN], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -262,8 +262,43 @@ def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
     assert json.loads((early / "checkpoint" / "cofact_world.json").read_text())["steps"] == 5
     assert load_file(early / "checkpoint" / "model.safetensors").keys() == after.keys()
     # a checkpoint of another world is refused in one line, before any work
-    other = subprocess.run([sys.executable, "-m", "cofact_sim.reach_train", "--out", str(tmp_path / "x"),
+    other = subprocess.run([sys.executable, "-m", "cofact_lab.reach_train", "--out", str(tmp_path / "x"),
                             "--steps", "5", "--init-from", str(base), "--n-colours", "2", *SMALL_RUN],
                            capture_output=True, text=True, timeout=300)
     assert other.returncode == 1 and "trained on another world (n_colours differ)" in other.stderr
     assert "Traceback" not in other.stderr and not (tmp_path / "x" / "dataset").exists()
+
+
+@pytest.mark.parametrize("ccr_on", [True, False])
+def test_the_training_forward_gives_the_same_loss_in_the_compact_prefix_layout(small_policy, ccr_on):
+    """The training forward (CCR + language dropout, or dropout alone) on a batch with an empty camera and short
+    prompts: leaving their masked tokens out of the prefix changes neither the loss nor its gradient."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from cofact_server.model.engine.prefix_layout import compact_prefix_inputs
+
+    policy, pre = small_policy
+    batch = reach_batch(policy, pre)
+    empty = {"observation.images.empty_camera_0": PolicyFeature(FeatureType.VISUAL, (3, 32, 32))}
+    with config_fields(policy, input_features={**policy.config.input_features, **empty}, train_ccr=ccr_on,
+                       cofact_beta=0.15, language_dropout=0.5, ccr_layers=[1, 3]):
+        images, img_masks = policy._preprocess_images(batch)
+        tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+        small_images, _, small_tokens, _, _ = compact_prefix_inputs(images, img_masks, tokens, masks)
+        assert len(small_images) == len(images) - 1 == 1 and small_tokens.shape[1] < tokens.shape[1]
+        policy.train()
+        results = {}
+        for compact in (True, False):
+            policy.compact_prefix = compact
+            policy.zero_grad()
+            torch.manual_seed(3)
+            loss, info = policy.forward(batch)
+            loss.backward()
+            grad = policy.model.action_out_proj.weight.grad.clone()
+            results[compact] = (loss.detach(), grad, info["language_dropped"])
+        policy.compact_prefix = True
+        policy.eval()
+    (loss_c, grad_c, dropped_c), (loss_f, grad_f, dropped_f) = results[True], results[False]
+    assert dropped_c == dropped_f > 0
+    torch.testing.assert_close(loss_c, loss_f, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grad_c, grad_f, atol=1e-5, rtol=1e-4)

@@ -12,7 +12,9 @@ from typing import Any
 
 import numpy as np
 
-REFUSED_KINDS = ("V", "O", "c")  # void, object, complex: nothing that could carry pickle
+# What the wire accepts: plain booleans, integers, floats and non-empty fixed-width strings, one value per
+# element (no structured, sub-array, variable-width or zero-width dtypes).
+ACCEPTED_KINDS = ("b", "i", "u", "f", "S", "U")  # never object/void: nothing that could carry pickle
 MAX_DIMS = 32
 MAX_ELEMENTS = 2**48  # far above any real observation, far below where numpy's sizes overflow
 
@@ -22,13 +24,16 @@ class ArrayError(ValueError):
 
 
 def wire_dtype(text: Any, name: str = "array") -> np.dtype:
-    """The numpy dtype named by a wire dtype string; object/void/complex are refused."""
+    """The numpy dtype named by a wire dtype string, if it is on the allow-list (ACCEPTED_KINDS)."""
+    if not isinstance(text, (str, bytes)) or len(text) > 16:
+        raise ArrayError(f"{name}: dtype must be a short string such as '<f4', got {text!r:.40}")
     try:
         dtype = np.dtype(text)
-    except TypeError as exc:
+    except (TypeError, ValueError, SyntaxError) as exc:
         raise ArrayError(f"{name}: unknown dtype {text!r}") from exc
-    if dtype.kind in REFUSED_KINDS:
-        raise ArrayError(f"{name}: refused dtype {dtype} (object/void/complex arrays are not accepted)")
+    if dtype.kind not in ACCEPTED_KINDS or dtype.shape or dtype.fields or dtype.itemsize == 0:
+        raise ArrayError(f"{name}: refused dtype {text!r} (accepted: bool, integer, float and non-empty "
+                         "fixed-width string arrays)")
     return dtype
 
 
@@ -46,3 +51,18 @@ def array_from_bytes(data: bytes, dtype: np.dtype, shape: Sequence[Any], name: s
     if expected != len(data):
         raise ArrayError(f"{name}: shape {dims} and dtype {dtype.str} need {expected} bytes, got {len(data)}")
     return np.frombuffer(data, dtype=dtype).reshape(dims)
+
+
+def numeric_array(value: Any, name: str, dtype: Any = None) -> np.ndarray:
+    """`value` (an ndarray or nested lists of numbers) as an ndarray of numbers, or ArrayError naming `name`:
+    the one conversion every value taken from the wire goes through (np.asarray raises on ragged lists)."""
+    if isinstance(value, (str, bytes, dict)):
+        raise ArrayError(f"{name}: expected an array of numbers, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ArrayError(f"{name}: expected an array of numbers, not ragged ({' '.join(str(exc).split())[:120]})"
+                         ) from None
+    if arr.dtype.kind not in "biuf" or arr.ndim > MAX_DIMS:
+        raise ArrayError(f"{name}: expected an array of numbers, got dtype {arr.dtype}")
+    return arr

@@ -11,8 +11,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from cofact_client.metadata import MetadataError, ServerMetadata
+from cofact_client.vocabulary import PARAMETERS
 
-PARAMETERS = ("mode", "gamma", "beta")
 SECRET_FLAGS = ("--api-key",)
 
 
@@ -43,9 +43,34 @@ def add_chunking_arguments(p: argparse.ArgumentParser, simulated_delay: bool = T
     p.add_argument("--rtc", action="store_true",
                    help="real-time chunking: each request carries the current chunk's actions not yet executed and "
                    "the delay, and the server denoises the new chunk to continue them (a smooth seam)")
-    p.add_argument("--rtc-horizon", type=int, default=None, metavar="H",
+    p.add_argument("--rtc-horizon", type=_horizon, default=None, metavar="H",
                    help="with --rtc: guide only the new chunk's first H actions toward the current chunk (at least "
-                   "the delay; default: every action the two chunks share)")
+                   "the delay; 'full': every action the two chunks share). Default: the replan steps for guided "
+                   "requests (any mode but none, the server's default mode included: the full overlap costs them "
+                   "success), the full overlap for mode none")
+
+
+FULL_OVERLAP = 1 << 30  # --rtc-horizon full: longer than any chunk, so the horizon is the whole overlap
+
+
+def _horizon(text: str) -> int:
+    if text == "full":
+        return FULL_OVERLAP
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of actions or 'full', got {text!r}") from None
+
+
+def resolve_rtc_horizon(args: argparse.Namespace, meta: ServerMetadata | Mapping[str, Any],
+                        cofact: dict[str, Any]) -> None:
+    """With --rtc and no --rtc-horizon: the replan steps when the requests are guided (their mode, or else the
+    server's default, is not none), else the full overlap. Measured on reach (README, real-time chunking): RTC
+    after OPG over the whole overlap lost 27 points of success at D = 0, the replan steps kept it."""
+    if not getattr(args, "rtc", False) or getattr(args, "rtc_horizon", None) is not None:
+        return
+    if applied_defaults(cofact, meta).get("mode") != "none":
+        args.rtc_horizon = args.replan_steps
 
 
 def add_output_arguments(p: argparse.ArgumentParser, default_out: str) -> None:

@@ -12,7 +12,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from cofact_client.arrays import REFUSED_KINDS, ArrayError, array_from_bytes, wire_dtype
+from cofact_client.arrays import ACCEPTED_KINDS, ArrayError, array_from_bytes, wire_dtype
 
 
 class DecodeError(ValueError):
@@ -20,8 +20,8 @@ class DecodeError(ValueError):
 
 
 def _pack_default(obj: Any) -> Any:
-    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in REFUSED_KINDS:
-        raise ValueError(f"unsupported dtype {obj.dtype} (object/void/complex arrays are not sent)")
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind not in ACCEPTED_KINDS:
+        raise ValueError(f"unsupported dtype {obj.dtype} (only bool, integer, float and string arrays are sent)")
     if isinstance(obj, np.ndarray):
         return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
                 b"shape": obj.shape}

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
+import ssl
+from collections import deque
 from collections.abc import Iterable, Iterator
 from typing import Any
 
@@ -11,7 +14,7 @@ import grpc
 import numpy as np
 
 from cofact.v1 import policy_pb2, policy_pb2_grpc
-from cofact_client.errors import CODES, PolicyError, ServerUnavailableError
+from cofact_client.errors import CODES, OverloadedError, PolicyError, ServerUnavailableError
 from cofact_client.tensors import from_proto, to_proto
 from cofact_client.tls import ClientTLS
 from cofact_client.websocket_policy import with_cofact
@@ -25,7 +28,60 @@ RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reco
                      ("grpc.max_reconnect_backoff_ms", 1000)]
 
 
+H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+
+
+def tls_problem(host: str, port: int, tls: ClientTLS | None, timeout_s: float = 3.0) -> str | None:
+    """Why a (TLS or plaintext) connection to a listening server would fail, from one probe connection:
+    an untrusted or expired certificate, a refused client certificate, plaintext against TLS or the reverse.
+    None when it would work, or when nothing listens yet (then the caller waits as usual)."""
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout_s)
+    except OSError:
+        return None
+    with sock:
+        if tls is None:
+            try:
+                sock.sendall(H2_PREFACE)
+                reply = sock.recv(16)
+            except OSError:
+                return None
+            # a plaintext gRPC server answers the preface with its SETTINGS frame; a TLS one with an alert or by
+            # closing the connection
+            if reply == b"" or reply[:2] in (b"\x15\x03", b"\x16\x03"):
+                return "the server closed a plaintext connection at once: it speaks TLS; connect with TLS (--tls, --ca)"
+            return None
+        context = tls.ssl_context()
+        context.set_alpn_protocols(["h2"])
+        try:
+            with context.wrap_socket(sock, server_hostname=host) as secure:
+                secure.settimeout(1.0)
+                try:  # TLS 1.3 refuses a missing or foreign client certificate only after the handshake
+                    secure.sendall(H2_PREFACE)
+                    closed = secure.recv(16) == b""
+                except TimeoutError:
+                    closed = False
+                except (ssl.SSLError, ConnectionError):
+                    closed = True
+                if closed:
+                    return ("the server refused this client's certificate after the TLS handshake (it wants one "
+                            "signed by its CA: --tls-client-cert, --tls-client-key)")
+        except ssl.SSLCertVerificationError as exc:
+            return f"the server's certificate is not trusted ({exc.verify_message})"
+        except ssl.SSLError as exc:
+            return f"TLS handshake failed ({exc.reason or exc}); is this port serving TLS?"
+        except OSError:
+            return None
+    return None
+
+
+def _raise(exc: PolicyError):
+    raise exc
+
+
 def _error(exc: grpc.RpcError) -> PolicyError:
+    if exc.code() == grpc.StatusCode.CANCELLED:  # the server stopped the call: it is shutting down
+        return ServerUnavailableError(f"CANCELLED: {exc.details()} (the server is shutting down)")
     return CODES.get(exc.code().name, PolicyError)(f"{exc.code().name}: {exc.details()}")
 
 
@@ -35,15 +91,21 @@ class GrpcPolicy:
                  tls: ClientTLS | bool | None = None):
         """`tls`: True (the system's CAs) or a ClientTLS opens a secure channel."""
         self._target = f"{host}:{port}"
-        limit = int(max_message_mb * 1024 * 1024)
+        self._send_limit = limit = int(max_message_mb * 1024 * 1024)
         options = [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
                    *RECONNECT_OPTIONS]
         if tls:
             tls = ClientTLS() if tls is True else tls
+        if problem := tls_problem(host, port, tls or None):  # grpc would only time out: say what failed, at once
+            raise ServerUnavailableError(f"gRPC policy server at {self._target}: {problem}")
+        if tls:
             self._channel = grpc.secure_channel(self._target, tls.grpc_credentials(), options=options)
         else:
             self._channel = grpc.insecure_channel(self._target, options=options)
         self._wait_for_channel(connect_timeout_s)
+        self._connect_timeout_s = connect_timeout_s
+        self._state = grpc.ChannelConnectivity.READY
+        self._channel.subscribe(self._on_state)
         self._stub = policy_pb2_grpc.PolicyStub(self._channel)
         self._call_metadata = (("authorization", f"Api-Key {api_key}"),) if api_key else ()
         self._recv_timeout_s = recv_timeout_s
@@ -54,6 +116,9 @@ class GrpcPolicy:
             self._channel.close()
             raise _error(exc) from exc
         self._metadata = json.loads(meta.json)
+        # gRPC refuses a message over the server's limit on its declared length and ends the call with it,
+        # so a stream checks each request against the limit itself and refuses it in its place
+        self._send_limit = min(self._send_limit, int(self._metadata.get("max_message_bytes") or self._send_limit))
 
     def _wait_for_channel(self, timeout_s: float) -> None:
         ready = grpc.channel_ready_future(self._channel)
@@ -110,7 +175,21 @@ class GrpcPolicy:
                                   "batch_size": t.batch_size},
                 "cofact": applied, "request_id": resp.request_id}
 
+    def _on_state(self, state: grpc.ChannelConnectivity) -> None:
+        self._state = state
+
+    def _wait_until_connected(self) -> None:
+        """A call waits for a lost server at most connect_timeout_s (--wait-s), not the whole receive timeout."""
+        if self._state == grpc.ChannelConnectivity.READY:
+            return
+        try:
+            grpc.channel_ready_future(self._channel).result(timeout=self._connect_timeout_s)
+        except grpc.FutureTimeoutError:
+            raise ServerUnavailableError(f"no gRPC policy server at {self._target} within "
+                                         f"{self._connect_timeout_s:g} s") from None
+
     def infer(self, obs: dict[str, Any], **cofact: Any) -> dict[str, Any]:
+        self._wait_until_connected()
         try:
             resp = self._stub.Infer(self.request(with_cofact(obs, cofact)), timeout=self._recv_timeout_s,
                                     metadata=self._call_metadata, wait_for_ready=True)
@@ -129,16 +208,40 @@ class GrpcPolicy:
         """
         if errors not in ("raise", "yield"):
             raise ValueError(f"errors must be 'raise' or 'yield', got {errors!r}")
-        requests = (self.request(with_cofact(o, cofact), str(i)) for i, o in enumerate(observations))
-        responses = self._stub.StreamInfer(requests, metadata=self._call_metadata, wait_for_ready=True)
+        order: deque[PolicyError | None] = deque()  # per observation: None (sent) or its error (not sent)
+
+        def requests() -> Iterator[policy_pb2.InferRequest]:
+            for i, o in enumerate(observations):
+                request = self.request(with_cofact(o, cofact), str(i))
+                if (size := request.ByteSize()) > self._send_limit:
+                    order.append(OverloadedError(f"RESOURCE_EXHAUSTED: request {i} of {size} bytes exceeds "
+                                                        f"the limit of {self._send_limit} bytes (not sent)"))
+                    continue
+                order.append(None)
+                yield request
+
+        def refused_in_front() -> Iterator[PolicyError]:
+            while order and order[0] is not None:
+                yield order.popleft()
+
+        def answer(item: policy_pb2.InferResponse | PolicyError) -> Iterator[dict[str, Any] | PolicyError]:
+            try:
+                yield self.reply(item) if isinstance(item, policy_pb2.InferResponse) else _raise(item)
+            except PolicyError as exc:
+                if errors == "raise":
+                    raise
+                yield exc
+
+        self._wait_until_connected()
+        responses = self._stub.StreamInfer(requests(), metadata=self._call_metadata, wait_for_ready=True)
         try:
             for resp in responses:
-                try:
-                    yield self.reply(resp)
-                except PolicyError as exc:
-                    if errors == "raise":
-                        raise
-                    yield exc
+                for refused in refused_in_front():
+                    yield from answer(refused)
+                order.popleft()
+                yield from answer(resp)
+            for refused in refused_in_front():
+                yield from answer(refused)
         except grpc.RpcError as exc:
             raise _error(exc) from exc
         finally:

@@ -2,7 +2,7 @@
 every client (which reads it instead of guessing at key names).
 
 openpi's websocket server sends its metadata as the first frame; cofact-serve sends this
-document's `to_wire()` there, over gRPC (as JSON in `Metadata.json`) and at HTTP `/metadata`.
+document's `to_wire()` there, over gRPC (as JSON in `Metadata.json`) and at HTTP `/v1/metadata`.
 Fields a newer server adds are kept in `extra`, so an older client still reads the rest.
 """
 
@@ -49,6 +49,8 @@ class ServerMetadata:
     dtype: str = ""
     server: str = "cofact-serve"
     trained_on: Mapping[str, Any] | None = None
+    max_message_bytes: int = 0  # the largest request this server reads (0: not published)
+    parameter_ranges: Mapping[str, Any] = field(default_factory=dict)  # {"gamma": [lo, hi], ...} it checks against
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def to_wire(self) -> dict[str, Any]:
@@ -58,6 +60,7 @@ class ServerMetadata:
         out["empty_images"] = list(self.empty_images)
         out["image_resolution"] = list(self.image_resolution)
         out["image_features"], out["ccr"] = dict(self.image_features), dict(self.ccr)
+        out["parameter_ranges"] = {k: list(v) for k, v in self.parameter_ranges.items()}
         out["defaults"] = dataclasses.asdict(self.defaults)
         out["observation_keys"] = {**self.image_features, self.state_key: "observation.state", self.prompt_key: "task"}
         return {**self.extra, **out}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from cofact.v1 import policy_pb2
-from cofact_client.arrays import REFUSED_KINDS, ArrayError, array_from_bytes, wire_dtype
+from cofact_client.arrays import ACCEPTED_KINDS, ArrayError, array_from_bytes, wire_dtype
 
 
 class TensorError(ValueError):
@@ -14,7 +14,7 @@ class TensorError(ValueError):
 
 def to_proto(array: np.ndarray) -> policy_pb2.Tensor:
     array = np.asarray(array)
-    if array.dtype.kind in REFUSED_KINDS:
+    if array.dtype.kind not in ACCEPTED_KINDS:
         raise TensorError(f"unsupported dtype {array.dtype}")
     return policy_pb2.Tensor(dtype=array.dtype.str, shape=list(array.shape),
                              data=np.ascontiguousarray(array).tobytes())

@@ -12,6 +12,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 
 from cofact_client import codec
 from cofact_client.errors import (
+    OverloadedError,
     ServerUnavailableError,
     TimeoutError_,
     UnauthenticatedError,
@@ -90,6 +91,10 @@ class WebsocketPolicy:
 
     def infer(self, obs: dict[str, Any], **cofact: Any) -> dict[str, Any]:
         data = codec.packb(with_cofact(obs, cofact))
+        limit = int((self._metadata or {}).get("max_message_bytes") or 0)
+        if limit and len(data) > limit:  # the server would refuse it on its length and close the session
+            raise OverloadedError(f"RESOURCE_EXHAUSTED: message of {len(data)} bytes exceeds the server's limit of "
+                                  f"{limit} bytes (not sent)")
         for attempt in (0, 1):
             if self._ws is None:
                 self._connect()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 from typing import Protocol
@@ -81,6 +82,44 @@ class RecordedCamera:
 
     def close(self) -> None:
         """Nothing to release: the frames are in memory."""
+
+
+@functools.lru_cache(maxsize=8)
+def _scene(height: int, width: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The static scene (a wooden table, a yellow plate, a red cube) and a bank of sensor-noise frames."""
+    frame = np.empty((height, width, 3), dtype=np.int16)
+    frame[:] = (150, 110, 70)
+    yy, xx = np.mgrid[0:height, 0:width]
+    plate = (yy - 0.6 * height) ** 2 + (xx - 0.65 * width) ** 2 < (0.15 * min(height, width)) ** 2
+    frame[plate] = (230, 200, 40)
+    s = max(2, int(0.08 * min(height, width)))
+    top, left = int(0.35 * height), int(0.3 * width)
+    frame[top:top + s, left:left + s] = (200, 30, 30)
+    noise = np.random.default_rng(seed).integers(-6, 7, (4, height, width, 3)).astype(np.int16)
+    return frame, noise
+
+
+def synthetic_frame(height: int, width: int, t: float, seed: int = 0) -> np.ndarray:
+    """A fake camera's frame at time t: the scene, the view drifting a few pixels over time, with sensor noise
+    (compresses like a real scene, unlike pure noise)."""
+    scene, noise = _scene(height, width, seed)
+    dx = int(0.05 * width * np.sin(0.5 * t))
+    frame = np.roll(scene, dx, axis=1) + noise[int(t * 30) % len(noise)]
+    return np.clip(frame, 0, 255).astype(np.uint8)
+
+
+class SyntheticCamera:
+    """synthetic_frame() of the wall-clock time since it was made, like a live camera."""
+
+    def __init__(self, name: str = "synthetic", width: int = 640, height: int = 480, seed: int = 0):
+        self.name, self.width, self.height, self.seed = name, width, height, seed
+        self._start = time.monotonic()
+
+    def read(self) -> np.ndarray:
+        return synthetic_frame(self.height, self.width, time.monotonic() - self._start, self.seed)
+
+    def close(self) -> None:
+        """Nothing to release."""
 
 
 def open_cameras(top: str | None, wrist: str | None) -> tuple[Camera, Camera]:

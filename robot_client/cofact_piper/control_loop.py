@@ -32,11 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from cofact_client.runtime import FixedRate, RealTimeChunkBroker, Runtime, SmoothnessMeter, Subscriber
-from cofact_piper.arm import N_JOINTS, Arm, ArmError, ArmState
-from cofact_piper.cameras import Camera
-from cofact_piper.piper_env import PiperEnvironment
+from cofact_client.runtime import FixedRate, RealTimeChunkBroker, Runtime, SmoothnessMeter
+from cofact_client.runtime.robot_loop import ActionWatchdog, LoopReport, StepCounter
+from cofact_piper.arm import Arm, ArmState
+from cofact_piper.bring_up import move_slowly
 from cofact_piper.safety import SafetyFilter
+
+__all__ = ["ActionWatchdog", "ControlLoop", "LoopConfig", "LoopReport", "piper_loop"]
 
 log = logging.getLogger(__name__)
 
@@ -59,75 +61,19 @@ class LoopConfig:
     rtc_horizon: int | None = None  # guide only this many of the new chunk's actions (None: the whole overlap)
 
 
-@dataclass
-class LoopReport:
-    steps: int = 0
-    commands_sent: int = 0
-    chunks: int = 0
-    missed_deadlines: int = 0
-    waiting_for_first_chunk: int = 0  # ticks held before the first chunk arrived (start-up, not staleness)
-    held_for_stale_actions: int = 0  # ticks held later: the plan ran out or grew too old
-    held_for_stale_feedback: int = 0
-    policy_commands: int = 0  # ticks that executed a policy action (through the safety layer)
-    limited_commands: int = 0  # of those, the ones the safety layer clamped, rate-limited or rejected
-    policy_errors: int = 0
-    stopped_by: str = "max_steps"
-    rtc: bool = False
-    latency_ms_mean: float | None = None  # round trip of the requests, observation to reply
-    delay_steps_mean: float | None = None  # steps between a chunk's observation and its take-over
-    seams: int = 0  # chunk switches (the first chunk is none)
-    seam_mean: float | None = None  # ||first joint target of the new chunk - last executed of the old||, rad
-    seam_max: float | None = None
-    step_mean: float | None = None  # the same jump between consecutive targets of one chunk, for scale
-    jerk_mean: float | None = None  # mean ||third difference|| of the executed joint targets, rad/step^3
-
-
-class ActionWatchdog:
-    """An agent around the broker: an action from a chunk observed more than `deadline_s` ago is not executed
-    (the chunk is dropped, the arm holds); the report counts why each tick held."""
-
-    def __init__(self, broker: RealTimeChunkBroker, deadline_s: float, report: LoopReport):
-        self.broker, self.deadline_s, self.report = broker, deadline_s, report
-
-    def reset(self) -> None:
-        self.broker.reset()
-
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        action = self.broker.infer(obs)["actions"]
-        chunk = self.broker.chunk
-        if action is not None and self.broker.clock() - chunk.observed_at > self.deadline_s:
-            self.broker.drop_chunk()  # too old to execute
-            action = None
-        rep = self.report
-        rep.chunks, rep.policy_errors = self.broker.chunks, self.broker.errors
-        if action is None:
-            if rep.chunks:
-                rep.held_for_stale_actions += 1
-            else:
-                rep.waiting_for_first_chunk += 1
-        return {"actions": action}
-
-
-class StepCounter(Subscriber):
-    """Keeps the report's step count live (a caller may read it while the loop runs)."""
-
-    def __init__(self, report: LoopReport):
-        self.report = report
-
-    def on_step(self, step: int, observation, action) -> None:
-        self.report.steps = step + 1
-
-
 class ControlLoop:
-    def __init__(self, arm: Arm, top: Camera, wrist: Camera, policy, cfg: LoopConfig,
-                 safety: SafetyFilter | None = None, recorder: Callable[[dict], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
-        self.arm, self.policy, self.cfg = arm, policy, cfg
-        self.safety = safety or SafetyFilter()
+    """The loop around one arm's environment: any Environment with `arm`, `safety`, `report` (a LoopReport it
+    counts into), `send(joints, gripper)`, `feedback_fresh(state, now)` and `action_dims` (the joint targets
+    in an action, which the smoothness figures measure). A second arm brings its own environment."""
+
+    def __init__(self, environment, policy, cfg: LoopConfig, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.environment, self.policy, self.cfg = environment, policy, cfg
+        self.arm: Arm = environment.arm
+        self.safety: SafetyFilter = environment.safety
+        self.report: LoopReport = environment.report
         self.clock, self.sleep = clock, sleep
         self.stop_requested = threading.Event()
-        self.report = LoopReport()
-        self.environment = PiperEnvironment(arm, top, wrist, cfg, self.safety, self.report, recorder, clock)
         self.broker = RealTimeChunkBroker(policy, cfg.replan_steps, 1.0 / cfg.hz, clock=clock, cofact=cfg.cofact,
                                           send_rtc=cfg.rtc, rtc_horizon=cfg.rtc_horizon,
                                           on_error=lambda exc: log.warning("policy request failed: %s", exc))
@@ -137,27 +83,14 @@ class ControlLoop:
 
     def move_to(self, joints: np.ndarray, gripper: float, timeout_s: float = 30.0, tolerance: float = 0.01) -> None:
         """Go to a pose slowly, through the same rate limits as the policy's commands."""
-        period = 1.0 / self.cfg.hz
-        deadline = self.clock() + timeout_s
-        self.safety.reanchor()
-        while self.clock() < deadline and not self.stop_requested.is_set():
-            state = self.arm.state()
-            if not self.feedback_fresh(state, self.clock()):
-                raise ArmError("arm feedback went stale while moving to the home pose")
-            if np.max(np.abs(state.joints - joints)) < tolerance and abs(state.gripper - gripper) < 0.002:
-                return
-            cmd = self.safety.joint_command(joints, gripper, state.joints, state.gripper, period)
-            self.environment.send(cmd.joints, cmd.gripper)
-            if self.cfg.dry_run:
-                return  # nothing moves in a dry run
-            self.sleep(period)
-        if not self.stop_requested.is_set():
-            raise ArmError(f"did not reach the home pose within {timeout_s:g} s")
+        move_slowly(self.arm, self.safety, joints, gripper, self.cfg.hz, self.environment.send,
+                    self.cfg.feedback_deadline_s, self.stop_requested.is_set, timeout_s, tolerance, self.clock,
+                    self.sleep, once=self.cfg.dry_run)  # nothing moves in a dry run
 
     def run(self) -> LoopReport:
         rep = self.report
         pace = FixedRate(self.cfg.hz, self.clock, self.sleep)
-        meter = SmoothnessMeter(self.broker, order=3, dims=N_JOINTS)
+        meter = SmoothnessMeter(self.broker, order=3, dims=self.environment.action_dims)
         runtime = Runtime(self.environment, ActionWatchdog(self.broker, self.cfg.action_deadline_s, rep),
                           self.cfg.max_steps, [StepCounter(rep), meter], pace, self.stop_requested)
         try:
@@ -178,3 +111,13 @@ class ControlLoop:
             rep.latency_ms_mean = 1e3 * sum(broker.latencies_s) / len(broker.latencies_s)
         if broker.delays:
             rep.delay_steps_mean = sum(broker.delays) / len(broker.delays)
+
+
+def piper_loop(arm: Arm, top, wrist, policy, cfg: LoopConfig, safety: SafetyFilter | None = None,
+               recorder: Callable[[dict], None] | None = None, clock: Callable[[], float] = time.monotonic,
+               sleep: Callable[[float], None] = time.sleep) -> ControlLoop:
+    """The PiPer's loop: its environment (both cameras, the arm, the safety layer) on the control loop."""
+    from cofact_piper.piper_env import PiperEnvironment
+
+    environment = PiperEnvironment(arm, top, wrist, cfg, safety or SafetyFilter(), LoopReport(), recorder, clock)
+    return ControlLoop(environment, policy, cfg, clock, sleep)

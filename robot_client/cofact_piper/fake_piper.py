@@ -49,12 +49,53 @@ def _rad(millideg: int) -> float:
     return math.radians(millideg / 1000)
 
 
-class FakePiper:
+class VirtualBusDevice:
+    """A device that answers on python-can's virtual bus from a thread of its own: start, stop, a context manager.
+    Subclasses set `channel` and `thread_name` and implement `_run` (until `_stop` is set)."""
+
+    channel: str
+    thread_name: str
+
+    def _init_bus(self) -> None:
+        self._bus: can.BusABC | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def start(self):
+        if self._thread is None:
+            self._bus = can.Bus(channel=self.channel, interface="virtual")
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name=f"{self.thread_name}-{self.channel}", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join()
+        self._thread = None
+        self._bus.shutdown()
+        self._bus = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc_info) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+class FakePiper(VirtualBusDevice):
     """The arm's side of the bus: one background thread reads commands, moves the joints, publishes feedback.
 
     Joints move toward the last joint target (at most max_joint_speed rad/s) only while all six are enabled,
     the arm is not emergency-stopped, and the last 0x151 selected CAN control in MOVE J, as on the real arm.
     """
+
+    thread_name = "fake-piper"
 
     def __init__(self, channel: str, feedback_hz: float = 200.0, max_joint_speed: float = 3.0,
                  initial_joints=None, error_code: int = 0, initial_gripper: float = 0.0):
@@ -84,9 +125,7 @@ class FakePiper:
         self.joint_targets: list[tuple[float, np.ndarray]] = []
         self.gripper_targets: list[tuple[float, float]] = []
         self.motion_frames = 0
-        self._bus: can.BusABC | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._init_bus()
 
     # ------------------------------------------------------------------ what tests read and set
     @property
@@ -115,31 +154,6 @@ class FakePiper:
             raise ValueError(f"error code must fit 16 bits, got {code}")
         with self._lock:
             self._error_code = code
-
-    # ------------------------------------------------------------------ lifecycle
-    def start(self) -> FakePiper:
-        if self._thread is not None:
-            return self
-        self._bus = can.Bus(channel=self.channel, interface="virtual")
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name=f"fake-piper-{self.channel}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        if self._thread is None:
-            return
-        self._stop.set()
-        self._thread.join()
-        self._thread = None
-        self._bus.shutdown()
-        self._bus = None
-
-    def __enter__(self) -> FakePiper:
-        return self.start()
-
-    def __exit__(self, *exc_info) -> None:
-        self.stop()
 
     # ------------------------------------------------------------------ the arm's loop
     def _run(self) -> None:
@@ -230,3 +244,49 @@ class FakePiper:
                                                    driver_status, 0)))
         for can_id, payload in frames:
             self._bus.send(can.Message(arbitration_id=can_id, data=payload, is_extended_id=False))
+
+
+def demonstration(start, target, seconds: float = 6.0, hz: float = 50.0, gripper_open: float = 0.06,
+                  gripper_closed: float = 0.01) -> np.ndarray:
+    """A scripted demonstration as [T, 7] leader commands (6 joints rad, gripper m): reach the target with
+    the gripper open, close it there, carry it back to the start and open it (smooth cosine profiles)."""
+    start, target = np.asarray(start, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    n = max(4, int(seconds * hz))
+    s = np.linspace(0.0, 1.0, n)
+    out_and_back = 0.5 - 0.5 * np.cos(2 * np.pi * s)  # 0 -> 1 (at the target, s = 0.5) -> 0
+    joints = start + out_and_back[:, None] * (target - start)
+    grip = np.where((s > 0.45) & (s < 0.95), gripper_closed, gripper_open)
+    return np.concatenate([joints, grip[:, None]], axis=1)
+
+
+class FakeLeader(VirtualBusDevice):
+    """A PiPer teaching (leader) arm on a virtual bus: it puts its joint and gripper commands on the bus
+    (0x155-0x157, 0x159), as a leader arm in leader/follower mode does, following `trajectory` ([T, 7]:
+    6 joints rad + gripper m, one row per 1/hz s), looping; `trajectory` may be an .npy/.npz file (a
+    recorded teaching run, `trajectory` array in an .npz)."""
+
+    thread_name = "fake-leader"
+
+    def __init__(self, channel: str, trajectory, hz: float = 50.0):
+        if isinstance(trajectory, (str, bytes)) or hasattr(trajectory, "__fspath__"):
+            loaded = np.load(trajectory)
+            trajectory = loaded["trajectory"] if hasattr(loaded, "files") else loaded
+        self.trajectory = np.asarray(trajectory, dtype=np.float64)
+        if self.trajectory.ndim != 2 or self.trajectory.shape[1] != N_JOINTS + 1 or not len(self.trajectory):
+            raise ValueError(f"a leader trajectory is [T, {N_JOINTS + 1}] (joints rad + gripper m), "
+                             f"got shape {self.trajectory.shape}")
+        self.channel, self.period = channel, 1.0 / hz
+        self.frames_sent = 0
+        self._init_bus()
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            row = self.trajectory[int((time.monotonic() - t0) / self.period) % len(self.trajectory)]
+            md = [_millideg(j) for j in row[:N_JOINTS]]
+            frames = [(JOINT_CTRL[p], struct.pack(">ii", md[2 * p], md[2 * p + 1])) for p in range(3)]
+            frames.append((GRIPPER_CTRL, struct.pack(">iHBB", round(row[N_JOINTS] * 1e6), 1000, 0x01, 0)))
+            for can_id, payload in frames:
+                self._bus.send(can.Message(arbitration_id=can_id, data=payload, is_extended_id=False))
+            self.frames_sent += 1
+            self._stop.wait(self.period)

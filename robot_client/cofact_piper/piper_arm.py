@@ -59,6 +59,9 @@ class PiperArm:
             raise ArmError(f"PiPer on {can_name}: cannot open the CAN port: {reason}") from exc
 
     def connect(self) -> None:
+        can_bus = self._sdk.GetCanBus()
+        if not self._sdk.get_connect_status() and can_bus is not None and getattr(can_bus, "recv_bus", None):
+            can_bus.Close()  # frames queued while nothing read the port (waiting for a server) are stale
         self._sdk.ConnectPort()  # opens the bus if closed, starts the SDK's reader and monitor threads
         can_bus = self._sdk.GetCanBus()
         if can_bus is None or getattr(can_bus, "recv_bus", None) is None:
@@ -111,7 +114,10 @@ class PiperArm:
         self._sdk.EmergencyStop(EMERGENCY_STOP)
 
     def close(self) -> None:
-        self._sdk.DisconnectPort()
+        self._sdk.DisconnectPort()  # stops the SDK's threads and closes the port, but only once connected
+        can_bus = self._sdk.GetCanBus()
+        if can_bus is not None and getattr(can_bus, "recv_bus", None) is not None:
+            can_bus.Close()  # opened in __init__ and never connected (an early exit): close it too
 
     def _send_joints(self, joints: np.ndarray) -> None:
         millideg = [round(float(j) * MILLIDEG_PER_RAD) for j in joints]

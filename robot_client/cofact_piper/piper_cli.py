@@ -7,17 +7,9 @@ import json
 import signal
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
-
-
-def add_subcommand(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("piper", help="drive an AgileX PiPer with two RealSense cameras", description=__doc__)
-    add_arguments(p)
-    p.set_defaults(run=run)
-    return p
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hz", type=float, default=10.0)
     cli_args.add_chunking_arguments(p, simulated_delay=False)  # a robot's delay is real
     p.add_argument("--max-steps", type=int, default=600)
+    p.add_argument("--action-deadline-s", type=float, default=1.0,
+                   help="actions of a chunk observed longer ago than this are not executed: the arm holds")
     p.add_argument("--action-space", default=None, choices=["joint", "eef"],
                    help="what the checkpoint's actions mean (default: the server's metadata, else joint)")
     cli_args.add_intervention_arguments(p)
@@ -89,12 +83,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _cameras(args: argparse.Namespace):
-    from cofact_piper.cameras import RecordedCamera, open_cameras
+    from cofact_piper.cameras import RecordedCamera, SyntheticCamera, open_cameras
 
     if args.fake_cameras:
-        rng = np.random.default_rng(0)
-        return tuple(RecordedCamera(rng.integers(0, 256, (4, 480, 640, 3), dtype=np.uint8), f"fake-{name}")
-                     for name in ("top", "wrist"))
+        return SyntheticCamera("fake-top", seed=0), SyntheticCamera("fake-wrist", seed=1)
     if args.camera_playback:
         return RecordedCamera(args.camera_playback[0], "top"), RecordedCamera(args.camera_playback[1], "wrist")
     return open_cameras(args.top_camera, args.wrist_camera)
@@ -113,19 +105,15 @@ def unsupported(meta, action_space: str | None) -> str | None:
     return None
 
 
-def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
-    from cofact_client.cli_args import cofact_overrides, connect_or_report, metadata_or_report
-    from cofact_piper.arm import ArmError
-    from cofact_piper.cameras import CameraError
-    from cofact_piper.control_loop import ControlLoop, LoopConfig
-    from cofact_piper.safety import SafetyFilter, SafetyLimits
-    from cofact_piper.tasks import HOME_POSE
+def policy_or_report(args: argparse.Namespace, prog: str, arm):
+    """(policy, metadata) of a server this client can drive; else None after one line on stderr, with the
+    arm and the connection closed (the caller exits 2)."""
+    from cofact_client.cli_args import connect_or_report, metadata_or_report
 
-    prog = "cofact-client piper"
     policy = connect_or_report(args, prog)
     if policy is None:
         arm.close()
-        return 2
+        return None
     meta = metadata_or_report(policy, prog)
     problem = None if meta is None else unsupported(meta, args.action_space)
     if meta is None or problem:
@@ -133,83 +121,125 @@ def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
             print(f"{prog}: {problem}", file=sys.stderr)
         arm.close()
         policy.close()
-        return 2
+        return None
+    return policy, meta
+
+
+def loop_config(args: argparse.Namespace, meta, instruction: str, cofact: dict):
+    from cofact_piper.control_loop import LoopConfig
+
     top_key, wrist_key = meta.image_keys
-    cfg = LoopConfig(
+    return LoopConfig(
         instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
         dry_run=args.dry_run, image_size=int(meta.image_resolution[0]), state_dim=meta.state_dim,
         wire_keys={"top": top_key, "wrist": wrist_key, "state": meta.state_key, "prompt": meta.prompt_key},
-        cofact=cofact_overrides(args), rtc=args.rtc, rtc_horizon=args.rtc_horizon)
+        cofact=cofact, rtc=args.rtc, rtc_horizon=args.rtc_horizon, action_deadline_s=args.action_deadline_s)
+
+
+def safety_filter(args: argparse.Namespace):
+    from cofact_piper.safety import SafetyFilter, SafetyLimits
+
+    return SafetyFilter(SafetyLimits(max_joint_speed=args.max_joint_speed, max_gripper_speed=args.max_gripper_speed))
+
+
+def start_arm(args: argparse.Namespace, arm, loop) -> bool:
+    """Bring the arm up (fresh feedback, no error status, enabled unless a dry run) and home it slowly.
+    True once it is enabled: from then on every exit must hold it."""
+    from cofact_piper.bring_up import bring_up
+    from cofact_piper.tasks import HOME_POSE
+
+    bring_up(arm, args.can, args.enable_timeout_s, loop.cfg.feedback_deadline_s, enable=not args.dry_run)
+    if not args.no_home:
+        loop.move_to(np.array(HOME_POSE[0]), HOME_POSE[1])
+    return not args.dry_run
+
+
+class Stops:
+    """SIGINT/SIGTERM stop the loop (the arm then holds); SIGUSR1 and the --estop-key line send the SDK's
+    emergency stop. Installed for the run, the previous handlers restored after."""
+
+    def __init__(self, args: argparse.Namespace, arm, loop):
+        self.args, self.arm, self.loop = args, arm, loop
+        self.estopped = threading.Event()
+        self._previous = {}
+
+    def stop(self, signum=None, frame=None) -> None:  # stop motion and hold; never de-power
+        self.loop.stop_requested.set()
+
+    def estop(self, signum=None, frame=None) -> None:
+        self.estopped.set()
+        self.loop.stop_requested.set()
+        self.arm.emergency_stop()
+
+    def __enter__(self) -> Stops:
+        self._previous = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        self._previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self.estop)
+        if self.args.estop_key:
+            def watch_stdin():
+                for line in sys.stdin:
+                    if line.strip() == self.args.estop_key:
+                        self.estop()
+                        return
+            threading.Thread(target=watch_stdin, daemon=True).start()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+
+def hold_unless_estopped(arm, moving: bool, estopped: bool) -> None:
+    """The safety-critical exit: an enabled arm is stopped by holding where it is, never by cutting power
+    (after an emergency stop the arm brakes by itself and nothing more is sent)."""
+    from cofact_piper.bring_up import hold_on_exit
+
+    if moving and not estopped:
+        hold_on_exit(arm)
+
+
+def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
+    from cofact_client.cli_args import cofact_overrides
+    from cofact_piper.arm import ArmError
+    from cofact_piper.cameras import CameraError
+    from cofact_piper.control_loop import piper_loop
+
+    prog = "cofact-client piper"
+    opened = policy_or_report(args, prog, arm)
+    if opened is None:
+        return 2
+    policy, meta = opened
     try:
         top, wrist = _cameras(args)
     except CameraError as exc:
-        print(f"cofact-client piper: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         arm.close()
         policy.close()
         return 2
-
-    limits = SafetyLimits(max_joint_speed=args.max_joint_speed, max_gripper_speed=args.max_gripper_speed)
     record_dir = Path(args.record) if args.record else None
     steps_file = None
     if record_dir:
         record_dir.mkdir(parents=True, exist_ok=True)
         steps_file = (record_dir / "steps.jsonl").open("a")
-    loop = ControlLoop(arm, top, wrist, policy, cfg, SafetyFilter(limits),
-                       recorder=(lambda r: steps_file.write(json.dumps(r) + "\n")) if steps_file else None)
-    estopped = threading.Event()
-    moving = threading.Event()  # set once the arm is enabled: from then on, stopping means holding
-
-    def stop(signum, frame):  # stop motion and hold; never de-power
-        loop.stop_requested.set()
-
-    def estop(signum=None, frame=None):
-        estopped.set()
-        loop.stop_requested.set()
-        arm.emergency_stop()
-
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, estop)
-    if args.estop_key:
-        def watch_stdin():
-            for line in sys.stdin:
-                if line.strip() == args.estop_key:
-                    estop()
-                    return
-        threading.Thread(target=watch_stdin, daemon=True).start()
-    try:
-        arm.connect()
-        deadline = time.monotonic() + args.enable_timeout_s
-        while not loop.feedback_fresh(arm.state(), time.monotonic()):
-            if time.monotonic() > deadline:
-                raise ArmError(f"no feedback from the arm on {args.can} within {args.enable_timeout_s:g} s")
-            time.sleep(0.02)
-        state = arm.state()
-        if state.error_code:
-            raise ArmError(f"the arm reports error status {state.error_code:#x}; clear it before starting")
-        if not args.dry_run:
-            arm.enable(args.enable_timeout_s)
-            moving.set()
-        if not args.no_home:
-            loop.move_to(np.array(HOME_POSE[0]), HOME_POSE[1])
-        print(f"running {instruction!r} at {args.hz:g} Hz for up to {args.max_steps} steps"
-              f"{' (dry run: no motion commands)' if args.dry_run else ''}; Ctrl-C holds and stops", flush=True)
-        report = loop.run()
-    except ArmError as exc:
-        print(f"cofact-client piper: {exc}", file=sys.stderr)
-        return 3
-    finally:
-        if moving.is_set() and not estopped.is_set():
-            try:
-                arm.hold()  # stopping = holding position, not cutting power
-            except ArmError:  # no feedback to hold at: the arm keeps its last target by itself
-                pass
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        if steps_file:
-            steps_file.close()
-        arm.close()
-        policy.close()
-    if estopped.is_set():
+    loop = piper_loop(arm, top, wrist, policy, loop_config(args, meta, instruction, cofact_overrides(args)),
+                      safety_filter(args),
+                      recorder=(lambda r: steps_file.write(json.dumps(r) + "\n")) if steps_file else None)
+    moving = False
+    with Stops(args, arm, loop) as stops:
+        try:
+            moving = start_arm(args, arm, loop)
+            print(f"running {instruction!r} at {args.hz:g} Hz for up to {args.max_steps} steps"
+                  f"{' (dry run: no motion commands)' if args.dry_run else ''}; Ctrl-C holds and stops", flush=True)
+            report = loop.run()
+        except ArmError as exc:
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return 3
+        finally:
+            hold_unless_estopped(arm, moving, stops.estopped.is_set())
+            if steps_file:
+                steps_file.close()
+            arm.close()
+            policy.close()
+    if stops.estopped.is_set():
         report.stopped_by = "emergency stop"
     summary = {**vars(report), "instruction": instruction, "dry_run": args.dry_run}
     print(json.dumps(summary, indent=2))

@@ -31,6 +31,8 @@ def observation(top: np.ndarray, wrist: np.ndarray, state: ArmState, cfg, prompt
 
 
 class PiperEnvironment(Environment):
+    action_dims = N_JOINTS  # joint targets per action (then the gripper)
+
     def __init__(self, arm: Arm, top: Camera, wrist: Camera, cfg, safety: SafetyFilter, report,
                  recorder: Callable[[dict], None] | None = None, clock: Callable[[], float] = None):
         """`cfg`: the control loop's LoopConfig; `report`: its LoopReport, counted here per tick."""

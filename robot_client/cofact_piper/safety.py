@@ -3,8 +3,8 @@
 - targets are clamped into the joint limits (with a margin) and the gripper range;
 - each step moves at most max_joint_speed * dt per joint and max_gripper_speed * dt for the gripper,
   measured from the previous command (or from the measured position after a hold or at start);
-- a target that is not finite is not followed: the command stays where the arm is;
-- end-effector targets (eef action space) are clamped into a workspace box.
+- a target that is not finite is not followed: the command stays where the arm is.
+Only joint-space actions reach the arm: a checkpoint with end-effector actions is refused before the loop starts.
 """
 
 from __future__ import annotations
@@ -23,8 +23,6 @@ class SafetyLimits:
     gripper_range: tuple[float, float] = GRIPPER_RANGE
     max_joint_speed: float = 0.5  # rad/s, conservative: about 30 deg/s
     max_gripper_speed: float = 0.05  # m/s
-    workspace_min: tuple[float, float, float] = (0.05, -0.40, 0.02)  # m, in the arm's base frame
-    workspace_max: tuple[float, float, float] = (0.60, 0.40, 0.55)
 
     @property
     def joint_low(self) -> np.ndarray:
@@ -73,10 +71,3 @@ class SafetyFilter:
         limited = limited or not np.allclose(joints, target) or not np.isclose(gripper, target_gripper)
         self._last = SafeCommand(joints, gripper, limited)
         return self._last
-
-    def workspace_clamp(self, position_m: np.ndarray) -> np.ndarray:
-        """An end-effector position target kept inside the workspace box (NaN -> the box centre)."""
-        lo, hi = np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
-        p = np.asarray(position_m, dtype=np.float64)
-        p = np.where(np.isfinite(p), p, (lo + hi) / 2)
-        return np.clip(p, lo, hi)

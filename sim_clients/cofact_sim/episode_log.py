@@ -39,6 +39,7 @@ class EpisodeLog:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.out_dir / EPISODES_FILE
+        self._repair_tail()
         if settings is not None:
             self._check_settings(json.loads(json.dumps(settings)))  # as they will read back from disk
 
@@ -79,11 +80,26 @@ class EpisodeLog:
         """Episodes already recorded (errors too, unless retry_errors: then they run again)."""
         return {episode_key(r) for r in self.latest() if not (retry_errors and r["status"] == "error")}
 
+    def _repair_tail(self) -> None:
+        """Cut a last line torn by a crash mid-write, so the next record starts on a line of its own (that
+        episode runs again)."""
+        if not self.path.exists():
+            return
+        with self.path.open("rb+") as f:
+            data = f.read()
+            if data and not data.endswith(b"\n"):
+                f.truncate(data.rfind(b"\n") + 1)
+
     def append(self, record: dict[str, Any]) -> None:
         with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
+            f.write(json.dumps(record) + "\n")  # one write: a crash leaves at most a torn last line
             f.flush()
             os.fsync(f.fileno())
+
+
+def error_count(records: list[dict[str, Any]]) -> int:
+    """Episodes that ended in an error (a failed policy call or environment), not evaluated."""
+    return sum(r["status"] == "error" for r in records)
 
 
 def all_errors(records: list[dict[str, Any]]) -> bool:
@@ -95,7 +111,7 @@ def summarize(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
     """Per condition (unperturbed, a perturbation or a LIBERO-Pro family) and task, as openpi counts
     LIBERO success: every episode is in the denominator, an error counts as a failure (and is listed
     apart too), and a condition's rate is its total successes over its total episodes."""
-    from cofact_sim.paired_stats import wilson
+    from cofact_client.paired_stats import wilson
 
     table: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
     for r in records:
@@ -119,13 +135,26 @@ def summarize(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
             "episodes": episodes,
             "errors": sum(r["errors"] for r in tasks.values()),
         }
+        if condition_caption(condition) != condition:
+            summary["conditions"][condition]["note"] = APPROXIMATION
     return summary
+
+
+APPROXIMATION = "the project's approximation, not LIBERO-Plus"
+
+
+def condition_caption(condition: str) -> str:
+    """A condition's name as outputs show it: --perturb's categories are labelled approximations, so that no
+    result is read as LIBERO-Plus's (whose conditions are plus:<dimension>)."""
+    from cofact_sim.perturbations import CATEGORIES
+
+    return f"{condition} ({APPROXIMATION})" if condition.split(":")[0] in CATEGORIES else condition
 
 
 def summary_table(summary: dict[str, Any]) -> str:
     lines = []
     for condition, c in summary["conditions"].items():
-        lines.append(f"condition: {condition}")
+        lines.append(f"condition: {condition_caption(condition)}")
         lines.append(f"  {'task':<4} {'success':>8} {'episodes':>8} {'errors':>6}  instruction")
         for tid, row in c["tasks"].items():
             lines.append(f"  {tid:<4} {100 * row['success_rate']:>7.1f}% {row['episodes']:>8} {row['errors']:>6}  "
@@ -182,8 +211,8 @@ def summary_figure(summary: dict[str, Any], title: str):
         rows = [c["tasks"].get(str(t)) for t in task_ids]
         lo, hi = c["success_ci95"]
         bars = ax.bar(xs, [100 * r["success_rate"] if r else 0.0 for r in rows], width,
-                      label=f"{cond}: {100 * c['success_rate']:.1f}% ({c['successes']}/{c['episodes']}, "
-                            f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%)")
+                      label=f"{condition_caption(cond)}: {100 * c['success_rate']:.1f}% "
+                            f"({c['successes']}/{c['episodes']}, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)")
         for bar, r in zip(bars, rows):
             if r:
                 ax.annotate(f"{r['successes']}/{r['episodes']}", (bar.get_x() + bar.get_width() / 2, bar.get_height()),

@@ -1,19 +1,29 @@
-"""A simulator's evaluation through the server, for any SimulatorEnvironment: check the server and the
-flags, open the resumable log, run the episodes left on threads (each its own connection) or as Ray
-tasks, and write the summary. Only this process writes the log."""
+"""A simulator's evaluation through the server, for any SimulatorEnvironment: check the flags and the
+server, open the resumable log and write run.json, run the episodes left on threads, spawned processes
+or Ray tasks (each worker its own connection), show progress within episodes, and write the summary.
+Only this process writes the log."""
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
+import multiprocessing as mp
+import queue
 import sys
 import threading
+import time
+import traceback
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
 from cofact_client.metadata import ServerMetadata
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
+
+Progress = Callable[[EpisodeSpec, int, int], None]  # (episode, steps taken, step limit)
 
 
 def add_evaluation_arguments(p: argparse.ArgumentParser, cls: type[SimulatorEnvironment]) -> None:
@@ -21,7 +31,7 @@ def add_evaluation_arguments(p: argparse.ArgumentParser, cls: type[SimulatorEnvi
 
     p.formatter_class = cli_args.DefaultsHelpFormatter
     cls.add_arguments(p)
-    cli_args.add_pool_arguments(p, "concurrent episodes, each its own connection")
+    cli_args.add_pool_arguments(p, cls.workers_help, cls.episodes_help, cls.seed_help)
     cli_args.add_connection_arguments(p)
     cli_args.add_intervention_arguments(p)
     cli_args.add_chunking_arguments(p)
@@ -45,69 +55,193 @@ def run_settings(args: argparse.Namespace, meta: ServerMetadata, cofact: dict[st
     return out
 
 
-def run_episode(cls: type[SimulatorEnvironment], setup: Any, spec: EpisodeSpec, args: argparse.Namespace,
-                meta: ServerMetadata, policy) -> dict[str, Any]:
-    """One episode on the client runtime; returns its log record."""
+# ------------------------------------------------------------------ one episode, one worker
+def run_episode(env: SimulatorEnvironment, spec: EpisodeSpec, args: argparse.Namespace, policy,
+                progress: Progress | None = None) -> dict[str, Any]:
+    """One episode on the client runtime; returns its log record: which episode, what was asked
+    (`requested`) and what the server applied (mode/gamma/beta from its replies), the outcome, and the
+    time spent waiting on the policy (`policy_s`)."""
     from cofact_client.cli_args import cofact_overrides
     from cofact_client.runtime import ChunkBroker, Runtime
     from cofact_sim.episodes import run_recorded
 
-    env = cls(setup, spec, meta, args.seed)
     cofact = cofact_overrides(args)
+    limit = env.max_steps
     broker = ChunkBroker(policy, args.replan_steps, cofact=cofact, request_kwargs=env.request_kwargs,
                          delay_steps=getattr(args, "simulated_delay_steps", 0), send_rtc=getattr(args, "rtc", False),
-                         rtc_horizon=getattr(args, "rtc_horizon", None))
-    record = {"suite": cls.name, "task_id": spec.task_id, "task": cls.title(setup), "episode": spec.episode,
-              "condition": spec.condition, "prompt": env.prompt, "seed": args.seed,
+                         rtc_horizon=getattr(args, "rtc_horizon", None),
+                         on_request=(lambda step: progress(spec, step, limit)) if progress else None)
+    record = {**type(env).describe(env.setup, spec), "task_id": spec.task_id, "episode": spec.episode,
+              "condition": spec.condition, "prompt": env.prompt, "seed": args.seed, "requested": dict(cofact),
               **{k: cofact.get(k) for k in ("mode", "gamma", "beta")}}
-    return run_recorded(Runtime(env, broker, env.max_steps), broker, record)
+    run_recorded(Runtime(env, broker, limit), broker, record)
+    record["policy_s"] = broker.infer_s
+    env.finish(record)
+    return record
 
 
-def _episode_as_ray_task(cls, setup, spec: EpisodeSpec, args, meta) -> dict[str, Any]:
-    from cofact_client.cli_args import connect_from_args
+class EpisodeWorker:
+    """One worker's episodes: its connection, opened at its first episode (and again after one that could not
+    connect), and what the simulator keeps across episodes. An episode that cannot run, for want of a
+    server or of a scene, becomes an error record; the worker goes on to the next."""
 
-    policy = connect_from_args(args)
-    try:
-        return run_episode(cls, setup, spec, args, meta, policy)
-    finally:
-        policy.close()
+    def __init__(self, cls: type[SimulatorEnvironment], setup: Any, args: argparse.Namespace, meta: ServerMetadata,
+                 progress: Progress | None = None):
+        self.cls, self.setup, self.args, self.meta, self.progress = cls, setup, args, meta, progress
+        self.state = cls.open_worker(setup, args)
+        self.policy = None
+
+    def run(self, spec: EpisodeSpec) -> dict[str, Any]:
+        from cofact_client import PolicyError
+        from cofact_client.cli_args import connect_from_args
+        from cofact_sim.episodes import error_record, error_text
+
+        try:
+            if self.policy is None:
+                self.policy = connect_from_args(self.args)
+            env = self.cls.create(self.setup, spec, self.meta, self.args, self.state)
+            return run_episode(env, spec, self.args, self.policy, self.progress)
+        except PolicyError as exc:  # the server went away after the start-up check
+            error = error_text(exc)
+        except Exception:  # noqa: BLE001  (a simulator failure: report it, keep the worker)
+            error = traceback.format_exc(limit=3)
+        return error_record(spec.condition, spec.task_id, spec.episode, error, **self.cls.describe(self.setup, spec))
+
+    def close(self) -> None:
+        self.cls.close_worker(self.state)
+        if self.policy is not None:
+            self.policy.close()
 
 
-def _run_on_threads(cls, setup, jobs: list[EpisodeSpec], args, meta, on_record: Callable[[dict], None]) -> None:
-    from cofact_client.cli_args import connect_from_args
+def _failed(cls, setup, spec: EpisodeSpec, error: str) -> dict[str, Any]:
+    from cofact_sim.episodes import error_record
 
-    local, lock = threading.local(), threading.Lock()
+    return error_record(spec.condition, spec.task_id, spec.episode, error, **cls.describe(setup, spec))
+
+
+# ------------------------------------------------------------------ the pools
+def _run_on_threads(cls, setup, jobs, args, meta, on_record, progress) -> None:
+    local, lock, workers = threading.local(), threading.Lock(), []
 
     def one(spec: EpisodeSpec) -> None:
-        if not hasattr(local, "policy"):
-            local.policy = connect_from_args(args)
-        record = run_episode(cls, setup, spec, args, meta, local.policy)
+        if not hasattr(local, "worker"):
+            local.worker = EpisodeWorker(cls, setup, args, meta, progress)
+            with lock:
+                workers.append(local.worker)
+        record = local.worker.run(spec)
         with lock:
             on_record(record)
 
-    with ThreadPoolExecutor(max(1, args.workers)) as pool:
-        list(pool.map(one, jobs))
+    try:
+        with ThreadPoolExecutor(max(1, args.workers)) as pool:
+            list(pool.map(one, jobs))
+    finally:
+        for worker in workers:
+            worker.close()
 
 
-def _run_on_ray(cls, setup, jobs: list[EpisodeSpec], args, meta, on_record: Callable[[dict], None]) -> None:
-    from cofact_sim.episodes import error_record
+_process_worker: EpisodeWorker | None = None
+
+
+def _init_process(cls, setup, args, meta, steps_queue) -> None:
+    global _process_worker
+
+    def report(spec: EpisodeSpec, steps: int, limit: int) -> None:
+        steps_queue.put((spec, steps, limit))
+
+    _process_worker = EpisodeWorker(cls, setup, args, meta, report)
+
+
+def _run_in_process(spec: EpisodeSpec) -> dict[str, Any]:
+    return _process_worker.run(spec)
+
+
+def _run_on_processes(cls, setup, jobs, args, meta, on_record, progress) -> None:
+    context = mp.get_context("spawn")  # spawn: MuJoCo's GL contexts do not survive fork
+    steps_queue = context.Queue()
+    with ProcessPoolExecutor(args.workers, mp_context=context, initializer=_init_process,
+                             initargs=(cls, setup, args, meta, steps_queue)) as pool:
+        # jobs come sorted by task, so consecutive jobs on a worker mostly reuse what it keeps
+        pending = {pool.submit(_run_in_process, spec): spec for spec in jobs}
+        try:
+            while pending:
+                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                _drain(steps_queue, progress)
+                for fut in finished:
+                    spec = pending.pop(fut)
+                    try:
+                        record = fut.result()
+                    except BrokenProcessPool as exc:  # a worker process died (the simulator crashed)
+                        record = _failed(cls, setup, spec, f"BrokenProcessPool: {exc}")
+                    on_record(record)
+        except KeyboardInterrupt:
+            for fut in pending:
+                fut.cancel()
+            raise
+
+
+def _drain(steps_queue, progress: Progress | None) -> None:
+    """Hand the workers' step reports on (the latest ones matter; none may be waiting)."""
+    while True:
+        try:
+            update = steps_queue.get_nowait()
+        except queue.Empty:
+            return
+        if progress:
+            progress(*update)
+
+
+def _episode_as_ray_task(cls, setup, spec: EpisodeSpec, args, meta) -> dict[str, Any]:
+    """One Ray task: its own environment and its own connection to the server."""
+    worker = EpisodeWorker(cls, setup, args, meta)
+    try:
+        return worker.run(spec)
+    finally:
+        worker.close()
+
+
+def _run_on_ray(cls, setup, jobs, args, meta, on_record, progress) -> None:
     from cofact_sim.ray_tasks import run_on_ray
 
-    def failed(job_args: tuple, error: str) -> dict[str, Any]:
-        spec = job_args[2]
-        return error_record(spec.condition, spec.task_id, spec.episode, error, suite=cls.name, task=cls.title(setup))
-
     run_on_ray(_episode_as_ray_task, [(cls, setup, spec, args, meta) for spec in jobs],
-               args.workers if args.workers > 1 else None, on_record, failed, args.ray_address)
+               args.workers if args.workers > 1 else None, on_record,
+               lambda job_args, error: _failed(cls, setup, job_args[2], error), args.ray_address)
 
 
+def run_jobs(cls: type[SimulatorEnvironment], setup: Any, jobs: list[EpisodeSpec], args: argparse.Namespace,
+             meta: ServerMetadata, on_record: Callable[[dict], None], progress: Progress | None = None) -> None:
+    """Run the episodes: as Ray tasks with --ray; else on --workers threads, or spawned processes for a
+    simulator whose `pool` says so (one worker: this process). on_record is called here, in completion
+    order; progress(spec, steps, limit) as episodes advance."""
+    if args.ray:
+        runner = _run_on_ray
+    elif cls.pool == "processes" and args.workers > 1:
+        runner = _run_on_processes
+    else:
+        runner = _run_on_threads
+    runner(cls, setup, jobs, args, meta, on_record, progress)
+
+
+# ------------------------------------------------------------------ the command
 def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
     from tqdm import tqdm
 
     from cofact_client import cli_args
-    from cofact_sim.episode_log import EpisodeLog, SettingsMismatch, all_errors, summary_table, write_summary
+    from cofact_sim.episode_log import (
+        EpisodeLog,
+        SettingsMismatch,
+        all_errors,
+        error_count,
+        summary_table,
+        write_summary,
+    )
 
     prog = f"cofact-client {cls.name}"
+    try:
+        cls.check(args)  # the flags that need no server: judged before it is reached
+    except ValueError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
     probe = cli_args.connect_or_report(args, prog)
     if probe is None:
         return 2
@@ -121,35 +255,72 @@ def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
     try:
         if problem := cli_args.chunking_problem(args, meta):
             raise ValueError(problem)
+        cli_args.resolve_rtc_horizon(args, meta, cofact)
         setup = cls.prepare(args, meta)
         log = EpisodeLog(Path(args.out), run_settings(args, meta, cofact, cls.settings(setup)))
         specs = cls.episodes(args, setup)
     except (ValueError, SettingsMismatch) as exc:  # a flag that does not fit, or another run's --out
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    (Path(args.out) / "run.json").write_text(json.dumps({**cli_args.recordable_run(args, sys.argv[1:]),
+                                                         "server": meta.to_wire()}, indent=2, default=str))
     done = log.done(retry_errors=args.retry_errors)
     jobs = [s for s in specs if (s.condition, s.task_id, s.episode) not in done]
+    wanted = [(s.condition, s.task_id, s.episode) for s in specs]
     conditions = list(dict.fromkeys(s.condition for s in specs))
+    where = "Ray" if args.ray else f"{args.workers} connection(s)"
     print(f"{cls.name}: {len(specs)} episodes ({', '.join(conditions)}), {len(specs) - len(jobs)} already in "
-          f"{log.path}, {len(jobs)} to run on {args.workers} connection(s)", flush=True)
-    bar = tqdm(total=len(jobs), unit="ep", dynamic_ncols=True)
+          f"{log.path}, {len(jobs)} to run on {where}", flush=True)
+    finished = len(specs) - len(jobs)
+    successes = sum(1 for r in log.latest(wanted) if r["status"] == "success")
+    bar = tqdm(total=len(specs), initial=finished, unit="ep", dynamic_ncols=True)
+    shown = [0.0]
+
+    def progress(spec: EpisodeSpec, steps: int, limit: int) -> None:
+        if time.monotonic() - shown[0] >= 0.1:  # many workers report: redraw ten times a second at most
+            shown[0] = time.monotonic()
+            bar.set_postfix_str(f"{spec.condition} task {spec.task_id} ep {spec.episode}: step {steps}/{limit}")
 
     def on_record(record: dict[str, Any]) -> None:
+        nonlocal finished, successes
         log.append(record)
+        finished += 1
+        successes += record["status"] == "success"
         bar.update(1)
+        bar.set_postfix_str(f"success {successes / finished:.0%}, last {record['status']}")
 
+    t0 = time.perf_counter()
     try:
-        (_run_on_ray if args.ray else _run_on_threads)(cls, setup, jobs, args, meta, on_record)
+        run_jobs(cls, setup, jobs, args, meta, on_record, progress)
     except KeyboardInterrupt:
-        print(f"\ninterrupted; rerun the same command to resume from {log.path}", file=sys.stderr)
+        print(f"\ninterrupted: {finished} of {len(specs)} episodes are in {log.path}; rerun the same command to "
+              "resume", file=sys.stderr)
         return 130
     finally:
         bar.close()
-    records = log.latest({(s.condition, s.task_id, s.episode) for s in specs})  # after --retry-errors: the last
+    records = log.latest(wanted)  # after --retry-errors: the last
     summary = write_summary(Path(args.out), records, cls.title(setup), meta.checkpoint)
     print(summary_table(summary))
+    if (extra := cls.report(setup, Path(args.out), records, summary)) is not None:
+        (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        print(extra)
+    print(f"wrote {log.path}, {Path(args.out) / 'summary.json'} and {Path(args.out) / 'run.json'} "
+          f"({time.perf_counter() - t0:.0f} s)")
     if all_errors(records):
         print(f"{prog}: every episode failed to run (first: {records[0].get('error')}); rerun with --retry-errors "
               "once the cause is fixed", file=sys.stderr)
         return 1
+    if errors := error_count(records):
+        first = next(r.get("error") for r in records if r["status"] == "error")
+        print(f"{prog}: {errors} of {len(records)} episodes ended in an error (first: {first}); the summary leaves "
+              "them out; rerun with --retry-errors once the cause is fixed", file=sys.stderr)
+        return 1
     return 0
+
+
+def add_subcommand(subparsers, cls: type[SimulatorEnvironment]) -> argparse.ArgumentParser:
+    """`cofact-client <cls.name>`: the simulator's flags and the driver's, run by this driver."""
+    p = subparsers.add_parser(cls.name, help=cls.help, description=cls.help)
+    add_evaluation_arguments(p, cls)
+    p.set_defaults(run=functools.partial(run, cls=cls))
+    return p

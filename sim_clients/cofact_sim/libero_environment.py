@@ -1,19 +1,70 @@
-"""One LIBERO episode as a runtime Environment, with openpi's conventions (libero_env.py): reset sets
-the benchmark's initial state, applies the scene perturbation and lets objects settle for the wait
-steps; each observation is the two cameras (perturbed) and the 8-dim state under the server's wire
-keys; the episode is done, and a success, when the task's goal holds."""
+"""LIBERO (and LIBERO-Pro's variants, and the project's --perturb approximations) as a simulator on the one
+evaluation driver (cofact_sim.evaluation). One episode is a runtime Environment with openpi's conventions
+(libero_env.py): reset sets the benchmark's initial state, applies the scene perturbation and lets objects
+settle for the wait steps; each observation is the two cameras (perturbed) and the 8-dim state under the
+server's wire keys; the episode is done, and a success, when the task's goal holds. Episodes run in
+spawned processes (MuJoCo's GL contexts), each keeping the scene of the task it last ran."""
 
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cofact_client.runtime import Environment
-from cofact_sim import libero_env as le
+from cofact_client.metadata import ServerMetadata
+from cofact_sim import evaluation
+from cofact_sim import libero_conventions as le
 from cofact_sim.perturbations import PerturbationSpec, apply_to_image, apply_to_prompt, apply_to_scene, episode_rng
+from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
+
+UNPERTURBED = "none"
+PRO_CONDITION_PREFIX = "pro:"
+PLUS_CONDITION_PREFIX = "plus:"
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One row of the summary: the original suite, a LIBERO-Pro family, a LIBERO-Plus dimension (its tasks by
+    name, one episode each), or a --perturb approximation."""
+    pro: str | None = None
+    perturbation: PerturbationSpec | None = None
+    plus: str | None = None
+    plus_tasks: tuple[str, ...] = ()
+
+    @property
+    def source(self) -> str | None:
+        """Where its tasks come from: None (the suite), a LIBERO-Pro family, or "plus:<dimension>"."""
+        return f"{PLUS_CONDITION_PREFIX}{self.plus}" if self.plus else self.pro
+
+    @property
+    def label(self) -> str:
+        if self.plus is not None:
+            return f"{PLUS_CONDITION_PREFIX}{self.plus}"
+        if self.pro is not None:
+            return f"{PRO_CONDITION_PREFIX}{self.pro}"
+        return UNPERTURBED if self.perturbation is None else self.perturbation.label
+
+
+@dataclass(frozen=True)
+class LiberoSetup:
+    """What every episode of a run shares (picklable: it travels to the worker processes and Ray tasks)."""
+    suite: str
+    conditions: tuple[Condition, ...]
+    task_ids: tuple[int, ...]
+    instructions: dict[tuple[str | None, int], str]  # (condition's source, task id) -> the task's instruction
+    step_limit: int
+    image_keys: tuple[str, ...]  # the agent view's wire key, then the wrist camera's (if the server takes one)
+    state_key: str
+    prompt_key: str
+    video_dir: str | None = None
+
+    def condition(self, label: str) -> Condition:
+        return next(c for c in self.conditions if c.label == label)
 
 
 class _Timed:
@@ -30,28 +81,176 @@ class _Timed:
             self.seconds += time.perf_counter() - t0
 
 
-class LiberoEnvironment(Environment):
+class SceneKeeper:
+    """A worker's LIBERO state: the suites it has loaded and the scene of the task it last ran (episodes
+    come sorted by task, so consecutive ones mostly reuse it)."""
+
+    def __init__(self, suite: str, seed: int):
+        le.seed_globally(seed)  # once per process before any environment, as openpi's main.py does
+        self.suite, self.seed = suite, seed
+        self._suites: dict[str | None, list[le.LiberoTask]] = {}
+        self._env, self._env_task = None, None
+
+    def task(self, condition: Condition, task_id: int):
+        if condition.plus is not None:
+            from cofact_sim import libero_plus
+
+            return libero_plus.load_task(self.suite, condition.plus_tasks[task_id])
+        if condition.pro not in self._suites:
+            self._suites[condition.pro] = le.load_suite(self.suite, condition.pro)
+        return self._suites[condition.pro][task_id]
+
+    def env_for(self, task):
+        if self._env_task != (task.pro, task.task_id):
+            self.close()
+            if isinstance(task, le.LiberoTask):
+                env = le.make_env(task, self.seed)
+            else:
+                from cofact_sim import libero_plus
+
+                env = libero_plus.make_env(task, self.seed, le.RENDER_SIZE)
+            self._env, self._env_task = env, (task.pro, task.task_id)
+        return self._env
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env, self._env_task = None, None
+
+
+class LiberoEnvironment(SimulatorEnvironment):
+    name = "libero"
+    help = "evaluate on LIBERO (robosuite, headless)"
+    default_out = "out/libero"
+    pool = "processes"
+    workers_help = "parallel environment processes, each its own connection"
+    episodes_help = "episodes per task (the benchmark has 50 initial states)"
+    seed_help = "environment, global NumPy and perturbation seed (openpi: 7)"
     smoothness_dims = 7  # the end-effector delta (6) and the gripper: LIBERO's action, velocity-like
     jerk_order = 2
 
-    def __init__(self, env, task: le.LiberoTask, episode: int, spec: PerturbationSpec | None, seed: int,
-                 image_keys: tuple[str, ...], state_key: str, prompt_key: str, keep_frames: bool = False):
-        """`image_keys`: the agent view's wire key, then the wrist camera's (if the server takes one)."""
-        self.env, self.task, self.episode, self.spec = env, task, episode, spec
-        self.image_keys, self.state_key, self.prompt_key = image_keys, state_key, prompt_key
+    # ---------------------------------------------------------------- the run
+    @classmethod
+    def add_arguments(cls, p: argparse.ArgumentParser) -> None:
+        from cofact_sim.libero_cli import add_libero_arguments
+
+        add_libero_arguments(p)
+
+    @classmethod
+    def check(cls, args: argparse.Namespace) -> None:
+        from cofact_sim.libero_cli import plan_conditions
+        from cofact_sim.libero_setup import RenderBackendError, check_render_backend
+
+        try:
+            check_render_backend()
+        except RenderBackendError as exc:
+            raise ValueError(str(exc)) from None
+        plan_conditions(args)
+
+    @classmethod
+    def prepare(cls, args: argparse.Namespace, meta: ServerMetadata) -> LiberoSetup:
+        from cofact_sim.libero_cli import plan_conditions, wire_keys
+
+        keys = wire_keys(meta)
+        plan = plan_conditions(args)
+        conditions = tuple(Condition(pro=f) for f in plan.families) + tuple(
+            Condition(perturbation=s) for s in plan.specs) + tuple(
+            Condition(plus=d, plus_tasks=tuple(names)) for d, names in plan.plus.items()) or (Condition(),)
+        instructions = {(pro, t.task_id): t.instruction for pro, tasks in plan.tasks.items() for t in tasks}
+        if plan.plus:
+            from cofact_sim import libero_plus
+
+            instructions |= {(f"{PLUS_CONDITION_PREFIX}{d}", i): libero_plus.instruction(plan.suite, name)
+                             for d, names in plan.plus.items() for i, name in enumerate(names)}
+        return LiberoSetup(plan.suite, conditions, tuple(plan.task_ids), instructions,
+                           args.max_steps if args.max_steps is not None else le.MAX_STEPS[plan.suite],
+                           keys["image_keys"], keys["state_key"], keys["prompt_key"], args.video_dir)
+
+    @classmethod
+    def settings(cls, setup: LiberoSetup) -> dict[str, Any]:
+        out = {"suite": setup.suite, "max_steps": setup.step_limit}
+        plus = {c.plus: list(c.plus_tasks) for c in setup.conditions if c.plus}
+        if plus:  # the sampled tasks by name: a resume with another sample or seed is refused
+            out["plus"] = plus
+        return out
+
+    @classmethod
+    def episodes(cls, args: argparse.Namespace, setup: LiberoSetup) -> list[EpisodeSpec]:
+        """Each task's episodes; a LIBERO-Plus task runs once, as the benchmark's protocol does."""
+        return [EpisodeSpec(c.label, t, e) for c in setup.conditions
+                for t in (range(len(c.plus_tasks)) if c.plus else setup.task_ids)
+                for e in range(1 if c.plus else args.episodes)]
+
+    @classmethod
+    def title(cls, setup: LiberoSetup) -> str:
+        return f"LIBERO-{setup.suite}"
+
+    @classmethod
+    def report(cls, setup: LiberoSetup, out: Path, records: list[dict[str, Any]],
+               summary: dict[str, Any]) -> str | None:
+        """LIBERO-Plus runs: the table in the paper's table 2 shape (summary.json's "table2", table2.png)."""
+        if not any(c.plus for c in setup.conditions):
+            return None
+        from cofact_sim import libero_plus_report
+
+        t = libero_plus_report.table([r for r in records if r.get("plus")])
+        summary["table2"] = t
+        return libero_plus_report.write(t, out)
+
+    @classmethod
+    def describe(cls, setup: LiberoSetup, spec: EpisodeSpec) -> dict[str, Any]:
+        condition = setup.condition(spec.condition)
+        p = condition.perturbation
+        out = {"suite": setup.suite, "pro": condition.pro,
+               "task": setup.instructions[(condition.source, spec.task_id)],
+               "perturbation": p.category if p else None, "severity": p.severity if p else None}
+        if condition.plus:
+            out |= {"plus": condition.plus, "plus_task": condition.plus_tasks[spec.task_id]}
+        return out
+
+    @classmethod
+    def open_worker(cls, setup: LiberoSetup, args: argparse.Namespace) -> SceneKeeper:
+        return SceneKeeper(setup.suite, args.seed)
+
+    @classmethod
+    def close_worker(cls, state: SceneKeeper) -> None:
+        state.close()
+
+    @classmethod
+    def create(cls, setup: LiberoSetup, spec: EpisodeSpec, meta: ServerMetadata, args: argparse.Namespace,
+               state: SceneKeeper) -> LiberoEnvironment:
+        condition = setup.condition(spec.condition)
+        task = state.task(condition, spec.task_id)
+        return cls(setup, spec, meta, args.seed, state.env_for(task), task, condition.perturbation)
+
+    # ---------------------------------------------------------------- one episode
+    def __init__(self, setup: LiberoSetup, spec: EpisodeSpec, meta: ServerMetadata, seed: int, env, task,
+                 perturbation: PerturbationSpec | None):
+        """`task`: a LiberoTask, or a libero_plus.PlusTask (whose scene perturbs itself)."""
+        super().__init__(setup, spec, meta, seed)
+        self.env, self.task, self.episode, self.perturbation = env, task, spec.episode, perturbation
         # one generator per episode, drawn in a fixed order: the prompt, the scene, then the images step by step
-        self.rng = episode_rng(seed, task.task_id, episode, spec) if spec else None
-        self.prompt = apply_to_prompt(task.instruction, spec, self.rng) if spec else task.instruction
-        self.frames: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep_frames else None
+        self.rng = episode_rng(seed, task.task_id, spec.episode, perturbation) if perturbation else None
+        self._prompt = (apply_to_prompt(task.instruction, perturbation, self.rng) if perturbation
+                        else task.instruction)
+        self.frames: list[tuple[np.ndarray, np.ndarray]] | None = [] if setup.video_dir else None
         self.render: _Timed | None = None
         self._obs: dict | None = None
         self._done = False
 
+    @property
+    def max_steps(self) -> int:
+        return self.setup.step_limit
+
+    @property
+    def prompt(self) -> str:
+        return self._prompt
+
     def reset(self) -> None:
         self.env.reset()
         self._obs = self.env.set_init_state(self.task.init_states[self.episode % len(self.task.init_states)])
-        if self.spec:
-            apply_to_scene(self.env, self.spec, self.rng)
+        if self.perturbation:
+            apply_to_scene(self.env, self.perturbation, self.rng)
         self.render = _Timed(self.env.env.sim.render)
         self.env.env.sim.render = self.render
         for _ in range(le.NUM_WAIT_STEPS):  # let objects settle, as openpi does
@@ -59,13 +258,14 @@ class LiberoEnvironment(Environment):
 
     def observation(self) -> dict[str, Any]:
         agent, wrist = le.camera_images(self._obs)
-        if self.spec:
-            agent, wrist = apply_to_image(agent, self.spec, self.rng), apply_to_image(wrist, self.spec, self.rng)
+        if self.perturbation:
+            agent = apply_to_image(agent, self.perturbation, self.rng)
+            wrist = apply_to_image(wrist, self.perturbation, self.rng)
         if self.frames is not None:
             self.frames.append((agent, wrist))
-        obs = dict(zip(self.image_keys, (agent, wrist)))
-        obs[self.state_key] = le.robot_state(self._obs)
-        obs[self.prompt_key] = str(self.prompt)
+        obs = dict(zip(self.setup.image_keys, (agent, wrist)))
+        obs[self.setup.state_key] = le.robot_state(self._obs)
+        obs[self.setup.prompt_key] = str(self._prompt)
         return obs
 
     def apply_action(self, action: np.ndarray | None) -> None:
@@ -78,4 +278,35 @@ class LiberoEnvironment(Environment):
         return bool(self._done)
 
     def record(self) -> dict[str, Any]:
-        return {"render_s": self.render.seconds if self.render else 0.0}
+        out = {"render_s": self.render.seconds if self.render else 0.0}
+        if not isinstance(self.task, le.LiberoTask):  # LIBERO-Plus: the robot says the robot dimension's pose
+            out["robot"] = self.env.env.robots[0].name
+        return out
+
+    def finish(self, record: dict[str, Any]) -> None:
+        if not (self.setup.video_dir and self.frames):
+            return
+        from cofact_sim.video import annotate, write_mp4
+
+        spec = self.spec
+        name = (f"{self.setup.suite}_task{spec.task_id:02d}_ep{spec.episode:03d}_"
+                f"{spec.condition.replace(':', '-')}.mp4")
+        outcome = f"{record['status']} after {record['steps']} steps" + (f" ({record['error']})" if record["error"]
+                                                                          else "")
+        write_mp4(Path(self.setup.video_dir) / name, annotate(self.frames, self._prompt, outcome))
+        record["video"] = str(Path(self.setup.video_dir) / name)
+        first = Path(self.setup.video_dir) / name.replace(".mp4", "_first.png")  # the first agent view sent
+        from PIL import Image
+
+        Image.fromarray(self.frames[0][0]).save(first, optimize=True)
+        record["first_image"] = str(first)
+
+
+def add_subcommand(subparsers) -> argparse.ArgumentParser:
+    """The entry point: `cofact-client libero`."""
+    return evaluation.add_subcommand(subparsers, LiberoEnvironment)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Every flag of `cofact-client libero` (LIBERO's own and the evaluation's)."""
+    evaluation.add_evaluation_arguments(p, LiberoEnvironment)

@@ -14,7 +14,7 @@ from pathlib import Path
 def first_agent_view(task, seed: int):
     """Reset to the task's first initial state, let objects settle (openpi's wait steps), return the
     rotated, padded 224x224 agent view."""
-    from cofact_sim import libero_env as le
+    from cofact_sim import libero_conventions as le
 
     env = le.make_env(task, seed)
     try:
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from PIL import Image
 
-    from cofact_sim import libero_env as le
+    from cofact_sim import libero_conventions as le
 
     try:
         suite, _ = le.resolve_suite(args.suite)

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from cofact_client.metadata import ServerMetadata
+from cofact_sim import evaluation
 from cofact_sim import reach_world as rw
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
 
@@ -118,3 +119,8 @@ class ReachEnvironment(SimulatorEnvironment):
                 "final_distance": float(np.linalg.norm(scene.gripper - scene.target_object.position)),
                 "ended_on_dominant": bool(np.linalg.norm(scene.gripper - scene.objects[scene.dominant].position)
                                           <= world.success_radius)}
+
+
+def add_subcommand(subparsers) -> argparse.ArgumentParser:
+    """The `cofact-client reach` entry point."""
+    return evaluation.add_subcommand(subparsers, ReachEnvironment)

@@ -1,15 +1,15 @@
 """What a simulator client is: an Environment class that also says, as class methods, which flags it
-takes and which episodes an evaluation runs. With that, `SimulatorEnvironment.add_subcommand` is its
-whole `cofact-client` subcommand (connection, parameters, resumable log, workers or Ray, summary):
+takes and which episodes an evaluation runs. With that, `cofact_sim.evaluation.add_subcommand(subparsers,
+TheEnvironment)` is its whole `cofact-client` subcommand (connection, parameters, resumable log, run.json,
+threads, processes or Ray, progress, summary), named by one entry point:
 
     [project.entry-points."cofact_client.subcommands"]
-    reach = "cofact_sim.reach_env:ReachEnvironment.add_subcommand"
+    reach = "cofact_sim.reach_env:add_subcommand"
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -30,6 +30,12 @@ class SimulatorEnvironment(Environment):
     default_out: ClassVar[str] = "out/sim"
     smoothness_dims: ClassVar[int | None] = None  # the leading action dims the seams and jerk are measured on
     jerk_order: ClassVar[int] = 2  # actions are velocities: jerk is their second difference
+    # "threads" share one process; "processes" (spawned) for simulators whose rendering cannot share one
+    # (MuJoCo's GL contexts); --ray runs either as Ray tasks
+    pool: ClassVar[str] = "threads"
+    workers_help: ClassVar[str] = "concurrent episodes, each its own connection"
+    episodes_help: ClassVar[str] = "episodes per condition"
+    seed_help: ClassVar[str] = "scene and request seed"
 
     def __init__(self, setup: Any, spec: EpisodeSpec, meta: ServerMetadata, seed: int):
         """One episode's environment. `setup` is what prepare() made, shared by every episode (picklable)."""
@@ -39,6 +45,10 @@ class SimulatorEnvironment(Environment):
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:
         """Flags of this simulator beyond the shared ones (connection, parameters, chunking, output, pool)."""
+
+    @classmethod
+    def check(cls, args: argparse.Namespace) -> None:
+        """Flags judged before the server is reached; a ValueError names the one that does not fit (exit 2)."""
 
     @classmethod
     def prepare(cls, args: argparse.Namespace, meta: ServerMetadata) -> Any:
@@ -60,14 +70,31 @@ class SimulatorEnvironment(Environment):
         return cls.name
 
     @classmethod
-    def add_subcommand(cls, subparsers) -> argparse.ArgumentParser:
-        """The entry point: adds `cofact-client <name>` for this environment."""
-        from cofact_sim.evaluation import add_evaluation_arguments, run
+    def report(cls, setup: Any, out: Any, records: list[dict[str, Any]], summary: dict[str, Any]) -> str | None:
+        """A simulator's own view of the results after the summary (added to `summary`, written to `out`);
+        returns the text to print, or None."""
+        return None
 
-        p = subparsers.add_parser(cls.name, help=cls.help, description=cls.help)
-        add_evaluation_arguments(p, cls)
-        p.set_defaults(run=functools.partial(run, cls=cls))
-        return p
+    @classmethod
+    def describe(cls, setup: Any, spec: EpisodeSpec) -> dict[str, Any]:
+        """The fields that say which episode a record is, error records included (the suite, the task)."""
+        return {"suite": cls.name, "task": cls.title(setup)}
+
+    @classmethod
+    def open_worker(cls, setup: Any, args: argparse.Namespace) -> Any:
+        """What one worker (a thread, a process, a Ray task) keeps across its episodes, such as a scene to
+        reuse; made in that worker before its first episode."""
+        return None
+
+    @classmethod
+    def close_worker(cls, state: Any) -> None:
+        """Release what open_worker made."""
+
+    @classmethod
+    def create(cls, setup: Any, spec: EpisodeSpec, meta: ServerMetadata, args: argparse.Namespace,
+               state: Any) -> SimulatorEnvironment:
+        """One episode's environment, in the worker that runs it (`state`: what open_worker made there)."""
+        return cls(setup, spec, meta, args.seed)
 
     # ---------------------------------------------------------------- one episode
     @property
@@ -82,3 +109,6 @@ class SimulatorEnvironment(Environment):
     def request_kwargs(self, step: int) -> dict[str, Any]:
         """More for the request made at `step` (a noise seed, so episodes pair across interventions)."""
         return {}
+
+    def finish(self, record: dict[str, Any]) -> None:
+        """After the episode, with its record complete (a video written, its path added)."""

@@ -62,7 +62,10 @@ class PolicyServicer:
 
     def StreamInfer(self, request_iterator, context):
         """A long-lived session: one response per request, in order. A refused request is answered
-        with InferResponse.error and the stream stays open; only a missing api key ends it.
+        with InferResponse.error and the stream stays open (a message that does not parse included).
+        Two things end it: a missing api key, and a message over the server's limit (metadata's
+        max_message_bytes), which gRPC refuses on its declared length (RESOURCE_EXHAUSTED) before any
+        handler sees it; GrpcPolicy.stream refuses such a request itself, in its place, without sending it.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

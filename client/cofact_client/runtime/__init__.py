@@ -7,7 +7,8 @@ and the jerk of what ran. Imports no simulator and no torch."""
 
 from cofact_client.runtime.broker import Chunk, ChunkBroker, ChunkExhaustedError, RtcInputs
 from cofact_client.runtime.environment import Environment
-from cofact_client.runtime.loop import Agent, EpisodeResult, FixedRate, Runtime
+from cofact_client.runtime.episode import EpisodeResult
+from cofact_client.runtime.loop import Agent, FixedRate, Runtime
 from cofact_client.runtime.realtime import RealTimeChunkBroker
 from cofact_client.runtime.smoothness import SmoothnessMeter, smoothness
 from cofact_client.runtime.subscriber import Subscriber

@@ -7,12 +7,12 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
 from cofact_client.runtime.environment import Environment
+from cofact_client.runtime.episode import EpisodeResult
 from cofact_client.runtime.subscriber import Subscriber
 
 
@@ -23,14 +23,6 @@ class Agent(Protocol):
         """{"actions": one action [D], or None when none is ready (hold)}."""
 
     def reset(self) -> None: ...
-
-
-@dataclass
-class EpisodeResult:
-    steps: int  # loop steps taken (a robot's held or unobservable steps count too)
-    done: bool  # the environment ended the episode
-    success: bool
-    stopped: bool  # a stop was requested
 
 
 class FixedRate:

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from cofact_client.runtime.loop import EpisodeResult
+from cofact_client.runtime.episode import EpisodeResult
 
 
 class Subscriber:

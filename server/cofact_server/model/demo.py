@@ -9,26 +9,14 @@ import json
 import numpy as np
 import torch
 
-from cofact_server.model.checkpoint import default_device, load_policy
-from cofact_server.model.cofact_pi05 import CofactPI05
+from cofact_client.vocabulary import PRESETS
+from cofact_server.model.checkpoints.loading import default_device, load_policy
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.engine.synthetic import synthetic_observation
 from cofact_server.model.params import CofactParams
 
-DEMO_MODES = {
-    "none (plain pi0.5)": CofactParams(mode="none", gamma=0.0, beta=0.0),
-    "ccr": CofactParams(mode="none", gamma=0.0, beta=0.15),
-    "opg": CofactParams(mode="opg", gamma=2.0, beta=0.0),
-    "opg+ccr (CofactVLA)": CofactParams(mode="opg", gamma=2.0, beta=0.15),
-    "cfg": CofactParams(mode="cfg", gamma=2.0, beta=0.0),
-}
-
-
-def synthetic_observation(engine: CofactPI05, task: str, seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    obs = {key: rng.integers(0, 256, (*engine.config.image_features[key].shape[1:], 3), dtype=np.uint8)
-           for key in engine.image_keys}
-    obs["observation.state"] = rng.uniform(-1, 1, engine.state_dim).astype(np.float32)
-    obs["task"] = task
-    return obs
+DEMO_MODES = {label: CofactParams(**PRESETS[name]) for label, name in (
+    ("none (plain pi0.5)", "none"), ("ccr", "ccr"), ("opg", "opg"), ("opg+ccr (CofactVLA)", "opg+ccr"), ("cfg", "cfg"))}
 
 
 def main(argv: list[str] | None = None) -> None:

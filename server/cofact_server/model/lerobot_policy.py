@@ -20,7 +20,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -28,10 +28,11 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05 import modeling_pi05, processor_pi05
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
-from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
+from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry, TokenizerProcessorStep
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.model.counterfactual import (
+from cofact_client.vocabulary import DEFAULT_BETA, DEFAULT_GAMMA
+from cofact_server.model.engine.counterfactual import (
     CCRRequest,
     CCRSettings,
     backbone_depth,
@@ -41,12 +42,17 @@ from cofact_server.model.counterfactual import (
     prefix_with_counterfactual,
     select_rows,
 )
-from cofact_server.model.prompt_mask import task_token_mask
+from cofact_server.model.engine.prefix_layout import compact_prefix_inputs
+from cofact_server.model.method import guidance
+from cofact_server.model.method.prompt_mask import task_token_mask
 
 GEMMA_FIELDS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
 VISION_FIELDS = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size", "patch_size")
 
 _construction_lock = threading.Lock()
+# The action-level modes by name: a Literal, so lerobot's command line refuses an unknown --policy.cofact_mode as
+# argparse does (its usage, one error line naming the choices, exit 2).
+CofactMode = Literal[tuple(guidance.GUIDANCE_MODES)]
 
 
 @dataclass
@@ -120,9 +126,9 @@ class CofactPI05Config(PI05Config):
     """pi0.5 plus the CofactVLA defaults (paper, table 5) and optional model dimensions."""
 
     model_dimensions: dict[str, Any] | None = None
-    cofact_mode: str = "opg"
-    cofact_gamma: float = 2.0
-    cofact_beta: float = 0.15
+    cofact_mode: CofactMode = "opg"
+    cofact_gamma: float = DEFAULT_GAMMA
+    cofact_beta: float = DEFAULT_BETA
     # Backbone layers whose K/V CCR cleans; None = the paper's 15 and 16 of 18 at the same relative depth
     # (counterfactual.default_ccr_layers: only the last layer of a 4-layer backbone).
     ccr_layers: list[int] | None = None
@@ -154,6 +160,12 @@ class CofactPI05Config(PI05Config):
             raise ValueError(f"language_dropout must be in [0, 1], got {self.language_dropout}")
         if self.cofact_beta < 0:
             raise ValueError(f"cofact_beta must be >= 0, got {self.cofact_beta}")
+        from cofact_server.model.params import CofactParams  # names a bad mode, gamma or beta when the config is made
+
+        try:
+            CofactParams(self.cofact_mode, self.cofact_gamma, self.cofact_beta)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("cofact.", "cofact_")) from None
         # names a bad CCR field when the config is made (the layers are checked against the depth later)
         CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
                     self.ccr_placement, self.ccr_solver)
@@ -173,11 +185,50 @@ class CofactPI05Policy(PI05Policy):
 
     config_class = CofactPI05Config
     name = "cofact_pi05"
+    compact_prefix = True  # the training forward's prefix without empty cameras and prompt padding (prefix_layout.py)
 
     def __init__(self, config: CofactPI05Config, **kwargs):
         with pi05_dimensions(config.dimensions()):
             super().__init__(config, **kwargs)
         self._tokenizer = None
+
+    def predict_action_chunk(self, batch: dict[str, Any], noise: torch.Tensor | None = None,
+                             **kwargs) -> torch.Tensor:
+        """Action chunks for a preprocessed batch (lerobot's own loops: lerobot-eval, lerobot-record, the async
+        server), run by CofactVLA's counterfactual engine with the config's cofact_mode, cofact_gamma and
+        cofact_beta. Mode none with beta 0 is lerobot's pi0.5, the same noise drawn the same way."""
+        if kwargs:  # lerobot's real-time chunking arguments: its own path
+            return super().predict_action_chunk(batch, noise=noise, **kwargs)
+        from cofact_server.model.engine.cofact_pi05 import PreparedBatch
+        from cofact_server.model.params import CofactParams
+
+        self.eval()
+        c = self.config
+        images, img_masks = self._preprocess_images(batch)
+        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        b = tokens.shape[0]
+        if noise is None:  # drawn as lerobot's sample_actions draws it
+            noise = self.model.sample_noise((b, c.chunk_size, c.max_action_dim), tokens.device)
+        task_masks = task_token_mask(self.tokenizer, list(batch["task"]), tokens.shape[1],
+                                     expected_ids=tokens).to(tokens.device)
+        params = [CofactParams(c.cofact_mode, c.cofact_gamma, c.cofact_beta)] * b
+        prepared = PreparedBatch(images, img_masks, tokens, masks.bool(), task_masks)
+        with torch.no_grad():
+            actions = self.engine.sample_actions(prepared, params, noise=noise)
+        return actions[:, :, : c.output_features[ACTION].shape[0]]
+
+    @property
+    def engine(self):
+        """CofactVLA's batched engine over this policy's model (made on first use)."""
+        if getattr(self, "_engine", None) is None:
+            from pathlib import Path
+
+            from cofact_server.model.checkpoints.loading import LoadedPolicy
+            from cofact_server.model.engine.cofact_pi05 import CofactPI05
+
+            pre, post = make_processors(self.config, None, self.tokenizer)
+            self._engine = CofactPI05(LoadedPolicy(self, pre, post, Path(self.config.pretrained_path or ".")))
+        return self._engine
 
     @property
     def tokenizer(self):
@@ -196,6 +247,9 @@ class CofactPI05Policy(PI05Policy):
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         task_masks = task_token_mask(self.tokenizer, list(batch["task"]), tokens.shape[1],
                                      expected_ids=tokens).to(tokens.device)
+        if self.compact_prefix:  # the same loss, without the masked tokens
+            images, img_masks, tokens, masks, (task_masks,) = compact_prefix_inputs(images, img_masks, tokens, masks,
+                                                                                   task_masks)
         b = tokens.shape[0]
         dropped = torch.rand(b, device=tokens.device) < c.language_dropout
         masks = masks & ~(task_masks & dropped[:, None])  # exactly the counterfactual branch's input
@@ -243,18 +297,54 @@ def load_tokenizer(config: PI05Config):
 
         return AutoTokenizer.from_pretrained(path, local_files_only=True)
     dims = config.dimensions() if isinstance(config, CofactPI05Config) else None
-    if dims is None:
-        raise ValueError("a full-size pi0.5 needs policy.tokenizer_path (PaliGemma's tokenizer is on the hub only)")
-    from cofact_server.model.tokenizer import build_tokenizer
+    if dims is None:  # the one lerobot's pi0.5 processors name (gated on the hub: a cached copy or a login)
+        from transformers import AutoTokenizer
+
+        from cofact_server.model.checkpoints.prompt_tokenizer import PALIGEMMA_TOKENIZER
+
+        return AutoTokenizer.from_pretrained(PALIGEMMA_TOKENIZER)
+    from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
 
     return build_tokenizer(dims.vocab_size)
 
 
+WORD_TOKENIZER_STEP = "cofact_word_tokenizer_processor"
+
+
+@ProcessorStepRegistry.register(name=WORD_TOKENIZER_STEP)
+@dataclass
+class WordTokenizerProcessorStep(TokenizerProcessorStep):
+    """lerobot's tokenizer step for a small model's offline word-level tokenizer (tokenizer.build_tokenizer),
+    which it rebuilds from its vocabulary size: the saved step names no file or directory, so lerobot's own
+    make_pre_post_processors(config, pretrained_path=...) loads it on any machine, offline."""
+
+    vocab_size: int | None = None
+
+    def __post_init__(self):
+        if self.tokenizer is None and self.tokenizer_name is None and self.vocab_size is not None:
+            from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
+
+            self.tokenizer = build_tokenizer(self.vocab_size)
+        super().__post_init__()
+
+    def get_config(self) -> dict[str, Any]:
+        config = super().get_config()
+        if self.vocab_size is not None:
+            config["vocab_size"] = self.vocab_size
+        return config
+
+
 @contextmanager
-def _pi05_tokenizer(tokenizer) -> Iterator[None]:
-    """make_pi05_pre_post_processors names the hub-only PaliGemma tokenizer; hand it ours instead."""
+def _pi05_tokenizer(tokenizer, vocab_size: int | None = None) -> Iterator[None]:
+    """make_pi05_pre_post_processors names the hub-only PaliGemma tokenizer; hand it ours instead (the word-level
+    step when the tokenizer is the offline word-level one of `vocab_size` words)."""
     saved = processor_pi05.TokenizerProcessorStep
-    processor_pi05.TokenizerProcessorStep = functools.partial(TokenizerProcessorStep, tokenizer=tokenizer)
+    if vocab_size is not None:
+        def word_step(**kwargs):  # lerobot's factory names PaliGemma's tokenizer: the word-level step names none
+            return WordTokenizerProcessorStep(**{**kwargs, "tokenizer_name": None, "vocab_size": vocab_size})
+        processor_pi05.TokenizerProcessorStep = word_step
+    else:
+        processor_pi05.TokenizerProcessorStep = functools.partial(TokenizerProcessorStep, tokenizer=tokenizer)
     try:
         yield
     finally:
@@ -263,9 +353,21 @@ def _pi05_tokenizer(tokenizer) -> Iterator[None]:
 
 def make_processors(config: PI05Config, dataset_stats: dict | None,
                     tokenizer) -> tuple[PolicyProcessorPipeline, PolicyProcessorPipeline]:
-    """lerobot's own pi0.5 pre/post-processing pipelines, with a local tokenizer."""
-    with _pi05_tokenizer(tokenizer):
+    """lerobot's own pi0.5 pre/post-processing pipelines, with a local tokenizer (saved as the word-level step when
+    it is the offline word-level tokenizer of the config's vocabulary, so the saved JSON names no path)."""
+    with _pi05_tokenizer(tokenizer, word_vocab_size(config, tokenizer)):
         return processor_pi05.make_pi05_pre_post_processors(config, dataset_stats=dataset_stats)
+
+
+def word_vocab_size(config: PI05Config, tokenizer) -> int | None:
+    """The vocabulary size when `tokenizer` is exactly tokenizer.build_tokenizer(size) for the config's size."""
+    from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
+
+    dims = config.dimensions() if isinstance(config, CofactPI05Config) else None
+    if dims is None or tokenizer is None or getattr(config, "tokenizer_path", None):
+        return None
+    same = tokenizer.get_vocab() == build_tokenizer(dims.vocab_size).get_vocab()
+    return dims.vocab_size if same else None
 
 
 def make_cofact_pi05_pre_post_processors(config: CofactPI05Config, dataset_stats: dict | None = None):

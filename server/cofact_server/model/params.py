@@ -7,13 +7,21 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from cofact_server.model import guidance
-from cofact_server.model.rtc import InvalidRTC, RTCInputs
+from cofact_client.vocabulary import (
+    COFACT_FIELDS,
+    DEFAULT_BETA,
+    DEFAULT_GAMMA,
+    DEFAULT_MODE,
+    MAX_SEED,
+    PARAMETER_RANGES,
+)
+from cofact_server.model.engine.rtc import InvalidRTC, RTCInputs
+from cofact_server.model.method import guidance
 
 # Action-level modes (registered in guidance.py). "none" is plain pi0.5; CCR is independent of the
 # mode (beta > 0 turns it on).
 MODE_CODES = {name: m.code for name, m in guidance.GUIDANCE_MODES.items()}
-MAX_GAMMA = 20.0
+MAX_GAMMA = PARAMETER_RANGES["gamma"][1]
 
 
 class InvalidParams(ValueError):
@@ -25,22 +33,25 @@ class CofactParams:
     """mode: action-level intervention; gamma: its scale; beta: CCR strength (0 = CCR off);
     seed: the request's own noise seed (None draws fresh noise). Defaults follow the paper's table 5."""
 
-    mode: str = "opg"
-    gamma: float = 2.0
-    beta: float = 0.15
+    mode: str = DEFAULT_MODE
+    gamma: float = DEFAULT_GAMMA
+    beta: float = DEFAULT_BETA
     seed: int | None = None
     rtc: RTCInputs | None = field(default=None, compare=False)  # real-time chunking inputs (rtc.py)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.mode, str):
+            raise InvalidParams(f"cofact.mode: expected a mode name, got {type(self.mode).__name__}")
         if self.mode not in MODE_CODES:
             raise InvalidParams(f"cofact.mode: unknown mode {self.mode!r}; expected one of {sorted(MODE_CODES)}")
-        for name, value, lo, hi in (("gamma", self.gamma, 0.0, MAX_GAMMA), ("beta", self.beta, 0.0, 1.0)):
+        for name, value in (("gamma", self.gamma), ("beta", self.beta)):
+            lo, hi = PARAMETER_RANGES[name]
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise InvalidParams(f"cofact.{name}: expected a finite number, got {value!r}")
             if not lo <= value <= hi:
                 raise InvalidParams(f"cofact.{name}: {value} is outside [{lo}, {hi}]")
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int)
-                                      or not 0 <= self.seed < 2**63):
+                                      or not 0 <= self.seed <= MAX_SEED):
             raise InvalidParams(f"cofact.seed: expected a non-negative integer or null, got {self.seed!r}")
 
     @property
@@ -55,9 +66,9 @@ class CofactParams:
         """These parameters with the given fields replaced; unknown fields are an error."""
         if not overrides:
             return self
-        unknown = set(overrides) - {"mode", "gamma", "beta", "seed", "rtc"}
+        unknown = set(overrides) - set(COFACT_FIELDS)
         if unknown:
-            raise InvalidParams(f"cofact: unknown field(s) {sorted(unknown)}; expected mode, gamma, beta, seed, rtc")
+            raise InvalidParams(f"cofact: unknown field(s) {sorted(unknown)}; expected {', '.join(COFACT_FIELDS)}")
         values = dict(overrides)
         if values.get("rtc") is not None and not isinstance(values["rtc"], RTCInputs):
             try:

@@ -1,9 +1,8 @@
 """The contract between the service and what runs the model: the in-process DynamicBatcher and the
-Ray Serve deployment both implement `Backend`, and `start_backend` picks one from the config."""
+Ray Serve deployment both implement `Backend` (backend_start.py starts the one the config names)."""
 
 from __future__ import annotations
 
-import asyncio
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -11,8 +10,6 @@ import numpy as np
 
 from cofact_client.metadata import ServerMetadata
 from cofact_server.model.params import CofactParams
-from cofact_server.serving.config import ServeConfig
-from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.schema import InputSpec
 
 
@@ -57,28 +54,3 @@ class StartedBackend:
     spec: InputSpec
     metadata: ServerMetadata
     where: str  # for the start-up line and the model_info metric
-
-
-async def start_local_backend(cfg: ServeConfig, metrics: ServerMetrics) -> StartedBackend:
-    """The model in this process: one worker thread behind one DynamicBatcher, warmed before it is ready."""
-    from cofact_server.serving.batcher import DynamicBatcher
-    from cofact_server.serving.worker import build_worker
-
-    worker = await asyncio.get_running_loop().run_in_executor(None, build_worker, cfg)
-    batcher = DynamicBatcher(worker.run_batch, cfg.max_batch, cfg.max_wait_ms / 1e3, cfg.limits.max_queue, metrics)
-    await batcher.run_in_worker(worker.warmup)  # on the thread that will run every batch
-    batcher.start()
-    return StartedBackend(batcher, worker.spec, worker.metadata(), "in process")
-
-
-async def start_ray_backend(cfg: ServeConfig, metrics: ServerMetrics) -> StartedBackend:
-    from cofact_server.serving.ray_serve import deploy  # ray is an optional extra
-
-    backend, spec, metadata = await asyncio.get_running_loop().run_in_executor(None, deploy, cfg)
-    autoscaling = " (autoscaling)" if cfg.ray.autoscale else ""
-    return StartedBackend(backend, spec, metadata, f"{cfg.ray.replicas} Ray Serve replica(s){autoscaling}")
-
-
-async def start_backend(cfg: ServeConfig, metrics: ServerMetrics) -> StartedBackend:
-    """The model loaded, warmed and batching, wherever the config puts it."""
-    return await (start_ray_backend if cfg.ray.enabled else start_local_backend)(cfg, metrics)

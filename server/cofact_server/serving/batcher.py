@@ -3,19 +3,20 @@
 A batch closes when it holds max_batch requests or when its oldest request has waited
 max_wait (Triton's max_queue_delay); while the model computes, the next batch keeps filling
 until the model is free or the batch is full. The model runs in a single worker thread, so the
-event loop keeps serving connections while a batch computes. When run_batch is the bound method
-of a worker that also has prepare_batch and run_prepared (PolicyWorker), a batch's host work runs
-on a preparation thread of its own, overlapping the previous batch's compute.
+event loop keeps serving connections while a batch computes. A worker that is a StagedBatchWorker
+(PolicyWorker) has its batches' host work run on a preparation thread of its own, overlapping the
+previous batch's compute.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from abc import abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from cofact_server.model.params import CofactParams
 from cofact_server.serving.backend import InferResult
@@ -23,6 +24,34 @@ from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.schema import RequestError
 
 RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
+
+
+@runtime_checkable
+class BatchWorker(Protocol):
+    """What the batcher runs batches on, one at a time from its model thread."""
+
+    def run_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> list:
+        """One result per request: its action chunk, or the exception that request alone caused."""
+
+
+class StagedBatchWorker(BatchWorker):
+    """A worker whose batches run in two stages, declared by subclassing this (not by having the methods): the host
+    work (prepare_batch, on the batcher's preparation thread while the previous batch computes) and the model's
+    (run_prepared, on its thread)."""
+
+    @abstractmethod
+    def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> Any:
+        """The prepared batch, or the exception preparing it raised."""
+
+    @abstractmethod
+    def run_prepared(self, prepared: Any, observations: Sequence[dict[str, Any]],
+                     params: Sequence[CofactParams]) -> list:
+        """run_batch for a batch prepare_batch made."""
+
+
+@dataclass
+class _CallableWorker:
+    run_batch: RunBatch
 
 
 @dataclass
@@ -36,19 +65,19 @@ class _Pending:
 class DynamicBatcher:
     """The in-process Backend (backend.py)."""
 
-    def __init__(self, run_batch: RunBatch, max_batch: int = 16, max_wait_s: float = 0.005,
+    def __init__(self, worker: BatchWorker | RunBatch, max_batch: int = 16, max_wait_s: float = 0.005,
                  max_queue: int = 256, metrics: ServerMetrics | None = None):
         if max_batch < 1:
             raise ValueError("max_batch must be >= 1")
-        self.run_batch = run_batch
+        self.worker = worker if isinstance(worker, BatchWorker) else _CallableWorker(worker)
+        self.run_batch = self.worker.run_batch
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
         self.metrics = metrics or ServerMetrics()
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
-        worker = getattr(run_batch, "__self__", None)
-        self._staged = worker if hasattr(worker, "prepare_batch") and hasattr(worker, "run_prepared") else None
+        self._staged = worker if isinstance(worker, StagedBatchWorker) else None
         self._prepare_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-preparation")
         self._held = 0  # requests of the batch prepared ahead, out of the queue but not yet computing
         self._task: asyncio.Task | None = None
@@ -72,7 +101,7 @@ class DynamicBatcher:
         """Run fn on the model worker thread (for warm-up)."""
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
 
-    async def submit(self, observation: dict[str, Any], params: CofactParams,
+    async def submit(self, features: dict[str, Any], params: CofactParams,
                      timeout_s: float | None = None, session: str | None = None) -> InferResult:
         """Queue one request and wait for its own result.
 
@@ -84,7 +113,7 @@ class DynamicBatcher:
             raise RequestError("the server is shutting down", code="UNAVAILABLE")
         if self.queued >= self.max_queue:
             raise RequestError(f"overloaded: {self.queued} requests already queued", code="RESOURCE_EXHAUSTED")
-        pending = _Pending(observation, params, asyncio.get_running_loop().create_future())
+        pending = _Pending(features, params, asyncio.get_running_loop().create_future())
         self._inflight += 1
         self._idle.clear()
         self.metrics.inflight.set(self._inflight)

@@ -8,9 +8,9 @@ import logging
 import os
 import sys
 
-from cofact_server.model.engine_options import EngineOptionError
+from cofact_server.model.engine.options import EngineOptionError
 from cofact_server.model.params import InvalidParams
-from cofact_server.serving.config import CKPT_ENV, ServeConfig, add_flags, from_args
+from cofact_server.serving.config import API_KEY_ENV, CKPT_ENV, ServeConfig, add_flags, from_args
 
 
 def _default_device() -> str:
@@ -19,9 +19,16 @@ def _default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """A bad flag is one line on stderr and exit 2 (not the usage block)."""
+
+    def error(self, message: str):
+        _fail(f"{message} (see --help)")
+
+
 def parser() -> argparse.ArgumentParser:
     """cofact-serve's flags, generated from ServeConfig (config.py)."""
-    p = argparse.ArgumentParser(prog="cofact-serve", description=__doc__)
+    p = OneLineParser(prog="cofact-serve", description=__doc__)
     add_flags(p)
     return p
 
@@ -39,9 +46,20 @@ def _check_combinations(cfg: ServeConfig) -> None:
     try:
         import torch
 
-        cfg.engine.check_device(torch.device(cfg.device))
+        device = torch.device(cfg.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            _fail(f"--device {cfg.device}: no CUDA GPU is available here (use --device cpu)")
+        engine = cfg.engine.check_device(device)
     except (EngineOptionError, RuntimeError) as exc:
-        _fail(str(exc))
+        _fail(f"--device {cfg.device}: {_one_line(exc)}")
+    try:
+        engine.for_max_batch(cfg.max_batch)
+    except EngineOptionError as exc:
+        _fail(_one_line(exc))
+    if cfg.api_key is not None and (cfg.api_key != cfg.api_key.strip() or not cfg.api_key.isprintable()
+                                    or not cfg.api_key.isascii()):
+        _fail(f"the api key (--api-key or ${API_KEY_ENV}) holds whitespace at its ends or non-printable or "
+              f"non-ASCII characters (a trailing newline?), which no client could send in a header; remove them")
     if cfg.require_ckpt and not cfg.ckpt:
         _fail(f"no checkpoint given: pass --ckpt or set {CKPT_ENV} (in Docker: -v /path/to/ckpt:/ckpt:ro "
               f"-e {CKPT_ENV}=/ckpt); the random tiny model is not served in its place")
@@ -58,12 +76,12 @@ def _one_line(exc: BaseException) -> str:
 
 def _check_and_exit(cfg: ServeConfig) -> None:
     """--check: the report on stdout; exit 0 when the checkpoint is usable as configured, else 2."""
-    from cofact_server.model.check import inspect_checkpoint
-    from cofact_server.model.checkpoint import CheckpointError
-    from cofact_server.model.key_maps import KeyMapError
+    from cofact_server.model.checkpoints.check import inspect_checkpoint
+    from cofact_server.model.checkpoints.key_maps import KeyMapError
+    from cofact_server.model.checkpoints.loading import CheckpointError
 
     try:
-        report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer)
+        report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, stats=cfg.stats)
     except (CheckpointError, KeyMapError) as exc:
         _fail(_one_line(exc))
     print(report.text(), flush=True)
@@ -73,12 +91,13 @@ def _check_and_exit(cfg: ServeConfig) -> None:
 def _preflight(cfg: ServeConfig) -> tuple[str, dict]:
     """Resolve the checkpoint (downloading it if need be) and check it as --check does, before any server
     starts: -> (its local directory, the key map to serve with), or one line and exit 2."""
-    from cofact_server.model.check import inspect_checkpoint
-    from cofact_server.model.checkpoint import CheckpointError
-    from cofact_server.model.key_maps import KeyMapError
+    from cofact_server.model.checkpoints.check import inspect_checkpoint
+    from cofact_server.model.checkpoints.key_maps import KeyMapError
+    from cofact_server.model.checkpoints.loading import CheckpointError
 
-    try:
-        report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer)
+    try:  # in the dtype it is served in: the model built here on the meta device is the one the load fills
+        report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, device=cfg.device, dtype=cfg.dtype,
+                                    stats=cfg.stats)
     except (CheckpointError, KeyMapError) as exc:
         _fail(_one_line(exc))
     if report.problems:
@@ -114,7 +133,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         asyncio.run(serve(cfg, web_socket))
     except StartupError as exc:
-        _fail(str(exc))
+        print(f"cofact-serve: {_one_line(exc)}", file=sys.stderr, flush=True)
+        os._exit(2)  # the transports' threads may still be up: exit without waiting for them
     # Every request is answered and every transport closed; the interpreter's own teardown of torch and
     # grpc would take seconds more, so a SIGTERM'd server exits here.
     logging.shutdown()

@@ -12,9 +12,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from cofact_server.model.ccr import EPS_MODES, PLACEMENTS, SOLVERS
-from cofact_server.model.engine_options import EngineOptions
-from cofact_server.model.guidance import GUIDANCE_MODES
+from cofact_client.vocabulary import DEFAULT_BETA, DEFAULT_GAMMA, DEFAULT_MODE, PARAMETER_RANGES
+from cofact_server.model.engine.options import EngineOptions
+from cofact_server.model.method.ccr import EPS_MODES, PLACEMENTS, SOLVERS
+from cofact_server.model.method.guidance import GUIDANCE_MODES
 from cofact_server.model.params import CofactParams
 
 API_KEY_ENV = "COFACT_API_KEY"
@@ -40,25 +41,39 @@ def internal(default: Any = None) -> Any:
     return field(default=default, metadata={"internal": True})
 
 
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def integer(lo: int, hi: int) -> Callable[[str], int]:
+    """A parser for a whole number in [lo, hi] (argparse prints its error in one line)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
+        return value
+    parse.__name__ = "integer"
+    return parse
 
 
-def positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+def number(lo: float, hi: float, *, low_open: bool = False) -> Callable[[str], float]:
+    """A parser for a finite number in [lo, hi] (in (lo, hi] with low_open)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (lo < value if low_open else lo <= value) or not value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {'(' if low_open else '['}{lo:g}, {hi:g}], got {text}")
+        return value
+    parse.__name__ = "number"
+    return parse
 
 
-def non_negative_float(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
+positive_int = integer(1, 1_000_000)
+positive_float = number(0.0, 1e6, low_open=True)
+non_negative_float = number(0.0, 1e6)
+seconds = number(0.0, 86_400.0, low_open=True)  # a day at most: beyond, asyncio's timers misbehave
+port_number = integer(0, 65535)
 
 
 def layer_list(text: str) -> tuple[int, ...]:
@@ -73,25 +88,41 @@ def layer_list(text: str) -> tuple[int, ...]:
 
 @dataclass
 class Limits:
-    max_message_mb: float = setting(8.0, "largest accepted request", parse=positive_float)
-    max_queue: int = setting(256, "queued requests before answering 'overloaded'", parse=positive_int)
+    max_message_mb: float = setting(8.0, "largest accepted request (at most 1024: gRPC's lengths are 32-bit)",
+                                    parse=number(0.0, 1024.0, low_open=True))
+    max_inflight_mb: float = setting(
+        128.0, "memory the partly received websocket frames of all connections may take together; the connection "
+               "whose frame would go beyond is closed (code 1013)", parse=number(0.0, 65536.0, low_open=True))
+    max_queue: int = setting(256, "queued requests before answering 'overloaded'", parse=integer(1, 1_000_000))
     request_timeout_s: float = setting(30.0, "a request without its result by then is answered DEADLINE_EXCEEDED",
-                                       parse=positive_float)
+                                       parse=seconds)
 
     @property
     def max_message_bytes(self) -> int:
         return int(self.max_message_mb * 1024 * 1024)
 
+    @property
+    def max_inflight_bytes(self) -> int:
+        return int(self.max_inflight_mb * 1024 * 1024)
+
 
 @dataclass(frozen=True)
 class ConnectionLimits:
     handshake_timeout_s: float = setting(
-        10.0, "drop a connection whose request head (gRPC: HTTP/2 handshake) is not complete by then",
-        parse=positive_float)
+        10.0, "drop a connection whose TLS handshake or request head (gRPC: HTTP/2 handshake, a new stream's first "
+              "request) is not complete by then", parse=seconds)
     idle_timeout_s: float = setting(
-        300.0, "close a websocket session (gRPC: a connection without calls) silent this long", parse=positive_float)
+        300.0, "close a websocket session (gRPC: a connection without calls, a stream) silent this long",
+        parse=seconds)
     max_connections: int = setting(
-        256, "concurrent websocket/HTTP connections (503 beyond) and concurrent gRPC calls", parse=positive_int)
+        256, "concurrent websocket/HTTP connections (503 beyond) and concurrent gRPC calls",
+        parse=integer(1, 100_000))
+    max_pending_per_peer: int = setting(
+        16, "connections (gRPC: calls) one peer address may hold before its first request is complete; "
+            "beyond, closed at once (HTTP: 503), /healthz and /readyz excepted", parse=integer(1, 100_000))
+    max_pending: int = setting(
+        64, "connections (gRPC: calls) all peers together may hold before their first request is complete",
+        parse=integer(1, 100_000))
 
 
 @dataclass(frozen=True)
@@ -142,20 +173,23 @@ class ServeConfig:
     tokenizer: str | None = setting(
         None, "tokenizer directory, overriding the checkpoint's (default: its tokenizer/, else the one its "
               "preprocessor names, e.g. the gated google/paligemma-3b-pt-224, from the hub cache or the hub)")
+    stats: str | None = setting(
+        None, "normalisation statistics for a checkpoint that ships none (lerobot/pi05_base): a LeRobotDataset "
+              "directory, its meta/stats.json, or a hub dataset id org/name[@revision]")
     check: bool = setting(
         False, "print the checkpoint's features, how wire keys feed them, sizes, statistics and tokenizer, "
                "then exit (0: usable, 2: a problem); starts no server")
     device: str | None = setting(None, "cuda when available, else cpu")
     dtype: str | None = setting(None, "bfloat16 on CUDA, float32 on CPU by default", choices=("float32", "bfloat16"))
     host: str = setting("127.0.0.1", "address the websocket/HTTP and gRPC servers listen on")
-    port: int = setting(8000, "websocket (openpi protocol) + HTTP port")
-    grpc_port: int = setting(50051, "gRPC port (0: any free port, -1: off)")
-    max_batch: int = setting(16, "requests per model batch (1: serial, like openpi)", parse=positive_int)
-    max_wait_ms: float = setting(5.0, "longest wait of a batch's oldest request", parse=non_negative_float)
-    mode: str = setting("opg", "default action-level mode: " +
+    port: int = setting(8000, "websocket (openpi protocol) + HTTP port (0: any free port)", parse=port_number)
+    grpc_port: int = setting(50051, "gRPC port (0: any free port, -1: off)", parse=integer(-1, 65535))
+    max_batch: int = setting(16, "requests per model batch (1: serial, like openpi)", parse=integer(1, 4096))
+    max_wait_ms: float = setting(5.0, "longest wait of a batch's oldest request", parse=number(0.0, 10_000.0))
+    mode: str = setting(DEFAULT_MODE, "default action-level mode: " +
                         "; ".join(f"{m.name}: {m.doc}" for m in GUIDANCE_MODES.values()), choices=tuple(GUIDANCE_MODES))
-    gamma: float = setting(2.0, "default guidance scale")
-    beta: float = setting(0.15, "default CCR strength (0: off)")
+    gamma: float = setting(DEFAULT_GAMMA, "default guidance scale", parse=number(*PARAMETER_RANGES["gamma"]))
+    beta: float = setting(DEFAULT_BETA, "default CCR strength (0: off)", parse=number(*PARAMETER_RANGES["beta"]))
     api_key: str | None = setting(None, f"require this key on every transport (default: ${API_KEY_ENV})",
                                   env=API_KEY_ENV)
     threads: int | None = setting(None, "torch CPU threads (default: torch's choice)", parse=positive_int)
@@ -168,7 +202,7 @@ class ServeConfig:
     metrics_public: bool = setting(
         False, "serve /metrics without the api key (it names the checkpoint; /healthz, /readyz are always open)")
     drain_timeout_s: float = setting(30.0, "on SIGTERM, how long requests in flight may still take",
-                                     parse=non_negative_float)
+                                     parse=number(0.0, 86_400.0))
     log_level: str = setting("INFO", "logging level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     limits: Limits = group(Limits)
     connections: ConnectionLimits = group(ConnectionLimits)

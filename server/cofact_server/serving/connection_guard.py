@@ -18,48 +18,114 @@ BUSY_RESPONSE = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain;
                  b"connection: close\r\ncontent-length: %d\r\n\r\n%s")
 
 
+class PendingPeers:
+    """Connections (or gRPC calls) whose first request is not complete yet, counted per peer address and in
+    total: a peer that has not sent a request (so not yet shown an api key) holds at most `per_peer` of
+    them, all such peers together `total`, and none of the slots of those that have."""
+
+    def __init__(self, per_peer: int, total: int):
+        self.per_peer, self.total = per_peer, total
+        self._by_peer: dict[str, int] = {}
+        self._count = 0
+
+    def admit(self, peer: str) -> bool:
+        if self._count >= self.total or self._by_peer.get(peer, 0) >= self.per_peer:
+            return False
+        self._by_peer[peer] = self._by_peer.get(peer, 0) + 1
+        self._count += 1
+        return True
+
+    def release(self, peer: str) -> None:
+        left = self._by_peer.get(peer, 0) - 1
+        if left < 0:
+            return
+        self._count -= 1
+        if left:
+            self._by_peer[peer] = left
+        else:
+            del self._by_peer[peer]
+
+    def __len__(self) -> int:
+        return self._count
+
+    def refusal(self, peer: str) -> str:
+        if self._by_peer.get(peer, 0) >= self.per_peer:
+            return f"too many unfinished requests from {peer} (limit {self.per_peer})"
+        return f"too many unfinished requests (limit {self.total})"
+
+
+HEALTH_PROBES = (b"GET /healthz", b"GET /readyz", b"HEAD /healthz", b"HEAD /readyz")
+REFUSED_GRACE_S = 1.0  # how long a refused connection may take to show it is a health probe
+
+
 class GuardedH11Protocol(H11Protocol):
-    """HTTP/1.1 that drops a peer whose request head is not complete within handshake_timeout_s
-    and answers 503 to connections beyond max_connections."""
+    """HTTP/1.1 that drops a peer whose request head is not complete within handshake_timeout_s, bounds the
+    connections whose first request is not complete (`PendingPeers`), answers 503 to connections beyond
+    max_connections, and serves /healthz and /readyz whatever the slots."""
 
     limits = ConnectionLimits()
+    pending = PendingPeers(16, 64)
+    refusing: set = set()  # refused connections not closed yet (they hold no slot)
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._head_timer: asyncio.TimerHandle | None = None
         self._upgraded = False
-        # Beyond the limit the 503 goes out once the peer has sent its request: closing before reading it
+        self._peer = str((transport.get_extra_info("peername") or ("",))[0])
+        self._pending = False
+        # Beyond a limit the 503 goes out once the peer has sent its request: closing before reading it
         # would reset the connection under a client still writing, which then never sees the status.
-        self._refused = len(self.connections) > self.limits.max_connections
-        self._arm_head_timer()
+        self._refused: str | None = None
+        established = len(self.connections) - 1 - len(self.pending) - len(self.refusing)
+        if established >= self.limits.max_connections:
+            self._refused = f"too many connections (limit {self.limits.max_connections})"
+        elif not self.pending.admit(self._peer):
+            self._refused = self.pending.refusal(self._peer)
+        else:
+            self._pending = True
+        if self._refused:
+            self.refusing.add(self)
+        self._arm_head_timer(min(REFUSED_GRACE_S, self.limits.handshake_timeout_s) if self._refused else None)
 
     def data_received(self, data: bytes) -> None:
         if self._refused:
-            if not self.transport.is_closing():
-                body = f"too many connections (limit {self.limits.max_connections})".encode()
-                self.transport.write(BUSY_RESPONSE % (len(body), body))
-                self.transport.close()
-            return
+            if self.cycle is None and data.startswith(HEALTH_PROBES):  # probes are never refused for slots
+                self._refused = None
+            else:
+                if not self.transport.is_closing():
+                    body = self._refused.encode()
+                    self.transport.write(BUSY_RESPONSE % (len(body), body))
+                    self.transport.close()
+                return
         super().data_received(data)
         if self._upgraded or self._request_in_progress():
             self._cancel_head_timer()
+            self._first_request_complete()
         elif self._head_timer is None:  # the first bytes of a further keep-alive request
             self._arm_head_timer()
 
     def handle_websocket_upgrade(self, event) -> None:
         self._upgraded = True
         self._cancel_head_timer()
+        self._first_request_complete()
         super().handle_websocket_upgrade(event)
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_head_timer()
+        self._first_request_complete()
+        self.refusing.discard(self)
         super().connection_lost(exc)
+
+    def _first_request_complete(self) -> None:
+        if self._pending:
+            self._pending = False
+            self.pending.release(self._peer)
 
     def _request_in_progress(self) -> bool:
         return self.cycle is not None and not self.cycle.response_complete
 
-    def _arm_head_timer(self) -> None:
-        self._head_timer = self.loop.call_later(self.limits.handshake_timeout_s, self._head_expired)
+    def _arm_head_timer(self, timeout_s: float | None = None) -> None:
+        self._head_timer = self.loop.call_later(timeout_s or self.limits.handshake_timeout_s, self._head_expired)
 
     def _cancel_head_timer(self) -> None:
         if getattr(self, "_head_timer", None) is not None:
@@ -72,18 +138,59 @@ class GuardedH11Protocol(H11Protocol):
             self.transport.close()
 
 
+class InflightBytes:
+    """Bytes of frames received in part (or whole but not yet handed to the app), per connection and in total."""
+
+    def __init__(self, budget: int):
+        self.budget = budget
+        self.total = 0
+        self._held: dict[int, int] = {}
+
+    def update(self, conn: int, held: int) -> bool:
+        """Record what `conn` holds now; False when all connections together hold more than the budget."""
+        self.total += held - self._held.get(conn, 0)
+        self._held[conn] = held
+        return self.total <= self.budget
+
+    def forget(self, conn: int) -> None:
+        self.total -= self._held.pop(conn, 0)
+
+
 class GuardedWebsocketProtocol(WebSocketsSansIOProtocol):
-    """websockets (sans-I/O) that waits at most handshake_timeout_s for the peer's reply to our close."""
+    """websockets (sans-I/O) that waits at most handshake_timeout_s for the peer's reply to our close, and
+    closes (1013) a connection whose partly received frame would take the frames of all connections together
+    beyond the in-flight budget. A frame declared longer than the message limit is refused by websockets'
+    own max_size (1009) on its header, before its payload is read."""
 
     limits = ConnectionLimits()
+    inflight = InflightBytes(128 << 20)
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.close_timeout = self.limits.handshake_timeout_s
 
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        held = len(self.conn.reader.buffer) + sum(len(f) for f in self.frames)
+        if not self.inflight.update(id(self), held) and not self.transport.is_closing():
+            self.inflight.forget(id(self))
+            self.conn.reader.buffer.clear()
+            self.frames = []
+            self.conn.fail(1013, f"the frames in flight exceed the server's {self.inflight.budget} bytes; "
+                                 "try again later")
+            self.transport.write(b"".join(self.conn.data_to_send()))
+            self.transport.close()
 
-def guarded_protocols(limits: ConnectionLimits) -> tuple[type[H11Protocol], type[WebSocketsSansIOProtocol]]:
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.inflight.forget(id(self))
+        super().connection_lost(exc)
+
+
+def guarded_protocols(limits: ConnectionLimits, inflight_bytes: int = 128 << 20,
+                      ) -> tuple[type[H11Protocol], type[WebSocketsSansIOProtocol]]:
     """uvicorn's `http` and `ws` protocol classes, bound to these limits."""
-    http = type("GuardedH11", (GuardedH11Protocol,), {"limits": limits})
-    ws = type("GuardedWebsocket", (GuardedWebsocketProtocol,), {"limits": limits})
+    http = type("GuardedH11", (GuardedH11Protocol,), {
+        "limits": limits, "pending": PendingPeers(limits.max_pending_per_peer, limits.max_pending), "refusing": set()})
+    ws = type("GuardedWebsocket", (GuardedWebsocketProtocol,), {"limits": limits,
+                                                                 "inflight": InflightBytes(inflight_bytes)})
     return http, ws

@@ -2,21 +2,35 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import uuid
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import grpc
+from google.protobuf.message import DecodeError
 
 from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client.tensors import TensorError, from_proto, to_proto
+from cofact_client.vocabulary import COFACT_FIELDS
+from cofact_server.serving.connection_guard import PendingPeers
 from cofact_server.serving.listeners import StartupError, TLSFiles, bind_tcp
 from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, RequestError
 from cofact_server.serving.service import CofactService
 
 log = logging.getLogger(__name__)
+
+
+def parse_request_bytes(raw: bytes) -> policy_pb2.InferRequest:
+    """An InferRequest from its bytes, parsed in the handler (not by gRPC before it), so a message that does
+    not parse is one refused request and a stream goes on."""
+    try:
+        return policy_pb2.InferRequest.FromString(raw)
+    except DecodeError as exc:
+        raise RequestError(f"cannot parse the InferRequest ({exc}; string fields must be UTF-8)") from None
 
 
 def request_to_observation(request: policy_pb2.InferRequest) -> dict[str, Any]:
@@ -27,8 +41,8 @@ def request_to_observation(request: policy_pb2.InferRequest) -> dict[str, Any]:
         except TensorError as exc:
             raise RequestError(str(exc)) from exc
     obs[PROMPT_KEY] = request.prompt
-    cofact: dict[str, Any] = {name: getattr(request.cofact, name) for name in ("mode", "gamma", "beta", "seed")
-                              if request.HasField("cofact") and request.cofact.HasField(name)}
+    cofact: dict[str, Any] = {name: getattr(request.cofact, name) for name in COFACT_FIELDS if name != "rtc"
+                              and request.HasField("cofact") and request.cofact.HasField(name)}
     if request.HasField("cofact") and request.cofact.HasField("rtc"):
         rtc = request.cofact.rtc
         try:
@@ -46,9 +60,30 @@ def params_to_proto(params: dict[str, Any]) -> policy_pb2.CofactParams:
     return policy_pb2.CofactParams(**{k: v for k, v in params.items() if v is not None and k != "rtc"})
 
 
+def _peer_address(peer: str) -> str:
+    """"ipv4:127.0.0.1:51234" -> "ipv4:127.0.0.1" (the address without the port)."""
+    return peer.rsplit(":", 1)[0] if peer.count(":") > 1 else peer
+
+
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):
     def __init__(self, service: CofactService):
         self.service = service
+        conn = service.connections
+        self.pending = PendingPeers(conn.max_pending_per_peer, conn.max_pending)  # streams without a request yet
+        self.calls = 0  # in progress; gRPC refuses calls beyond maximum_concurrent_rpcs
+        service.capacity_checks.append(self._full)
+
+    def _full(self) -> str | None:
+        limit = self.service.connections.max_connections
+        return f"every gRPC call slot is taken ({self.calls} of {limit})" if self.calls >= limit else None
+
+    @contextmanager
+    def _call(self) -> Iterator[None]:
+        self.calls += 1
+        try:
+            yield
+        finally:
+            self.calls -= 1
 
     async def _check(self, context: grpc.aio.ServicerContext) -> None:
         headers = dict(context.invocation_metadata() or ())
@@ -57,9 +92,12 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         except RequestError as exc:
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
 
-    async def _reply(self, request: policy_pb2.InferRequest, session: str | None = None) -> policy_pb2.InferResponse:
-        """The response for one request, or a RequestError (counted in the metrics)."""
+    async def _reply(self, request: policy_pb2.InferRequest | bytes,
+                     session: str | None = None) -> policy_pb2.InferResponse:
+        """The response for one request (or its bytes), or a RequestError (counted in the metrics)."""
         with self.service.counted("grpc"):
+            if isinstance(request, bytes):
+                request = parse_request_bytes(request)
             observation = request_to_observation(request)
         try:
             reply = await self.service.infer(observation, "grpc", session)  # counts its own refusals
@@ -79,27 +117,56 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         )
 
     async def Infer(self, request, context):  # noqa: N802
-        await self._check(context)
-        try:
-            return await self._reply(request)
-        except RequestError as exc:
-            await context.abort(grpc.StatusCode[exc.code], str(exc))
+        with self._call():
+            await self._check(context)
+            try:
+                return await self._reply(request)
+            except RequestError as exc:
+                await context.abort(grpc.StatusCode[exc.code], str(exc))
 
     async def StreamInfer(self, request_iterator, context) -> AsyncIterator[policy_pb2.InferResponse]:  # noqa: N802
-        """One response per request, in order; a refused request is answered with `error` and the stream goes on."""
-        await self._check(context)
-        session = uuid.uuid4().hex  # one stream, one replica
-        try:
-            async for request in request_iterator:
-                try:
-                    yield await self._reply(request, session)
-                except RequestError as exc:
-                    yield policy_pb2.InferResponse(error=policy_pb2.Error(code=exc.code, message=str(exc)),
-                                                   request_id=request.request_id)
-        finally:
-            self.service.end_session(session)
+        """One response per request, in order; a refused request is answered with `error` and the stream goes on.
+
+        Until its first request a stream is pending (`PendingPeers`: bounded per peer address and in total) and
+        must send it within handshake_timeout_s; after that it may be silent for idle_timeout_s."""
+        with self._call():
+            await self._check(context)
+            peer = _peer_address(context.peer())
+            if not self.pending.admit(peer):
+                self.service.metrics.request_failure.labels("grpc", "RESOURCE_EXHAUSTED").inc()
+                await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, self.pending.refusal(peer))
+            pending, session = True, uuid.uuid4().hex  # one stream, one replica
+            conn = self.service.connections
+            requests = aiter(request_iterator)
+            try:
+                while True:
+                    wait_s = conn.handshake_timeout_s if pending else conn.idle_timeout_s
+                    try:
+                        raw = await asyncio.wait_for(anext(requests), wait_s)
+                    except StopAsyncIteration:
+                        return
+                    except TimeoutError:
+                        await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                            f"no request for {wait_s:g} s" + (" after opening the stream" if pending
+                                                                               else ""))
+                    if pending:
+                        pending = False
+                        self.pending.release(peer)
+                    try:
+                        yield await self._reply(raw, session)
+                    except RequestError as exc:
+                        yield policy_pb2.InferResponse(error=policy_pb2.Error(code=exc.code, message=str(exc)),
+                                                       request_id=_request_id(raw))
+            finally:
+                if pending:
+                    self.pending.release(peer)
+                self.service.end_session(session)
 
     async def GetMetadata(self, request, context):  # noqa: N802
+        with self._call():
+            return await self._metadata(context)
+
+    async def _metadata(self, context) -> policy_pb2.Metadata:
         await self._check(context)
         try:
             meta = self.service.metadata_wire()
@@ -111,6 +178,28 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             state_dim=meta["state_dim"], observation_keys={k: str(v) for k, v in meta["observation_keys"].items()},
             defaults=policy_pb2.CofactParams(mode=d["mode"], gamma=d["gamma"], beta=d["beta"]),
             json=json.dumps(meta))
+
+
+def _request_id(raw: bytes) -> str:
+    try:
+        return policy_pb2.InferRequest.FromString(raw).request_id
+    except DecodeError:
+        return ""
+
+
+def add_servicer(servicer: PolicyServicer, server: grpc.aio.Server) -> None:
+    """policy_pb2_grpc.add_PolicyServicer_to_server, except that Infer and StreamInfer take their requests as
+    bytes and parse them in the handler (a parse error is then that request's INVALID_ARGUMENT)."""
+    response = policy_pb2.InferResponse.SerializeToString
+    handlers = {
+        "Infer": grpc.unary_unary_rpc_method_handler(servicer.Infer, response_serializer=response),
+        "StreamInfer": grpc.stream_stream_rpc_method_handler(servicer.StreamInfer, response_serializer=response),
+        "GetMetadata": grpc.unary_unary_rpc_method_handler(
+            servicer.GetMetadata, request_deserializer=policy_pb2.MetadataRequest.FromString,
+            response_serializer=policy_pb2.Metadata.SerializeToString),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler("cofact.v1.Policy", handlers),))
+    server.add_registered_method_handlers("cofact.v1.Policy", handlers)
 
 
 def server_options(service: CofactService) -> list[tuple[str, int]]:
@@ -126,7 +215,7 @@ def create_grpc_server(service: CofactService, host: str, port: int,
     """A gRPC server bound to host:port (StartupError when the port is taken), not yet started."""
     server = grpc.aio.server(options=server_options(service),
                              maximum_concurrent_rpcs=service.connections.max_connections)
-    policy_pb2_grpc.add_PolicyServicer_to_server(PolicyServicer(service), server)
+    add_servicer(PolicyServicer(service), server)
     address = f"{host}:{port}"
     if port:
         bind_tcp(host, port, "gRPC").close()  # a clear StartupError now, rather than grpc's own log line

@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 
 def create_app(service: CofactService) -> FastAPI:
-    app = FastAPI(title="cofact-serve", docs_url=None, redoc_url=None)
+    app = FastAPI(title="cofact-serve", docs_url=None, redoc_url=None, openapi_url=None)  # no open schema route
 
     @app.get("/healthz")
     async def healthz():
@@ -28,7 +28,9 @@ def create_app(service: CofactService) -> FastAPI:
     @app.get("/readyz")
     async def readyz():
         body = await service.readiness()
-        return body if body is not None else JSONResponse({"status": "not ready"}, status_code=503)
+        if body is None:
+            return JSONResponse({"status": "not ready"}, status_code=503)
+        return body if body["status"] == "ready" else JSONResponse(body, status_code=503)
 
     def check_access(request: Request) -> None:
         service.check_access(request.headers.get("authorization") or request.headers.get("x-api-key"), "http")
@@ -116,3 +118,7 @@ async def _answer(service: CofactService, message: dict, session: str) -> bytes 
         return packb(await service.infer(observation, "ws", session))
     except RequestError as exc:  # counted by the service
         return f"{exc.code}: {exc}"
+    except Exception:  # a bug, not the caller's fault: logged, and the session goes on
+        log.exception("websocket request failed")
+        service.metrics.request_failure.labels("ws", "INTERNAL").inc()
+        return "INTERNAL: internal error (logged by the server)"

@@ -5,10 +5,14 @@ Each problem is a StartupError whose message is one line for the operator (the C
 
 from __future__ import annotations
 
+import datetime
+import logging
 import socket
 import ssl
 from dataclasses import dataclass
 from pathlib import Path
+
+log = logging.getLogger("cofact_server")
 
 
 class StartupError(RuntimeError):
@@ -55,11 +59,27 @@ class TLSFiles:
             context.load_cert_chain(self.cert, self.key)
         except (ssl.SSLError, OSError) as exc:
             raise StartupError(f"--tls-cert/--tls-key: cannot load the certificate and key ({exc})") from None
+        self._warn_if_expired()
         if self.client_ca:
             try:
                 context.load_verify_locations(self.client_ca)
             except (ssl.SSLError, OSError) as exc:
                 raise StartupError(f"--tls-client-ca {self.client_ca}: not a PEM CA certificate ({exc})") from None
+
+    def _warn_if_expired(self) -> None:
+        """An expired (or not yet valid) certificate still loads, but every client will refuse it: say so."""
+        try:
+            from cryptography import x509
+        except ImportError:
+            return
+        try:
+            cert = x509.load_pem_x509_certificate(Path(self.cert).read_bytes())
+        except ValueError:
+            return
+        now = datetime.datetime.now(datetime.UTC)
+        if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
+            log.warning("--tls-cert %s is valid only from %s to %s: clients will refuse it", self.cert,
+                        cert.not_valid_before_utc.isoformat(), cert.not_valid_after_utc.isoformat())
 
     def uvicorn_options(self) -> dict:
         return {"ssl_certfile": self.cert, "ssl_keyfile": self.key, "ssl_ca_certs": self.client_ca,

@@ -24,8 +24,8 @@ import ray
 from ray import serve
 
 from cofact_client.metadata import ServerMetadata
+from cofact_server.model.engine.rtc import RTCInputs
 from cofact_server.model.params import CofactParams
-from cofact_server.model.rtc import RTCInputs
 from cofact_server.serving.backend import InferResult
 from cofact_server.serving.batcher import DynamicBatcher
 from cofact_server.serving.config import ServeConfig
@@ -58,7 +58,7 @@ class PolicyReplica:
         self.worker = build_worker(cfg)
         self.metrics = ServerMetrics()
         self.replica_id = serve.get_replica_context().replica_id.unique_id
-        self.batcher = DynamicBatcher(self.worker.run_batch, cfg.max_batch, cfg.max_wait_ms / 1e3,
+        self.batcher = DynamicBatcher(self.worker, cfg.max_batch, cfg.max_wait_ms / 1e3,
                                       cfg.limits.max_queue, self.metrics)
         await self.batcher.run_in_worker(self.worker.warmup)
         self.batcher.start()

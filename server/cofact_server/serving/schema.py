@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from cofact_server.model import key_maps
+from cofact_client.arrays import ArrayError, numeric_array
+from cofact_client.vocabulary import COFACT_FIELDS, COFACT_KEY, PROMPT_KEY
+from cofact_server.model.checkpoints import key_maps
+from cofact_server.model.engine.rtc import InvalidRTC
 from cofact_server.model.params import CofactParams, InvalidParams
-from cofact_server.model.rtc import InvalidRTC
 
-PROMPT_KEY = "prompt"
-COFACT_KEY = "cofact"
 MAX_PROMPT_CHARS = 2000
 MAX_IMAGE_SIDE = 4096
 
@@ -68,7 +68,7 @@ def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[di
     out["task"] = _prompt(obs.get(PROMPT_KEY))
     overrides = obs.get(COFACT_KEY)
     if overrides is not None and not isinstance(overrides, Mapping):
-        raise RequestError(f"{COFACT_KEY}: expected a map of mode/gamma/beta/seed/rtc, got {type(overrides).__name__}")
+        raise RequestError(f"{COFACT_KEY}: expected a map of {'/'.join(COFACT_FIELDS)}, got {type(overrides).__name__}")
     try:
         params = defaults.updated(overrides)
         if params.rtc is not None:
@@ -100,7 +100,10 @@ def _image(key: str, value: Any) -> np.ndarray:
 def _state(key: str, value: Any, dim: int) -> np.ndarray:
     if value is None:
         raise RequestError(f"{key}: missing (the robot state, {dim} floats)")
-    arr = np.asarray(value)
+    try:
+        arr = numeric_array(value, key)
+    except ArrayError as exc:
+        raise RequestError(str(exc)) from None
     if arr.dtype.kind not in "fiu":
         raise RequestError(f"{key}: expected numbers, got dtype {arr.dtype}")
     if arr.shape != (dim,):

@@ -4,17 +4,18 @@ transports on one event loop, drain on SIGTERM."""
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import socket
 
 import uvicorn
 
-from cofact_server.serving.backend import start_backend
+from cofact_server.serving.backend_start import start_backend
 from cofact_server.serving.config import ServeConfig
 from cofact_server.serving.connection_guard import guarded_protocols
 from cofact_server.serving.grpc_transport import create_grpc_server
 from cofact_server.serving.http_app import create_app
-from cofact_server.serving.listeners import bind_tcp
+from cofact_server.serving.listeners import StartupError, bind_tcp
 from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.service import CofactService
 
@@ -24,11 +25,25 @@ log = logging.getLogger("cofact_server")
 class _Uvicorn(uvicorn.Server):
     """uvicorn that, on the first SIGINT/SIGTERM, drains the batcher before it stops."""
 
-    def __init__(self, config: uvicorn.Config, loop: asyncio.AbstractEventLoop, on_first_exit):
+    def __init__(self, config: uvicorn.Config, loop: asyncio.AbstractEventLoop, on_first_exit,
+                 handshake_s: float = 10.0):
         super().__init__(config)
+        self._handshake_s = handshake_s
         self._loop = loop
         self._on_first_exit = on_first_exit
         self._draining = False
+
+    async def startup(self, sockets=None) -> None:
+        """uvicorn's start-up, with asyncio's TLS handshake timeout set to --handshake-timeout-s (uvicorn does
+        not pass one, so a stalled TLS handshake would be held for asyncio's default of 60 s)."""
+        loop = asyncio.get_running_loop()
+        if self.config.ssl is None:
+            return await super().startup(sockets)
+        loop.create_server = functools.partial(loop.create_server, ssl_handshake_timeout=self._handshake_s)
+        try:
+            await super().startup(sockets)
+        finally:
+            del loop.create_server  # the loop's own method again
 
     def handle_exit(self, sig, frame) -> None:
         if self._draining or not self.started:  # a second signal, or one during start-up: stop now
@@ -38,11 +53,11 @@ class _Uvicorn(uvicorn.Server):
 
 
 def web_config(cfg: ServeConfig, service: CofactService) -> uvicorn.Config:
-    http, ws = guarded_protocols(cfg.connections)
-    # websockets' own frame limit sits above ours, so an oversized frame still gets a clear error frame.
-    # The graceful timeout only covers replies already computed: the batcher has drained by then.
+    http, ws = guarded_protocols(cfg.connections, cfg.limits.max_inflight_bytes)
+    # websockets' own frame limit (max_size) refuses a frame on its declared length, before its payload is
+    # read (close 1009). The graceful timeout only covers replies already computed: the batcher has drained by then.
     return uvicorn.Config(create_app(service), host=cfg.host, port=cfg.port, log_level="warning", http=http, ws=ws,
-                          ws_max_size=4 * cfg.limits.max_message_bytes, lifespan="off", timeout_graceful_shutdown=1,
+                          ws_max_size=cfg.limits.max_message_bytes, lifespan="off", timeout_graceful_shutdown=1,
                           timeout_keep_alive=min(5, cfg.connections.idle_timeout_s),
                           **(tls.uvicorn_options() if (tls := cfg.tls_files) else {}))
 
@@ -80,7 +95,8 @@ async def serve(cfg: ServeConfig, web_socket: socket.socket | None = None) -> No
         drained.set()
         log.info("drained in %.2f s", loop.time() - t0)
 
-    web = _Uvicorn(web_config(cfg, service), loop, lambda: loop.create_task(drain_then_exit()))
+    web = _Uvicorn(web_config(cfg, service), loop, lambda: loop.create_task(drain_then_exit()),
+                   cfg.connections.handshake_timeout_s)
     web_task = loop.create_task(web.serve(sockets=[web_socket]))
     while not web.started and not web_task.done():
         await asyncio.sleep(0.02)
@@ -89,7 +105,13 @@ async def serve(cfg: ServeConfig, web_socket: socket.socket | None = None) -> No
         return
 
     t0 = loop.time()
-    started = await start_backend(cfg, metrics)
+    try:
+        started = await start_backend(cfg, metrics)
+    except StartupError:
+        raise
+    except Exception as exc:  # a checkpoint that --check could not see is broken (a torn file, a bad config)
+        log.debug("loading the checkpoint failed", exc_info=True)
+        raise StartupError(f"cannot load the checkpoint {cfg.ckpt}: {type(exc).__name__}: {exc}") from exc
     meta = started.metadata
     metrics.model_info.info({"checkpoint": meta.checkpoint, "policy_type": meta.policy_type, "device": meta.device,
                              "backend": started.where})

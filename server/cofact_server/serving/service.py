@@ -6,9 +6,10 @@ and every refusal is counted here (`counted`), once.
 
 from __future__ import annotations
 
+import dataclasses
 import hmac
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -35,9 +36,11 @@ class CofactService:
         self._spec: InputSpec | None = None
         self._metadata: ServerMetadata | None = None
         self.ready = False
+        self.capacity_checks: list[Callable[[], str | None]] = []  # each: why no call can be taken now, or None
 
     def attach(self, started: StartedBackend) -> None:
-        self._backend, self._spec, self._metadata = started.backend, started.spec, started.metadata
+        self._backend, self._spec = started.backend, started.spec
+        self._metadata = dataclasses.replace(started.metadata, max_message_bytes=self.limits.max_message_bytes)
         self.ready = True
         self.metrics.ready.set(1)
 
@@ -98,9 +101,12 @@ class CofactService:
             self._backend.end_session(session)
 
     async def readiness(self) -> dict[str, Any] | None:
-        """/readyz's body when ready, else None."""
+        """/readyz's body when ready, else None; {"status": "busy", "reason": ...} when a transport has no slot
+        left for a new call."""
         if not self.ready or self._backend is None:
             return None
+        if full := [why for check in self.capacity_checks if (why := check())]:
+            return {"status": "busy", "reason": "; ".join(full)}
         body = await self._backend.readiness()
         if not body.get("replicas"):
             body.pop("replicas", None)

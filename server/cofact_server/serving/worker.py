@@ -11,11 +11,13 @@ from typing import Any
 import numpy as np
 
 from cofact_client.metadata import AppliedDefaults, ServerMetadata
-from cofact_server.model.checkpoint import load_policy, training_record
-from cofact_server.model.cofact_pi05 import CofactPI05
-from cofact_server.model.engine_options import EngineOptionError
+from cofact_client.vocabulary import PARAMETER_RANGES, PRESETS
+from cofact_server.model.checkpoints.loading import load_policy, training_record
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.engine.options import DEFAULT_MAX_REQUESTS, EngineOptionError
 from cofact_server.model.lerobot_policy import CofactPI05Config
 from cofact_server.model.params import MODE_CODES, CofactParams
+from cofact_server.serving.batcher import StagedBatchWorker
 from cofact_server.serving.config import ServeConfig
 from cofact_server.serving.listeners import StartupError
 from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
@@ -23,11 +25,19 @@ from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
 log = logging.getLogger(__name__)
 
 
-class PolicyWorker:
-    def __init__(self, engine: CofactPI05, spec: InputSpec, defaults: CofactParams):
+def warmup_params(rows: int, plain: CofactParams, guided: CofactParams) -> list[CofactParams]:
+    """A batch of exactly `rows` loop rows: guided requests (a factual and a counterfactual row each), one plain
+    request when `rows` is odd."""
+    return [guided] * (rows // 2) + [plain] * (rows % 2)
+
+
+class PolicyWorker(StagedBatchWorker):
+    def __init__(self, engine: CofactPI05, spec: InputSpec, defaults: CofactParams,
+                 max_batch: int = DEFAULT_MAX_REQUESTS):
         self.engine = engine
         self.spec = spec
         self.defaults = defaults
+        self.max_batch = max_batch  # the batcher's: which row buckets a batch can reach
 
     def run_batch(self, observations: Sequence[dict[str, Any]],
                   params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
@@ -63,18 +73,34 @@ class PolicyWorker:
         log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), prepared)
         return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
 
-    def warmup(self) -> float:
-        """Run one request of each path (plain, counterfactual with CCR) so the first client pays nothing."""
-        from cofact_server.model.demo import synthetic_observation
+    def warmup(self, every_bucket: bool | None = None) -> float:
+        """Run plain and counterfactual + CCR requests so the first client pays nothing: a batch filling each row
+        bucket a batch of up to max_batch requests can reach when something is made per bucket (a compiled step, a
+        CUDA graph, CUDA's kernel choices; every_bucket None), else one batch. Returns the seconds it took."""
+        from cofact_server.model.engine.synthetic import synthetic_observation
 
-        log.info("warming up (one plain and one counterfactual + CCR request) ...")
-        t0 = time.perf_counter()
+        plain = CofactParams(**PRESETS["none"], seed=0)
+        guided = CofactParams(**PRESETS["opg+ccr"], seed=0)
+        options = self.engine.options
+        if every_bucket is None:
+            every_bucket = options.compile or options.cuda_graphs or self.engine.device.type == "cuda"
+        buckets = options.formable_buckets(self.max_batch)
+        # rows that pad to each bucket (a bucket above the largest batch gets that batch, as serving would give it)
+        rows = [min(b, 2 * self.max_batch) for b in buckets] if every_bucket else [min(3, buckets[-1])]
         obs = synthetic_observation(self.engine, "warm up", 0)
         for feature in self.spec.empty_images:  # served empty: warm the path requests will take
             obs.pop(feature, None)
-        self.engine.predict([obs, obs], [CofactParams(mode="none", gamma=0.0, beta=0.0, seed=0),
-                                         CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=0)])
-        return time.perf_counter() - t0
+        log.info("warming up: %d batch(es), plain and counterfactual + CCR requests, row buckets %s ...",
+                 len(rows), ", ".join(map(str, buckets)) if every_bucket else "(eager: one batch)")
+        t0 = time.perf_counter()
+        for i, n in enumerate(rows, 1):
+            t, params = time.perf_counter(), warmup_params(n, plain, guided)
+            self.engine.predict([obs] * len(params), params)
+            log.info("warm-up %d/%d: %d rows (%d requests) in %.1f s", i, len(rows), n, len(params),
+                     time.perf_counter() - t)
+        seconds = time.perf_counter() - t0
+        log.info("warmed up in %.1f s", seconds)
+        return seconds
 
     def metadata(self) -> ServerMetadata:
         cfg = self.engine.config
@@ -98,6 +124,7 @@ class PolicyWorker:
             device=str(self.engine.device),
             dtype=str(next(self.engine.policy.parameters()).dtype),
             trained_on=training_record(self.engine.loaded.path),
+            parameter_ranges=PARAMETER_RANGES,
         )
 
 
@@ -107,9 +134,9 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, tokenizer=cfg.tokenizer)
+    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, tokenizer=cfg.tokenizer, stats=cfg.stats)
     try:
-        engine = CofactPI05(loaded, cfg.engine)
+        engine = CofactPI05(loaded, cfg.engine.for_max_batch(cfg.max_batch))
     except EngineOptionError as exc:
         raise StartupError(str(exc)) from exc
     o = cfg.ccr
@@ -122,4 +149,4 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
     wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
     spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys, engine.action_dim,
                                     engine.config.chunk_size)
-    return PolicyWorker(engine, spec, cfg.defaults)
+    return PolicyWorker(engine, spec, cfg.defaults, cfg.max_batch)

@@ -1,0 +1,368 @@
+"""The vision-override benchmark's whole protocol for each confounder x training seed, resumable at every stage.
+
+A cell is one confounder and one training seed, in ROOT/<confounder>_s<seed>/:
+
+  stage1/, stage1_cont1/, ...  the control (plain loss, confounder rate 0, 2 colours), probed at every save and stopped
+                               once the word-swap probe reaches --until-probe; a run that ends (or was stopped) before
+                               that is continued from its last save (--init-from) in the next folder, so the binding
+                               step is found by the probe, not by a step budget
+  ft_plain/, ft_cofact/        both confounded fine-tunes (plain loss, CofactVLA's CCR + language dropout) from the
+                               control's save whose probe is nearest --init-probe; each model is the step
+                               --model-step save of a --ft-steps fine-tune (the run stops once that save exists)
+  eval/                        bench_reach.py on both models against the bound control: the interventions on paired
+                               conflict and aligned episodes (evaluation seed 7)
+  cell.json                    what each stage found (written as it goes)
+
+A folder is finished when it holds `.done` or `loss.json` (cofact-train-reach writes it last); one whose
+cofact-train-reach is still running (another process) is waited for; one stopped halfway keeps its saves.
+Several drivers may share a ROOT: each stage of a cell is taken under a lock, so one instance may run only
+the training stages and another only the evaluations (--stages), one heavy process each.
+
+    python bench/bench_confounders.py --root runs/confounders --cells brightness:0 place:0 size:0 \\
+        brightness:1 place:1 size:1 --episodes 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+STAGES = ("stage1", "stage2", "eval")
+# The benchmark's protocol (docs/benchmark.md): the control stops at probe 0.8; both fine-tunes start from the control
+# run's save at probe 32.5% (its step 1000), rate 0.9, lr 5e-4 over 600 steps, and the models are the step-200 saves.
+UNTIL_PROBE, INIT_PROBE = 0.8, 0.325
+FT_STEPS, MODEL_STEP, FT_RATE, FT_LR = 600, 200, 0.9, 5e-4
+EVAL_INTERVENTIONS = ("none", "cfg", "opg", "opg+ccr", "ccr")
+EVAL_SPLITS = ("conflict", "aligned")
+ARMS = {"plain": ("ft_plain", ["--no-cofact"]), "cofact": ("ft_cofact", [])}
+
+
+def log(msg: str) -> None:
+    print(f"{time.strftime('%H:%M:%S', time.gmtime())} {msg}", flush=True)
+
+
+def finished(run: Path) -> bool:
+    return (run / ".done").is_file() or (run / "loss.json").is_file()
+
+
+def probes(run: Path) -> dict[int, dict]:
+    """step -> probe of every save cofact-train-reach has assembled (saves/STEP exists) in a run folder."""
+    f = run / "probe.json"
+    found = json.loads(f.read_text()) if f.is_file() else {}
+    return {int(s): p for s, p in found.items() if (run / "saves" / s / "cofact_world.json").is_file()}
+
+
+def training_outs() -> list[Path]:
+    """The --out folders of every cofact-train-reach running on this machine (from each process's own argv)."""
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            argv = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
+            cwd = Path(os.readlink(proc / "cwd"))
+        except OSError:
+            continue
+        if not any(Path(a).name == "cofact-train-reach" for a in argv[:2]):
+            continue
+        for i, a in enumerate(argv):
+            out = a.split("=", 1)[1] if a.startswith("--out=") else argv[i + 1] if a == "--out" and i + 1 < len(argv) \
+                else None
+            if out:  # a relative --out is relative to that process's working directory
+                found.append((cwd / out).resolve())
+    return found
+
+
+def running_elsewhere(run: Path, under: bool = False) -> bool:
+    """Whether some cofact-train-reach (not ours: ours are waited for) writes this folder (or, under=True, any
+    folder below it)."""
+    here = run.resolve()
+    return any(o == here or (under and here in o.parents) for o in training_outs())
+
+
+@contextmanager
+def locked(path: Path):
+    """An exclusive, non-blocking lock; yields False when another driver holds it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def train_reach(run: Path, flags: list[str], stop_at_save: int | None = None) -> int:
+    """cofact-train-reach --out RUN FLAGS, its console in RUN.log; with stop_at_save, stopped once that save is
+    assembled. Returns its exit status (0 when stopped at the save); marks the run done."""
+    exe = Path(sys.executable).with_name("cofact-train-reach")
+    cmd = [str(exe) if exe.exists() else "cofact-train-reach", "--out", str(run), *flags]
+    run.parent.mkdir(parents=True, exist_ok=True)
+    log(f"  $ cofact-train-reach --out {run} {' '.join(flags)}")
+    with open(run.with_suffix(".log"), "w") as console:
+        proc = subprocess.Popen(cmd, stdout=console, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            while proc.poll() is None:
+                time.sleep(5)
+                if stop_at_save is not None and stop_at_save in probes(run):
+                    log(f"  save {stop_at_save} assembled: stopping {run.name}")
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    proc.wait()
+                    (run / ".done").write_text(f"stopped after the step-{stop_at_save} save\n")
+                    return 0
+        except BaseException:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait()
+            raise
+    if proc.returncode == 0:
+        (run / ".done").write_text("finished\n")
+    return proc.returncode
+
+
+class Cell:
+    def __init__(self, root: Path, confounder: str, seed: int, args: argparse.Namespace):
+        self.confounder, self.seed, self.args = confounder, seed, args
+        self.dir = root / f"{confounder}_s{seed}"
+        self.name = f"{confounder} seed {seed}"
+
+    # ------------------------------------------------------------------ state, from the folders alone
+    def segments(self) -> list[Path]:
+        segs = [self.dir / "stage1"]
+        k = 1
+        while (self.dir / f"stage1_cont{k}").exists():
+            segs.append(self.dir / f"stage1_cont{k}")
+            k += 1
+        return segs
+
+    def stage1_saves(self) -> list[dict]:
+        """Every stage-1 save in training order: global step, probe, path (continuations counted on)."""
+        out, offset = [], 0
+        for seg in self.segments():
+            found = probes(seg)
+            out += [{"step": offset + s, "segment": seg.name, "path": str(seg / "saves" / str(s)), "probe": p}
+                    for s, p in sorted(found.items())]
+            offset += max(found, default=0)
+        return out
+
+    def bound(self) -> dict | None:
+        """The first stage-1 save whose probe reaches the bar (the control), or None."""
+        return next((s for s in self.stage1_saves() if s["probe"]["swap_changes_pick"] >= self.args.until_probe),
+                    None)
+
+    def init_save(self) -> dict | None:
+        """Stage 2's start: the save up to the bound one whose probe is nearest --init-probe (the earliest on ties)."""
+        b = self.bound()
+        if b is None:
+            return None
+        upto = [s for s in self.stage1_saves() if s["step"] <= b["step"]]
+        return min(upto, key=lambda s: (abs(s["probe"]["swap_changes_pick"] - self.args.init_probe), s["step"]))
+
+    def model(self, arm: str) -> Path:
+        return self.dir / ARMS[arm][0] / "saves" / str(self.args.model_step)
+
+    def stage2_done(self) -> bool:
+        return all((self.model(a) / "cofact_world.json").is_file() for a in self.args.arms)
+
+    def eval_done(self) -> bool:
+        """Both models' results hold every intervention x split at --episodes."""
+        for arm in self.args.arms:
+            f = self.dir / "eval" / arm / "results.json"
+            table = json.loads(f.read_text()).get("table", {}) if f.is_file() else {}
+            if any(table.get(i, {}).get(s, {}).get("episodes") != self.args.episodes
+                   for i in self.args.interventions for s in EVAL_SPLITS):
+                return False
+        return True
+
+    def summary(self) -> dict:
+        b, init = self.bound(), self.init_save()
+        s = {"confounder": self.confounder, "seed": self.seed, "stage1_saves": self.stage1_saves(),
+             "control": b, "init": init, "stage2": {}}
+        for arm, (folder, _) in ARMS.items():
+            s["stage2"][arm] = {"probes": {str(k): v for k, v in probes(self.dir / folder).items()},
+                                "model": str(self.model(arm)) if (self.model(arm) / "cofact_world.json").is_file()
+                                else None}
+        return s
+
+    def write_summary(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "cell.json").write_text(json.dumps(self.summary(), indent=1) + "\n")
+
+    # ------------------------------------------------------------------ the stages; each returns True once done
+    def world_flags(self, rate: float) -> list[str]:
+        return ["--confounder", self.confounder, "--seed", str(self.seed), "--confounder-rate", str(rate),
+                "--n-colours", "2", "--threads", str(self.args.threads), "--episodes", str(self.args.train_episodes)]
+
+    def stage1(self) -> str:
+        """Runs (or continues) the control until its probe reaches the bar."""
+        if self.bound() is not None:
+            return "done"
+        segs = self.segments()
+        last = segs[-1]
+        if running_elsewhere(self.dir.parent, under=True):  # one training at a time on the machine
+            return "waiting"
+        with locked(self.dir / "stage1.lock") as mine:
+            if not mine:
+                return "waiting"
+            if last.exists() and (finished(last) or probes(last)):  # ended, or stopped halfway: go on from it
+                if len(segs) > self.args.max_continuations:
+                    log(f"{self.name}: not bound after {len(segs) - 1} continuations; giving up")
+                    return "failed"
+                last = self.dir / f"stage1_cont{len(segs)}"
+            elif last.exists():  # kept aside: cofact-train-reach empties its train/ folder on start
+                aside = last.with_name(f"{last.name}.stopped-{time.strftime('%H%M%S', time.gmtime())}")
+                last.rename(aside)
+                log(f"{self.name}: {last.name} was stopped before its first save (kept as {aside.name}); running it "
+                    "again")
+            before = self.stage1_saves()
+            if last.name == "stage1":
+                extra = ["--steps", str(self.args.stage1_steps)]
+            else:
+                init = before[-1]
+                log(f"{self.name}: probe {100 * init['probe']['swap_changes_pick']:.1f}% at step {init['step']} "
+                    f"(below {self.args.until_probe:.0%}): continuing from it in {last.name}")
+                extra = ["--init-from", init["path"], "--steps", str(self.args.continue_steps)]
+            log(f"{self.name}: stage 1 in {last}")
+            rc = train_reach(last, [*self.world_flags(0.0), "--no-cofact", "--lr", "1e-3", *extra,
+                                    "--save-every", str(self.args.save_every),
+                                    "--until-probe", str(self.args.until_probe)])
+            self.write_summary()
+            if rc != 0 and not probes(last):
+                log(f"{self.name}: cofact-train-reach exited {rc} before its first save (see {last}.log)")
+                return "failed"
+        return "ran"
+
+    def stage2(self) -> str:
+        if self.stage2_done():
+            return "done"
+        init = self.init_save()
+        if init is None:
+            return "waiting"
+        with locked(self.dir / "stage2.lock") as mine:
+            if not mine:
+                return "waiting"
+            for arm in self.args.arms:
+                folder, flags = ARMS[arm]
+                if (self.model(arm) / "cofact_world.json").is_file():
+                    continue
+                run = self.dir / folder
+                if running_elsewhere(self.dir.parent, under=True):
+                    return "waiting"
+                log(f"{self.name}: stage 2 {arm} from step {init['step']} "
+                    f"(probe {100 * init['probe']['swap_changes_pick']:.1f}%)")
+                rc = train_reach(run, [*self.world_flags(self.args.ft_rate), "--init-from", init["path"],
+                                       "--steps", str(self.args.ft_steps), "--lr", str(self.args.ft_lr),
+                                       "--save-every", str(self.args.ft_save_every), "--log-freq", "10", *flags],
+                                 stop_at_save=self.args.model_step)
+                if rc != 0 and not (self.model(arm) / "cofact_world.json").is_file():
+                    log(f"{self.name}: the {arm} fine-tune exited {rc} without its model (see {run}.log)")
+                    return "failed"
+            self.write_summary()
+        return "ran"
+
+    def evaluate(self) -> str:
+        if self.eval_done():
+            return "done"
+        if not self.stage2_done():
+            return "waiting"
+        import bench_reach
+
+        with locked(self.dir / "eval.lock") as mine:
+            if not mine:
+                return "waiting"
+            control = self.bound()["path"]
+            for arm in self.args.arms:
+                log(f"{self.name}: evaluating {arm} ({self.args.episodes} episodes a cell) against the control "
+                    f"at step {self.bound()['step']}")
+                rc = bench_reach.main(["--ckpt", str(self.model(arm)), "--name", arm, "--control", control,
+                                       "--out", str(self.dir / "eval"), "--episodes", str(self.args.episodes),
+                                       "--workers", str(self.args.workers), "--threads", str(self.args.threads),
+                                       "--ready-timeout", str(self.args.ready_timeout),
+                                       "--probe-scenes", str(self.args.probe_scenes), "--only", "table",
+                                       "--skip-instruction-removed", "--allow-uncalibrated",
+                                       "--splits", *EVAL_SPLITS, "--interventions", *self.args.interventions])
+                if rc != 0:
+                    raise RuntimeError(f"bench_reach.py exited {rc} for {self.name} {arm}")
+        return "ran"
+
+
+def parse_cell(text: str) -> tuple[str, int]:
+    conf, _, seed = text.partition(":")
+    if not seed.isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r}: a cell is CONFOUNDER:SEED, e.g. size:0")
+    return conf, int(seed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, default=Path("runs/confounders"))
+    p.add_argument("--cells", nargs="+", type=parse_cell, default=[parse_cell(c) for c in (
+        "brightness:0", "place:0", "size:0", "brightness:1", "place:1", "size:1")], help="CONFOUNDER:SEED ...")
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES),
+                   help="the stages this driver runs (another driver may run the rest on the same root)")
+    p.add_argument("--episodes", type=int, default=200, help="episodes per evaluation cell")
+    p.add_argument("--workers", type=int, default=32)
+    p.add_argument("--interventions", nargs="+", default=list(EVAL_INTERVENTIONS))
+    p.add_argument("--arms", nargs="+", choices=list(ARMS), default=list(ARMS),
+                   help="the fine-tunes to train and evaluate")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--ready-timeout", type=float, default=900, help="seconds an evaluation server may take to start")
+    p.add_argument("--train-episodes", type=int, default=1500, help="demonstrations of each training run")
+    p.add_argument("--probe-scenes", type=int, default=50, help="the evaluation's word-swap probe (x 4 noise seeds)")
+    p.add_argument("--stage1-steps", type=int, default=3000)
+    p.add_argument("--continue-steps", type=int, default=1000, help="length of each continuation of stage 1")
+    p.add_argument("--max-continuations", type=int, default=3)
+    p.add_argument("--save-every", type=int, default=200, help="stage 1's save (and probe) interval")
+    p.add_argument("--until-probe", type=float, default=UNTIL_PROBE)
+    p.add_argument("--init-probe", type=float, default=INIT_PROBE)
+    p.add_argument("--ft-steps", type=int, default=FT_STEPS)
+    p.add_argument("--ft-save-every", type=int, default=100)
+    p.add_argument("--ft-rate", type=float, default=FT_RATE)
+    p.add_argument("--ft-lr", type=float, default=FT_LR)
+    p.add_argument("--model-step", type=int, default=MODEL_STEP, help="the fine-tunes' save that is the model")
+    p.add_argument("--poll-s", type=float, default=30.0, help="how often a waiting driver looks again")
+    p.add_argument("--once", action="store_true", help="do what can be done now and exit instead of waiting")
+    args = p.parse_args(argv)
+    cells = [Cell(args.root, c, s, args) for c, s in args.cells]
+    # stage 2 and the evaluations of a cell come before later cells' stage 1, so cells finish one by one
+    order = [("eval", Cell.evaluate), ("stage2", Cell.stage2), ("stage1", Cell.stage1)]
+    while True:
+        states = []
+        for stage, work in order:
+            if stage not in args.stages:
+                continue
+            for cell in cells:
+                states.append(work(cell))
+                if states[-1] == "ran":
+                    break
+            if states[-1:] == ["ran"]:
+                break
+        for cell in cells:
+            if cell.dir.exists():
+                cell.write_summary()
+        if "ran" in states:
+            continue
+        if "waiting" not in states or args.once:
+            break
+        time.sleep(args.poll_s)
+    for cell in cells:
+        state = ("evaluated" if cell.eval_done() else "stage 2 done" if cell.stage2_done() else
+                 f"control bound at step {cell.bound()['step']}" if cell.bound() else "stage 1 not bound")
+        log(f"{cell.name}: {state}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""`make demo`: start cofact-serve on the bundled tiny checkpoint and run one short LIBERO-goal episode
+through `cofact-client libero`; then the vision-override benchmark's calibrated comparison in one screen, on the
+benchmark's own paired conflict episodes (evaluation seed 7) through `cofact-client reach`: the control
+(`reach-control`, trained without the confounder), the plain pi0.5 fine-tune none vs opg (`reach-plain`, when
+bundled) and the CofactVLA fine-tune none vs opg+ccr (`reach`), each success with its Wilson interval and each
+intervention's paired difference to none (bootstrap interval over episodes, McNemar's exact p)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from cofact_client.vocabulary import preset_flags
+from cofact_server.model.checkpoints.loading import BUNDLED
+from cofact_server.serving.launch import start_server
+
+INTERVENTIONS = {name: preset_flags(name) for name in ("none", "opg", "opg+ccr")}
+# (bundled checkpoint, what it is, the interventions it runs); each row's are paired with its own none
+REACH_ROWS = (("reach-control", "control (plain loss, no confounder)", ("none",)),
+              ("reach-plain", "pi0.5 fine-tune (plain loss, confounded)", ("none", "opg")),
+              ("reach", "CofactVLA fine-tune (CCR + language dropout)", ("none", "opg+ccr")))
+BENCHMARK_SEED = 7  # the benchmark's evaluation seed: the demo's episodes are the benchmark's first ones
+
+
+def libero_episode(args) -> int:
+    server = start_server("--threads", "1", "--device", "cpu", grpc=False)
+    try:
+        server.wait_ready(120)
+        print(f"cofact-serve (tiny checkpoint) is up on port {server.port}; running one LIBERO-goal episode",
+              flush=True)
+        return subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "goal", "--tasks",
+                               "0", "--episodes", "1", "--max-steps", str(args.max_steps), "--port",
+                               str(server.port), "--out", f"{args.out}/libero",
+                               "--video-dir", f"{args.out}/libero/videos"]).returncode
+    finally:
+        server.stop()
+
+
+def reach_cell(port: int, out: Path, intervention: str, episodes: int) -> dict[int, bool] | None:
+    """One intervention's conflict episodes through cofact-client reach; episode -> success (None: it failed)."""
+    rc = subprocess.run([sys.executable, "-m", "cofact_client.cli", "reach", "--split", "conflict",
+                         "--episodes", str(episodes), "--workers", "16", "--port", str(port), "--out", str(out),
+                         "--seed", str(BENCHMARK_SEED), *INTERVENTIONS[intervention]],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
+    if rc != 0:
+        return None
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    return {r["episode"]: bool(r["success"]) for r in records if r.get("condition") == "conflict"}
+
+
+def rate(outcomes: dict[int, bool]) -> str:
+    from cofact_client.paired_stats import wilson
+
+    k, n = sum(outcomes.values()), len(outcomes)
+    lo, hi = wilson(k, n)
+    return f"{100 * k / n:5.1f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def reach_comparison(args) -> int:
+    from cofact_client.paired_stats import paired_difference
+
+    rows = [row for row in REACH_ROWS if BUNDLED.get(row[0], Path("/nonexistent")).is_dir()]
+    print(f"\nthe vision-override benchmark, {args.reach_episodes} paired conflict episodes (the instruction names the "
+          f"object that is not visually dominant; evaluation seed {BENCHMARK_SEED})", flush=True)
+    lines = []
+    for ckpt, what, interventions in rows:
+        server = start_server("--ckpt", ckpt, "--threads", "2", "--device", "cpu", "--max-batch", "32", grpc=False,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            server.wait_ready(300)
+            cells = {}
+            for name in interventions:
+                cells[name] = reach_cell(server.port, Path(args.out) / "reach" / ckpt / name.replace("+", "_"), name,
+                                         args.control_episodes if ckpt == "reach-control" else args.reach_episodes)
+                if cells[name] is None:
+                    return 1
+        finally:
+            server.stop()
+        line = f"  {what:<46} ({ckpt:<13}) none {rate(cells['none'])}"
+        for name in interventions[1:]:
+            d = paired_difference(cells["none"], cells[name])
+            line += (f"   {name} {rate(cells[name])}: {100 * d.difference:+.1f} points "
+                     f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
+        lines.append(line)
+        print(line, flush=True)
+    missing = [ckpt for ckpt, _, _ in REACH_ROWS if ckpt not in [r[0] for r in rows]]
+    print("\nreach world, conflict split (success [95% Wilson]; difference to none paired over the same episodes):")
+    print("\n".join(lines))
+    if missing:
+        print(f"  (not bundled: {', '.join(missing)})")
+    print("every intervention, split, confounder and seed: README, \"Does it work?\"")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--max-steps", type=int, default=40)
+    p.add_argument("--reach-episodes", type=int, default=200, help="paired conflict episodes per fine-tune cell")
+    p.add_argument("--control-episodes", type=int, default=100, help="conflict episodes of the control")
+    p.add_argument("--out", default="out/demo", help="emptied first: every demo starts afresh")
+    args = p.parse_args(argv)
+    shutil.rmtree(args.out, ignore_errors=True)  # the clients resume a folder; a demo should not
+    rc = libero_episode(args)
+    if rc == 0 and BUNDLED["reach"].is_dir():
+        rc = reach_comparison(args)
+    sys.exit(rc)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,266 @@
+"""`cofact-client piper trials`: a series of scored trials, the paper's protocol.
+
+Before each trial the operator is told what to set up (task, condition, reset) and the client waits for
+Enter; the trial runs to --max-steps or until the operator types `s` + Enter; the operator then labels it
+y/n (a note may follow). The operator is not told the mode (blind labels). Modes and conditions are
+interleaved in a seeded, balanced order (trials.py). Each trial is recorded under OUT/trials/NNN: both
+cameras as video, steps.jsonl; OUT/trials.jsonl gets its record (steps, round trip, seams, safety clamps,
+label). Rerunning the same command resumes; other settings are refused. Ctrl-C mid-trial: the arm holds,
+the trial is recorded as aborted (run again on resume, never counted as a failure), exit 2.
+The report (report.json, report.txt, report.png) is written at the end, or alone with --report-only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PROG = "cofact-client piper trials"
+
+
+def add_trials_parser(subparsers) -> argparse.ArgumentParser:
+    from cofact_piper.piper_cli import add_arguments
+
+    p = subparsers.add_parser("trials", help="a scored, resumable series of trials (the paper's protocol)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    p.add_argument("--trials", type=int, default=100, help="trials per task x condition x mode")
+    p.add_argument("--conditions", default="standard", help="comma-separated, e.g. standard,ood")
+    p.add_argument("--modes", default="none,opg+ccr", help="comma-separated: a server mode, optionally +ccr")
+    p.add_argument("--seed", type=int, default=0, help="seeds the trial order")
+    p.add_argument("--out", required=True, help="session directory (rerun the same command to resume)")
+    p.add_argument("--report-only", action="store_true", help="write the report of OUT and exit")
+    p.set_defaults(run=run_trials, max_steps=300)
+    return p
+
+
+def settings_of(args: argparse.Namespace, tasks: list[str], conditions: list[str], modes: list[str]) -> dict:
+    """What a resumed session must share with the one it continues."""
+    return {"tasks": tasks, "conditions": conditions, "modes": modes, "trials": args.trials, "seed": args.seed,
+            "max_steps": args.max_steps, "hz": args.hz, "action_deadline_s": args.action_deadline_s,
+            "replan_steps": args.replan_steps, "gamma": args.gamma, "beta": args.beta, "rtc": args.rtc,
+            "rtc_horizon": args.rtc_horizon, "instruction": args.instruction}
+
+
+def _fail(message: str, code: int = 2) -> int:
+    print(f"{PROG}: {message}", file=sys.stderr)
+    return code
+
+
+def run_trials(args: argparse.Namespace) -> int:
+    from cofact_piper.tasks import TASKS
+    from cofact_piper.trials import Session, SessionError, mode_params, remaining, trial_plan
+
+    tasks = [t.strip() for t in (args.task or "").split(",") if t.strip()]
+    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not tasks or any(t not in TASKS for t in tasks):
+        return _fail(f"--task {args.task!r}: expected task ids from {', '.join(TASKS)}, comma-separated")
+    if args.trials < 1 or not conditions or not modes or len(set(modes)) != len(modes):
+        return _fail("--trials must be >= 1, --conditions and --modes non-empty and --modes without repeats")
+    try:
+        for m in modes:
+            mode_params(m, args.beta, args.gamma)
+    except ValueError as exc:
+        return _fail(str(exc))
+    plan = trial_plan(tasks, conditions, modes, args.trials, args.seed)
+    session = Session(Path(args.out), settings_of(args, tasks, conditions, modes))
+    try:
+        records = session.open(plan)
+    except SessionError as exc:
+        return _fail(str(exc))
+    title = f"PiPer trials, {len(plan)} planned ({args.trials} per task x condition x mode)"
+    if args.report_only:
+        return _report(session, plan, modes, title)
+    todo = remaining(plan, records)
+    if not todo:
+        print(f"all {len(plan)} trials of {args.out} are done")
+        return _report(session, plan, modes, title)
+    return _run_session(args, session, plan, todo, modes, title)
+
+
+def _report(session, plan, modes, title) -> int:
+    from cofact_piper.trial_report import table, write_report
+
+    summary = write_report(session.out, plan, session.records(), modes, title, session.settings["conditions"])
+    print(table(summary))
+    print(f"report: {session.out / 'report.json'}, {session.out / 'report.png'}")
+    return 0
+
+
+def _run_session(args, session, plan, todo, modes, title) -> int:
+    from cofact_piper.arm import ArmError
+    from cofact_piper.cameras import CameraError
+    from cofact_piper.piper_arm import PiperArm
+    from cofact_piper.piper_cli import _cameras, policy_or_report
+    from cofact_piper.trials import Operator
+
+    fake_arm = None
+    if args.fake_arm:
+        from cofact_piper.fake_piper import FakePiper
+
+        fake_arm = FakePiper(args.can).start()
+    try:
+        try:
+            arm = PiperArm(args.can, virtual=args.virtual_can or args.fake_arm)
+        except ArmError as exc:
+            return _fail(str(exc))
+        opened = policy_or_report(args, PROG, arm)
+        if opened is None:
+            return 2
+        policy, meta = opened
+        try:
+            cameras = _cameras(args)
+        except CameraError as exc:
+            arm.close()
+            policy.close()
+            return _fail(str(exc))
+        operator = Operator(sys.stdin, sys.stdout, estop_word=args.estop_key)
+        try:
+            code = TrialRunner(args, session, arm, policy, meta, cameras, operator).run(plan, todo)
+        finally:
+            arm.close()
+            policy.close()
+    finally:
+        if fake_arm:
+            fake_arm.stop()
+    _report(session, plan, modes, title)
+    return code
+
+
+class TrialRunner:
+    def __init__(self, args, session, arm, policy, meta, cameras, operator):
+        self.args, self.session, self.arm, self.policy, self.meta = args, session, arm, policy, meta
+        self.top, self.wrist = cameras
+        self.operator = operator
+        self.moving = False
+        self.estopped = False
+        self.in_trial = False
+        self.aborted = False
+        self.loop = None
+        operator.on_estop = self._estop
+
+    def _estop(self) -> None:
+        self.estopped = True
+        if self.loop is not None:
+            self.loop.stop_requested.set()
+        self.arm.emergency_stop()
+
+    def _sigint(self, signum, frame) -> None:
+        if self.in_trial:  # abort this trial: the loop stops, the arm holds, the trial is recorded as aborted
+            self.aborted = True
+            self.loop.stop_requested.set()
+        else:
+            raise KeyboardInterrupt
+
+    def run(self, plan, todo) -> int:
+        from cofact_piper.arm import ArmError
+        from cofact_piper.bring_up import bring_up
+        from cofact_piper.piper_cli import hold_unless_estopped
+
+        previous = {s: signal.signal(s, self._sigint) for s in (signal.SIGINT, signal.SIGTERM)}
+        previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda signum, frame: self._estop())
+        try:
+            bring_up(self.arm, self.args.can, self.args.enable_timeout_s)
+            self.moving = True
+            done_before = len(plan) - len(todo)
+            for n, trial in enumerate(todo):
+                code = self._one(trial, done_before + n + 1, len(plan))
+                if code is not None:
+                    return code
+            return 0
+        except ArmError as exc:
+            return _fail(str(exc), 3)
+        except KeyboardInterrupt:
+            return _fail("stopped between trials (Ctrl-C); the arm holds; rerun the same command to resume")
+        finally:
+            hold_unless_estopped(self.arm, self.moving, self.estopped)
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def _one(self, trial: dict, number: int, total: int) -> int | None:
+        from cofact_piper.bring_up import hold_on_exit, move_slowly
+        from cofact_piper.control_loop import piper_loop
+        from cofact_piper.piper_cli import loop_config, safety_filter
+        from cofact_piper.tasks import HOME_POSE, TASKS
+        from cofact_piper.trial_video import RecordingCamera
+        from cofact_piper.trials import CONDITIONS, mode_params
+
+        args, op = self.args, self.operator
+        instruction = args.instruction or TASKS[trial["task"]]
+        if not args.no_home:
+            safety = safety_filter(args)
+            move_slowly(self.arm, safety, np.array(HOME_POSE[0]), HOME_POSE[1], args.hz, self.arm.command)
+        setup = CONDITIONS.get(trial["condition"], f"the {trial['condition']} set-up")
+        line = op.line(f"\ntrial {number}/{total} (#{trial['index']}): task {trial['task']} ({instruction!r}) in "
+                       f"{setup}. Reset the scene, then press Enter (q + Enter ends the session here; s + Enter "
+                       "during the trial stops it)")
+        if line is None or line.lower() == "q":
+            op.say("session paused; rerun the same command to resume")
+            return 0
+        tdir = self.session.trial_dir(trial["index"])
+        top = RecordingCamera(self.top, tdir / "top.mp4", args.hz)
+        wrist = RecordingCamera(self.wrist, tdir / "wrist.mp4", args.hz)
+        cofact = mode_params(trial["mode"], args.beta, args.gamma)
+        started = time.time()
+        with (tdir / "steps.jsonl").open("w", buffering=1) as steps:  # line-buffered: a crash keeps the steps
+            self.loop = loop = piper_loop(self.arm, top, wrist, self.policy,
+                                          loop_config(args, self.meta, instruction, cofact), safety_filter(args),
+                                          recorder=lambda r: steps.write(json.dumps(r) + "\n"))
+            self.in_trial, self.aborted = True, False
+            watcher = _StopWatcher(op, loop)
+            try:
+                report = loop.run()
+            finally:
+                self.in_trial = False
+                watcher.done = True
+                if not self.estopped:
+                    hold_on_exit(self.arm)  # between trials the arm holds where the trial left it
+                top.finish()
+                wrist.finish()
+        record = {**trial, "instruction": instruction, "cofact": cofact, "started": started,
+                  "duration_s": time.time() - started, "steps": report.steps, "stopped_by":
+                  "operator" if watcher.stopped else ("emergency stop" if self.estopped else report.stopped_by),
+                  "latency_ms_mean": report.latency_ms_mean, "seams": report.seams, "seam_mean": report.seam_mean,
+                  "seam_max": report.seam_max, "limited_commands": report.limited_commands,
+                  "policy_commands": report.policy_commands, "policy_errors": report.policy_errors,
+                  "held_for_stale_actions": report.held_for_stale_actions,
+                  "held_for_stale_feedback": report.held_for_stale_feedback,
+                  "videos": [f"trials/{tdir.name}/top.mp4", f"trials/{tdir.name}/wrist.mp4"]}
+        if self.aborted or self.estopped:
+            self.session.append({**record, "status": "aborted", "success": None, "note": ""})
+            why = "emergency stop" if self.estopped else "Ctrl-C"
+            return _fail(f"trial #{trial['index']} aborted ({why}) after {report.steps} steps; the arm holds; it is "
+                         "recorded as aborted and runs again when the same command is rerun")
+        label = op.label()
+        if label is None:
+            self.session.append({**record, "status": "aborted", "success": None, "note": "no label"})
+            return _fail(f"standard input closed before trial #{trial['index']} was labelled; it is recorded as "
+                         "aborted; rerun the same command to resume")
+        self.session.append({**record, "status": "done", "success": label[0], "note": label[1]})
+        return None
+
+
+class _StopWatcher:
+    """Polls the operator's queue during a trial: `s` + Enter stops the loop (the operator's stop)."""
+
+    def __init__(self, operator, loop):
+        import threading
+
+        self.done, self.stopped = False, False
+
+        def watch():
+            while not self.done and not loop.stop_requested.is_set():
+                if operator.stop_pressed():
+                    self.stopped = True
+                    loop.stop_requested.set()
+                    return
+                time.sleep(0.05)
+
+        threading.Thread(target=watch, daemon=True).start()

@@ -1,0 +1,330 @@
+"""Loading and saving lerobot-format pi0.5 checkpoint directories, verified.
+
+A checkpoint directory holds config.json, model.safetensors, policy_preprocessor.json and
+policy_postprocessor.json (with their state files) and, for offline use, tokenizer/. lerobot's
+own from_pretrained returns a randomly initialised model when weights are missing or do not
+match; load_policy instead refuses to return anything it did not fully load.
+
+The model is built with its parameters on the meta device (no memory, no initialisation time) and
+the weights are then assigned into it, so a 3.35 B-parameter pi0.5 is never held twice.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lerobot.policies.pi05  # noqa: F401  (registers the pi05 processor steps)
+import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
+from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+from safetensors import SafetensorError, safe_open
+
+from cofact_server.model.checkpoints.prompt_tokenizer import (
+    PREPROCESSOR_FILE,
+    TOKENIZER_DIR,
+    TokenizerNotFound,
+    resolve_tokenizer,
+    tokenizer_step_name,
+)
+from cofact_server.model.lerobot_policy import CofactPI05Config, CofactPI05Policy, make_processors  # noqa: F401
+
+POSTPROCESSOR_FILE = "policy_postprocessor.json"
+# What a training run recorded about its environment (cofact-train-reach: the world), for clients.
+TRAINING_RECORD = "cofact_world.json"
+log = logging.getLogger(__name__)
+BUNDLED_TINY = Path(__file__).parent / "tiny"
+# Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
+# "reach" (CofactVLA fine-tuned on the confounded reaching world) and "reach-control" (plain pi0.5 trained
+# without the confounder: the benchmark's calibration).
+BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
+           "reach-control": BUNDLED_TINY.parent / "reach-control"}
+
+
+# lerobot's published pi0.5 checkpoints (lerobot 0.6.1's docs and the hub), and the ids it renamed.
+PUBLISHED = ("lerobot/pi05_base", "lerobot/pi05_libero_base", "lerobot/pi05_libero_finetuned")
+RENAMED = {"lerobot/pi05_libero": "lerobot/pi05_libero_base"}
+PUBLISHED_NOTE = ("lerobot publishes pi0.5 as lerobot/pi05_base (to fine-tune from; no normalisation statistics), "
+                  "lerobot/pi05_libero_base and lerobot/pi05_libero_finetuned (the one its LIBERO results use)")
+
+
+def resolve_checkpoint(path: str | Path | None) -> Path:
+    """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
+    repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
+    from cofact_server.model.checkpoints import hub
+
+    if path is None:
+        return BUNDLED_TINY
+    spec = str(path)
+    if Path(spec).exists():
+        if not Path(spec).is_dir():
+            raise CheckpointError(f"{spec}: not a directory (a checkpoint is a directory with config.json)")
+        return Path(spec)
+    if spec in BUNDLED:
+        return BUNDLED[spec]
+    repo = hub.parse_repo_id(spec)
+    if repo is None:
+        raise CheckpointError(f"{spec}: no such directory, not a bundled checkpoint ({', '.join(BUNDLED)}) "
+                              "and not a hub repo id (org/name[@revision])")
+    if repo[0] in RENAMED:
+        raise CheckpointError(f"{repo[0]} was renamed {RENAMED[repo[0]]} (lerobot v0.6.1); {PUBLISHED_NOTE}")
+    try:
+        return hub.snapshot(*repo, allow_patterns=hub.CHECKPOINT_FILES, what="checkpoint")
+    except hub.HubError as exc:
+        note = f"; {PUBLISHED_NOTE}" if repo[0].startswith("lerobot/pi05") and repo[0] not in PUBLISHED else ""
+        raise CheckpointError(f"{exc}{note}") from exc
+
+
+def training_record(path: str | Path) -> dict[str, Any] | None:
+    """The checkpoint's TRAINING_RECORD, or None when it has none (or an unreadable one, with a warning)."""
+    record = Path(path) / TRAINING_RECORD
+    try:
+        return json.loads(record.read_text()) if record.is_file() else None
+    except (OSError, json.JSONDecodeError):
+        logging.getLogger(__name__).warning("%s: unreadable, ignored", record)
+        return None
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory cannot be loaded as it is; the message says what is wrong."""
+
+
+@dataclass
+class LoadedPolicy:
+    policy: PI05Policy
+    preprocessor: PolicyProcessorPipeline
+    postprocessor: PolicyProcessorPipeline
+    path: Path
+    tokenizer_source: str = ""  # where the prompt tokenizer came from, in words
+
+    @property
+    def tokenizer(self):
+        for step in self.preprocessor.steps:
+            if isinstance(step, TokenizerProcessorStep):
+                return step.input_tokenizer
+        raise CheckpointError(f"{self.path}: the preprocessor has no tokenizer step")
+
+
+def default_device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def default_dtype(device: str) -> str:
+    return "bfloat16" if str(device).startswith("cuda") else "float32"
+
+
+def save_checkpoint(policy: PI05Policy, preprocessor, postprocessor, tokenizer, directory: str | Path) -> Path:
+    from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
+
+    directory = Path(directory)
+    policy.save_pretrained(directory)
+    preprocessor.save_pretrained(directory)
+    postprocessor.save_pretrained(directory)
+    if tokenizer is not None:
+        save_tokenizer(tokenizer, directory / TOKENIZER_DIR)
+    return directory
+
+
+def make_portable(directory: str | Path) -> bool:
+    """Rewrite a small checkpoint's tokenizer step that names a tokenizer directory (an absolute path of the
+    machine that wrote it, or none at all) as the word-level step, when the tokenizer is the offline word-level one
+    of the config's vocabulary: the step then rebuilds it and lerobot's own make_pre_post_processors loads the
+    checkpoint anywhere. -> whether the file changed."""
+    from cofact_server.model.lerobot_policy import WORD_TOKENIZER_STEP, word_vocab_size
+
+    directory = Path(directory)
+    config = _read_config(directory)
+    pre_file = directory / PREPROCESSOR_FILE
+    pre = json.loads(pre_file.read_text())
+    step = next((s for s in pre.get("steps", []) if s.get("registry_name") == "tokenizer_processor"), None)
+    if step is None:
+        return False
+    try:
+        tokenizer, _ = resolve_tokenizer(directory, config)
+    except TokenizerNotFound:
+        return False
+    vocab_size = word_vocab_size(config, tokenizer)
+    if vocab_size is None:
+        return False
+    step["registry_name"] = WORD_TOKENIZER_STEP
+    step["config"].pop("tokenizer_name", None)
+    step["config"]["vocab_size"] = vocab_size
+    pre_file.write_text(json.dumps(pre, indent=2))
+    return True
+
+
+def _read_config(path: Path) -> PI05Config:
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise CheckpointError(f"{path}: no config.json; is this a lerobot checkpoint directory?")
+    try:
+        kind = json.loads(config_file.read_text()).get("type")
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{config_file}: not valid JSON ({exc})") from exc
+    if kind not in ("pi05", "cofact_pi05"):
+        raise CheckpointError(f"{config_file}: policy type {kind!r} is not pi0.5 (expected 'pi05' or 'cofact_pi05')")
+    return PreTrainedConfig.from_pretrained(path, local_files_only=True)
+
+
+def build_policy(config: PI05Config) -> PI05Policy:
+    cls = CofactPI05Policy if isinstance(config, CofactPI05Config) else PI05Policy
+    return cls(config)
+
+
+def build_empty_policy(config: PI05Config) -> PI05Policy:
+    """The policy with its parameters on the meta device and its buffers (rotary frequencies, position
+    ids) computed on the CPU: lerobot's own construction, at no memory cost, ready for assign-loading."""
+    from accelerate import init_empty_weights
+
+    empty_config = copy.deepcopy(config)
+    empty_config.device = None  # lerobot ends its constructor with .to(config.device): None keeps things in place
+    log.debug("building the %s model on the meta device", config.type)
+    with init_empty_weights(include_buffers=False):
+        return build_policy(empty_config)
+
+
+# The meta-device policy the last pre-serve check built, for the load that follows it in the same process: the
+# server builds a checkpoint's model once. Keyed by (checkpoint directory, dtype); taken, not copied, by the load.
+_checked: dict[tuple[str, str], PI05Policy] = {}
+
+
+def checked_empty_policy(path: Path, config: PI05Config) -> PI05Policy:
+    """A meta-device policy for the check of `path` (kept for the load that follows)."""
+    policy = build_empty_policy(config)
+    _checked.clear()
+    _checked[(str(Path(path).resolve()), str(config.dtype))] = policy
+    return policy
+
+
+def _empty_policy_to_load(path: Path, config: PI05Config) -> PI05Policy:
+    return _checked.pop((str(Path(path).resolve()), str(config.dtype)), None) or build_empty_policy(config)
+
+
+def _weights_header(weights_file: Path) -> dict[str, tuple[int, ...]]:
+    """Tensor names and shapes from the safetensors header (nothing is read but the header)."""
+    if not weights_file.is_file():
+        raise CheckpointError(f"{weights_file.parent}: model.safetensors is missing; "
+                              "refusing to run a randomly initialised model")
+    try:
+        with safe_open(str(weights_file), "pt") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{weights_file}: cannot be read as safetensors ({exc})") from exc
+
+
+def _canonical_names(policy: PI05Policy, header: dict[str, tuple[int, ...]]) -> dict[str, str]:
+    """{name in the model: name in the file}, by lerobot's own key migration for older and openpi-converted
+    pi0.5 checkpoints (one file key may feed two names: lm_head also fills embed_tokens), then its "model." prefix."""
+    names: dict[str, str] = {}
+    logging.disable(logging.WARNING)  # lerobot warns on every vision key
+    try:
+        for key, shape in header.items():
+            fixed = policy._fix_pytorch_state_dict_keys({key: torch.empty(shape, device="meta")}, policy.config)  # noqa: SLF001
+            names.update({k if k.startswith("model.") else f"model.{k}": key for k in fixed})
+    finally:
+        logging.disable(logging.NOTSET)
+    return names
+
+
+def verify_weights(policy: PI05Policy, weights_file: Path) -> dict[str, str]:
+    """Check the file's tensor names and shapes against the (empty) model before anything is read.
+    -> {canonical name in the model: name in the file}."""
+    header = _weights_header(weights_file)
+    file_name = _canonical_names(policy, header)
+    shapes = {k: header[v] for k, v in file_name.items()}
+    expected = policy.state_dict()
+    mismatched = [f"{k}: checkpoint {shapes[k]} vs model {tuple(expected[k].shape)}"
+                  for k in shapes if k in expected and shapes[k] != tuple(expected[k].shape)]
+    if mismatched:
+        raise CheckpointError(f"{weights_file}: {len(mismatched)} tensor(s) do not match the configured model, "
+                              f"e.g. {mismatched[:3]}; were the model dimensions in config.json changed?")
+    unexpected = [k for k in shapes if k not in expected]
+    aliases = _tied_aliases(policy)
+    missing = [k for k in expected if k not in shapes and not any(a in shapes for a in aliases.get(k, ()))]
+    if missing or unexpected:
+        raise CheckpointError(f"{weights_file}: {len(missing)} missing and {len(unexpected)} unexpected tensor(s), "
+                              f"e.g. missing {missing[:3]}, unexpected {unexpected[:3]}")
+    return file_name
+
+
+def _tied_aliases(policy: PI05Policy) -> dict[str, list[str]]:
+    """name -> the other names of the same parameter object (tied weights)."""
+    groups: dict[int, list[str]] = {}
+    for name, p in policy.named_parameters(remove_duplicate=False):
+        groups.setdefault(id(p), []).append(name)
+    return {n: [m for m in g if m != n] for g in groups.values() if len(g) > 1 for n in g}
+
+
+def load_weights(policy: PI05Policy, weights_file: Path) -> None:
+    """Assign the file's tensors into the empty model, one tensor at a time, each cast to the dtype lerobot
+    gave that parameter (bfloat16 models keep the vision tower and norms in float32)."""
+    file_name = verify_weights(policy, weights_file)
+    expected = policy.state_dict()
+    state: dict[str, torch.Tensor] = {}
+    try:
+        with safe_open(str(weights_file), "pt") as f:
+            for name, in_file in file_name.items():
+                state[name] = f.get_tensor(in_file).to(expected[name].dtype)
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{weights_file}: cannot be read as safetensors ({exc})") from exc
+    policy.load_state_dict(state, strict=False, assign=True)
+    del state
+    for name, others in _tied_aliases(policy).items():  # assign replaced one name's Parameter: re-tie the rest
+        loaded = policy.get_parameter(name)
+        for other in others:
+            module, _, leaf = other.rpartition(".")
+            if policy.get_parameter(other).is_meta and not loaded.is_meta:
+                policy.get_submodule(module)._parameters[leaf] = loaded  # noqa: SLF001
+    empty = [n for n, t in [*policy.named_parameters(), *policy.named_buffers()] if t.is_meta]
+    if empty:
+        raise CheckpointError(f"{weights_file}: {len(empty)} tensor(s) were not loaded, e.g. {empty[:3]}")
+
+
+def load_policy(path: str | Path | None = None, device: str | None = None, dtype: str | None = None,
+                tokenizer: str | Path | None = None, stats: str | None = None) -> LoadedPolicy:
+    """Load and verify a pi0.5 checkpoint (a directory, a bundled name or a hub repo id; default: the bundled
+    tiny checkpoint). `tokenizer`: a tokenizer directory that overrides the checkpoint's; `stats`: a LeRobotDataset
+    (directory or hub id) whose statistics the normaliser steps use (stats_source.py)."""
+    from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
+
+    path = resolve_checkpoint(path)
+    device = device or default_device()
+    config = _read_config(path)
+    config.device = device
+    config.dtype = dtype or default_dtype(device)
+    for name in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE):
+        if not (path / name).is_file():
+            raise CheckpointError(f"{path}: {name} is missing")
+    try:
+        pre_stats, post_stats = stats_overrides(config, checked_stats(config, load_stats(stats), stats)) if stats \
+            else ({}, {})
+    except StatsError as exc:
+        raise CheckpointError(str(exc)) from exc
+    try:  # before the weights: a missing tokenizer should cost seconds, not the load of a 3 B model
+        prompt_tokenizer, tokenizer_source = resolve_tokenizer(path, config, tokenizer)
+    except TokenizerNotFound as exc:
+        raise CheckpointError(str(exc)) from exc
+    policy = _empty_policy_to_load(path, config)
+    weights = path / "model.safetensors"
+    verify_weights(policy, weights)
+    n = sum(p.numel() for p in policy.parameters())
+    size = f"{n / 1e9:.2f} B" if n >= 1e8 else f"{n / 1e6:.1f} M"  # the reach model is 1.2 M, pi0.5 4.14 B
+    log.info("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
+             device)
+    load_weights(policy, weights)
+    policy.to(device).eval()
+    pre_overrides: dict[str, Any] = {"device_processor": {"device": device},
+                                     tokenizer_step_name(path): {"tokenizer": prompt_tokenizer}, **pre_stats}
+    preprocessor = PolicyProcessorPipeline.from_pretrained(path, config_filename=PREPROCESSOR_FILE,
+                                                           overrides=pre_overrides)
+    postprocessor = PolicyProcessorPipeline.from_pretrained(
+        path, config_filename=POSTPROCESSOR_FILE, overrides=post_stats, to_transition=policy_action_to_transition,
+        to_output=transition_to_policy_action)
+    return LoadedPolicy(policy, preprocessor, postprocessor, path, tokenizer_source)

@@ -1,0 +1,200 @@
+"""The counterfactual branch on lerobot's pi0.5, shared by inference (engine/cofact_pi05.py)
+and training (lerobot_policy.py): one backbone pass over factual and task-masked rows, with CCR on the factual
+rows' K/V at the chosen layers, either inside that pass or on its KV cache afterwards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass
+
+import torch
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from transformers import DynamicCache
+
+from cofact_server.model.method import ccr
+
+# The paper's CCR footprint on pi0.5 (appendix table 5): layers 15 and 16 of an 18-layer backbone, and at most
+# 16 bias directions of head_dim 256. Smaller models get the same relative footprint (see the defaults below).
+PAPER_LAYERS, PAPER_DEPTH = (15, 16), 18
+PAPER_TOP_K, PAPER_HEAD_DIM = 16, 256
+
+CCR_PLACEMENTS = ccr.PLACEMENTS
+
+
+@dataclass(frozen=True)
+class CCRSettings:
+    layers: tuple[int, ...]
+    top_k: int = PAPER_TOP_K
+    eps: float = 1e-3
+    # relative: lambda > eps * max|lambda| of the same delta, which does not depend on the K/V scale (that differs
+    # between layers, between K and V, and between checkpoints); the paper gives no value for its absolute epsilon.
+    eps_mode: str = "relative"
+    placement: str = "forward"
+    solver: str = "eigh"
+
+    def __post_init__(self) -> None:
+        if self.placement not in CCR_PLACEMENTS:
+            raise ValueError(f"unknown CCR placement {self.placement!r}; expected one of {CCR_PLACEMENTS}")
+        if self.eps_mode not in ccr.EPS_MODES:
+            raise ValueError(f"unknown CCR eps mode {self.eps_mode!r}; expected one of {ccr.EPS_MODES}")
+        if self.solver not in ccr.SOLVERS:
+            raise ValueError(f"unknown CCR solver {self.solver!r}; expected one of {tuple(ccr.SOLVERS)}")
+        if self.top_k < 1:
+            raise ValueError(f"CCR top_k must be >= 1, got {self.top_k}")
+        if not self.eps >= 0:
+            raise ValueError(f"CCR eps must be >= 0, got {self.eps}")
+
+    def check_depth(self, depth: int) -> CCRSettings:
+        bad = [layer for layer in self.layers if not 0 <= layer < depth]
+        if bad:
+            raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
+        return self
+
+    def overridden(self, **values) -> CCRSettings:
+        """These settings with the given fields replaced; None leaves a field as it is (an unset server flag)."""
+        return dataclasses.replace(self, **{k: v for k, v in values.items() if v is not None})
+
+    def describe(self) -> dict:
+        """The applied settings, as the server's metadata reports them."""
+        return {"layers": list(self.layers), "placement": self.placement, "top_k": self.top_k, "eps": self.eps,
+                "eps_mode": self.eps_mode, "solver": self.solver}
+
+
+@dataclass
+class CCRRequest:
+    """What CCR does in one prefix pass: clean `factual_rows` against `counterfactual_rows` (the same samples with
+    the task masked) with per-row strength beta, at the layers and placement of `settings`."""
+
+    factual_rows: torch.Tensor
+    counterfactual_rows: torch.Tensor
+    beta: torch.Tensor
+    settings: CCRSettings
+    # Wraps each eigen-solve (the engine's profiler); inside the pass for the forward placement.
+    timed: Callable[[], AbstractContextManager] = nullcontext
+
+
+def default_ccr_layers(depth: int) -> tuple[int, ...]:
+    """The paper's layers 15 and 16 of 18, mapped linearly onto `depth` layers (l -> round(l (depth-1) / 17)).
+
+    The same relative place in the network and about the same share of it: (15, 16) for pi0.5, only the
+    last layer (3) of a 4-layer backbone, where "the last two" would be half the network.
+    """
+    return tuple(sorted({round(layer * (depth - 1) / (PAPER_DEPTH - 1)) for layer in PAPER_LAYERS}))
+
+
+def default_ccr_top_k(head_dim: int) -> int:
+    """The paper's 16 of 256 directions as a share of head_dim (1 at head_dim 16, where 16 would be all of them)."""
+    return max(1, round(PAPER_TOP_K * head_dim / PAPER_HEAD_DIM))
+
+
+def _language_model(model):
+    return model.paligemma_with_expert.paligemma.model.language_model
+
+
+def backbone_depth(model) -> int:
+    return len(_language_model(model).layers)
+
+
+def backbone_dtype(model) -> torch.dtype:
+    return _language_model(model).layers[0].self_attn.q_proj.weight.dtype
+
+
+def backbone_head_dim(model) -> int:
+    return int(_language_model(model).config.head_dim)
+
+
+def default_ccr_settings(model) -> CCRSettings:
+    """CCR at the paper's footprint, scaled to the model's depth and head_dim."""
+    return CCRSettings(default_ccr_layers(backbone_depth(model)), default_ccr_top_k(backbone_head_dim(model)))
+
+
+def prefix_with_counterfactual(model, images, image_masks, tokens: torch.Tensor, token_masks: torch.Tensor,
+                               task_masks: torch.Tensor, cf_of: list[int], attention: str = "sdpa",
+                               ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
+    """Embed the B prefixes once, append the rows `cf_of` again with their task tokens masked out of
+    attention (state and scaffold kept), and fill the KV cache of all B + len(cf_of) rows in one pass,
+    with CCR as `ccr_request` says (row indices into that B + len(cf_of))."""
+    embs, pad_masks, att_masks = model.embed_prefix(images, image_masks, tokens, token_masks)
+    if cf_of:
+        idx = torch.tensor(cf_of, dtype=torch.long, device=pad_masks.device)
+        cf_pad = pad_masks[idx].clone()
+        n_lang = tokens.shape[1]  # language tokens close the prefix
+        cf_pad[:, -n_lang:] &= ~task_masks[idx]
+        embs = torch.cat([embs, embs[idx]])
+        pad_masks = torch.cat([pad_masks, cf_pad])
+        att_masks = torch.cat([att_masks, att_masks[idx]])
+    # Additive, finite and in the backbone's dtype: CUDA's memory-efficient SDPA kernel (the one a mask selects)
+    # refuses a float32 mask for bfloat16 queries, and a boolean one would leave padded and empty-camera query rows
+    # with every key at -inf (NaN).
+    att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks), dtype=backbone_dtype(model))
+    position_ids = torch.cumsum(pad_masks, dim=1) - 1
+    _language_model(model).config._attn_implementation = attention  # noqa: SLF001
+    in_forward = ccr_request is not None and ccr_request.settings.placement == "forward"
+    cache = CCRInForwardCache(pad_masks, ccr_request) if in_forward else DynamicCache()
+    model.paligemma_with_expert.forward(attention_mask=att_4d, position_ids=position_ids, past_key_values=cache,
+                                        inputs_embeds=[embs, None], use_cache=True)
+    if in_forward:  # a plain cache from here on: the action expert's own K/V must not be cleaned
+        cache = DynamicCache(tuple((layer.keys, layer.values) for layer in cache.layers))
+    elif ccr_request is not None:
+        clean_cache(cache, pad_masks, ccr_request)
+    return pad_masks, cache
+
+
+def clean_kv(kv: list[tuple[torch.Tensor, torch.Tensor]], pad_masks: torch.Tensor,
+             request: CCRRequest) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """CCR on the factual rows of some layers' (K, V) [rows, kv-heads, P, d], in one batched eigen-solve.
+
+    Returns new tensors (nothing is written into the inputs), so this also runs inside a training graph;
+    the bias basis is a statistic of the batch and carries no gradient (eigh's is unstable there).
+    """
+    f_rows, cf_rows, s = request.factual_rows, request.counterfactual_rows, request.settings
+    heads = kv[0][0].shape[1]
+    factual, counterfactual = stacked_kv(kv, f_rows), stacked_kv(kv, cf_rows)
+    with request.timed():
+        basis = ccr.counterfactual_bias_basis(factual.detach(), counterfactual.detach(), pad_masks[f_rows],
+                                              pad_masks[cf_rows], top_k=s.top_k, eps=s.eps, eps_mode=s.eps_mode,
+                                              solver=s.solver)
+        clean = ccr.remove_bias(factual, basis, request.beta[:, None])
+    out = []
+    for j, (k, v) in enumerate(kv):
+        ck = clean[:, (2 * j) * heads:(2 * j + 1) * heads]
+        cv = clean[:, (2 * j + 1) * heads:(2 * j + 2) * heads]
+        out.append((k.index_copy(0, f_rows, ck.to(k.dtype)), v.index_copy(0, f_rows, cv.to(v.dtype))))
+    return out
+
+
+def stacked_kv(kv: list[tuple[torch.Tensor, torch.Tensor]], rows: torch.Tensor) -> torch.Tensor:
+    """Some rows of some layers' (K, V), as one [S, layers*2*kv-heads, P, d] batch of CCR groups."""
+    return torch.cat([t[rows] for pair in kv for t in pair], dim=1)
+
+
+def clean_cache(cache: DynamicCache, pad_masks: torch.Tensor, request: CCRRequest) -> None:
+    """The "cache" placement: CCR on the filled cache's K/V at the chosen layers (their tensors are replaced)."""
+    layers = [cache.layers[layer] for layer in request.settings.layers]
+    cleaned = clean_kv([(layer.keys, layer.values) for layer in layers], pad_masks, request)
+    for layer, (k, v) in zip(layers, cleaned):
+        layer.keys, layer.values = k, v
+
+
+class CCRInForwardCache(DynamicCache):
+    """The "forward" placement, on transformers' own attention: GemmaAttention hands each layer's new K (post-RoPE)
+    and V to `update` and attends to what it returns, so cleaning them here, at the chosen layers, is cleaning them
+    before that layer's attention; later layers and the cache see the result."""
+
+    def __init__(self, pad_masks: torch.Tensor, request: CCRRequest):
+        super().__init__()
+        self._pad_masks, self._request = pad_masks, request
+        self._layers = frozenset(request.settings.layers)
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, *args, **kwargs):
+        if layer_idx in self._layers:
+            [(key_states, value_states)] = clean_kv([(key_states, value_states)], self._pad_masks, self._request)
+        return super().update(key_states, value_states, layer_idx, *args, **kwargs)
+
+
+def select_rows(cache: DynamicCache, rows: list[int] | torch.Tensor) -> DynamicCache:
+    idx = torch.as_tensor(rows, dtype=torch.long, device=cache.layers[0].keys.device)
+    return DynamicCache(tuple((layer.keys[idx], layer.values[idx]) for layer in cache.layers))

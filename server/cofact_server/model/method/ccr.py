@@ -1,0 +1,127 @@
+"""Feature-level intervention: Counterfactual Covariance Reduction (CCR).
+
+Pure tensor code. Features are attention Keys or Values shaped [..., P, d] with a token
+mask [..., P]; every leading dimension (sample, layer, K/V, kv-head) is a batch dimension,
+so the whole eigen-solve for a batch is one call. Statistics are computed in float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Solver:
+    """A symmetric eigensolver: [..., d, d] -> (eigenvalues ascending [..., d], eigenvectors [..., d, d])."""
+
+    name: str
+    doc: str
+    solve: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+def eigh_on_cpu(delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """torch.linalg.eigh of the matrices copied to the CPU (LAPACK), the result copied back to their device."""
+    evals, evecs = torch.linalg.eigh(delta.cpu())
+    return evals.to(delta.device), evecs.to(delta.device)
+
+
+# The one list of solvers (flags and checks derive from it); both are exact. On CUDA, torch batches eigh only for
+# matrices up to 32 x 32: at d = 256 it solves them one at a time and ends with a host sync, where the CPU's LAPACK
+# takes the ~4 matrices of a request (2 layers x K/V) after a ~1 MB copy each way. Which is faster depends on the
+# GPU and the host (bench/bench_ccr_solver.py, bench/gpu_check.sh). A block-power "subspace" solver was removed: at
+# d = 256 it kept too few directions, some with negative Rayleigh quotients, whenever the positive part of the
+# spectrum is small beside the negative one, as in real K/V deltas.
+SOLVERS: dict[str, Solver] = {
+    "eigh": Solver("eigh", "torch.linalg.eigh on the model's device, exact and batched", torch.linalg.eigh),
+    "eigh-cpu": Solver("eigh-cpu", "torch.linalg.eigh on the CPU, a copy each way (for CUDA, whose eigh solves "
+                       "matrices above 32 x 32 one at a time)", eigh_on_cpu),
+}
+# Where in the backbone pass CCR acts (counterfactual.py). "forward": each chosen layer's factual K/V are cleaned as
+# that layer computes them, before its attention uses them, so later layers and the cache see the cleaned states
+# (the paper: "we intercept the computation of the Key and Value states"). "cache": the whole pass runs first, then
+# the cached K/V of the chosen layers are cleaned in one batched solve. Identical when only the last layer is chosen.
+PLACEMENTS = ("forward", "cache")
+# "relative": lambda > eps * max|lambda| of the same matrix; "absolute": lambda > eps (the paper's wording).
+EPS_MODES = ("relative", "absolute")
+# Eigenvalues within this many float32 roundings (of max|lambda|) above the threshold cannot be told from it and are
+# dropped, so a kept direction's Rayleigh quotient is never at or below the threshold.
+ROUNDING_MARGIN = 64 * torch.finfo(torch.float32).eps
+
+
+def masked_covariance(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Centred covariance over the valid tokens: [..., P, d], [..., P] -> [..., d, d] (float32)."""
+    x = features.float()
+    m = mask.to(torch.float32)[..., None]
+    n = m.sum(dim=-2, keepdim=True)
+    mean = (x * m).sum(dim=-2, keepdim=True) / n.clamp_min(1.0)
+    xc = (x - mean) * m
+    return xc.transpose(-1, -2) @ xc / (n - 1.0).clamp_min(1.0)
+
+
+def bias_threshold(evals: torch.Tensor, eps: float, eps_mode: str) -> torch.Tensor:
+    """The eigenvalue a bias direction must exceed, per matrix ([..., 1]); never below 0."""
+    radius = evals.abs().amax(-1, keepdim=True)
+    if eps_mode == "relative":
+        threshold = eps * radius
+    elif eps_mode == "absolute":
+        threshold = torch.full_like(radius, float(eps))
+    else:
+        raise ValueError(f"unknown CCR eps mode {eps_mode!r}; expected one of {EPS_MODES}")
+    return threshold.clamp_min(0.0) + ROUNDING_MARGIN * radius
+
+
+def covariance_bias_basis(delta: torch.Tensor, top_k: int = 16, eps: float = 1e-3,
+                          eps_mode: str = "relative", solver: str = "eigh") -> torch.Tensor:
+    """U_bias [..., d, top_k]: the top_k eigenvectors of the symmetric delta [..., d, d] whose eigenvalue exceeds the
+    threshold (bias_threshold), largest first; unused columns are zero, so one fixed-shape basis covers matrices with
+    different numbers of bias directions. One batched torch.linalg.eigh call, no host synchronisation.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown CCR solver {solver!r}; expected one of {tuple(SOLVERS)}")
+    evals, evecs = SOLVERS[solver].solve(delta.float())
+    k = min(top_k, evals.shape[-1])
+    vals = evals[..., -k:].flip(-1)
+    vecs = evecs[..., -k:].flip(-1)
+    keep = vals > bias_threshold(evals, eps, eps_mode)
+    return vecs * keep[..., None, :].to(vecs.dtype)
+
+
+def remove_bias(features: torch.Tensor, basis: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """F - beta (F U) U^T, computed in float32 and returned in the features' dtype.
+
+    features [..., P, d], basis [..., d, k], beta broadcastable to the leading dims ([...]).
+    """
+    f = features.float()
+    proj = (f @ basis) @ basis.transpose(-1, -2)
+    return (f - beta.float()[..., None, None] * proj).to(features.dtype)
+
+
+def counterfactual_bias_basis(
+    factual: torch.Tensor, counterfactual: torch.Tensor, factual_mask: torch.Tensor,
+    counterfactual_mask: torch.Tensor, top_k: int = 16, eps: float = 1e-3, eps_mode: str = "relative",
+    solver: str = "eigh",
+) -> torch.Tensor:
+    """U_bias [S, G, d, k]: the positive eigenspace of Cov(cf) - Cov(f), per sample and group.
+
+    factual/counterfactual: [S, G, P, d] (S samples, G groups = layers x K/V x kv-heads); masks [S, P].
+    """
+    sigma_f = masked_covariance(factual, factual_mask[:, None, :])
+    sigma_cf = masked_covariance(counterfactual, counterfactual_mask[:, None, :])
+    return covariance_bias_basis(sigma_cf - sigma_f, top_k=top_k, eps=eps, eps_mode=eps_mode, solver=solver)
+
+
+def counterfactual_covariance_reduction(
+    factual: torch.Tensor, counterfactual: torch.Tensor, factual_mask: torch.Tensor,
+    counterfactual_mask: torch.Tensor, beta: torch.Tensor, top_k: int = 16, eps: float = 1e-3,
+    eps_mode: str = "relative", solver: str = "eigh",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Clean factual features of the positive eigenspace of Cov(cf) - Cov(f); beta [S].
+
+    Returns (cleaned factual features, basis [S, G, d, k]).
+    """
+    basis = counterfactual_bias_basis(factual, counterfactual, factual_mask, counterfactual_mask,
+                                      top_k=top_k, eps=eps, eps_mode=eps_mode, solver=solver)
+    return remove_bias(factual, basis, beta[:, None]), basis

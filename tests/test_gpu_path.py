@@ -1,0 +1,354 @@
+"""What the CUDA kernels of the hot path require, checked on the CPU where the CPU kernels would let it pass:
+the attention masks SDPA gets in bfloat16, the row buckets, the warm-up, the capture fallback, RTC's padding."""
+
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import torch
+
+from cofact_server.model.checkpoints.loading import load_policy
+from cofact_server.model.engine.cofact_pi05 import CofactPI05
+from cofact_server.model.params import CofactParams
+
+PLAIN, GUIDED = CofactParams("none", 0.0, 0.0, seed=0), CofactParams("opg", 2.0, 0.15, seed=1)
+
+
+@contextmanager
+def sdpa_calls():
+    """Every F.scaled_dot_product_attention call's (query dtype, mask): transformers' backbone and the expert."""
+    calls, sdpa = [], torch.nn.functional.scaled_dot_product_attention
+
+    def recording(query, key, value, attn_mask=None, *args, **kwargs):
+        calls.append((query.dtype, attn_mask))
+        return sdpa(query, key, value, attn_mask, *args, **kwargs)
+
+    torch.nn.functional.scaled_dot_product_attention = recording
+    try:
+        yield calls
+    finally:
+        torch.nn.functional.scaled_dot_product_attention = sdpa
+
+
+def cuda_kernel_refusals(query_dtype: torch.dtype, mask: torch.Tensor | None) -> list[str]:
+    """Why CUDA's memory-efficient SDPA kernel (the one a mask selects) would fail or give NaN on this call:
+    an additive mask must have the query's dtype, and no query row may have every key masked to -inf (a boolean
+    mask is turned into 0 / -inf), or its softmax is 0/0."""
+    if mask is None:
+        return []
+    if mask.dtype == torch.bool:
+        return ["a query row with every key masked"] if not mask.any(-1).all() else []
+    problems = [] if mask.dtype == query_dtype else [f"{mask.dtype} mask for {query_dtype} queries"]
+    if not torch.isfinite(mask).all():
+        problems.append("-inf in an additive mask")
+    return problems
+
+
+@pytest.fixture(scope="module")
+def bf16_engine():
+    return CofactPI05(load_policy(device="cpu", dtype="bfloat16"))
+
+
+def test_every_bfloat16_attention_call_is_one_the_cuda_kernels_accept(bf16_engine, make_observations):
+    eng = bf16_engine
+    obs = make_observations(eng, 2, seed=3)
+    for o in obs:  # an empty camera and padded prompts: the rows that are fully masked
+        o.pop(eng.image_keys[-1])
+    with sdpa_calls() as calls:
+        actions = eng.predict(obs, [PLAIN, GUIDED])
+    assert torch.isfinite(torch.as_tensor(actions)).all()
+    masked = [(dtype, mask) for dtype, mask in calls if mask is not None]
+    assert any(dtype == torch.bfloat16 and mask.dtype != torch.bool for dtype, mask in masked)  # the prefix pass
+    assert any(mask.dtype == torch.bool for _, mask in masked)  # the action expert
+    refusals = {p for dtype, mask in masked for p in cuda_kernel_refusals(dtype, mask)}
+    assert not refusals
+
+
+def test_rtc_hands_lerobot_a_prefix_as_wide_as_x_t(tiny_engine, make_libero_observation, to_engine_observation,
+                                                   monkeypatch):
+    """A prefix narrower than x_t's padded action dims is re-padded by lerobot at every group and Euler step, with
+    a tensor built on the CPU and copied to the device; padded once it is used as it is, with the same result."""
+    import numpy as np
+
+    from cofact_server.model.engine.rtc import RTCInputs
+
+    processor = tiny_engine.rtc.processor
+    shapes, denoise_step = [], processor.denoise_step
+
+    def recording(x_t, prev_chunk_left_over, *args, **kwargs):
+        shapes.append((tuple(x_t.shape), tuple(prev_chunk_left_over.shape)))
+        return denoise_step(x_t, prev_chunk_left_over, *args, **kwargs)
+
+    monkeypatch.setattr(processor, "denoise_step", recording)
+    prev = np.random.default_rng(1).normal(0, 0.5, (6, tiny_engine.action_dim)).astype(np.float32)
+    obs = [to_engine_observation(make_libero_observation(seed=2))]
+    tiny_engine.predict(obs, [CofactParams("opg", 2.0, 0.15, seed=0, rtc=RTCInputs(prev, 2, 5))])
+    assert shapes and all(x == prefix for x, prefix in shapes), shapes
+
+
+# ------------------------------------------------------------------ row buckets and the warm-up
+def test_buckets_come_from_max_batch_and_hold_its_largest_batch():
+    from cofact_server.model.engine.options import EngineOptionError, EngineOptions, RowsAboveBuckets
+
+    assert EngineOptions().for_max_batch(16).buckets == (1, 2, 4, 8, 16, 32)
+    assert EngineOptions().for_max_batch(3).buckets == (1, 2, 4, 6)
+    assert EngineOptions().for_max_batch(1).formable_buckets(1) == (1, 2)
+    assert EngineOptions(row_buckets=(4, 64)).for_max_batch(16).formable_buckets(16) == (4, 64)
+    with pytest.raises(EngineOptionError, match="--row-buckets: the largest, 8 rows, is below the 32 rows"):
+        EngineOptions(row_buckets=(2, 8)).for_max_batch(16)
+    with pytest.raises(RowsAboveBuckets, match="9 loop rows"):
+        EngineOptions(row_buckets=(2, 8)).bucket(9)
+
+
+def test_a_batch_above_the_largest_bucket_runs_in_parts_that_fit(tiny_engine, make_observations):
+    """No static cache (hence no graph or compile) is ever made for a row count outside the buckets, and splitting
+    changes no request's actions."""
+    from cofact_server.model.engine.options import EngineOptions
+
+    eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
+    obs = make_observations(eng, 3, seed=8)
+    params = [CofactParams("opg", 2.0, 0.15, seed=i) for i in range(3)]  # 6 loop rows, buckets (1, 2, 4)
+    together = eng.predict(obs, params)
+    assert {rows for rows, _ in eng.euler._static} <= set(eng.options.buckets)  # keyed (rows, prefix length)
+    for i in range(3):
+        np.testing.assert_allclose(together[i], eng.predict([obs[i]], [params[i]])[0], atol=1e-6, rtol=1e-6)
+
+
+def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypatch, caplog):
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.serving.schema import InputSpec
+    from cofact_server.serving.worker import PolicyWorker
+
+    eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
+    spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+    padded, run = [], eng.euler.run
+    monkeypatch.setattr(eng.euler, "run", lambda cache, pad, noise, plan, rtc=None: (
+        padded.append(plan.padded_rows), run(cache, pad, noise, plan, rtc))[1])
+    worker = PolicyWorker(eng, spec, CofactParams(), max_batch=2)
+    with caplog.at_level("INFO", logger="cofact_server.serving.worker"):
+        seconds = worker.warmup(every_bucket=True)
+    assert sorted(padded) == [1, 2, 4] and seconds > 0
+    assert [r.getMessage().split(":")[0] for r in caplog.records if r.getMessage().startswith("warm-up ")] == [
+        "warm-up 1/3", "warm-up 2/3", "warm-up 3/3"]
+    assert any(r.getMessage().startswith("warmed up in ") for r in caplog.records)
+
+
+# ------------------------------------------------------------------ the hand-off of a prepared batch
+def test_the_handoff_reaches_every_tensor_of_a_prepared_batch(tiny_engine, make_libero_observation,
+                                                             to_engine_observation):
+    """On CUDA each of them is record_stream'ed onto the model's stream (the preparation allocated it on its own)."""
+    from cofact_server.model.engine.preparation import tensors_of
+    from cofact_server.model.engine.rtc import RTCInputs
+
+    prev = np.zeros((5, tiny_engine.action_dim), np.float32)
+    obs = [to_engine_observation(make_libero_observation(seed=i)) for i in range(2)]
+    batch = tiny_engine.prepare(obs, [GUIDED, CofactParams("none", 0.0, 0.2, seed=2, rtc=RTCInputs(prev, 1, 4))])
+    found = {id(t) for t in tensors_of(batch)}
+    expected = [*batch.images, *batch.image_masks, batch.tokens, batch.token_masks, batch.task_masks, batch.noise,
+                batch.plan.source, batch.plan.uncond, batch.plan.modes, batch.plan.gammas,
+                batch.ccr_request.factual_rows, batch.ccr_request.counterfactual_rows, batch.ccr_request.beta,
+                *(t for g in batch.rtc.groups for t in (g.rows, g.prefix))]
+    assert all(id(t) in found for t in expected)
+    assert batch.ready is not None and batch.ready.event is None  # nothing to wait for off CUDA
+
+
+# ------------------------------------------------------------------ CUDA graph capture: the fallback and its lock
+def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongside(tiny_engine, make_observations,
+                                                                                   caplog):
+    """The capture is attempted holding the engine's preparation lock (no other thread of the engine uses the device
+    meanwhile); when it fails the bucket runs the eager loop, said once, with batches prepared on the batcher's
+    preparation thread while the model computes. A CUDA graph cannot exist here, so the capture is one that fails."""
+    import asyncio
+
+    from cofact_server.model.engine.euler_loop import EulerRunner
+    from cofact_server.model.engine.expert_step import ExpertStep
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.serving.batcher import DynamicBatcher
+    from cofact_server.serving.schema import InputSpec
+    from cofact_server.serving.worker import PolicyWorker
+
+    eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
+    attempts = []
+
+    def failing_capture(runner, static, x0, plan):
+        attempts.append((plan.padded_rows, eng._preparing.locked()))  # noqa: SLF001
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    eng.euler = EulerRunner(ExpertStep(eng.model, "sdpa"), eng.action_dim, EngineOptions(cuda_graphs=True),
+                            device_lock=eng._preparing, capture=failing_capture)  # noqa: SLF001
+    spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+    obs = make_observations(eng, 6, seed=11)
+    params = [CofactParams("opg" if i % 2 else "none", 2.0, 0.15 * (i % 3 == 0), seed=i) for i in range(6)]
+
+    async def serve():
+        batcher = DynamicBatcher(PolicyWorker(eng, spec, CofactParams(), max_batch=2), max_batch=2, max_wait_s=0.0)
+        batcher.start()
+        try:
+            return await asyncio.gather(*(batcher.submit(o, p) for o, p in zip(obs, params)))
+        finally:
+            await batcher.close()
+
+    with caplog.at_level("WARNING", logger="cofact_server.model.engine.euler_loop"):
+        results = asyncio.run(serve())
+    for i, r in enumerate(results):
+        np.testing.assert_allclose(r.actions, tiny_engine.predict([obs[i]], [params[i]])[0], atol=1e-5, rtol=1e-5)
+    assert attempts and all(locked for _, locked in attempts)
+    assert len({rows for rows, _ in attempts}) == len(attempts)  # one attempt per bucket, then eager
+    assert sum("CUDA graph capture failed" in r.getMessage() for r in caplog.records) == 1
+
+
+# ------------------------------------------------------------------ the benchmarks' GPU parts
+def _bench_module(name: str):
+    import importlib
+    import sys
+    from pathlib import Path
+
+    bench = str(Path(__file__).resolve().parents[1] / "bench")
+    if bench not in sys.path:
+        sys.path.insert(0, bench)
+    return importlib.import_module(name)
+
+
+def test_bench_models_vision_comparison_runs_float32_against_bfloat16_on_one_model(make_observations):
+    """On CUDA the vision tower follows the model's dtype, so two engines on one model compared bfloat16 with
+    bfloat16 (a gap of 0); here the tower follows a bfloat16 model the same way, as on CUDA."""
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.model.engine.vision_dtype import vision_modules
+
+    bench_model = _bench_module("bench_model")
+    eng = CofactPI05(load_policy(device="cpu", dtype="bfloat16"), EngineOptions(vision_dtype="bfloat16"))
+    tower = vision_modules(eng.model)[0]
+    before = {k: v.clone() for k, v in tower.state_dict().items()}
+    gap = bench_model.vision_dtype_gap(eng)
+    assert 0 < gap < 0.05
+    after = tower.state_dict()
+    assert all(after[k].dtype == torch.bfloat16 and torch.equal(after[k], v) for k, v in before.items())
+
+
+@pytest.mark.slow
+def test_gpu_checks_dry_run_does_everything_up_to_the_first_cuda_call(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "bench" / "gpu_check.sh"
+    done = subprocess.run([str(script), "--dry-run", "--out", str(tmp_path)], capture_output=True, text=True,
+                          env={**__import__("os").environ, "PYTHON": sys.executable}, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads((tmp_path / "gpu_check.json").read_text())
+    rows = report["rows"]
+    measured = {(r["checkpoint"], r["measure"], r["mode"]) for r in rows if r["value"] is not None}
+    assert {("tiny", "latency", m) for m in ("none", "opg", "opg+ccr")} <= measured
+    assert {("tiny", "ccr_share", "opg+ccr")} <= measured
+    assert {r["variant"] for r in rows if r["measure"] == "ccr_share"} == {"solver eigh", "solver eigh-cpu"}
+    assert any(r["checkpoint"] == "full-size random" and r["value"] is None for r in rows)
+    table = (tmp_path / "gpu_check.md").read_text()
+    assert "| tiny | latency | eager | 1 | opg+ccr |" in table and "dry run on the CPU" in table
+    assert "cofact_server.model.checkpoints.make_random_pi05 --out" in done.stdout
+
+
+def test_gpu_check_without_cuda_says_so_in_one_line():
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    gpu_check = _bench_module("gpu_check")
+    assert gpu_check.main(["--skip-fullsize"]) == 2
+
+
+# ------------------------------------------------------------------ on CUDA (skipped without it)
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+@cuda
+def test_bfloat16_on_cuda_runs_sdpa_with_masks_the_kernels_accept_and_graphs_replay_eager(make_observations):
+    from cofact_server.model.engine.options import EngineOptions
+
+    loaded = load_policy(device="cuda", dtype="bfloat16")
+    eager = CofactPI05(loaded, EngineOptions().for_max_batch(4))
+    graphs = CofactPI05(loaded, EngineOptions(cuda_graphs=True).for_max_batch(4))
+    obs = make_observations(eager, 4, seed=1)
+    for o in obs:
+        o.pop(eager.image_keys[-1])
+    params = [PLAIN, GUIDED, CofactParams("cfg", 1.5, 0.0, seed=2), CofactParams("opg", 3.0, 0.0, seed=3)]
+    with sdpa_calls() as calls:
+        a = eager.predict(obs, params)
+    assert not {p for dtype, mask in calls for p in cuda_kernel_refusals(dtype, mask)}
+    assert np.isfinite(a).all()
+    b = graphs.predict(obs, params)
+    assert np.abs(a - b).max() <= 1e-3 * np.abs(a).max()
+
+
+@cuda
+def test_preparing_on_another_thread_while_buckets_are_captured(make_observations):
+    import threading
+
+    from cofact_server.model.engine.options import EngineOptions
+
+    loaded = load_policy(device="cuda", dtype="bfloat16")
+    eager = CofactPI05(loaded, EngineOptions().for_max_batch(8))
+    graphs = CofactPI05(loaded, EngineOptions(cuda_graphs=True).for_max_batch(8))
+    obs = make_observations(eager, 8, seed=4)
+    stop, errors = threading.Event(), []
+
+    def keep_preparing():
+        try:
+            while not stop.is_set():
+                graphs.prepare(obs, [GUIDED] * 8)
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    preparer = threading.Thread(target=keep_preparing)
+    preparer.start()
+    try:
+        results = {n: graphs.predict(obs[:n], [GUIDED] * n) for n in (1, 2, 3, 4, 8)}  # every bucket captured now
+    finally:
+        stop.set()
+        preparer.join()
+    assert not errors and not graphs.euler.eager_shapes
+    for n, actions in results.items():
+        expected = eager.predict(obs[:n], [GUIDED] * n)
+        assert np.abs(actions - expected).max() <= 1e-3 * np.abs(expected).max()
+
+
+@cuda
+def test_a_failed_capture_gives_the_stream_back_and_runs_eagerly(make_observations, monkeypatch):
+    from cofact_server.model.engine.options import EngineOptions
+
+    loaded = load_policy(device="cuda", dtype="float32")
+    eager = CofactPI05(loaded)
+    graphs = CofactPI05(loaded, EngineOptions(cuda_graphs=True))
+    loop = graphs.euler.loop
+
+    def syncing_loop(*args, **kwargs):  # a host sync inside the capture invalidates it
+        out = loop(*args, **kwargs)
+        out.sum().item()
+        return out
+
+    monkeypatch.setattr(graphs.euler, "loop", syncing_loop)
+    obs = make_observations(eager, 2, seed=5)
+    actions = graphs.predict(obs, [PLAIN, GUIDED])
+    assert torch.cuda.current_stream() == torch.cuda.default_stream()
+    assert {rows for rows, _ in graphs.euler.eager_shapes} == {4}
+    np.testing.assert_allclose(actions, eager.predict(obs, [PLAIN, GUIDED]), atol=1e-5, rtol=1e-5)
+
+
+@cuda
+def test_the_cpu_eigen_solve_gives_cuda_tensors_equal_to_cudas():
+    from cofact_server.model.method import ccr
+
+    a = torch.randn(4, 256, 256, device="cuda")
+    delta = a + a.transpose(-1, -2)
+    on_gpu = ccr.covariance_bias_basis(delta, solver="eigh")
+    on_cpu = ccr.covariance_bias_basis(delta, solver="eigh-cpu")
+    assert on_cpu.device.type == "cuda"
+    torch.testing.assert_close(on_cpu.abs(), on_gpu.abs(), atol=1e-3, rtol=0)
+
+
+def test_row_buckets_below_max_batch_are_refused_at_the_command_line(capsys):
+    from cofact_server.serving import cli
+
+    with pytest.raises(SystemExit) as exited:
+        cli.main(["--max-batch", "16", "--row-buckets", "1,2,8", "--device", "cpu"])
+    err = capsys.readouterr().err.strip()
+    assert exited.value.code == 2 and "\n" not in err
+    assert err.startswith("cofact-serve: --row-buckets: the largest, 8 rows, is below the 32 rows")

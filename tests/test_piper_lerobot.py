@@ -1,0 +1,113 @@
+"""The lerobot plugins for the PiPer against the real piper-sdk on python-can's virtual bus: the Robot
+(every action through the safety layer, connect homes, disconnect holds and never de-powers), the leader
+arm Teleoperator (reads the teaching arm's commands over CAN) and the fake-frames camera."""
+
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from cofact_piper.arm import ArmError
+from cofact_piper.fake_piper import FakeLeader, FakePiper, demonstration
+from cofact_piper.tasks import HOME_POSE
+
+pytestmark = pytest.mark.slow  # imports lerobot and moves a fake arm for a few seconds
+
+
+@pytest.fixture
+def channel():
+    return f"vcan-{uuid.uuid4().hex[:8]}"  # the SDK keeps one instance per CAN name
+
+
+def make_robot(channel, **kw):
+    from lerobot.robots.utils import make_robot_from_config
+
+    from lerobot_camera_cofact_fake import CofactFakeCameraConfig
+    from lerobot_robot_cofact_piper import CofactPiperConfig
+
+    cams = {"top": CofactFakeCameraConfig(width=64, height=48), "wrist": CofactFakeCameraConfig(width=64, height=48)}
+    return make_robot_from_config(CofactPiperConfig(can_name=channel, virtual=True, cameras=cams, **kw))
+
+
+def test_the_robot_homes_observes_and_limits_every_action(channel):
+    with FakePiper(channel, max_joint_speed=3.0) as fake:
+        robot = make_robot(channel, max_joint_speed=0.5)
+        robot.connect()
+        try:
+            np.testing.assert_allclose(fake.joints, HOME_POSE[0], atol=0.02)  # homed on connect
+            obs = robot.get_observation()
+            assert obs["top"].shape == (48, 64, 3) and obs["wrist"].dtype == np.uint8
+            assert set(robot.action_features) == {f"joint_{i}.pos" for i in range(1, 7)} | {"gripper.pos"}
+            measured = np.array([obs[f"joint_{i}.pos"] for i in range(1, 7)])
+            np.testing.assert_allclose(measured, HOME_POSE[0], atol=0.02)  # radians, as cofact-client piper
+            far = {**{f"joint_{i}.pos": 2.0 for i in range(1, 7)}, "gripper.pos": 0.5, "joint_3.pos": -2.0}
+            time.sleep(0.1)
+            sent = robot.send_action(far)
+            step = np.abs(np.array([sent[f"joint_{i}.pos"] for i in range(1, 7)]) - measured)
+            assert step.max() <= 0.5 * 0.5 + 1e-6  # at most max_joint_speed x (the time since the last send, <= 0.5 s)
+            assert robot.limited_commands == 1 and sent["gripper.pos"] <= 0.07
+            time.sleep(0.05)
+            np.testing.assert_allclose(fake.joint_targets[-1][1], [sent[f"joint_{i}.pos"] for i in range(1, 7)],
+                                       atol=1e-4)  # what it returns is what the arm was sent
+            with pytest.raises(ValueError, match="missing gripper.pos"):
+                robot.send_action({f"joint_{i}.pos": 0.0 for i in range(1, 7)})
+            fake.pause_feedback(True)
+            time.sleep(0.4)
+            before = len(fake.joint_targets)
+            robot.send_action(far)
+            time.sleep(0.05)
+            assert len(fake.joint_targets) == before and robot.held_for_stale_feedback == 1  # stale: nothing sent
+            fake.pause_feedback(False)
+            time.sleep(0.1)
+        finally:
+            robot.disconnect()
+        time.sleep(0.05)
+        np.testing.assert_allclose(fake.joint_targets[-1][1], fake.joints, atol=0.02)  # held where it was
+        assert fake.enabled and fake.disable_count == 0 and not fake.estopped
+
+
+def test_the_robot_refuses_an_arm_that_reports_an_error_and_releases_the_port(channel):
+    with FakePiper(channel, error_code=0x04):
+        robot = make_robot(channel)
+        with pytest.raises(ArmError, match="error status"):
+            robot.connect()
+        assert not robot.is_connected
+
+
+def test_the_leader_arm_is_read_over_can_and_a_missing_one_is_one_clear_error(channel):
+    from lerobot_teleoperator_cofact_piper import CofactPiperLeader, CofactPiperLeaderConfig
+
+    teleop = CofactPiperLeader(CofactPiperLeaderConfig(can_name=channel, virtual=True, connect_timeout_s=0.3))
+    with pytest.raises(ArmError, match=f"no leader arm on {channel}"):
+        teleop.connect()
+    trajectory = demonstration(HOME_POSE[0], [0.4, 1.0, -1.0, 0.1, 0.4, 0.2], seconds=2.0)
+    with FakeLeader(channel, trajectory):
+        teleop = CofactPiperLeader(CofactPiperLeaderConfig(can_name=channel, virtual=True, connect_timeout_s=5.0))
+        teleop.connect()
+        try:
+            actions = []
+            for _ in range(12):
+                actions.append(teleop.get_action())
+                time.sleep(0.1)
+        finally:
+            teleop.disconnect()
+    joints = np.array([[a[f"joint_{i}.pos"] for i in range(1, 7)] for a in actions])
+    assert joints[:, 0].max() > 0.2  # the leader went out toward the target ...
+    lo, hi = trajectory[:, :6].min(axis=0) - 1e-3, trajectory[:, :6].max(axis=0) + 1e-3
+    assert ((joints >= lo) & (joints <= hi)).all()  # ... along its trajectory, in radians
+    assert {a["gripper.pos"] for a in actions} <= {0.06, 0.01}
+
+
+def test_the_fake_camera_plays_back_recorded_frames_and_refuses_a_wrong_shape(tmp_path):
+    from lerobot_camera_cofact_fake import CofactFakeCamera, CofactFakeCameraConfig
+
+    frames = np.random.default_rng(0).integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
+    np.savez(tmp_path / "f.npz", frames=frames)
+    cam = CofactFakeCamera(CofactFakeCameraConfig(width=64, height=48, fps=10, playback=str(tmp_path / "f.npz")))
+    cam.connect()
+    assert any((cam.read() == f).all() for f in frames)
+    cam.disconnect()
+    wrong = CofactFakeCamera(CofactFakeCameraConfig(width=640, height=480, playback=str(tmp_path / "f.npz")))
+    with pytest.raises(ValueError, match=r"frames must be uint8 \[N, 480, 640, 3\], got uint8 \[3, 48, 64, 3\]"):
+        wrong.connect()
