@@ -3,6 +3,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+import logging
 import subprocess
 import urllib.request
 from dataclasses import dataclass
@@ -12,6 +13,24 @@ import pytest
 
 from cofact_server.serving import launch
 
+# Files whose tests train, start Ray or build LIBERO scenes take minutes; run first, they leave the short files
+# to fill the workers' ends (`make test` spreads whole files over the cores).
+LONG_MARKERS = ("train", "ray", "libero", "slow")
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        marks = {m.name for m in item.iter_markers()}
+        return next((i for i, name in enumerate(LONG_MARKERS) if name in marks), len(LONG_MARKERS))
+
+    def path(item):
+        return item.nodeid.split("::")[0]
+
+    file_rank: dict[str, int] = {}
+    for item in items:
+        file_rank[path(item)] = min(rank(item), file_rank.get(path(item), len(LONG_MARKERS)))
+    items.sort(key=lambda item: file_rank[path(item)])  # stable: a file's own order is kept
+
 
 def pytest_configure(config):
     try:
@@ -19,6 +38,19 @@ def pytest_configure(config):
     except ImportError:  # the client-only environment has no torch
         return
     torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def root_logging_restored():
+    """A command's main run in the test's process (`cofact-serve --check`, ...) calls logging.basicConfig(force=True),
+    which leaves a root handler on that test's captured stderr; a later test's log record would meet it closed."""
+    root = logging.getLogger()
+    before, level = list(root.handlers), root.level
+    yield
+    for handler in list(root.handlers):
+        if handler not in before and type(handler) is logging.StreamHandler:
+            root.removeHandler(handler)
+    root.setLevel(level)
 
 
 @pytest.fixture(scope="session")

@@ -213,8 +213,7 @@ def test_hub_errors_in_a_real_process(fake_hub, tmp_path, repo, message):
 
 @pytest.mark.parametrize("argv, message", [
     (["--ckpt", "/no/such/checkpoint"], "no such directory, not a bundled checkpoint"),
-    (["--key-map", '{"observation/image": '], "neither a preset"),
-])
+])  # one real process; the other refusals are the same code path, run in process by test_bad_input_is_one_line
 def test_bad_ckpt_and_key_map_in_a_real_process(argv, message):
     proc = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", *argv, "--port", "0", "--grpc-port", "-1"],
                           capture_output=True, text=True, timeout=240)

@@ -218,7 +218,7 @@ def test_unreachable_server_is_a_clear_error(tmp_path):
     assert done.returncode == 2 and "cannot reach the policy server" in done.stderr
 
 
-def test_episode_whose_server_call_fails_is_recorded_as_an_error(tmp_path, launch_server):
+def test_episode_whose_server_call_fails_is_recorded_as_an_error(tmp_path, launch_server, server):
     srv = launch_server(tmp_path)
     out = tmp_path / "err"
     log = out / "episodes.jsonl"
@@ -238,13 +238,9 @@ def test_episode_whose_server_call_fails_is_recorded_as_an_error(tmp_path, launc
     # as openpi counts it: the error is a failure in the rate, and listed apart
     assert summary["errors"] == 1 and summary["episodes"] == 2
     assert summary["success_rate"] == summary["successes"] / 2
-    # a new server (same checkpoint): --retry-errors runs the errored episode again, the first stays
-    srv2 = launch_server(tmp_path)
-    try:
-        done = subprocess.run(libero_cmd(srv2, out, "--episodes", "2", "--retry-errors"), capture_output=True,
-                              text=True, timeout=300)
-    finally:
-        srv2.stop()
+    # another server of the same checkpoint: --retry-errors runs the errored episode again, the first stays
+    done = subprocess.run(libero_cmd(server, out, "--episodes", "2", "--retry-errors"), capture_output=True,
+                          text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "1 already in" in done.stdout
     records = [json.loads(line) for line in log.read_text().splitlines()]

@@ -15,6 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 CAMERAS = ("{top: {type: cofact_fake, width: 64, height: 48, fps: 10}, "
            "wrist: {type: cofact_fake, width: 64, height: 48, fps: 10, seed: 1}}")
+ONE_CAMERA = "{top: {type: cofact_fake, width: 64, height: 48, fps: 10}}"
 WIRE_KEYS = json.dumps({"observation/image": "observation.images.top",
                         "observation/wrist_image": "observation.images.wrist", "observation/state": "observation.state"})
 
@@ -41,6 +42,22 @@ def test_record_replay_train_serve_and_score_trials(tmp_path, launch_server):
     assert {k for k, v in info["features"].items() if v["dtype"] == "video"} == {"observation.images.top",
                                                                                 "observation.images.wrist"}
     assert info["features"]["action"]["shape"] == [7] and len(list((data / "videos").rglob("*.mp4"))) == 2
+    # resuming that recording with one camera fewer: one line naming the feature, exit 2, the recording untouched
+    other = subprocess.run([BIN / "lerobot-record", "--robot.type=cofact_piper", "--robot.can_name=follower1",
+                            "--robot.fake_arm=true", f"--robot.cameras={ONE_CAMERA}",
+                            "--teleop.type=cofact_piper_leader", "--teleop.can_name=leader1", "--teleop.fake=demo",
+                            "--teleop.fake_seconds=1", "--dataset.repo_id=local/piper_iv", f"--dataset.root={data}",
+                            "--dataset.single_task=pick", "--dataset.num_episodes=1", "--dataset.fps=10",
+                            "--dataset.push_to_hub=false", "--display_data=false", "--play_sounds=false",
+                            "--resume=true"], capture_output=True, text=True, timeout=300)
+    refusal = [line for line in other.stderr.splitlines() if line.startswith("lerobot-record: ")]
+    # the last line, with no traceback of the refusal (lerobot's own import-time notes may come before it)
+    assert other.returncode == 2 and other.stderr.strip().splitlines()[-1] == refusal[-1], other.stderr[-3000:]
+    assert "ValueError" not in other.stderr
+    assert refusal == ["lerobot-record: the dataset was recorded with other features: the dataset has "
+                       "observation.images.wrist that this robot does not (record into another --dataset.root, or "
+                       "with the same cameras)"], other.stderr[-3000:]
+    assert json.loads((data / "meta" / "info.json").read_text())["total_episodes"] == 2
 
     replay = run(BIN / "lerobot-replay", "--robot.type=cofact_piper", "--robot.can_name=replay0",
                  "--robot.fake_arm=true", "--dataset.repo_id=local/piper_iv", f"--dataset.root={data}",

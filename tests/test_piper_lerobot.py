@@ -111,3 +111,25 @@ def test_the_fake_camera_plays_back_recorded_frames_and_refuses_a_wrong_shape(tm
     wrong = CofactFakeCamera(CofactFakeCameraConfig(width=640, height=480, playback=str(tmp_path / "f.npz")))
     with pytest.raises(ValueError, match=r"frames must be uint8 \[N, 480, 640, 3\], got uint8 \[3, 48, 64, 3\]"):
         wrong.connect()
+
+
+@pytest.mark.parametrize("raise_it, expected", [
+    ("ArmError('no leader arm on leader0: no joint commands on the bus within 1 s')",
+     "no leader arm on leader0: no joint commands on the bus within 1 s"),
+    ("FileExistsError(17, 'File exists', '/data/piper_iv')",
+     "/data/piper_iv exists: pass --resume=true to add to that recording, or another --dataset.root"),
+])
+def test_a_setup_mistake_in_lerobots_tools_is_one_line_and_exit_2(raise_it, expected):
+    """What the plugins install for lerobot-record/-replay (cofact_piper/tool_errors.py): a mistake a person fixes
+    ends the program in one line and exit 2; anything else keeps its traceback and exit 1."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from cofact_piper import tool_errors; from cofact_piper.arm import ArmError; "
+            "tool_errors.install(); sys.argv[0] = 'lerobot-record'; ")
+    done = subprocess.run([sys.executable, "-c", code + f"raise {raise_it}"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 2 and done.stderr == f"lerobot-record: {expected}\n", done.stderr
+    bug = subprocess.run([sys.executable, "-c", code + "raise KeyError('a bug')"], capture_output=True, text=True,
+                         timeout=60)
+    assert bug.returncode == 1 and "Traceback" in bug.stderr and "KeyError: 'a bug'" in bug.stderr

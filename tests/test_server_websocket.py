@@ -1,6 +1,7 @@
 """cofact-serve over websocket, against the real openpi-client package and our own client."""
 
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -9,7 +10,7 @@ import websockets.sync.client
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from cofact_client import InvalidRequestError, OverloadedError, TimeoutError_
+from cofact_client import InvalidRequestError, OverloadedError, ServerUnavailableError, TimeoutError_
 from cofact_client.websocket_policy import WebsocketPolicy
 from cofact_server.model.params import CofactParams
 
@@ -184,3 +185,27 @@ def test_huge_ndarray_shapes_get_a_clear_error_and_the_session_goes_on(server, m
     ws.send(msgpack_numpy.packb(make_libero_observation()))
     assert isinstance(ws.recv(timeout=30), bytes)
     ws.close()
+
+
+def test_a_policy_closed_while_a_request_is_in_flight_does_not_reconnect(server, make_libero_observation, caplog):
+    """A background request (the real-time broker's) whose owner closes the policy ends with ServerUnavailable:
+    it neither reconnects behind the owner's back nor logs into a stream that may be gone."""
+    policy = WebsocketPolicy("127.0.0.1", server.port)
+    outcome = []
+
+    def request():
+        try:
+            outcome.append(policy.infer(make_libero_observation(), mode="opg", beta=0.15))
+        except Exception as exc:  # noqa: BLE001  (the assertion below names it)
+            outcome.append(exc)
+
+    caplog.set_level("WARNING", logger="cofact_client.websocket_policy")
+    thread = threading.Thread(target=request)
+    thread.start()
+    time.sleep(0.05)  # the request is out; the server takes longer than this to answer an OPG + CCR one
+    policy.close()
+    thread.join(30)
+    assert isinstance(outcome[0], ServerUnavailableError), outcome
+    assert policy._ws is None and "reconnecting" not in caplog.text
+    assert policy.infer(make_libero_observation())["actions"].shape[1] == 7  # the owner may use it again
+    policy.close()

@@ -262,11 +262,14 @@ def test_fine_tune_from_a_checkpoint_probes_every_save(trained_run, tmp_path):
     assert json.loads((early / "checkpoint" / "cofact_world.json").read_text())["steps"] == 5
     assert load_file(early / "checkpoint" / "model.safetensors").keys() == after.keys()
     # a checkpoint of another world is refused in one line, before any work
-    other = subprocess.run([sys.executable, "-m", "cofact_lab.reach_train", "--out", str(tmp_path / "x"),
-                            "--steps", "5", "--init-from", str(base), "--n-colours", "2", *SMALL_RUN],
-                           capture_output=True, text=True, timeout=300)
-    assert other.returncode == 1 and "trained on another world (n_colours differ)" in other.stderr
-    assert "Traceback" not in other.stderr and not (tmp_path / "x" / "dataset").exists()
+    from cofact_lab import reach_train
+
+    with pytest.raises(SystemExit) as refused:  # in this process: the refusal comes before any work
+        reach_train.main(["--out", str(tmp_path / "x"), "--steps", "5", "--init-from", str(base), "--n-colours", "2",
+                          *SMALL_RUN])
+    assert str(refused.value).startswith("cofact-train-reach: ") and "\n" not in str(refused.value)
+    assert "trained on another world (n_colours differ)" in str(refused.value)
+    assert not (tmp_path / "x" / "dataset").exists()
 
 
 @pytest.mark.parametrize("ccr_on", [True, False])

@@ -48,6 +48,7 @@ class WebsocketPolicy:
         self._reconnect = reconnect
         self._ws: websockets.sync.client.ClientConnection | None = None
         self._metadata: dict[str, Any] = {}
+        self._closes = 0  # close() calls: a call in flight when its owner closes the policy must not reconnect
         self._connect()
 
     @property
@@ -95,6 +96,7 @@ class WebsocketPolicy:
         if limit and len(data) > limit:  # the server would refuse it on its length and close the session
             raise OverloadedError(f"RESOURCE_EXHAUSTED: message of {len(data)} bytes exceeds the server's limit of "
                                   f"{limit} bytes (not sent)")
+        closes = self._closes
         for attempt in (0, 1):
             if self._ws is None:
                 self._connect()
@@ -108,7 +110,7 @@ class WebsocketPolicy:
                                     "session closed") from None
             except ConnectionClosed as exc:
                 self._drop()
-                if not self._reconnect or attempt:
+                if not self._reconnect or attempt or self._closes != closes:
                     raise ServerUnavailableError(f"connection to {self._uri} closed ({exc})") from exc
                 log.warning("connection to %s dropped (%s); reconnecting", self._uri, exc)
                 continue
@@ -126,6 +128,7 @@ class WebsocketPolicy:
         self._ws = None
 
     def close(self) -> None:
+        self._closes += 1
         self._drop()
 
     def __enter__(self) -> WebsocketPolicy:

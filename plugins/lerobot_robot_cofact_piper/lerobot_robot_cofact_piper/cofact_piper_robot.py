@@ -15,8 +15,10 @@ from lerobot.cameras import make_cameras_from_configs
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceNotConnectedError
 
+from cofact_piper import tool_errors
 from cofact_piper.arm import N_JOINTS
 from cofact_piper.bring_up import bring_up, feedback_fresh, hold_on_exit, move_slowly
+from cofact_piper.cameras import CameraError
 from cofact_piper.safety import SafetyFilter, SafetyLimits
 from cofact_piper.tasks import HOME_POSE
 from lerobot_robot_cofact_piper.config_cofact_piper import CofactPiperConfig
@@ -44,8 +46,12 @@ class CofactPiper(Robot):
 
     def __init__(self, config: CofactPiperConfig):
         super().__init__(config)
+        tool_errors.install()  # in lerobot's tools, a missing arm or camera is one line and exit 2
         self.config = config
-        self.cameras = make_cameras_from_configs(config.cameras)
+        try:
+            self.cameras = make_cameras_from_configs(config.cameras)
+        except ValueError as exc:  # a RealSense named by a name that no connected camera has
+            raise CameraError(f"cameras: {exc}") from exc
         self.safety = SafetyFilter(SafetyLimits(max_joint_speed=config.max_joint_speed,
                                                 max_gripper_speed=config.max_gripper_speed))
         self.arm = None
@@ -88,8 +94,11 @@ class CofactPiper(Robot):
         arm = PiperArm(cfg.can_name, virtual=cfg.virtual or cfg.fake_arm)
         try:
             bring_up(arm, cfg.can_name, cfg.enable_timeout_s, cfg.feedback_deadline_s)
-            for cam in self.cameras.values():
-                cam.connect()
+            for name, cam in self.cameras.items():
+                try:
+                    cam.connect()
+                except (ConnectionError, ValueError, RuntimeError) as exc:  # lerobot's camera classes' refusals
+                    raise CameraError(f"camera {name!r} ({cam}): {exc}") from exc
             if cfg.home:
                 move_slowly(arm, self.safety, np.array(HOME_POSE[0]), HOME_POSE[1], cfg.home_hz, arm.command,
                             cfg.feedback_deadline_s)

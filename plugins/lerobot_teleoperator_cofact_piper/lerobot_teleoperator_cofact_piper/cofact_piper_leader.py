@@ -9,6 +9,7 @@ from typing import Any
 from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.errors import DeviceNotConnectedError
 
+from cofact_piper import tool_errors
 from cofact_piper.tasks import HOME_POSE
 from lerobot_teleoperator_cofact_piper.config_cofact_piper_leader import CofactPiperLeaderConfig
 
@@ -24,6 +25,7 @@ class CofactPiperLeader(Teleoperator):
 
     def __init__(self, config: CofactPiperLeaderConfig):
         super().__init__(config)
+        tool_errors.install()  # in lerobot's tools, no leader arm on the bus is one line and exit 2
         self.config = config
         self._leader = None
         self._fake = None
