@@ -70,7 +70,7 @@ def test_rtc_hands_lerobot_a_prefix_as_wide_as_x_t(tiny_engine, make_libero_obse
     a tensor built on the CPU and copied to the device; padded once it is used as it is, with the same result."""
     import numpy as np
 
-    from cofact_server.model.engine.rtc import RTCInputs
+    from cofact_client.rtc_inputs import RtcInputs
 
     processor = tiny_engine.rtc.processor
     shapes, denoise_step = [], processor.denoise_step
@@ -82,7 +82,7 @@ def test_rtc_hands_lerobot_a_prefix_as_wide_as_x_t(tiny_engine, make_libero_obse
     monkeypatch.setattr(processor, "denoise_step", recording)
     prev = np.random.default_rng(1).normal(0, 0.5, (6, tiny_engine.action_dim)).astype(np.float32)
     obs = [to_engine_observation(make_libero_observation(seed=2))]
-    tiny_engine.predict(obs, [CofactParams("opg", 2.0, 0.15, seed=0, rtc=RTCInputs(prev, 2, 5))])
+    tiny_engine.predict(obs, [CofactParams("opg", 2.0, 0.15, seed=0, rtc=RtcInputs(prev, 2, 5))])
     assert shapes and all(x == prefix for x, prefix in shapes), shapes
 
 
@@ -137,12 +137,12 @@ def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypat
 def test_the_handoff_reaches_every_tensor_of_a_prepared_batch(tiny_engine, make_libero_observation,
                                                              to_engine_observation):
     """On CUDA each of them is record_stream'ed onto the model's stream (the preparation allocated it on its own)."""
+    from cofact_client.rtc_inputs import RtcInputs
     from cofact_server.model.engine.preparation import tensors_of
-    from cofact_server.model.engine.rtc import RTCInputs
 
     prev = np.zeros((5, tiny_engine.action_dim), np.float32)
     obs = [to_engine_observation(make_libero_observation(seed=i)) for i in range(2)]
-    batch = tiny_engine.prepare(obs, [GUIDED, CofactParams("none", 0.0, 0.2, seed=2, rtc=RTCInputs(prev, 1, 4))])
+    batch = tiny_engine.prepare(obs, [GUIDED, CofactParams("none", 0.0, 0.2, seed=2, rtc=RtcInputs(prev, 1, 4))])
     found = {id(t) for t in tensors_of(batch)}
     expected = [*batch.images, *batch.image_masks, batch.tokens, batch.token_masks, batch.task_masks, batch.noise,
                 batch.plan.source, batch.plan.uncond, batch.plan.modes, batch.plan.gammas,

@@ -7,7 +7,8 @@ import torch
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 
-from cofact_server.model.engine.rtc import ActionNormalizer, InvalidRTC, RTCInputs, RTCPlanner
+from cofact_client.rtc_inputs import InvalidRTC, RtcInputs
+from cofact_server.model.engine.rtc import ActionNormalizer, RTCPlanner
 from cofact_server.model.params import CofactParams, InvalidParams
 
 
@@ -29,7 +30,7 @@ def test_normalise_then_unnormalise_is_the_identity(reach_loaded):
 
 
 def _inputs(n=6, delay=2, horizon=5, dim=2, seed=0):
-    return RTCInputs(np.random.default_rng(seed).normal(0, 0.02, (n, dim)).astype(np.float32), delay, horizon)
+    return RtcInputs(np.random.default_rng(seed).normal(0, 0.02, (n, dim)).astype(np.float32), delay, horizon)
 
 
 @pytest.mark.parametrize("change, field", [
@@ -45,7 +46,7 @@ def test_inputs_that_do_not_fit_name_the_field(change, field):
     base = _inputs()
     values = {"prefix_actions": base.prefix_actions, "delay": base.delay, "horizon": base.horizon, **change}
     with pytest.raises(InvalidRTC, match=f"cofact.rtc.{field}"):
-        RTCInputs(**values).check(action_dim=2, chunk_size=10)
+        RtcInputs(**values).check(action_dim=2, chunk_size=10)
 
 
 @pytest.mark.parametrize("wire, message", [
@@ -114,11 +115,11 @@ def test_a_mixed_batch_gives_each_request_what_it_gets_alone(tiny_engine, make_l
                                                              to_engine_observation):
     rng = np.random.default_rng(3)
     prev = [rng.normal(0, 0.5, (n, 7)).astype(np.float32) for n in (8, 6, 10)]
-    params = [CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=1, rtc=RTCInputs(prev[0], 2, 6)),
+    params = [CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=1, rtc=RtcInputs(prev[0], 2, 6)),
               CofactParams(mode="none", gamma=0.0, beta=0.0, seed=2),
-              CofactParams(mode="cfg", gamma=1.5, beta=0.0, seed=3, rtc=RTCInputs(prev[1], 3, 5)),
+              CofactParams(mode="cfg", gamma=1.5, beta=0.0, seed=3, rtc=RtcInputs(prev[1], 3, 5)),
               CofactParams(mode="opg", gamma=2.0, beta=0.15, seed=4),
-              CofactParams(mode="none", gamma=0.0, beta=0.0, seed=5, rtc=RTCInputs(prev[2], 1, 8))]
+              CofactParams(mode="none", gamma=0.0, beta=0.0, seed=5, rtc=RtcInputs(prev[2], 1, 8))]
     obs = [_engine_obs(to_engine_observation, make_libero_observation, i) for i in range(len(params))]
     together = tiny_engine.predict(obs, params)
     for i, p in enumerate(params):
@@ -138,7 +139,7 @@ def test_the_new_chunk_starts_where_the_old_one_leaves_off(tiny_engine, make_lib
         free = tiny_engine.predict(obs, [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=0)])[0]
         prev = free[::-1].copy()  # a previous chunk unlike what the model would do now
         guided = tiny_engine.predict(obs, [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=0,
-                                                        rtc=RTCInputs(prev, 3, 6))])[0]
+                                                        rtc=RtcInputs(prev, 3, 6))])[0]
         d = 3
         gap_free = np.abs(free[:d] - prev[:d]).mean()
         gap_rtc = np.abs(guided[:d] - prev[:d]).mean()
@@ -181,7 +182,7 @@ def test_rtc_over_grpc_is_the_same_request(server, make_libero_observation):
         ws = client.infer(obs, mode="opg", seed=3, rtc={"prefix_actions": prev, "delay": 1, "horizon": 4})["actions"]
     arrays = {k: to_proto(np.asarray(v)) for k, v in obs.items() if k != "prompt"}
     request = policy_pb2.InferRequest(observation=arrays, prompt=obs["prompt"], cofact=policy_pb2.CofactParams(
-        mode="opg", seed=3, rtc=policy_pb2.RTCInputs(prefix_actions=to_proto(prev), delay=1, horizon=4)))
+        mode="opg", seed=3, rtc=policy_pb2.RtcInputs(prefix_actions=to_proto(prev), delay=1, horizon=4)))
     with grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}") as channel:
         stub = policy_pb2_grpc.PolicyStub(channel)
         np.testing.assert_allclose(from_proto(stub.Infer(request, timeout=60).actions), ws, atol=1e-6)
@@ -201,6 +202,6 @@ def test_rtc_order_matters_only_for_guided_requests(tiny_engine, make_libero_obs
     obs = [_engine_obs(to_engine_observation, make_libero_observation, 11)]
     prev = np.random.default_rng(2).normal(0, 0.5, (8, 7)).astype(np.float32)
     for mode, beta, same in (("none", 0.0, True), ("opg", 0.15, False)):
-        p = [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=3, rtc=RTCInputs(prev, 2, 6))]
+        p = [CofactParams(mode=mode, gamma=2.0, beta=beta, seed=3, rtc=RtcInputs(prev, 2, 6))]
         a, b = tiny_engine.predict(obs, p), before.predict(obs, p)
         assert np.allclose(a, b, atol=1e-6) == same, mode

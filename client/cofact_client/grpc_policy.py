@@ -17,6 +17,7 @@ from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client.errors import CODES, OverloadedError, PolicyError, ServerUnavailableError
 from cofact_client.tensors import from_proto, to_proto
 from cofact_client.tls import ClientTLS
+from cofact_client.vocabulary import PARAMETERS
 from cofact_client.websocket_policy import with_cofact
 
 log = logging.getLogger(__name__)
@@ -169,7 +170,7 @@ class GrpcPolicy:
         if resp.WhichOneof("result") == "error":
             raise CODES.get(resp.error.code, PolicyError)(f"{resp.error.code}: {resp.error.message}")
         t = resp.server_timing
-        applied = {f: getattr(resp.applied, f) for f in ("mode", "gamma", "beta", "seed") if resp.applied.HasField(f)}
+        applied = {f: getattr(resp.applied, f) for f in (*PARAMETERS, "seed") if resp.applied.HasField(f)}
         return {"actions": from_proto(resp.actions, "actions"),
                 "server_timing": {"queue_ms": t.queue_ms, "infer_ms": t.infer_ms, "total_ms": t.total_ms,
                                   "batch_size": t.batch_size},

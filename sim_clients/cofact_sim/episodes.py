@@ -11,8 +11,7 @@ import time
 from typing import Any
 
 from cofact_client.runtime import ChunkBroker, Runtime, SmoothnessMeter
-
-PARAMETERS = ("mode", "gamma", "beta")
+from cofact_client.vocabulary import PARAMETERS
 
 
 def error_text(exc: BaseException) -> str:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from cofact_client.metadata import ServerMetadata
+from cofact_client.vocabulary import PARAMETERS
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
 
 Progress = Callable[[EpisodeSpec, int, int], None]  # (episode, steps taken, step limit)
@@ -73,7 +74,7 @@ def run_episode(env: SimulatorEnvironment, spec: EpisodeSpec, args: argparse.Nam
                          on_request=(lambda step: progress(spec, step, limit)) if progress else None)
     record = {**type(env).describe(env.setup, spec), "task_id": spec.task_id, "episode": spec.episode,
               "condition": spec.condition, "prompt": env.prompt, "seed": args.seed, "requested": dict(cofact),
-              **{k: cofact.get(k) for k in ("mode", "gamma", "beta")}}
+              **{k: cofact.get(k) for k in PARAMETERS}}
     run_recorded(Runtime(env, broker, limit), broker, record)
     record["policy_s"] = broker.infer_s
     env.finish(record)

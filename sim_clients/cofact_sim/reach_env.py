@@ -43,7 +43,7 @@ class ReachEnvironment(SimulatorEnvironment):
 
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:
-        p.add_argument("--split", action="append", default=None, choices=[s for s in rw.SPLITS if s != "train"],
+        p.add_argument("--split", action="append", default=None, choices=list(rw.EVAL_SPLITS),
                        help="evaluation split (repeatable; default: conflict)")
         # The world: by default the one the checkpoint was trained on (its metadata's "trained_on"), else
         # WorldConfig's defaults; each flag overrides one setting.
@@ -79,7 +79,7 @@ class ReachEnvironment(SimulatorEnvironment):
         self.reset()
 
     def reset(self) -> None:
-        rng = np.random.default_rng([self.seed, ("aligned", "conflict", "ood", "paraphrase").index(self.spec.condition),
+        rng = np.random.default_rng([self.seed, rw.EVAL_SPLITS.index(self.spec.condition),
                                      self.spec.episode])
         self.scene = rw.sample_scene(self.world, self.spec.condition, rng)
 

@@ -22,6 +22,8 @@ COLOURS = {"red": (220, 40, 40), "green": (40, 170, 60), "blue": (40, 80, 220), 
            "purple": (150, 60, 190), "orange": (240, 130, 30)}
 SHAPES = ("square", "circle", "triangle")
 SPLITS = ("train", "aligned", "conflict", "ood", "paraphrase")
+# the splits an evaluation runs, in the order every evaluator seeds its scenes by (a scene's seed holds its index)
+EVAL_SPLITS = SPLITS[1:]
 CONFOUNDERS = ("size", "brightness", "place")
 # "position": an action is where the gripper should go (it moves there at most max_step per step);
 # "delta": an action is the gripper's move. Position actions leave only "which object?" to learn.

@@ -5,7 +5,8 @@ simulated inference delay) or RealTimeChunkBroker (the next request in the backg
 Subscribers hear the episode's start, steps and end; SmoothnessMeter measures the chunk seams
 and the jerk of what ran. Imports no simulator and no torch."""
 
-from cofact_client.runtime.broker import Chunk, ChunkBroker, ChunkExhaustedError, RtcInputs
+from cofact_client.rtc_inputs import RtcInputs
+from cofact_client.runtime.broker import Chunk, ChunkBroker, ChunkExhaustedError
 from cofact_client.runtime.environment import Environment
 from cofact_client.runtime.episode import EpisodeResult
 from cofact_client.runtime.loop import Agent, FixedRate, Runtime

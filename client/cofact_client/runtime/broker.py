@@ -28,20 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from cofact_client.rtc_inputs import RtcInputs
+
 
 class ChunkExhaustedError(RuntimeError):
     """The current chunk ran out while the next one was still being computed (chunks too short for the delay)."""
-
-
-@dataclass(frozen=True)
-class RtcInputs:
-    prefix_actions: np.ndarray  # [n, D]: the current chunk's actions not yet executed when the request goes out
-    delay: int  # steps that pass before the new chunk takes over: its first `delay` actions are then in the past
-    horizon: int  # where the prefix weights reach 0: the overlap, n (the paper's H - s)
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"prefix_actions": np.asarray(self.prefix_actions, np.float32), "delay": int(self.delay),
-                "horizon": int(self.horizon)}
 
 
 @dataclass

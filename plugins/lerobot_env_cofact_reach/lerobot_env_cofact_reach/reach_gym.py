@@ -21,7 +21,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
 from cofact_sim import reach_world as rw
 
-CONDITIONS = ("aligned", "conflict", "ood", "paraphrase")  # the order cofact_sim.reach_env seeds scenes by
+CONDITIONS = rw.EVAL_SPLITS  # in the order cofact_sim.reach_env seeds scenes by
 
 
 def training_world(world: str) -> rw.WorldConfig:

@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from cofact_client.rtc_inputs import InvalidRTC, RtcInputs
 from cofact_client.vocabulary import (
     COFACT_FIELDS,
     DEFAULT_BETA,
@@ -15,7 +16,6 @@ from cofact_client.vocabulary import (
     MAX_SEED,
     PARAMETER_RANGES,
 )
-from cofact_server.model.engine.rtc import InvalidRTC, RTCInputs
 from cofact_server.model.method import guidance
 
 # Action-level modes (registered in guidance.py). "none" is plain pi0.5; CCR is independent of the
@@ -37,7 +37,7 @@ class CofactParams:
     gamma: float = DEFAULT_GAMMA
     beta: float = DEFAULT_BETA
     seed: int | None = None
-    rtc: RTCInputs | None = field(default=None, compare=False)  # real-time chunking inputs (rtc.py)
+    rtc: RtcInputs | None = field(default=None, compare=False)  # real-time chunking inputs (rtc.py)
 
     def __post_init__(self) -> None:
         if not isinstance(self.mode, str):
@@ -70,9 +70,9 @@ class CofactParams:
         if unknown:
             raise InvalidParams(f"cofact: unknown field(s) {sorted(unknown)}; expected {', '.join(COFACT_FIELDS)}")
         values = dict(overrides)
-        if values.get("rtc") is not None and not isinstance(values["rtc"], RTCInputs):
+        if values.get("rtc") is not None and not isinstance(values["rtc"], RtcInputs):
             try:
-                values["rtc"] = RTCInputs.from_wire(values["rtc"])
+                values["rtc"] = RtcInputs.from_wire(values["rtc"])
             except InvalidRTC as exc:
                 raise InvalidParams(str(exc)) from None
         for name in ("gamma", "beta"):

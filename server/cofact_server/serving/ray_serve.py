@@ -24,7 +24,7 @@ import ray
 from ray import serve
 
 from cofact_client.metadata import ServerMetadata
-from cofact_server.model.engine.rtc import RTCInputs
+from cofact_client.rtc_inputs import RtcInputs
 from cofact_server.model.params import CofactParams
 from cofact_server.serving.backend import InferResult
 from cofact_server.serving.batcher import DynamicBatcher
@@ -83,7 +83,7 @@ class PolicyReplica:
         if session:
             await self.pin(session)
         rtc = params.pop("rtc", None)  # dataclasses.asdict made it a dict
-        result = await self.batcher.submit(features, CofactParams(**params, rtc=RTCInputs(**rtc) if rtc else None),
+        result = await self.batcher.submit(features, CofactParams(**params, rtc=RtcInputs(**rtc) if rtc else None),
                                            timeout_s)
         return {"actions": result.actions, "queue_s": result.queue_s, "compute_s": result.compute_s,
                 "batch_size": result.batch_size, "replica": self.replica_id}

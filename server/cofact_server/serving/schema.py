@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 from cofact_client.arrays import ArrayError, numeric_array
+from cofact_client.rtc_inputs import InvalidRTC
 from cofact_client.vocabulary import COFACT_FIELDS, COFACT_KEY, PROMPT_KEY
 from cofact_server.model.checkpoints import key_maps
-from cofact_server.model.engine.rtc import InvalidRTC
 from cofact_server.model.params import CofactParams, InvalidParams
 
 MAX_PROMPT_CHARS = 2000

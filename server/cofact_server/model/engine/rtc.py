@@ -17,73 +17,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 
-from cofact_client.arrays import ArrayError, numeric_array
-from cofact_client.vocabulary import RTC_FIELDS
+from cofact_client.rtc_inputs import InvalidRTC, RtcInputs
 
-if TYPE_CHECKING:  # lerobot is imported where it is used: RTCInputs travels with every request's parameters
+if TYPE_CHECKING:  # lerobot is imported where it is used: RtcInputs travels with every request's parameters
     from lerobot.policies.rtc.modeling_rtc import RTCProcessor
     from lerobot.processor import PolicyProcessorPipeline
-
-
-class InvalidRTC(ValueError):
-    """A request's RTC inputs do not fit this checkpoint; the message names the field."""
-
-
-@dataclass(frozen=True, eq=False)
-class RTCInputs:
-    """One request's RTC inputs, as the client has them."""
-
-    prefix_actions: np.ndarray  # [n, action_dim] float32, unnormalised: the previous chunk's actions not yet executed
-    delay: int  # actions of the prefix that will have run when the new chunk arrives
-    horizon: int  # the prefix weights fall to 0 here (lerobot's execution_horizon)
-
-    @classmethod
-    def from_wire(cls, value: object) -> RTCInputs:
-        """From the request's `cofact.rtc` map {prefix_actions, delay, horizon}; InvalidRTC names what is wrong."""
-        if not isinstance(value, dict):
-            raise InvalidRTC("cofact.rtc: expected a map of prefix_actions, delay, horizon, "
-                             f"got {type(value).__name__}")
-        unknown = set(value) - set(RTC_FIELDS)
-        missing = set(RTC_FIELDS) - set(value)
-        if unknown or missing:
-            raise InvalidRTC(f"cofact.rtc: expected prefix_actions, delay, horizon"
-                             f"{'; unknown ' + ', '.join(sorted(unknown)) if unknown else ''}"
-                             f"{'; missing ' + ', '.join(sorted(missing)) if missing else ''}")
-        for name in ("delay", "horizon"):
-            v = value[name]
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise InvalidRTC(f"cofact.rtc.{name}: expected a whole number of steps, got {v!r}")
-        try:
-            actions = numeric_array(value["prefix_actions"], "cofact.rtc.prefix_actions").astype(np.float32)
-        except ArrayError as exc:
-            raise InvalidRTC(f"{exc} (an [n, action_dim] array)") from None
-        return cls(actions, int(value["delay"]), int(value["horizon"]))
-
-    def describe(self) -> dict[str, int]:
-        return {"prefix_len": int(self.prefix_actions.shape[0]), "delay": self.delay, "horizon": self.horizon}
-
-    def check(self, action_dim: int, chunk_size: int) -> RTCInputs:
-        """These inputs, if they fit a checkpoint with this action size and chunk; else InvalidRTC naming the field."""
-        a = self.prefix_actions
-        if a.ndim != 2 or a.shape[1] != action_dim or not 1 <= a.shape[0] <= chunk_size:
-            raise InvalidRTC(f"cofact.rtc.prefix_actions: expected [n, {action_dim}] with 1 <= n <= {chunk_size} "
-                             f"(the not-yet-executed actions of the previous chunk), got shape {list(a.shape)}")
-        if not np.isfinite(a).all():
-            raise InvalidRTC("cofact.rtc.prefix_actions: contains NaN or infinity")
-        if not 1 <= self.horizon <= chunk_size:
-            raise InvalidRTC(f"cofact.rtc.horizon: {self.horizon} is outside [1, {chunk_size}] "
-                             f"(this checkpoint's chunk is {chunk_size} actions)")
-        if self.delay >= chunk_size:
-            raise InvalidRTC(f"cofact.rtc.delay: {self.delay} steps is not shorter than this checkpoint's chunk of "
-                             f"{chunk_size} actions, so no action of the new chunk would be left to run")
-        if not 0 <= self.delay <= self.horizon:
-            raise InvalidRTC(f"cofact.rtc.delay: {self.delay} is outside [0, horizon = {self.horizon}]")
-        if self.delay > a.shape[0]:
-            raise InvalidRTC(f"cofact.rtc.delay: {self.delay} steps but only {a.shape[0]} prefix actions were sent")
-        return self
 
 
 class ActionNormalizer:
@@ -166,14 +106,14 @@ class RTCPlanner:
             self._normalizer = ActionNormalizer(self._postprocessor, self.device)
         return self._normalizer
 
-    def plan(self, rtc: Sequence[RTCInputs | None]) -> RTCGuide | None:
+    def plan(self, rtc: Sequence[RtcInputs | None]) -> RTCGuide | None:
         """None when no request of the batch uses RTC."""
         users = [(i, r) for i, r in enumerate(rtc) if r is not None]
         if not users:
             return None
         # Alone, lerobot clamps a request's horizon to its prefix length and pads the prefix with zeros past it,
         # where the weights are 0; so rows with the same delay and clamped horizon share one call, exactly.
-        by_schedule: dict[tuple[int, int], list[tuple[int, RTCInputs]]] = {}
+        by_schedule: dict[tuple[int, int], list[tuple[int, RtcInputs]]] = {}
         for i, r in users:
             r.check(self.action_dim, self.chunk_size)
             by_schedule.setdefault((r.delay, min(r.horizon, r.prefix_actions.shape[0])), []).append((i, r))
