@@ -182,7 +182,7 @@ def test_rtc_over_grpc_is_the_same_request(server, make_libero_observation):
         ws = client.infer(obs, mode="opg", seed=3, rtc={"prefix_actions": prev, "delay": 1, "horizon": 4})["actions"]
     arrays = {k: to_proto(np.asarray(v)) for k, v in obs.items() if k != "prompt"}
     request = policy_pb2.InferRequest(observation=arrays, prompt=obs["prompt"], cofact=policy_pb2.CofactParams(
-        mode="opg", seed=3, rtc=policy_pb2.RtcInputs(prefix_actions=to_proto(prev), delay=1, horizon=4)))
+        mode="opg", seed=3, rtc=policy_pb2.RTCInputs(prefix_actions=to_proto(prev), delay=1, horizon=4)))
     with grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}") as channel:
         stub = policy_pb2_grpc.PolicyStub(channel)
         np.testing.assert_allclose(from_proto(stub.Infer(request, timeout=60).actions), ws, atol=1e-6)
