@@ -55,10 +55,11 @@ demo: $(STAMP)
 demo-model: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/cofact-demo
 
-# One worker per core; a test file's tests stay on one worker, so its module fixtures (a LIBERO scene, a server,
-# a training run) are built once; files go out in conftest.py's order (the long ones first), not by test count.
+# One worker per core, at most 4 (each holds lerobot and starts servers: about 3 GB); a test file's tests stay on
+# one worker, so its module fixtures (a LIBERO scene, a server, a training run) are built once; files go out in
+# conftest.py's order (the long ones first), not by test count.
 test: $(STAMP)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
 # The inner loop (under 90 s on 2 cores): everything but the tests marked slow, ray, libero or train.
 test-fast: $(STAMP)
