@@ -61,7 +61,7 @@ demo-model: $(STAMP)
 test: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
-# The inner loop (under 90 s on 2 cores): everything but the tests marked slow, ray, libero or train.
+# The inner loop (about 100 s on 2 cores): everything but the tests marked slow, ray, libero or train.
 test-fast: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q -m "not slow and not ray and not libero and not train"
 
