@@ -92,7 +92,7 @@ def reach_comparison(args) -> int:
     print("\n".join(lines))
     if missing:
         print(f"  (not bundled: {', '.join(missing)})")
-    print("every intervention, split, confounder and seed: README, \"Does it work?\"")
+    print("every intervention, split, confounder and seed: docs/benchmark.md, \"Does it work?\"")
     return 0
 
 
