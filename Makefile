@@ -25,14 +25,15 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 PLUGIN := plugins/lerobot_policy_cofact
 # lerobot-record/-replay find the PiPer Robot, its leader-arm Teleoperator and the fake-frames camera the same way.
 PIPER_PLUGINS := plugins/lerobot_robot_cofact_piper plugins/lerobot_teleoperator_cofact_piper plugins/lerobot_camera_cofact_fake
-# lerobot finds the cofact_reach env type (lerobot-eval --env.type=cofact_reach) through this one (lerobot_env_ prefix).
-ENV_PLUGIN := plugins/lerobot_env_cofact_reach
+# lerobot finds the env types through these (lerobot_env_ prefix): lerobot-eval --env.type=cofact_reach (the reaching
+# world) and --env.type=cofact_libero (lerobot's own LIBERO env, prepared for the LIBERO installed here).
+ENV_PLUGINS := plugins/lerobot_env_cofact_reach plugins/lerobot_env_cofact_libero
 
 .PHONY: install demo demo-model test test-fast lint bench protos tiny clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile $(PLUGIN)/pyproject.toml $(ENV_PLUGIN)/pyproject.toml $(addsuffix /pyproject.toml,$(PIPER_PLUGINS))
+$(STAMP): pyproject.toml Makefile $(PLUGIN)/pyproject.toml $(addsuffix /pyproject.toml,$(ENV_PLUGINS)) $(addsuffix /pyproject.toml,$(PIPER_PLUGINS))
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[server,libero,piper,ray,train,dev]"
@@ -43,7 +44,7 @@ $(STAMP): pyproject.toml Makefile $(PLUGIN)/pyproject.toml $(ENV_PLUGIN)/pyproje
 		{ command -v apt-get >/dev/null && $(SUDO) apt-get update -qq && \
 		  $(SUDO) apt-get install -y -qq --no-install-recommends $$missing; } || \
 		echo "install these Debian packages (or their libraries) by hand: $$missing"; fi
-	$(BIN)/python -m pip install --quiet --no-deps -e $(PLUGIN) -e $(ENV_PLUGIN)
+	$(BIN)/python -m pip install --quiet --no-deps -e $(PLUGIN) $(addprefix -e ,$(ENV_PLUGINS))
 	$(BIN)/python -m pip install --quiet --no-deps $(addprefix -e ,$(PIPER_PLUGINS))
 	@touch $(STAMP)
 

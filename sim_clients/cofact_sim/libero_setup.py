@@ -89,8 +89,14 @@ def _import_envs_keeping_controller_update() -> None:
 _prepared = False
 
 
-def prepare_libero() -> None:
-    """Idempotent: headless rendering default, config file, assets location; then import LIBERO."""
+def package_init_states() -> Path:
+    """The installed LIBERO's initial states (`<suite>/<task>.pruned_init.npz`)."""
+    return _package_dir("libero") / "libero" / "init_files"
+
+
+def prepare_libero(init_states: Path | None = None) -> None:
+    """Idempotent: headless rendering default, config file, assets location; then import LIBERO.
+    `init_states`: where LIBERO's config points for initial states (default: the installed package's)."""
     global _prepared
     os.environ.setdefault("MUJOCO_GL", "egl")
     check_render_backend()
@@ -104,8 +110,8 @@ def prepare_libero() -> None:
     cfg_dir = config_dir()
     cfg_dir.mkdir(parents=True, exist_ok=True)
     (cfg_dir / "config.yaml").write_text(
-        f"benchmark_root: {root}\nbddl_files: {root / 'bddl_files'}\ninit_states: {root / 'init_files'}\n"
-        f"datasets: {cfg_dir / 'datasets'}\nassets: {assets}\n")
+        f"benchmark_root: {root}\nbddl_files: {root / 'bddl_files'}\n"
+        f"init_states: {init_states or package_init_states()}\ndatasets: {cfg_dir / 'datasets'}\nassets: {assets}\n")
     os.environ[CONFIG_DIR_ENV] = str(cfg_dir)
     import libero.libero as libero_paths
 
