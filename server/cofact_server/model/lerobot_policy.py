@@ -223,7 +223,7 @@ class CofactPI05Policy(PI05Policy):
         if getattr(self, "_engine", None) is None:
             from pathlib import Path
 
-            from cofact_server.model.checkpoints.loading import LoadedPolicy
+            from cofact_server.model.checkpoints.loaded import LoadedPolicy
             from cofact_server.model.engine.cofact_pi05 import CofactPI05
 
             pre, post = make_processors(self.config, None, self.tokenizer)

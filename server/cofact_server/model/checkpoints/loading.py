@@ -14,7 +14,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +22,11 @@ import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
-from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
+from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError, safe_open
 
+from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
     TOKENIZER_DIR,
@@ -90,26 +90,6 @@ def training_record(path: str | Path) -> dict[str, Any] | None:
     except (OSError, json.JSONDecodeError):
         logging.getLogger(__name__).warning("%s: unreadable, ignored", record)
         return None
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint directory cannot be loaded as it is; the message says what is wrong."""
-
-
-@dataclass
-class LoadedPolicy:
-    policy: PI05Policy
-    preprocessor: PolicyProcessorPipeline
-    postprocessor: PolicyProcessorPipeline
-    path: Path
-    tokenizer_source: str = ""  # where the prompt tokenizer came from, in words
-
-    @property
-    def tokenizer(self):
-        for step in self.preprocessor.steps:
-            if isinstance(step, TokenizerProcessorStep):
-                return step.input_tokenizer
-        raise CheckpointError(f"{self.path}: the preprocessor has no tokenizer step")
 
 
 def default_device() -> str:

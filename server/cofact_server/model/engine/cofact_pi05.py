@@ -29,7 +29,7 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
 from transformers import DynamicCache
 
-from cofact_server.model.checkpoints.loading import LoadedPolicy
+from cofact_server.model.checkpoints.loaded import LoadedPolicy
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
     CCRSettings,
