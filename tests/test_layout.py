@@ -16,7 +16,8 @@ SERVER = Path(__file__).resolve().parents[1] / "server" / "cofact_server"
 
 @pytest.mark.slow
 def test_the_method_imports_without_fastapi_uvicorn_grpc_or_ray():
-    code = ("import sys, cofact_server.model.engine.cofact_pi05, cofact_server.model.lerobot_policy, "
+    code = ("import sys, cofact_server.model.engine.cofact_pi05, cofact_server.model.lerobot_type.configuration_cofact_pi05, "
+            "cofact_server.model.lerobot_type.modeling_cofact_pi05, cofact_server.model.lerobot_type.processor_cofact_pi05, "
             "cofact_server.model.checkpoints.loading, cofact_server.model.checkpoints.check, cofact_server.model.method.guidance\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in {'fastapi', 'uvicorn', 'grpc', 'ray', "
             "'starlette', 'prometheus_client'} or m.startswith('cofact_server.serving'))\n"
@@ -31,23 +32,10 @@ PACKAGES = {"cofact_server": "server", "cofact_client": "client", "cofact_sim": 
             "cofact_piper": "robot_client"}
 
 
-# The lerobot policy type and the engine need each other at run time (the type's predict_action_chunk runs the
-# engine, the engine loads the type), so there only imports made when a module loads (module level and type-only
-# ones) must not circle; everywhere else no import may, inside functions included.
-EAGER_ONLY = ("cofact_server.model",)
-
-
-def _imports(tree: ast.Module, lazy: bool = True) -> set[str]:
-    """The modules an AST imports: everywhere, or (lazy False) at module level, type-only blocks included."""
-    def module_level(body):
-        for node in body:
-            yield node
-            if isinstance(node, (ast.If, ast.Try)):
-                yield from module_level(node.body + node.orelse + getattr(node, "finalbody", [])
-                                        + [n for h in getattr(node, "handlers", []) for n in h.body])
-
+def _imports(tree: ast.Module) -> set[str]:
+    """The modules an AST imports, anywhere in it (inside functions and type-only blocks included)."""
     deps = set()
-    for node in (ast.walk(tree) if lazy else module_level(tree.body)):
+    for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             deps.add(node.module)
             deps.update(f"{node.module}.{a.name}" for a in node.names)
@@ -57,13 +45,13 @@ def _imports(tree: ast.Module, lazy: bool = True) -> set[str]:
 
 
 def _module_imports() -> dict[str, set[str]]:
-    """Project module -> the project modules it imports (lazy and type-only imports included; see EAGER_ONLY)."""
+    """Project module -> the project modules it imports (lazy and type-only imports included)."""
     graph = {}
     for package, folder in PACKAGES.items():
         base = ROOT / folder / package
         for path in base.rglob("*.py"):
             name = ".".join((package, *path.relative_to(base).with_suffix("").parts)).removesuffix(".__init__")
-            graph[name] = _imports(ast.parse(path.read_text()), lazy=not name.startswith(EAGER_ONLY))
+            graph[name] = _imports(ast.parse(path.read_text()))
     return {m: {d for d in deps if d in graph and d != m and not m.startswith(d + ".")} for m, deps in graph.items()}
 
 

@@ -65,7 +65,7 @@ def test_an_unknown_cofact_mode_is_refused_by_lerobots_parser(capsys):
 
 
 def test_a_bad_gamma_is_named():
-    from cofact_server.model.lerobot_policy import CofactPI05Config
+    from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 
     with pytest.raises(ValueError, match="cofact_gamma"):
         CofactPI05Config(cofact_gamma=-1.0)
@@ -122,7 +122,7 @@ def test_a_pi05_checkpoint_becomes_a_cofact_pi05_one_with_one_command(tmp_path, 
 
     from cofact_server.model.checkpoints import as_cofact
     from cofact_server.model.checkpoints.make_random_pi05 import full_size_config
-    from cofact_server.model.lerobot_policy import CofactPI05Config
+    from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 
     src = tmp_path / "pi05"
     src.mkdir()

@@ -53,7 +53,7 @@ def test_lerobot_finds_the_plugin_distribution():
 
     from lerobot.policies.factory import get_policy_class
 
-    from cofact_server.model.lerobot_policy import CofactPI05Policy
+    from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
 
     assert importlib.metadata.distribution("lerobot_policy_cofact").metadata["Name"] == "lerobot_policy_cofact"
     # a fresh interpreter: only lerobot's own plugin discovery imports the module that registers the type
@@ -132,7 +132,7 @@ def test_ccr_placement_in_the_training_forward(small_policy):
 @pytest.mark.parametrize("field, value", [("ccr_placement", "sideways"), ("ccr_eps_mode", "percent"),
                                           ("ccr_top_k", 0), ("ccr_eps", -1.0), ("ccr_solver", "subspace")])
 def test_a_bad_ccr_field_is_named_when_the_config_is_made(field, value):
-    from cofact_server.model.lerobot_policy import CofactPI05Config
+    from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 
     with pytest.raises(ValueError, match="CCR"):
         CofactPI05Config(**{field: value})

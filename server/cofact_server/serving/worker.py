@@ -15,7 +15,7 @@ from cofact_client.vocabulary import PARAMETER_RANGES, PRESETS
 from cofact_server.model.checkpoints.loading import load_policy, training_record
 from cofact_server.model.engine.cofact_pi05 import CofactPI05
 from cofact_server.model.engine.options import DEFAULT_MAX_REQUESTS, EngineOptionError
-from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.params import MODE_CODES, CofactParams
 from cofact_server.serving.batcher import StagedBatchWorker
 from cofact_server.serving.config import ServeConfig

@@ -16,12 +16,12 @@ import json
 import sys
 from pathlib import Path
 
-from cofact_server.model.checkpoints.loading import CheckpointError, resolve_checkpoint
+from cofact_server.model.checkpoints.loaded import CheckpointError
+from cofact_server.model.checkpoints.loading import resolve_checkpoint
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 
 
 def as_cofact(source: str, dest: Path, mode: str = "opg", gamma: float = 2.0, beta: float = 0.15) -> Path:
-    from cofact_server.model.lerobot_policy import CofactPI05Config
-
     src = resolve_checkpoint(source)
     config_file = src / "config.json"
     if not config_file.is_file():

@@ -33,7 +33,7 @@ from cofact_server.model.checkpoints.stats_source import (
     load_stats,
     stats_overrides,
 )
-from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 
 
 @dataclass

@@ -34,7 +34,9 @@ from cofact_server.model.checkpoints.prompt_tokenizer import (
     resolve_tokenizer,
     tokenizer_step_name,
 )
-from cofact_server.model.lerobot_policy import CofactPI05Config, CofactPI05Policy, make_processors  # noqa: F401
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
+from cofact_server.model.lerobot_type.processor_cofact_pi05 import WORD_TOKENIZER_STEP, word_vocab_size
 
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
@@ -117,8 +119,6 @@ def make_portable(directory: str | Path) -> bool:
     machine that wrote it, or none at all) as the word-level step, when the tokenizer is the offline word-level one
     of the config's vocabulary: the step then rebuilds it and lerobot's own make_pre_post_processors loads the
     checkpoint anywhere. -> whether the file changed."""
-    from cofact_server.model.lerobot_policy import WORD_TOKENIZER_STEP, word_vocab_size
-
     directory = Path(directory)
     config = _read_config(directory)
     pre_file = directory / PREPROCESSOR_FILE

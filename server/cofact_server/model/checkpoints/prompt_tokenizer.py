@@ -12,8 +12,13 @@ import json
 from pathlib import Path
 
 from cofact_server.model.checkpoints import hub
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.processor_cofact_pi05 import (
+    PALIGEMMA_TOKENIZER,
+    WORD_TOKENIZER_STEP,
+    load_tokenizer,
+)
 
-PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 TOKENIZER_DIR = "tokenizer"
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 
@@ -22,7 +27,7 @@ class TokenizerNotFound(RuntimeError):
     """The tokenizer cannot be had; the message names it and says how to get it."""
 
 
-TOKENIZER_STEPS = ("tokenizer_processor", "cofact_word_tokenizer_processor")  # lerobot's, lerobot_policy's
+TOKENIZER_STEPS = ("tokenizer_processor", WORD_TOKENIZER_STEP)  # lerobot's, the cofact_pi05 type's
 
 
 def _tokenizer_step(checkpoint: Path) -> dict:
@@ -57,8 +62,6 @@ def load_local_tokenizer(directory: str | Path):
 
 def resolve_tokenizer(checkpoint: Path, config, override: str | Path | None = None):
     """-> (tokenizer, where it came from, in words)."""
-    from cofact_server.model.lerobot_policy import CofactPI05Config, load_tokenizer
-
     if override:
         return load_local_tokenizer(override), f"--tokenizer {override}"
     if (checkpoint / TOKENIZER_DIR).is_dir():

@@ -22,11 +22,13 @@ from pathlib import Path
 import torch
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 
-from cofact_server.model.checkpoints.loading import POSTPROCESSOR_FILE, make_processors, save_checkpoint
+from cofact_server.model.checkpoints.loading import POSTPROCESSOR_FILE, save_checkpoint
 from cofact_server.model.checkpoints.make_tiny import TINY_DIMENSIONS
-from cofact_server.model.checkpoints.prompt_tokenizer import PALIGEMMA_TOKENIZER, PREPROCESSOR_FILE, TOKENIZER_STEPS
+from cofact_server.model.checkpoints.prompt_tokenizer import PREPROCESSOR_FILE, TOKENIZER_STEPS
 from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
-from cofact_server.model.lerobot_policy import CofactPI05Config, CofactPI05Policy
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
+from cofact_server.model.lerobot_type.processor_cofact_pi05 import PALIGEMMA_TOKENIZER, make_processors
 
 TOKENIZER_LENGTH, CHUNK = 200, 50
 

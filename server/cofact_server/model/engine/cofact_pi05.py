@@ -44,7 +44,7 @@ from cofact_server.model.engine.options import EngineOptions
 from cofact_server.model.engine.preparation import BatchPreparer, Handoff, ModelInputs
 from cofact_server.model.engine.rtc import RTCGuide, RTCPlanner
 from cofact_server.model.engine.vision_dtype import set_vision_dtype
-from cofact_server.model.lerobot_policy import CofactPI05Config
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.params import CofactParams
 
 log = logging.getLogger(__name__)

@@ -1,5 +1,5 @@
-"""The counterfactual branch on lerobot's pi0.5, shared by inference (engine/cofact_pi05.py)
-and training (lerobot_policy.py): one backbone pass over factual and task-masked rows, with CCR on the factual
+"""The counterfactual branch on lerobot's pi0.5, shared by inference (engine/cofact_pi05.py) and training
+(lerobot_type/modeling_cofact_pi05.py): one backbone pass over factual and task-masked rows, with CCR on the factual
 rows' K/V at the chosen layers, either inside that pass or on its KV cache afterwards.
 """
 
