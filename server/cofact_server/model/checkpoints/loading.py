@@ -26,6 +26,7 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError, safe_open
 
+from cofact_server.model.checkpoints import hub
 from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
@@ -34,6 +35,8 @@ from cofact_server.model.checkpoints.prompt_tokenizer import (
     resolve_tokenizer,
     tokenizer_step_name,
 )
+from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
+from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import WORD_TOKENIZER_STEP, word_vocab_size
@@ -60,8 +63,6 @@ PUBLISHED_NOTE = ("lerobot publishes pi0.5 as lerobot/pi05_base (to fine-tune fr
 def resolve_checkpoint(path: str | Path | None) -> Path:
     """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
     repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
-    from cofact_server.model.checkpoints import hub
-
     if path is None:
         return BUNDLED_TINY
     spec = str(path)
@@ -103,8 +104,6 @@ def default_dtype(device: str) -> str:
 
 
 def save_checkpoint(policy: PI05Policy, preprocessor, postprocessor, tokenizer, directory: str | Path) -> Path:
-    from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
-
     directory = Path(directory)
     policy.save_pretrained(directory)
     preprocessor.save_pretrained(directory)
@@ -272,8 +271,6 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     """Load and verify a pi0.5 checkpoint (a directory, a bundled name or a hub repo id; default: the bundled
     tiny checkpoint). `tokenizer`: a tokenizer directory that overrides the checkpoint's; `stats`: a LeRobotDataset
     (directory or hub id) whose statistics the normaliser steps use (stats_source.py)."""
-    from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
-
     path = resolve_checkpoint(path)
     device = device or default_device()
     config = _read_config(path)
