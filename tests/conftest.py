@@ -7,6 +7,7 @@ import logging
 import subprocess
 import urllib.request
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -84,6 +85,33 @@ def observations(tiny_engine):
 @pytest.fixture(scope="session")
 def make_observations():
     return random_observations
+
+
+# ------------------------------------------------------------------ cofact-serve's main in this process
+
+
+class Exited(NamedTuple):
+    """How a command's main ended: read as subprocess.run's result (.returncode, .stdout, .stderr) or unpacked."""
+
+    returncode: int | str | None
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def serve_in_process(capsys):
+    """cofact-serve's main on the CPU in this process (--check and the refusals before a server starts start
+    nothing): -> its Exited. A process start costs seconds, so one real process per kind of outcome is enough."""
+    from cofact_server.serving import cli
+
+    def run(*args: str) -> Exited:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exited:
+            cli.main(["--device", "cpu", *args])
+        out = capsys.readouterr()
+        return Exited(exited.value.code, out.out, out.err)
+
+    return run
 
 
 # ------------------------------------------------------------------ a real cofact-serve on loopback

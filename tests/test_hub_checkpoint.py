@@ -21,7 +21,6 @@ from cofact_server.model.checkpoints.loaded import CheckpointError
 from cofact_server.model.checkpoints.loading import BUNDLED_TINY, resolve_checkpoint
 from cofact_server.model.checkpoints.make_random_pi05 import full_size_config
 from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint
-from cofact_server.serving import cli
 
 pytestmark = pytest.mark.slow
 
@@ -101,15 +100,8 @@ def lerobot_pi05_without_tokenizer(directory):
     return ckpt
 
 
-def run_cli(capsys, *argv):
-    with pytest.raises(SystemExit) as exit_info:
-        cli.main(list(argv))
-    out, err = capsys.readouterr()
-    return exit_info.value.code, out, err
-
-
-def test_check_reports_the_bundled_checkpoint(capsys):
-    code, out, err = run_cli(capsys, "--ckpt", "tiny", "--check")
+def test_check_reports_the_bundled_checkpoint(serve_in_process):
+    code, out, err = serve_in_process("--ckpt", "tiny", "--check")
     assert code == 0 and out.rstrip().endswith("ok")
     assert "observation.images.image [3x224x224] <- observation/image" in out
     assert "state: observation.state [8] <- observation/state" in out and "actions: [10, 7]" in out
@@ -117,17 +109,17 @@ def test_check_reports_the_bundled_checkpoint(capsys):
     assert "policy type: cofact_pi05" in out
 
 
-def test_check_shows_an_empty_camera(capsys):
+def test_check_shows_an_empty_camera(serve_in_process):
     key_map = json.dumps({"observation/image": "observation.images.image", "observation.images.wrist_image": None,
                           "observation/state": "observation.state"})
-    code, out, _ = run_cli(capsys, "--ckpt", "tiny", "--check", "--key-map", key_map)
+    code, out, _ = serve_in_process("--ckpt", "tiny", "--check", "--key-map", key_map)
     assert code == 0 and "observation.images.wrist_image [3x224x224] <- empty, masked" in out
 
 
-def test_check_flags_missing_statistics(tmp_path, capsys):
+def test_check_flags_missing_statistics(tmp_path, serve_in_process):
     ckpt = make_tiny_checkpoint(tmp_path / "nostats")
     (ckpt / "policy_preprocessor_step_3_normalizer_processor.safetensors").unlink()
-    code, out, err = run_cli(capsys, "--ckpt", str(ckpt), "--check")
+    code, out, err = serve_in_process("--ckpt", str(ckpt), "--check")
     assert code == 2 and "problem:" in out and "normali" in out.split("problem:", 1)[1]
 
 
@@ -153,10 +145,10 @@ def _act(directory):
 
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
 @pytest.mark.parametrize("check", [True, False], ids=["check", "serve"])
-def test_bad_input_is_one_line_and_exit_2(case, check, tmp_path, capsys):
+def test_bad_input_is_one_line_and_exit_2(case, check, tmp_path, serve_in_process):
     argv, message = BAD_INPUTS[case]
-    code, out, err = run_cli(capsys, *argv(tmp_path), *(["--check"] if check else []),
-                             "--port", "0", "--grpc-port", "-1")
+    code, out, err = serve_in_process(*argv(tmp_path), *(["--check"] if check else []),
+                                      "--port", "0", "--grpc-port", "-1")
     assert code == 2
     assert err.count("\n") == 1 and err.startswith("cofact-serve: ") and message in err, err
     assert "Traceback" not in err + out

@@ -2,7 +2,6 @@
 openpi's unmodified LIBERO client on the pi05_libero_finetuned one (preset chosen by its cameras), pi05_base served
 once --stats gives it statistics, and every bad --stats / hub id as one line and exit 2."""
 
-import functools
 import json
 import subprocess
 import sys
@@ -27,18 +26,6 @@ def serve(*args):
                           capture_output=True, text=True, timeout=600)
 
 
-def check(capsys, *args) -> subprocess.CompletedProcess:
-    """cofact-serve's main in this process (--check and the refusals before it start nothing), shaped like serve()'s
-    result; a process start costs seconds, so one real process per kind of outcome is enough."""
-    from cofact_server.serving import cli
-
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exited:
-        cli.main(["--device", "cpu", *args])
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(args, exited.value.code, out.out, out.err)
-
-
 def write_stats(directory, state_dim=32, action_dim=32, drop=None):
     """A LeRobotDataset's meta/stats.json (lerobot's layout: feature -> statistic -> list)."""
     def stats(d):
@@ -51,8 +38,8 @@ def write_stats(directory, state_dim=32, action_dim=32, drop=None):
     return directory
 
 
-def test_check_describes_each_published_shape(fixtures, capsys):
-    out = check(capsys, "--ckpt", str(fixtures["pi05_libero_finetuned"]), "--check")
+def test_check_describes_each_published_shape(fixtures, serve_in_process):
+    out = serve_in_process("--ckpt", str(fixtures["pi05_libero_finetuned"]), "--check")
     assert out.returncode == 0, out.stderr
     for line in ("observation.images.image [3x256x256] <- observation/image",
                  "observation.images.image2 [3x256x256] <- observation/wrist_image",
@@ -60,7 +47,7 @@ def test_check_describes_each_published_shape(fixtures, capsys):
                  "actions: [50, 7]", "prompts up to 200 tokens", "observation.state MEAN_STD mean/std",
                  "preset pi05_libero"):
         assert line in out.stdout
-    base = check(capsys, "--ckpt", str(fixtures["pi05_base"]), "--check")
+    base = serve_in_process("--ckpt", str(fixtures["pi05_base"]), "--check")
     assert base.returncode == 2 and "preset pi05_base" in base.stdout
     assert "right_wrist_0_rgb [3x224x224] <- empty, masked" in base.stdout
     assert "problem: normalisation statistics for observation.state (QUANTILES) lack ['q01', 'q99']: pass --stats" \
@@ -80,11 +67,11 @@ def test_openpi_client_drives_the_libero_finetuned_shape(fixtures, launch_server
         server.stop()
 
 
-def test_pi05_base_is_served_once_stats_are_given(fixtures, launch_server, tmp_path, capsys):
+def test_pi05_base_is_served_once_stats_are_given(fixtures, launch_server, tmp_path, serve_in_process):
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
     stats = write_stats(tmp_path / "dataset")
-    assert check(capsys, "--ckpt", str(fixtures["pi05_base"]), "--stats", str(stats), "--check").returncode == 0
+    assert serve_in_process("--ckpt", str(fixtures["pi05_base"]), "--stats", str(stats), "--check").returncode == 0
     server = launch_server(tmp_path, "--ckpt", str(fixtures["pi05_base"]), "--stats", str(stats), "--grpc-port", "-1")
     try:
         rng = np.random.default_rng(0)
@@ -104,7 +91,7 @@ def test_pi05_base_is_served_once_stats_are_given(fixtures, launch_server, tmp_p
     ("missing", "no such file or directory"),
     ("hub", "not in the hub cache"),
 ])
-def test_bad_stats_are_one_line_and_exit_2(fixtures, tmp_path, capsys, case, expected):
+def test_bad_stats_are_one_line_and_exit_2(fixtures, tmp_path, serve_in_process, case, expected):
     if case == "no-state":
         source = str(write_stats(tmp_path / "d", drop="observation.state"))
     elif case == "no-q99":
@@ -118,7 +105,7 @@ def test_bad_stats_are_one_line_and_exit_2(fixtures, tmp_path, capsys, case, exp
         source = str(tmp_path / "nowhere")
     else:
         source = "someorg/some_dataset"
-    run = serve if case == "missing" else functools.partial(check, capsys)  # one case in a real process
+    run = serve if case == "missing" else serve_in_process  # one case in a real process
     out = run("--ckpt", str(fixtures["pi05_base"]), "--stats", source, "--check")
     assert out.returncode == 2 and out.stdout == ""
     assert len(out.stderr.strip().splitlines()) == 1 and expected in out.stderr, out.stderr
@@ -139,9 +126,9 @@ def test_shorter_stats_pad_under_pi05s_convention(fixtures, tmp_path):
         checked_stats(finetuned, load_stats(str(write_stats(tmp_path / "e", 6, 7))), "e")
 
 
-def test_a_renamed_or_unknown_lerobot_id_names_the_published_ones(capsys):
+def test_a_renamed_or_unknown_lerobot_id_names_the_published_ones(serve_in_process):
     for repo, expected in (("lerobot/pi05_libero", "renamed lerobot/pi05_libero_base"),
                            ("lerobot/pi05_nothing", "lerobot publishes")):
-        out = check(capsys, "--ckpt", repo, "--check")
+        out = serve_in_process("--ckpt", repo, "--check")
         assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
         assert expected in out.stderr and "lerobot/pi05_libero_finetuned" in out.stderr, out.stderr
