@@ -259,13 +259,21 @@ def test_gpu_check_without_cuda_says_so_in_one_line():
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
 
-@cuda
-def test_bfloat16_on_cuda_runs_sdpa_with_masks_the_kernels_accept_and_graphs_replay_eager(make_observations):
+@pytest.fixture
+def bf16_cuda_engines():
+    """The tiny checkpoint in bfloat16 on CUDA, one model run by two engines for batches of up to 8: the eager loop
+    and CUDA graphs -> (eager, graphs)."""
     from cofact_server.model.engine.options import EngineOptions
 
     loaded = load_policy(device="cuda", dtype="bfloat16")
-    eager = CofactPI05(loaded, EngineOptions().for_max_batch(4))
-    graphs = CofactPI05(loaded, EngineOptions(cuda_graphs=True).for_max_batch(4))
+    return (CofactPI05(loaded, EngineOptions().for_max_batch(8)),
+            CofactPI05(loaded, EngineOptions(cuda_graphs=True).for_max_batch(8)))
+
+
+@cuda
+def test_bfloat16_on_cuda_runs_sdpa_with_masks_the_kernels_accept_and_graphs_replay_eager(bf16_cuda_engines,
+                                                                                          make_observations):
+    eager, graphs = bf16_cuda_engines
     obs = make_observations(eager, 4, seed=1)
     for o in obs:
         o.pop(eager.image_keys[-1])
@@ -279,14 +287,10 @@ def test_bfloat16_on_cuda_runs_sdpa_with_masks_the_kernels_accept_and_graphs_rep
 
 
 @cuda
-def test_preparing_on_another_thread_while_buckets_are_captured(make_observations):
+def test_preparing_on_another_thread_while_buckets_are_captured(bf16_cuda_engines, make_observations):
     import threading
 
-    from cofact_server.model.engine.options import EngineOptions
-
-    loaded = load_policy(device="cuda", dtype="bfloat16")
-    eager = CofactPI05(loaded, EngineOptions().for_max_batch(8))
-    graphs = CofactPI05(loaded, EngineOptions(cuda_graphs=True).for_max_batch(8))
+    eager, graphs = bf16_cuda_engines
     obs = make_observations(eager, 8, seed=4)
     stop, errors = threading.Event(), []
 
