@@ -14,7 +14,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +22,12 @@ import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
-from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
+from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError, safe_open
 
+from cofact_server.model.checkpoints import hub
+from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
     TOKENIZER_DIR,
@@ -34,7 +35,11 @@ from cofact_server.model.checkpoints.prompt_tokenizer import (
     resolve_tokenizer,
     tokenizer_step_name,
 )
-from cofact_server.model.lerobot_policy import CofactPI05Config, CofactPI05Policy, make_processors  # noqa: F401
+from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
+from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
+from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
+from cofact_server.model.lerobot_type.processor_cofact_pi05 import WORD_TOKENIZER_STEP, word_vocab_size
 
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
@@ -58,8 +63,6 @@ PUBLISHED_NOTE = ("lerobot publishes pi0.5 as lerobot/pi05_base (to fine-tune fr
 def resolve_checkpoint(path: str | Path | None) -> Path:
     """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
     repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
-    from cofact_server.model.checkpoints import hub
-
     if path is None:
         return BUNDLED_TINY
     spec = str(path)
@@ -92,26 +95,6 @@ def training_record(path: str | Path) -> dict[str, Any] | None:
         return None
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint directory cannot be loaded as it is; the message says what is wrong."""
-
-
-@dataclass
-class LoadedPolicy:
-    policy: PI05Policy
-    preprocessor: PolicyProcessorPipeline
-    postprocessor: PolicyProcessorPipeline
-    path: Path
-    tokenizer_source: str = ""  # where the prompt tokenizer came from, in words
-
-    @property
-    def tokenizer(self):
-        for step in self.preprocessor.steps:
-            if isinstance(step, TokenizerProcessorStep):
-                return step.input_tokenizer
-        raise CheckpointError(f"{self.path}: the preprocessor has no tokenizer step")
-
-
 def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
@@ -121,8 +104,6 @@ def default_dtype(device: str) -> str:
 
 
 def save_checkpoint(policy: PI05Policy, preprocessor, postprocessor, tokenizer, directory: str | Path) -> Path:
-    from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
-
     directory = Path(directory)
     policy.save_pretrained(directory)
     preprocessor.save_pretrained(directory)
@@ -137,8 +118,6 @@ def make_portable(directory: str | Path) -> bool:
     machine that wrote it, or none at all) as the word-level step, when the tokenizer is the offline word-level one
     of the config's vocabulary: the step then rebuilds it and lerobot's own make_pre_post_processors loads the
     checkpoint anywhere. -> whether the file changed."""
-    from cofact_server.model.lerobot_policy import WORD_TOKENIZER_STEP, word_vocab_size
-
     directory = Path(directory)
     config = _read_config(directory)
     pre_file = directory / PREPROCESSOR_FILE
@@ -292,8 +271,6 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     """Load and verify a pi0.5 checkpoint (a directory, a bundled name or a hub repo id; default: the bundled
     tiny checkpoint). `tokenizer`: a tokenizer directory that overrides the checkpoint's; `stats`: a LeRobotDataset
     (directory or hub id) whose statistics the normaliser steps use (stats_source.py)."""
-    from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
-
     path = resolve_checkpoint(path)
     device = device or default_device()
     config = _read_config(path)
