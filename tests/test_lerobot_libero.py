@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from cofact_server.model.checkpoints.prompt_tokenizer import PALIGEMMA_TOKENIZER
 from cofact_server.model.checkpoints.published_fixtures import make_fixture
+from cofact_server.model.lerobot_type.processor_cofact_pi05 import PALIGEMMA_TOKENIZER
 from test_hub_checkpoint import lay_out_hub_cache
 
 pytestmark = pytest.mark.libero
