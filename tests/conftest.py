@@ -195,3 +195,22 @@ def to_engine_observation():
 @pytest.fixture(scope="session")
 def launch_server():
     return start_server
+
+
+HUB_REVISION = "0123456789abcdef0123456789abcdef01234567"
+
+
+@pytest.fixture
+def lay_out_hub_cache():
+    """lay_out(cache, repo_id, source, revision, ref): what `hf download repo_id` leaves in HF_HUB_CACHE (blobs
+    aside: the snapshot holds plain files); returns the snapshot directory."""
+    import shutil
+
+    def lay_out(cache, repo_id, source, revision=HUB_REVISION, ref="main"):
+        repo_dir = cache / f"models--{repo_id.replace('/', '--')}"
+        shutil.copytree(source, repo_dir / "snapshots" / revision)
+        (repo_dir / "refs").mkdir(parents=True, exist_ok=True)
+        (repo_dir / "refs" / ref).write_text(revision)
+        return repo_dir / "snapshots" / revision
+
+    return lay_out

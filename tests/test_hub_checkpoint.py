@@ -24,16 +24,6 @@ from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint
 
 pytestmark = pytest.mark.slow
 
-REV = "0123456789abcdef0123456789abcdef01234567"
-
-
-def lay_out_hub_cache(cache, repo_id, source, revision=REV, ref="main"):
-    """What `hf download repo_id` leaves in HF_HUB_CACHE (blobs aside: the snapshot holds plain files)."""
-    repo_dir = cache / f"models--{repo_id.replace('/', '--')}"
-    shutil.copytree(source, repo_dir / "snapshots" / revision)
-    (repo_dir / "refs").mkdir(parents=True, exist_ok=True)
-    (repo_dir / "refs" / ref).write_text(revision)
-    return repo_dir / "snapshots" / revision
 
 
 @pytest.fixture
@@ -47,15 +37,15 @@ def hub_cache(tmp_path, monkeypatch):
     return cache
 
 
-def test_hub_ids_resolve_from_the_cache_offline(hub_cache):
+def test_hub_ids_resolve_from_the_cache_offline(hub_cache, lay_out_hub_cache):
     snap = lay_out_hub_cache(hub_cache, "someorg/pi05_tiny", BUNDLED_TINY)
     assert resolve_checkpoint("someorg/pi05_tiny") == snap
-    assert resolve_checkpoint(f"someorg/pi05_tiny@{REV}") == snap
+    assert resolve_checkpoint(f"someorg/pi05_tiny@{snap.name}") == snap
     lay_out_hub_cache(hub_cache, "someorg/pi05_tiny", BUNDLED_TINY, revision="f" * 40, ref="v2")
     assert resolve_checkpoint("someorg/pi05_tiny@v2").name == "f" * 40
 
 
-def test_local_directories_and_bundled_names_win(tmp_path, hub_cache, monkeypatch):
+def test_local_directories_and_bundled_names_win(tmp_path, hub_cache, lay_out_hub_cache, monkeypatch):
     assert resolve_checkpoint(None) == BUNDLED_TINY and resolve_checkpoint("tiny") == BUNDLED_TINY
     local = tmp_path / "org" / "name"
     shutil.copytree(BUNDLED_TINY, local)
@@ -69,7 +59,7 @@ def test_local_directories_and_bundled_names_win(tmp_path, hub_cache, monkeypatc
     ("/no/such/dir", r"no such directory, not a bundled checkpoint"),
     ("a/b/c", r"no such directory"),
 ])
-def test_unresolvable_checkpoints(hub_cache, spec, message):
+def test_unresolvable_checkpoints(hub_cache, lay_out_hub_cache, spec, message):
     lay_out_hub_cache(hub_cache, "someorg/pi05_tiny", BUNDLED_TINY)
     with pytest.raises(CheckpointError, match=message):
         resolve_checkpoint(spec)

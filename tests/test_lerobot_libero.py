@@ -15,7 +15,6 @@ import torch
 
 from cofact_server.model.checkpoints.published_fixtures import make_fixture
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import PALIGEMMA_TOKENIZER
-from test_hub_checkpoint import lay_out_hub_cache
 
 pytestmark = pytest.mark.libero
 
@@ -42,7 +41,7 @@ def test_the_mirror_holds_the_installed_states_where_lerobot_torch_loads_them(tm
 
 
 @pytest.mark.slow
-def test_lerobot_eval_runs_cofact_pi05_on_lerobots_libero_env(tmp_path):
+def test_lerobot_eval_runs_cofact_pi05_on_lerobots_libero_env(tmp_path, lay_out_hub_cache):
     ckpt = make_fixture("pi05_libero_finetuned", tmp_path / "pi05_libero_finetuned")
     lay_out_hub_cache(tmp_path / "hub", PALIGEMMA_TOKENIZER, ckpt / "tokenizer")
     out = tmp_path / "eval"
