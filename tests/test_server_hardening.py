@@ -146,13 +146,19 @@ def test_unauthenticated_peers_hold_a_bounded_number_of_slots(small, make_libero
         for _ in range(4):
             gates.append(queue.Queue())
             streams.append(stub.StreamInfer(silent(gates[-1]), timeout=60))
-        with pytest.raises(grpc.RpcError) as refused:  # the 4th silent stream from one peer
-            next(streams[3])
-        assert refused.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "127.0.0.1" in refused.value.details()
+        # the 4th silent stream from one peer is refused at once: whichever of the 4 the server saw last
+        deadline = time.monotonic() + 10
+        while not any(s.done() for s in streams) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        ended = [i for i, s in enumerate(streams) if s.done()]
+        assert len(ended) == 1, f"streams ended: {ended} (one of 4 should be refused at once)"
+        refused = streams[ended[0]]
+        assert refused.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "127.0.0.1" in refused.details()
+        kept = [i for i in range(4) if i != ended[0]]
         request = GrpcPolicy.request(make_libero_observation())
         assert list(stub.Infer(request, timeout=30).actions.shape) == [10, 7]  # others are served meanwhile
         answered = []  # streams that sent a request hold a call slot each: with all 6 taken, /readyz says so
-        for gate, stream in zip(gates[:3], streams[:3]):
+        for gate, stream in ((gates[i], streams[i]) for i in kept):
             gate.put(request)
             answered.append(next(stream))
         extra_streams = []
@@ -208,9 +214,11 @@ def _close_code(sock, wait_s):
 @pytest.mark.slow
 def test_frames_are_refused_on_their_declared_length_and_in_flight_memory_is_bounded(small):
     """The small server: 1 MB messages, 2 MB of partly received frames in all."""
-    big = _raw_websocket(small.port)
-    big.sendall(_masked_binary_header(100 << 20))  # declares 100 MB, sends none of it
-    assert _close_code(big, 5.0) == 1009  # refused on the header, not after buffering it
+    for declared in (2 << 20, 100 << 20):  # twice the limit (within any slack a transport limit might have), 100 MB
+        big = _raw_websocket(small.port)
+        big.sendall(_masked_binary_header(declared))  # declares it, sends none of it
+        assert _close_code(big, 5.0) == 1009, declared  # refused on the header, not after buffering it
+        big.close()
     partial = [_raw_websocket(small.port, f"127.0.0.{i}") for i in (4, 5, 6)]
     for sock in partial:  # each 0.9 MB of a 1 MB frame: the third goes beyond the 2 MB budget
         sock.sendall(_masked_binary_header(1 << 20) + b"x" * 900_000)
