@@ -270,6 +270,25 @@ def test_the_api_key_from_the_environment_is_checked_too(monkeypatch, capsys):
     assert done.value.code == 2 and "COFACT_API_KEY" in capsys.readouterr().err
 
 
+def test_a_real_server_with_a_newline_in_its_api_key_exits_2_before_it_serves(tmp_path, launch_server, monkeypatch):
+    """COFACT_API_KEY=$'abc\\n' (a key file read with its newline) is refused at start-up in one line, rather than a
+    server starting that no client can authenticate to (a header cannot carry the newline)."""
+    import time
+
+    monkeypatch.setenv("COFACT_API_KEY", "abc\n")
+    s = launch_server(tmp_path, wait=False)
+    try:
+        deadline = time.monotonic() + 120
+        while s.proc.poll() is None and time.monotonic() < deadline:
+            assert not s.ready(), f"cofact-serve started with an api key no client can send:\n{s.log()}"
+            time.sleep(0.2)
+    finally:
+        s.stop()
+    lines = s.log().strip().splitlines()
+    assert s.proc.returncode == 2 and len(lines) == 1, s.log()
+    assert "COFACT_API_KEY" in lines[0] and "trailing newline" in lines[0]
+
+
 def test_the_server_publishes_the_parameter_ranges_it_checks_against(server):
     from cofact_client.cli_args import check_params_against_metadata
     from cofact_client.metadata import ServerMetadata
