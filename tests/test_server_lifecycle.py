@@ -169,3 +169,38 @@ def test_grpc_client_recovers_within_2s_of_readiness_and_idle_sigterm_is_prompt(
         stop.set()
         client.close()
         second.stop(signal.SIGKILL)
+
+
+def test_grpc_calls_a_draining_server_cancels_are_server_unavailable(tmp_path, launch_server, make_libero_observation):
+    """Calls keep arriving while SIGTERM drains the server and gRPC stops: whatever refuses them (the batcher,
+    the not-ready service, gRPC cancelling the calls its stop catches, the closed port), a GrpcPolicy raises
+    ServerUnavailableError for each, never a bare PolicyError."""
+    from cofact_client import PolicyError
+
+    server = launch_server(tmp_path)
+    errors: list[PolicyError] = []
+    answered = [0]
+    lock = threading.Lock()
+
+    def hammer():
+        with GrpcPolicy("127.0.0.1", server.grpc_port, connect_timeout_s=1.0) as client:
+            while True:
+                try:
+                    client.infer(make_libero_observation())
+                    answered[0] += 1
+                except PolicyError as exc:
+                    with lock:
+                        errors.append(exc)
+                    if server.proc.poll() is not None:  # gone: the last error is the lost connection
+                        return
+
+    threads = [threading.Thread(target=hammer) for _ in range(8)]
+    for t in threads:
+        t.start()
+    time.sleep(2.0)
+    server.proc.send_signal(signal.SIGTERM)
+    assert server.proc.wait(60) == 0
+    for t in threads:
+        t.join(60)
+    assert answered[0] > 0 and errors
+    assert [f"{type(e).__name__}: {e}" for e in errors if not isinstance(e, ServerUnavailableError)] == []
