@@ -34,12 +34,14 @@ def _write(path, key, cert):
     return str(path.with_suffix(".pem")), str(path.with_suffix(".key"))
 
 
-def _issue(ca_key, ca_cert, common_name, server: bool):
+def _issue(ca_key, ca_cert, common_name, server: bool, valid_days=(0, 1)):
+    """`valid_days`: from and to, in days from now (from a minute earlier)."""
     key = ec.generate_private_key(ec.SECP256R1())
     now = datetime.datetime.now(datetime.UTC)
+    start, end = (now + datetime.timedelta(days=d) for d in valid_days)
     builder = (x509.CertificateBuilder().subject_name(_name(common_name)).issuer_name(ca_cert.subject)
                .public_key(key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(minutes=1)).not_valid_after(now + datetime.timedelta(days=1)))
+               .not_valid_before(start - datetime.timedelta(minutes=1)).not_valid_after(end))
     if server:
         builder = builder.add_extension(x509.SubjectAlternativeName(
             [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
@@ -64,6 +66,10 @@ def pki(tmp_path_factory):
     files = {"ca": _write(d / "ca", ca_key, ca_cert)[0]}
     files["cert"], files["key"] = _write(d / "server", *_issue(ca_key, ca_cert, "cofact-serve", server=True))
     files["client_cert"], files["client_key"] = _write(d / "client", *_issue(ca_key, ca_cert, "robot-1", server=False))
+    files["expired_cert"], files["expired_key"] = _write(
+        d / "expired", *_issue(ca_key, ca_cert, "cofact-serve", server=True, valid_days=(-30, -1)))
+    files["future_cert"], files["future_key"] = _write(
+        d / "future", *_issue(ca_key, ca_cert, "cofact-serve", server=True, valid_days=(1, 30)))
     other_key, other_cert = _ca("someone else's CA")
     files["other_client_cert"], files["other_client_key"] = _write(
         d / "stranger", *_issue(other_key, other_cert, "stranger", server=False))
@@ -173,3 +179,24 @@ def test_unusable_tls_files_are_one_line_and_exit_2(pki, tmp_path):
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and message in done.stderr, done.stderr
         assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_an_expired_or_not_yet_valid_certificate_is_warned_about_at_start(tls_server, tmp_path, launch_server, pki):
+    """Such a certificate still loads (so the server starts), but every client will refuse it: the log says so,
+    before the model loads; a valid one is not warned about."""
+    import time
+
+    assert "clients will refuse it" not in tls_server.log()
+    for which in ("expired", "future"):
+        server = launch_server(tmp_path, "--tls-cert", pki[f"{which}_cert"], "--tls-key", pki[f"{which}_key"],
+                               wait=False, tls=pki["ca"])
+        try:
+            deadline = time.monotonic() + 120
+            while not any(line in server.log() for line in ("clients will refuse it", "cofact-serve ready")):
+                assert server.proc.poll() is None and time.monotonic() < deadline, server.log()
+                time.sleep(0.2)
+            warning = next((line for line in server.log().splitlines() if "clients will refuse it" in line), None)
+            assert warning is not None, f"no warning for the {which} certificate:\n{server.log()}"
+            assert "WARNING" in warning and pki[f"{which}_cert"] in warning and "valid only from" in warning
+        finally:
+            server.stop()
