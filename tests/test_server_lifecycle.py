@@ -45,6 +45,15 @@ def test_api_key_is_required_on_every_transport(keyed_server, make_libero_observ
     assert keyed_server.metric('cofact_request_failure_total{reason="UNAUTHENTICATED",transport="http"', key) >= 1
 
 
+def test_no_schema_or_docs_route_is_served_with_or_without_the_key(keyed_server):
+    """FastAPI's /openapi.json would describe every route to anyone; it is not served, nor /docs or /redoc."""
+    key = {"Authorization": "Api-Key s3cret"}
+    for path in ("/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"):
+        for headers in (None, key):
+            status, body = keyed_server.get(path, headers)
+            assert status == 404 and "/v1/metadata" not in body, (path, headers, status, body[:200])
+
+
 def test_sigterm_finishes_in_flight_work_then_exits_and_clients_reconnect(tmp_path, launch_server,
                                                                           make_libero_observation):
     first = launch_server(tmp_path, "--max-batch", "4")
