@@ -327,6 +327,54 @@ def grey_room(argv):
     return args.run(args)
 
 
+class CrashingRoom(GreyRoom):
+    """The grey room whose server crashes (SIGKILL, by the test) once the first episode is done."""
+
+    name = "crashing"
+    server = None  # the test's own cofact-serve
+
+    def finish(self, record):
+        super().finish(record)
+        if self.spec.episode == 0:
+            type(self).server.proc.kill()
+            type(self).server.proc.wait()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["ws", "grpc"])
+def test_a_run_where_episodes_errored_exits_1_says_how_many_and_waits_only_wait_s(transport, tmp_path, launch_server,
+                                                                                  capsys):
+    """The server dies after episode 0 of 3: the run exits 1 naming 2 of 3 errored episodes, and each of those
+    waited about --wait-s (1 s) for the lost server, over gRPC too (not its 30 s receive timeout)."""
+    import argparse
+    import json
+    import time
+
+    from cofact_sim.evaluation import add_subcommand
+
+    CrashingRoom.server = server = launch_server(tmp_path)
+    parser = argparse.ArgumentParser()
+    add_subcommand(parser.add_subparsers(), CrashingRoom)
+    out = tmp_path / "crashing"
+    args = parser.parse_args(["crashing", "--port", str(server.port if transport == "ws" else server.grpc_port),
+                              "--transport", transport, "--wait-s", "1", "--episodes", "3", "--workers", "1",
+                              "--out", str(out)])
+    t0 = time.monotonic()
+    try:
+        code = args.run(args)
+    finally:
+        server.stop()
+    elapsed = time.monotonic() - t0
+    err = capsys.readouterr().err
+    records = sorted((json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()),
+                     key=lambda r: r["episode"])
+    assert [r["status"] for r in records][1:] == ["error", "error"] and records[0]["status"] != "error", records
+    errors = [r["error"] for r in records[1:]]
+    assert elapsed < 20, f"{elapsed:.0f} s for 3 episodes with --wait-s 1; the errors: {errors}"
+    assert all("ServerUnavailable" in e for e in errors), errors
+    assert code == 1 and "2 of 3 episodes ended in an error" in err, (code, err)
+
+
 def test_a_simulator_is_its_environment_class_on_the_shared_evaluation(server, tmp_path, capsys):
     import json
 
