@@ -142,7 +142,26 @@ BAD_INPUTS = {
     "gated tokenizer offline": (lambda d: ["--ckpt", str(lerobot_pi05_without_tokenizer(d))],
                                 "google/paligemma-3b-pt-224"),
     "missing tokenizer dir": (lambda d: ["--tokenizer", str(d / "nope")], "no such tokenizer directory"),
+    "torn normaliser statistics": (lambda d: ["--ckpt", str(_torn_normaliser(d))],
+                                   "policy_preprocessor_step_3_normalizer_processor.safetensors: cannot be read"),
+    "chunk_size 0 in the config": (lambda d: ["--ckpt", str(_chunk_size_0(d))],
+                                   "n_action_steps (10) cannot be greater than chunk_size (0)"),
 }
+
+
+def _torn_normaliser(directory):
+    """The tiny checkpoint with its normaliser's statistics cut short (a crash mid-write, a partial copy)."""
+    ckpt = make_tiny_checkpoint(directory / "torn")
+    stats = ckpt / "policy_preprocessor_step_3_normalizer_processor.safetensors"
+    stats.write_bytes(stats.read_bytes()[:-100])
+    return ckpt
+
+
+def _chunk_size_0(directory):
+    ckpt = make_tiny_checkpoint(directory / "chunk0")
+    config = json.loads((ckpt / "config.json").read_text())
+    (ckpt / "config.json").write_text(json.dumps({**config, "chunk_size": 0}))
+    return ckpt
 
 
 def _act(directory):
