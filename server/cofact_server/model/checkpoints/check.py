@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_STATE
+from safetensors import SafetensorError, safe_open
 
 from cofact_server.model.checkpoints import key_maps
 from cofact_server.model.checkpoints.loading import (
@@ -112,12 +113,26 @@ def inspect_checkpoint(ckpt: str | None, key_map: str | None = None, tokenizer: 
     return report
 
 
+def _readable(safetensors_file: Path) -> bool:
+    try:
+        with safe_open(safetensors_file, "pt") as f:
+            for name in f.keys():
+                f.get_tensor(name)
+    except (SafetensorError, OSError):
+        return False
+    return True
+
+
 def _check_statistics(path: Path, config, tok, report: CheckpointReport, overrides: dict | None = None,
                       stats: str | None = None) -> None:
     try:
         pre = PolicyProcessorPipeline.from_pretrained(path, config_filename=PREPROCESSOR_FILE,
                                                       overrides={tokenizer_step_name(path): {"tokenizer": tok},
                                                                  **(overrides or {})})
+    except SafetensorError as exc:  # a statistics file cut short (a crash mid-write, a partial copy)
+        torn = [f.name for f in sorted(path.glob("policy_preprocessor_*.safetensors")) if not _readable(f)]
+        raise CheckpointError(f"{path}/{', '.join(torn) or PREPROCESSOR_FILE}: cannot be read "
+                              f"({' '.join(str(exc).split())}); copy the checkpoint again") from exc
     except (OSError, ValueError, KeyError) as exc:
         report.problems.append(f"{PREPROCESSOR_FILE} cannot be loaded ({' '.join(str(exc).split())})")
         return

@@ -20,6 +20,7 @@ from typing import Any
 
 import lerobot.policies.pi05  # noqa: F401  (registers the pi05 processor steps)
 import torch
+from draccus.utils import DraccusException
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
@@ -170,7 +171,11 @@ def _read_config(path: Path) -> PI05Config:
         raise CheckpointError(f"{config_file}: not valid JSON ({exc})") from exc
     if kind not in ("pi05", "cofact_pi05"):
         raise CheckpointError(f"{config_file}: policy type {kind!r} is not pi0.5 (expected 'pi05' or 'cofact_pi05')")
-    return PreTrainedConfig.from_pretrained(path, local_files_only=True)
+    try:
+        return PreTrainedConfig.from_pretrained(path, local_files_only=True)
+    except DraccusException as exc:  # the config's own check (chunk_size: 0, ...), wrapped by draccus
+        reason = exc.__cause__ or exc
+        raise CheckpointError(f"{config_file}: {type(reason).__name__}: {' '.join(str(reason).split())}") from exc
 
 
 def build_policy(config: PI05Config) -> PI05Policy:
