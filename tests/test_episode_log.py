@@ -145,3 +145,13 @@ def test_a_torn_last_line_is_cut_on_resume_and_the_next_record_is_kept(tmp_path)
     log.append(rec(0, 1, "success"))
     records = EpisodeLog(tmp_path).records()
     assert records[0] == {"x": 1} and records[1]["status"] == "success" and len(records) == 2
+
+
+def test_the_applied_parameters_leave_out_episodes_that_errored_before_any_reply():
+    """An episode that errored before the server answered records the requested mode but no gamma or beta."""
+    from cofact_sim.episode_log import applied_parameters
+
+    answered = {**rec(0, 0, "success"), "mode": "none", "gamma": 2.0, "beta": 0.15}
+    unanswered = {**rec(0, 1, "error"), "mode": "none", "gamma": None, "beta": None}
+    assert applied_parameters([answered, unanswered]) == "mode none, gamma 2, beta 0.15"
+    assert applied_parameters([unanswered]) == "parameters unknown"

@@ -358,7 +358,7 @@ def test_a_run_where_episodes_errored_exits_1_says_how_many_and_waits_only_wait_
     out = tmp_path / "crashing"
     args = parser.parse_args(["crashing", "--port", str(server.port if transport == "ws" else server.grpc_port),
                               "--transport", transport, "--wait-s", "1", "--episodes", "3", "--workers", "1",
-                              "--out", str(out)])
+                              "--mode", "none", "--out", str(out)])
     t0 = time.monotonic()
     try:
         code = args.run(args)
