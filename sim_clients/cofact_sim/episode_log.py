@@ -168,8 +168,9 @@ def summary_table(summary: dict[str, Any]) -> str:
 
 def applied_parameters(records: Iterable[dict[str, Any]]) -> str:
     """The CofactVLA parameters the server applied in these episodes, e.g. "mode opg, gamma 2, beta 0.15"."""
-    seen = sorted({(r.get("mode"), r.get("gamma"), r.get("beta")) for r in records if r.get("mode") is not None},
-                  key=str)
+    # an episode that errored before any reply holds the requested mode, but no applied gamma or beta
+    seen = sorted({(r.get("mode"), r.get("gamma"), r.get("beta")) for r in records
+                   if None not in (r.get("mode"), r.get("gamma"), r.get("beta"))}, key=str)
     return "; ".join(f"mode {m}, gamma {g:g}, beta {b:g}" for m, g, b in seen) or "parameters unknown"
 
 
