@@ -59,7 +59,9 @@ def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[s
 
     p = argparse.ArgumentParser()
     add_evaluation_arguments(p, ReachEnvironment)
-    ns = p.parse_args(["--split", split, "--episodes", str(episodes), "--port", str(port), "--out", str(out), *flags])
+    # an episode that ended in an error (a timeout on a loaded machine) is no result: a resumed cell runs it again
+    ns = p.parse_args(["--split", split, "--episodes", str(episodes), "--port", str(port), "--out", str(out),
+                       "--retry-errors", *flags])
     with open(os.devnull, "w") as quiet:  # the per-cell summary table; this script prints its own
         saved, sys.stdout = sys.stdout, quiet
         try:
@@ -68,7 +70,7 @@ def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[s
             sys.stdout = saved
     if rc != 0:
         raise RuntimeError(f"cofact-client reach exited {rc} for {out}")
-    records = [r for r in EpisodeLog(out).records() if r["condition"] == split and r["episode"] < episodes]
+    records = [r for r in EpisodeLog(out).latest() if r["condition"] == split and r["episode"] < episodes]
     errors = [r for r in records if r["status"] == "error"]
     if errors:
         raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
