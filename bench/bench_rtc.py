@@ -23,6 +23,12 @@ tell which half of opg+ccr a change under RTC comes from, and rtc and rtc+opg wi
 --replan-steps (rtc_h, rtc+opg_h: only the new chunk's first max(D, replan_steps) actions are guided
 instead of the whole overlap).
 
+LIBERO (--libero-episodes N): `cofact-client libero` (real robosuite scenes, headless) against cofact-serve on the
+bundled tiny checkpoint, naive and rtc with mode none, opg and rtc+opg at gamma 2 (the default --rtc-horizon),
+at each of --libero-delays, the same tasks, initial states and noise seeds in every cell: the seams and jerk of
+the executed end-effector and gripper actions, paired episode by episode. The tiny checkpoint's weights are
+random, so success is not the point here; what RTC does to the executed actions is.
+
 PiPer: `cofact-client piper --fake-arm --fake-cameras` against cofact-serve on the bundled tiny
 checkpoint at 10 Hz, without and with --rtc, --piper-runs each, interleaved (so both see the same load):
 the seam discontinuity of the joint targets, the jerk, the safety layer's limited commands, and the
@@ -107,33 +113,43 @@ def paired_success(a: dict[int, bool], b: dict[int, bool]) -> dict:
 
 
 # ------------------------------------------------------------------ the reach cells
-def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
-    """Run (or resume) one cell through cofact-client reach; its statistics and per-episode figures."""
+def variant_flags(variant: str, delay: int, replan_steps: int) -> list[str]:
+    """A variant's client flags at inference delay `delay`."""
+    mode, gamma, beta, rtc = {**VARIANTS, **DIAGNOSTIC}[variant]
+    flags = ["--mode", mode, "--gamma", str(gamma), "--beta", str(beta), "--replan-steps", str(replan_steps),
+             "--simulated-delay-steps", str(delay)]
+    flags += ["--rtc"] if rtc else []
+    return flags + (["--rtc-horizon", str(replan_steps)] if variant in SHORT_HORIZON else [])
+
+
+def cell_figures(records: list[dict], delay: int, variant: str, replan_steps: int, key=lambda r: r["episode"]) -> dict:
+    """One cell's statistics and per-episode figures (keyed by `key`, which pairs episodes across cells)."""
     from cofact_client.paired_stats import wilson
 
     mode, gamma, beta, rtc = {**VARIANTS, **DIAGNOSTIC}[variant]
-    flags = ["--workers", str(args.workers), "--mode", mode, "--gamma", str(gamma), "--beta", str(beta),
-             "--seed", str(args.seed), "--replan-steps", str(args.replan_steps), "--simulated-delay-steps", str(delay)]
-    flags += ["--rtc"] if rtc else []
-    flags += ["--rtc-horizon", str(args.replan_steps)] if variant in SHORT_HORIZON else []
-    records = reach_records(port, out, args.split, args.episodes, flags)
     n, k = len(records), sum(r["success"] for r in records)
     cell = {"delay": delay, "variant": variant, "mode": mode, "gamma": gamma, "beta": beta, "rtc": rtc,
-            "rtc_horizon": args.replan_steps if variant in SHORT_HORIZON else ("overlap" if rtc else None),
+            "rtc_horizon": replan_steps if variant in SHORT_HORIZON else ("default" if rtc else None),
             "episodes": n, "successes": k, "success": k / n, "success_ci95": list(wilson(k, n)),
             "seams_per_episode": float(np.mean([r["seams"] for r in records])),
-            "outcomes": {str(r["episode"]): bool(r["success"]) for r in records}}
+            "outcomes": {str(key(r)): bool(r["success"]) for r in records}}
     for m in (*METRICS, "seam_max", "step_mean"):
         cell[m] = mean_ci([r.get(m) for r in records])
-        cell[f"{m}_per_episode"] = {str(r["episode"]): r.get(m) for r in records}
+        cell[f"{m}_per_episode"] = {str(key(r)): r.get(m) for r in records}
     return cell
 
 
+def reach_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
+    """Run (or resume) one cell through cofact-client reach; its statistics and per-episode figures."""
+    flags = ["--workers", str(args.workers), "--seed", str(args.seed),
+             *variant_flags(variant, delay, args.replan_steps)]
+    records = reach_records(port, out, args.split, args.episodes, flags)
+    return cell_figures(records, delay, variant, args.replan_steps)
+
+
 def compare(naive: dict, other: dict) -> dict:
-    ints = lambda d: {int(k): v for k, v in d.items()}  # noqa: E731
-    return {"success": paired_success(ints(naive["outcomes"]), ints(other["outcomes"])),
-            **{m: paired_mean_difference(ints(naive[f"{m}_per_episode"]), ints(other[f"{m}_per_episode"]))
-               for m in METRICS}}
+    return {"success": paired_success(naive["outcomes"], other["outcomes"]),
+            **{m: paired_mean_difference(naive[f"{m}_per_episode"], other[f"{m}_per_episode"]) for m in METRICS}}
 
 
 def serve(ckpt: str, args):
@@ -174,6 +190,54 @@ def run_reach(args, results: dict) -> None:
     finally:
         server.stop()
     results["reach_s"] = time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------ LIBERO
+LIBERO_VARIANTS = ("naive", "rtc", "opg", "rtc+opg")
+
+
+def libero_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
+    """Run (or resume) one cell through `cofact-client libero` (its own process: LIBERO's MuJoCo set-up is per
+    process); its statistics and per-episode figures, keyed task:episode."""
+    from cofact_sim.episode_log import EpisodeLog
+
+    cmd = [sys.executable, "-m", "cofact_client.cli", "libero", "--suite", args.libero_suite, "--tasks",
+           args.libero_tasks, "--episodes", str(args.libero_episodes), "--max-steps", str(args.libero_max_steps),
+           "--workers", str(args.libero_workers), "--seed", str(args.seed), "--port", str(port), "--out", str(out),
+           *variant_flags(variant, delay, args.libero_replan_steps)]
+    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"cofact-client libero exited {done.returncode} for {out}: {done.stderr.strip()[-400:]}")
+    records = EpisodeLog(out).latest()
+    errors = [r for r in records if r["status"] == "error"]
+    if errors:
+        raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
+    return cell_figures(records, delay, variant, args.libero_replan_steps,
+                        key=lambda r: f"{r['task_id']}:{r['episode']}")
+
+
+def run_libero(args, results: dict) -> None:
+    server = serve("tiny", args)
+    t0 = time.perf_counter()
+    cells: dict[str, dict] = {}
+    try:
+        for delay in args.libero_delays:
+            row = cells.setdefault(str(delay), {})
+            for variant in LIBERO_VARIANTS:
+                c = libero_cell(server.port, Path(args.out) / "libero" / f"d{delay}" / variant, delay, variant, args)
+                base = {"rtc": "naive", "rtc+opg": "opg"}.get(variant)
+                if base:
+                    c[f"vs_{base}"] = compare(row[base], c)
+                row[variant] = c
+                print(f"libero D={delay} {variant:<8} seam {fmt_mean(c['seam_mean'])}  jerk {fmt_mean(c['jerk_mean'])}"
+                      f"  success {fmt_rate(c)}  ({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})",
+                      flush=True)
+    finally:
+        server.stop()
+    results["libero"] = {"cells": cells, "suite": args.libero_suite, "tasks": args.libero_tasks,
+                         "episodes_per_task": args.libero_episodes, "max_steps": args.libero_max_steps,
+                         "replan_steps": args.libero_replan_steps, "checkpoint": "tiny",
+                         "seconds": time.perf_counter() - t0}
 
 
 # ------------------------------------------------------------------ the fake PiPer
@@ -273,6 +337,21 @@ def tables_markdown(results: dict) -> str:
                     lines.append(f"| {v} | {fmt_rate(c)} | {base} | {fmt_diff(s['success'], percent=True)} "
                                  f"(p={s['success']['p_value']:.2g}) | {fmt_diff(s['seam_mean'])} | "
                                  f"{fmt_diff(s['jerk_mean'])} |")
+    lib = results.get("libero")
+    if lib:
+        lines += ["", f"LIBERO-{lib['suite']}, tasks {lib['tasks']}, {lib['episodes_per_task']} episodes per task, "
+                  f"{lib['max_steps']} steps, replan {lib['replan_steps']}, tiny checkpoint (random weights); "
+                  "seams and jerk of the executed end-effector delta and gripper (mean [95% t CI] over episodes; "
+                  "the paired difference against the same variant without RTC, bootstrap 95%):", "",
+                  "| D | variant | seam discontinuity | step within a chunk | mean jerk | vs | seam difference | "
+                  "jerk difference |", "|---|---|---|---|---|---|---|---|"]
+        for d, row in lib["cells"].items():
+            for v, c in row.items():
+                base = next((b for b in ("naive", "opg") if f"vs_{b}" in c), None)
+                diff = (f"{base} | {fmt_diff(c[f'vs_{base}']['seam_mean'])} | {fmt_diff(c[f'vs_{base}']['jerk_mean'])}"
+                        if base else " | | ")
+                lines.append(f"| {d} | {v} | {fmt_mean(c['seam_mean'])} | {fmt_mean(c['step_mean'])} | "
+                             f"{fmt_mean(c['jerk_mean'])} | {diff} |")
     pip = results.get("piper")
     if pip:
         s = pip["summary"]
@@ -345,6 +424,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--piper-runs", type=int, default=4, help="fake-PiPer runs without and with --rtc (0: none)")
     p.add_argument("--piper-steps", type=int, default=150, help="steps per fake-PiPer run (10 Hz)")
     p.add_argument("--piper-replan-steps", type=int, default=5)
+    p.add_argument("--libero-episodes", type=int, default=0, help="LIBERO episodes per task and cell (0: none)")
+    p.add_argument("--libero-suite", default="goal")
+    p.add_argument("--libero-tasks", default="0-2", help="LIBERO task ids (cofact-client libero --tasks)")
+    p.add_argument("--libero-max-steps", type=int, default=120)
+    p.add_argument("--libero-delays", type=int, nargs="*", default=[0, 2], metavar="D",
+                   help="inference delays (the tiny checkpoint's chunk of 10 covers replan 5 + 2D up to D = 2)")
+    p.add_argument("--libero-replan-steps", type=int, default=5)
+    p.add_argument("--libero-workers", type=int, default=2)
     p.add_argument("--diagnose", type=int, nargs="*", default=[], metavar="D",
                    help="also opg, rtc+opg and rtc+ccr at these D (each half of opg+ccr)")
     p.add_argument("--skip-reach", action="store_true", help="only the fake PiPer (the reach part of --json kept)")
@@ -362,6 +449,10 @@ def main(argv: list[str] | None = None) -> int:
         results["reach"] = json.loads(Path(args.json).read_text()).get("reach", {})
     elif not args.skip_reach:
         run_reach(args, results)
+    if args.libero_episodes:
+        run_libero(args, results)
+    elif Path(args.json).exists():  # keep the LIBERO figures from the last run that measured them
+        results["libero"] = json.loads(Path(args.json).read_text()).get("libero")
     if args.piper_runs:
         run_piper(args, results)
     elif Path(args.json).exists():  # keep the fake PiPer's figures from the last run that measured them
