@@ -73,18 +73,21 @@ def diagnose(ckpt: str, episodes: int, seed: int, threads: int = 1, batch_episod
     from cofact_lab.reach_probe import chosen_object, observation, swapped_instruction
     from cofact_server.model.checkpoints.loading import load_policy, resolve_checkpoint, training_record
     from cofact_server.model.engine.cofact_pi05 import CofactPI05
+    from cofact_server.model.engine.options import EngineOptions
     from cofact_server.model.params import CofactParams
     from cofact_sim import reach_world as rw
     from cofact_sim.reach_env import request_seed
 
     torch.set_num_threads(threads)
     world = rw.WorldConfig(**rw.world_settings((training_record(resolve_checkpoint(ckpt)) or {}).get("world")))
-    engine = CofactPI05(load_policy(ckpt, device="cpu"))
-    recorder = VelocityRecorder(engine.euler.velocity)
-    engine.euler.velocity = recorder
     split = "conflict"
     # variants per request: OPG at each gamma (gamma 0 = no intervention), the swapped word, the instruction removed
     variants = [("opg", g, "own") for g in GAMMAS] + [("opg", 0.0, "swapped"), ("cfg", 0.0, "own")]
+    # row buckets that hold a whole batch of episodes x variants (every request guided: two rows each)
+    options = EngineOptions().for_max_batch(batch_episodes * len(variants))
+    engine = CofactPI05(load_policy(ckpt, device="cpu"), options)
+    recorder = VelocityRecorder(engine.euler.velocity)
+    engine.euler.velocity = recorder
     out = []
     for start in range(0, episodes, batch_episodes):
         eps = list(range(start, min(episodes, start + batch_episodes)))

@@ -72,3 +72,20 @@ def test_confounder_driver_continues_an_unbound_control_then_adopts_every_finish
     third = subprocess.run([*common, "--until-probe", "0"], capture_output=True, text=True, timeout=300)
     assert third.returncode == 0 and "size seed 3: evaluated" in third.stdout, third.stdout[-2000:]
     assert "stage 1 in" not in third.stdout and "evaluating" not in third.stdout
+
+
+def test_the_diagnosis_batches_more_rows_than_a_servers_default_buckets():
+    """bench/reach_diagnosis.py runs 6 variants of each episode in one engine batch (2 rows each when guided):
+    3 episodes are 36 rows, above the 32 of the engine's default row buckets."""
+    sys.path.insert(0, str(BENCH.parent))
+    from reach_diagnosis import diagnose, summarise
+
+    d = summarise(diagnose("reach", episodes=3, seed=7))
+    groups = [d[k] for k in ("fail", "succeed") if d[k]["episodes"]]
+    assert d["episodes"] == 3 and sum(g["episodes"] for g in groups) == 3
+    for g in groups:
+        first = g["first"]
+        assert len(first["perp_ratio_per_step"]) == 10  # one per denoising step
+        assert all(0 <= r <= 1 for r in first["perp_ratio_per_step"])
+        assert all(0 <= a <= 180 for a in first["angle_deg_per_step"])
+        assert set(first["on_target"]) == {"0", "2", "5", "10"}
