@@ -192,9 +192,14 @@ class GrpcPolicy:
     def infer(self, obs: dict[str, Any], **cofact: Any) -> dict[str, Any]:
         self._wait_until_connected()
         try:
+            # the channel is ready: a server lost from here on fails the call at once (UNAVAILABLE) instead of
+            # holding it for the whole receive timeout waiting for a server that is gone
             resp = self._stub.Infer(self.request(with_cofact(obs, cofact)), timeout=self._recv_timeout_s,
-                                    metadata=self._call_metadata, wait_for_ready=True)
+                                    metadata=self._call_metadata, wait_for_ready=False)
         except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.DEADLINE_EXCEEDED and self._state != grpc.ChannelConnectivity.READY:
+                raise ServerUnavailableError(f"lost the gRPC policy server at {self._target} during the call (no "
+                                             f"reply within {self._recv_timeout_s:g} s)") from exc
             raise _error(exc) from exc
         return self.reply(resp)
 
