@@ -9,7 +9,8 @@ Outputs: docs/reach/report.md, docs/benchmark.md between the reach-report marker
   confounders/CELL/       per confounder x training seed (bench/bench_confounders.py): cell.json, results_ARM.json,
                          diagnosis.json (bench/reach_diagnosis.py), copied by --collect-confounders ROOT
 
-    python bench/reach_report.py [--collect NAME=RUN_DIR ... [--choice TEXT]] [--collect-confounders ROOT]
+    python bench/reach_report.py [--collect NAME=RUN_DIR ... [--choice TEXT]]
+                                 [--collect-confounders ROOT [--variant NAME]]
 """
 
 from __future__ import annotations
@@ -328,7 +329,14 @@ def confounders_md() -> str | None:
              "A cell that did not finish is listed as not run.\n\n" + cells_md(cells)]
     if evaluated:
         parts.append("Pooled over the evaluated cells (" + ", ".join(evaluated) + "):\n\n" + pooled_md(evaluated))
-    diags = [diagnosis_md(CONF / k, k) for k in cells if (CONF / k / "diagnosis.json").is_file()]
+    variants = {f.name: cell_results(f) for f in sorted(CONF.glob("*_s[0-9]_*")) if f.is_dir()}
+    if variants:
+        parts.append("Stage 2 of a cell rerun another way (`python bench/bench_confounders.py --root ROOT --cells "
+                     "CELL --init-probe P` on a root whose CELL/stage1 is the cell's own, collected by `python "
+                     "bench/reach_report.py --collect-confounders ROOT --variant NAME`; the seed column carries the "
+                     "variant's name): the same control, other fine-tunes. Reported apart, not pooled.\n\n"
+                     + cells_md(variants))
+    diags = [diagnosis_md(CONF / k, k) for k in [*cells, *variants] if (CONF / k / "diagnosis.json").is_file()]
     if diags:
         parts.append("### What OPG has to work with (conflict episodes)\n\n" + "\n\n".join(diags))
     return "\n\n".join(parts)
@@ -417,9 +425,10 @@ def _portable(value, root: Path):
     return value
 
 
-def collect_confounders(root: Path) -> None:
+def collect_confounders(root: Path, variant: str | None = None) -> None:
     """Copy each cell's record, results and diagnosis from a bench_confounders.py root into docs/reach/confounders,
-    and plot every cell's stage-1 probe curve (probes.png)."""
+    and plot every cell's stage-1 probe curve (probes.png). `variant`: the root reruns stage 2 of existing cells
+    another way (e.g. from another save); its cells go to CELL_VARIANT and are reported apart, not pooled."""
     import shutil
 
     root = root.resolve()
@@ -428,11 +437,12 @@ def collect_confounders(root: Path) -> None:
     for cell in sorted(root.glob("*_s[0-9]*")):
         if not (cell / "cell.json").is_file():
             continue
-        dest = CONF / cell.name
+        dest = CONF / (f"{cell.name}_{variant}" if variant else cell.name)
         dest.mkdir(exist_ok=True)
         record = _portable(json.loads((cell / "cell.json").read_text()), root)
         (dest / "cell.json").write_text(json.dumps(record, indent=1) + "\n")
-        curves[cell.name] = {str(s["step"]): s["probe"] for s in record.get("stage1_saves", [])}
+        if not variant:  # a variant shares its cell's stage 1
+            curves[cell.name] = {str(s["step"]): s["probe"] for s in record.get("stage1_saves", [])}
         for arm in ARM_LABELS:
             f = cell / "eval" / arm / "results.json"
             if f.is_file():
@@ -447,7 +457,7 @@ def collect_confounders(root: Path) -> None:
             if (CONF / f.parent.name).is_dir() and not (root / f.parent.name / "cell.json").is_file():
                 shutil.copy(f, CONF / f.parent.name / name)
     for f in CONF.glob("*/cell.json"):  # the cells recorded here but run elsewhere (the original size seed-0 cell)
-        if f.parent.name not in curves:
+        if f.parent.name not in curves and f.parent.name.count("_") == 1:
             curves[f.parent.name] = {str(s["step"]): s["probe"] for s in json.loads(f.read_text())["stage1_saves"]}
     if curves:
         plot_probes(curves, CONF / "probes.png")
@@ -459,7 +469,8 @@ def main() -> int:
         choice = sys.argv[sys.argv.index("--choice") + 1] if "--choice" in sys.argv else None
         collect([a for a in sys.argv[i + 1:] if "=" in a], choice)
     if "--collect-confounders" in sys.argv:
-        collect_confounders(Path(sys.argv[sys.argv.index("--collect-confounders") + 1]))
+        variant = sys.argv[sys.argv.index("--variant") + 1] if "--variant" in sys.argv else None
+        collect_confounders(Path(sys.argv[sys.argv.index("--collect-confounders") + 1]), variant)
     md = report()
     (DOCS / "report.md").write_text(md)
     text = PAGE.read_text()
