@@ -52,7 +52,6 @@ CALIBRATION_BAR = 0.8
 def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[str]) -> list[dict]:
     """Run (or resume) one cell's episodes through cofact-client reach (its own summary silenced); its records.
     Raises RuntimeError when the client fails or an episode ended in an error."""
-    from cofact_sim.episode_log import EpisodeLog
     from cofact_sim.evaluation import add_evaluation_arguments
     from cofact_sim.evaluation import run as evaluate
     from cofact_sim.reach_env import ReachEnvironment
@@ -70,7 +69,15 @@ def reach_records(port: int, out: Path, split: str, episodes: int, flags: list[s
             sys.stdout = saved
     if rc != 0:
         raise RuntimeError(f"cofact-client reach exited {rc} for {out}")
-    records = [r for r in EpisodeLog(out).latest() if r["condition"] == split and r["episode"] < episodes]
+    return finished_records(out, lambda r: r["condition"] == split and r["episode"] < episodes)
+
+
+def finished_records(out: Path, keep=lambda r: True) -> list[dict]:
+    """A cell's episode records (the last of each episode, those `keep` accepts); RuntimeError if any ended in an
+    error, which is no result."""
+    from cofact_sim.episode_log import EpisodeLog
+
+    records = [r for r in EpisodeLog(out).latest() if keep(r)]
     errors = [r for r in records if r["status"] == "error"]
     if errors:
         raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")

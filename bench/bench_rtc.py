@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_reach import reach_records  # same directory
+from bench_reach import finished_records, reach_records  # same directory
 from cofact_client.vocabulary import DEFAULT_BETA, DEFAULT_GAMMA
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -199,20 +199,14 @@ LIBERO_VARIANTS = ("naive", "rtc", "opg", "rtc+opg")
 def libero_cell(port: int, out: Path, delay: int, variant: str, args) -> dict:
     """Run (or resume) one cell through `cofact-client libero` (its own process: LIBERO's MuJoCo set-up is per
     process); its statistics and per-episode figures, keyed task:episode."""
-    from cofact_sim.episode_log import EpisodeLog
-
     cmd = [sys.executable, "-m", "cofact_client.cli", "libero", "--suite", args.libero_suite, "--tasks",
            args.libero_tasks, "--episodes", str(args.libero_episodes), "--max-steps", str(args.libero_max_steps),
            "--workers", str(args.libero_workers), "--seed", str(args.seed), "--port", str(port), "--out", str(out),
-           *variant_flags(variant, delay, args.libero_replan_steps)]
+           "--retry-errors", *variant_flags(variant, delay, args.libero_replan_steps)]
     done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"cofact-client libero exited {done.returncode} for {out}: {done.stderr.strip()[-400:]}")
-    records = EpisodeLog(out).latest()
-    errors = [r for r in records if r["status"] == "error"]
-    if errors:
-        raise RuntimeError(f"{len(errors)} episode(s) in {out} failed: {errors[0].get('error')}")
-    return cell_figures(records, delay, variant, args.libero_replan_steps,
+    return cell_figures(finished_records(out), delay, variant, args.libero_replan_steps,
                         key=lambda r: f"{r['task_id']}:{r['episode']}")
 
 
