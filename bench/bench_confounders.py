@@ -11,6 +11,7 @@ A cell is one confounder and one training seed, in ROOT/<confounder>_s<seed>/:
                                --model-step save of a --ft-steps fine-tune (the run stops once that save exists)
   eval/                        bench_reach.py on both models against the bound control: the interventions on paired
                                conflict and aligned episodes (evaluation seed 7)
+  ROOT/diag/<cell>/            reach_diagnosis.py on both models: what OPG has to work with on the conflict episodes
   cell.json                    what each stage found (written as it goes)
 
 A folder is finished when it holds `.done` or `loss.json` (cofact-train-reach writes it last); one whose
@@ -28,6 +29,7 @@ import argparse
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -38,7 +40,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-STAGES = ("stage1", "stage2", "eval")
+STAGES = ("stage1", "stage2", "eval", "diag")
 # The benchmark's protocol (docs/benchmark.md): the control stops at probe 0.8; both fine-tunes start from the control
 # run's save at probe 32.5% (its step 1000), rate 0.9, lr 5e-4 over 600 steps, and the models are the step-200 saves.
 UNTIL_PROBE, INIT_PROBE = 0.8, 0.325
@@ -103,6 +105,21 @@ def locked(path: Path):
             yield True
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def share_dataset(run: Path, siblings: list[Path]) -> None:
+    """Hard-links the first sibling run's finished demonstrations into RUN/dataset when RUN has none: runs of one
+    world and seed write the same episodes, and cofact-train-reach checks the copy's world, seed and count before
+    reusing it (and rewrites it when they differ)."""
+    if (run / "dataset").exists():
+        return
+    for sib in siblings:
+        src = sib / "dataset"
+        if (src / "cofact_world.json").is_file() and sib.resolve() != run.resolve():
+            run.mkdir(parents=True, exist_ok=True)
+            shutil.copytree(src, run / "dataset", copy_function=os.link)
+            log(f"  dataset: linked from {src}")
+            return
 
 
 def train_reach(run: Path, flags: list[str], stop_at_save: int | None = None) -> int:
@@ -186,6 +203,17 @@ class Cell:
                 return False
         return True
 
+    def diagnosis_dir(self) -> Path:
+        return self.dir.parent / "diag" / self.dir.name
+
+    def diagnosed(self) -> dict:
+        f = self.diagnosis_dir() / "diagnosis.json"
+        return json.loads(f.read_text()) if f.is_file() else {}
+
+    def diag_done(self) -> bool:
+        found = self.diagnosed()
+        return all(found.get(a, {}).get("episodes") == self.args.episodes for a in self.args.arms)
+
     def summary(self) -> dict:
         b, init = self.bound(), self.init_save()
         s = {"confounder": self.confounder, "seed": self.seed, "stage1_saves": self.stage1_saves(),
@@ -235,6 +263,7 @@ class Cell:
                     f"(below {self.args.until_probe:.0%}): continuing from it in {last.name}")
                 extra = ["--init-from", init["path"], "--steps", str(self.args.continue_steps)]
             log(f"{self.name}: stage 1 in {last}")
+            share_dataset(last, segs)
             rc = train_reach(last, [*self.world_flags(0.0), "--no-cofact", "--lr", "1e-3", *extra,
                                     "--save-every", str(self.args.save_every),
                                     "--until-probe", str(self.args.until_probe)])
@@ -262,6 +291,7 @@ class Cell:
                     return "waiting"
                 log(f"{self.name}: stage 2 {arm} from step {init['step']} "
                     f"(probe {100 * init['probe']['swap_changes_pick']:.1f}%)")
+                share_dataset(run, [self.dir / f for f, _ in ARMS.values()])
                 rc = train_reach(run, [*self.world_flags(self.args.ft_rate), "--init-from", init["path"],
                                        "--steps", str(self.args.ft_steps), "--lr", str(self.args.ft_lr),
                                        "--save-every", str(self.args.ft_save_every), "--log-freq", "10", *flags],
@@ -295,6 +325,28 @@ class Cell:
                                        "--splits", *EVAL_SPLITS, "--interventions", *self.args.interventions])
                 if rc != 0:
                     raise RuntimeError(f"bench_reach.py exited {rc} for {self.name} {arm}")
+        return "ran"
+
+
+    def diagnose(self) -> str:
+        if self.diag_done():
+            return "done"
+        if not self.stage2_done():
+            return "waiting"
+        import reach_diagnosis
+
+        with locked(self.dir / "diag.lock") as mine:
+            if not mine:
+                return "waiting"
+            for arm in self.args.arms:
+                if self.diagnosed().get(arm, {}).get("episodes") == self.args.episodes:
+                    continue
+                log(f"{self.name}: diagnosing {arm} ({self.args.episodes} conflict episodes)")
+                rc = reach_diagnosis.main(["--ckpt", str(self.model(arm)), "--name", arm, "--episodes",
+                                           str(self.args.episodes), "--threads", str(self.args.threads),
+                                           "--out", str(self.diagnosis_dir())])
+                if rc != 0:
+                    raise RuntimeError(f"reach_diagnosis.py exited {rc} for {self.name} {arm}")
         return "ran"
 
 
@@ -337,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cells = [Cell(args.root, c, s, args) for c, s in args.cells]
     # stage 2 and the evaluations of a cell come before later cells' stage 1, so cells finish one by one
-    order = [("eval", Cell.evaluate), ("stage2", Cell.stage2), ("stage1", Cell.stage1)]
+    order = [("eval", Cell.evaluate), ("diag", Cell.diagnose), ("stage2", Cell.stage2), ("stage1", Cell.stage1)]
     while True:
         states = []
         for stage, work in order:
@@ -358,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
             break
         time.sleep(args.poll_s)
     for cell in cells:
-        state = ("evaluated" if cell.eval_done() else "stage 2 done" if cell.stage2_done() else
+        state = ("evaluated and diagnosed" if cell.eval_done() and cell.diag_done() else
+                 "evaluated" if cell.eval_done() else "stage 2 done" if cell.stage2_done() else
                  f"control bound at step {cell.bound()['step']}" if cell.bound() else "stage 1 not bound")
         log(f"{cell.name}: {state}")
     return 0

@@ -53,6 +53,10 @@ def test_confounder_driver_continues_an_unbound_control_then_adopts_every_finish
     assert json.loads((cell / "stage1_cont1" / "loss.json").read_text())["init_from"]["path"] == \
         str(cell / "stage1" / "saves" / "2")
     assert record["control"] is None and not (cell / "stage1_cont2").exists()
+    # the continuation trains on stage 1's own demonstrations, linked rather than written again
+    linked = cell / "stage1_cont1" / "dataset" / "cofact_world.json"
+    assert linked.stat().st_ino == (cell / "stage1" / "dataset" / "cofact_world.json").stat().st_ino
+    assert "dataset: reusing" in (cell / "stage1_cont1.log").read_text()
     trained = (cell / "stage1" / "train.log").stat().st_mtime
     # a bar every save reaches: stage 1 is adopted as it stands, stage 2 stops at its model's save, then the evaluation
     second = subprocess.run([*common, "--until-probe", "0"], capture_output=True, text=True, timeout=900)
@@ -68,10 +72,13 @@ def test_confounder_driver_continues_an_unbound_control_then_adopts_every_finish
         assert results["table"]["none"][split]["episodes"] == 2
         assert set(results["table"]["opg"][split]["vs_none"]) >= {"difference", "p_value"}
     assert "no_instruction" not in results or not results["no_instruction"]
+    diagnosis = json.loads((tmp_path / "diag" / "size_s3" / "diagnosis.json").read_text())
+    assert diagnosis["plain"]["episodes"] == 2
+    assert diagnosis["plain"]["checkpoint"] == str(cell / "ft_plain" / "saves" / "1")
     # everything done: a third run trains and evaluates nothing
     third = subprocess.run([*common, "--until-probe", "0"], capture_output=True, text=True, timeout=300)
-    assert third.returncode == 0 and "size seed 3: evaluated" in third.stdout, third.stdout[-2000:]
-    assert "stage 1 in" not in third.stdout and "evaluating" not in third.stdout
+    assert third.returncode == 0 and "size seed 3: evaluated and diagnosed" in third.stdout, third.stdout[-2000:]
+    assert "stage 1 in" not in third.stdout and "evaluating" not in third.stdout and "diagnosing" not in third.stdout
 
 
 def test_the_diagnosis_batches_more_rows_than_a_servers_default_buckets():
