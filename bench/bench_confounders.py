@@ -17,7 +17,8 @@ A cell is one confounder and one training seed, in ROOT/<confounder>_s<seed>/:
 A folder is finished when it holds `.done` or `loss.json` (cofact-train-reach writes it last); one whose
 cofact-train-reach is still running (another process) is waited for; one stopped halfway keeps its saves.
 Several drivers may share a ROOT: each stage of a cell is taken under a lock, so one instance may run only
-the training stages and another only the evaluations (--stages), one heavy process each.
+the training stages and another only the evaluations (--stages), one heavy process each; a driver starts a training
+only while fewer than --trainings (default 1) run under ROOT.
 
     python bench/bench_confounders.py --root runs/confounders --cells brightness:0 place:0 size:0 \\
         brightness:1 place:1 size:1 --episodes 200
@@ -84,11 +85,10 @@ def training_outs() -> list[Path]:
     return found
 
 
-def running_elsewhere(run: Path, under: bool = False) -> bool:
-    """Whether some cofact-train-reach (not ours: ours are waited for) writes this folder (or, under=True, any
-    folder below it)."""
-    here = run.resolve()
-    return any(o == here or (under and here in o.parents) for o in training_outs())
+def trainings_under(root: Path) -> int:
+    """How many cofact-train-reach processes (ours are waited for, so these are other drivers') write below ROOT."""
+    here = root.resolve()
+    return sum(here in o.parents for o in training_outs())
 
 
 @contextmanager
@@ -239,7 +239,7 @@ class Cell:
             return "done"
         segs = self.segments()
         last = segs[-1]
-        if running_elsewhere(self.dir.parent, under=True):  # one training at a time on the machine
+        if trainings_under(self.dir.parent) >= self.args.trainings:  # --trainings at a time on the machine
             return "waiting"
         with locked(self.dir / "stage1.lock") as mine:
             if not mine:
@@ -287,7 +287,7 @@ class Cell:
                 if (self.model(arm) / "cofact_world.json").is_file():
                     continue
                 run = self.dir / folder
-                if running_elsewhere(self.dir.parent, under=True):
+                if trainings_under(self.dir.parent) >= self.args.trainings:
                     return "waiting"
                 log(f"{self.name}: stage 2 {arm} from step {init['step']} "
                     f"(probe {100 * init['probe']['swap_changes_pick']:.1f}%)")
@@ -370,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arms", nargs="+", choices=list(ARMS), default=list(ARMS),
                    help="the fine-tunes to train and evaluate")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--trainings", type=int, default=1,
+                   help="training runs that may run at once under ROOT (one driver runs one; start more drivers)")
     p.add_argument("--ready-timeout", type=float, default=900, help="seconds an evaluation server may take to start")
     p.add_argument("--train-episodes", type=int, default=1500, help="demonstrations of each training run")
     p.add_argument("--probe-scenes", type=int, default=50, help="the evaluation's word-swap probe (x 4 noise seeds)")
