@@ -64,20 +64,31 @@ def test_request_seeds_pair_episodes_across_interventions():
     assert request_seed(8, "conflict", 3, 10) != request_seed(7, "conflict", 3, 10)
 
 
-def test_bundled_control_follows_the_words_and_the_bundled_model_is_confounded():
-    """The calibration anyone can rerun: reach-control binds colour words, reach (confounded) mostly does not."""
+def test_bundled_control_follows_the_words_and_the_bundled_fine_tunes_are_confounded():
+    """The calibration anyone can rerun: reach-control binds colour words, reach and reach-plain (confounded) mostly
+    do not; both fine-tunes start from the same save of the control's run, in the same world and schedule."""
     import json
 
     from cofact_lab.reach_probe import PROBE_BAR, probe_checkpoint
     from cofact_server.model.checkpoints.loading import BUNDLED
 
     control = probe_checkpoint("reach-control", scenes=10, seeds=2)
-    model = probe_checkpoint("reach", scenes=10, seeds=2)
     assert control.swap_changes_pick >= PROBE_BAR and control.follows_instruction >= PROBE_BAR
-    assert model.follows_instruction < 0.6 and model.follows_swapped > 0.8  # it goes to the dominant object
+    for name in ("reach", "reach-plain"):
+        model = probe_checkpoint(name, scenes=10, seeds=2)
+        # below the bar the control clears, and to the dominant object whenever the word names it
+        assert model.follows_instruction < PROBE_BAR and model.follows_swapped > 0.8, name
     records = {name: json.loads((BUNDLED[name] / "cofact_world.json").read_text())
-               for name in ("reach", "reach-control")}
+               for name in ("reach", "reach-plain", "reach-control")}
     assert records["reach-control"]["world"]["confounder_rate"] == 0 and not records["reach-control"]["train_ccr"]
-    assert records["reach"]["train_ccr"] and records["reach"]["init_from"]["confounder_rate"] == 0
+    assert records["reach"]["train_ccr"] and not records["reach-plain"]["train_ccr"]
+    assert records["reach-plain"]["language_dropout"] == 0 and records["reach"]["language_dropout"] > 0
+    schedule = ("steps", "lr", "batch_size", "episodes", "seed")
+    assert {k: records["reach-plain"][k] for k in schedule} == {k: records["reach"][k] for k in schedule}
+    starts = [records[name]["init_from"] for name in ("reach", "reach-plain")]
+    assert starts[0]["steps"] == starts[1]["steps"] and starts[0]["probe"] == starts[1]["probe"]
+    assert all(start["confounder_rate"] == 0 and not start["train_ccr"] for start in starts)
     same_world = {k: v for k, v in records["reach"]["world"].items() if k != "confounder_rate"}
-    assert same_world == {k: v for k, v in records["reach-control"]["world"].items() if k != "confounder_rate"}
+    for name in ("reach-plain", "reach-control"):
+        assert same_world == {k: v for k, v in records[name]["world"].items() if k != "confounder_rate"}, name
+    assert records["reach-plain"]["world"] == records["reach"]["world"]

@@ -48,10 +48,10 @@ TRAINING_RECORD = "cofact_world.json"
 log = logging.getLogger(__name__)
 BUNDLED_TINY = Path(__file__).parent / "tiny"
 # Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
-# "reach" (CofactVLA fine-tuned on the confounded reaching world) and "reach-control" (plain pi0.5 trained
-# without the confounder: the benchmark's calibration).
+# "reach" (CofactVLA fine-tuned on the confounded reaching world), "reach-plain" (plain pi0.5 fine-tuned the same
+# way from the same save) and "reach-control" (plain pi0.5 trained without the confounder: the benchmark's calibration).
 BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
-           "reach-control": BUNDLED_TINY.parent / "reach-control"}
+           "reach-plain": BUNDLED_TINY.parent / "reach-plain", "reach-control": BUNDLED_TINY.parent / "reach-control"}
 
 
 # lerobot's published pi0.5 checkpoints (lerobot 0.6.1's docs and the hub), and the ids it renamed.
