@@ -1,9 +1,9 @@
 """`make demo`: start cofact-serve on the bundled tiny checkpoint and run one short LIBERO-goal episode
 through `cofact-client libero`; then the vision-override benchmark's calibrated comparison in one screen, on the
 benchmark's own paired conflict episodes (evaluation seed 7) through `cofact-client reach`: the control
-(`reach-control`, trained without the confounder), the plain pi0.5 fine-tune none vs opg (`reach-plain`, when
-bundled) and the CofactVLA fine-tune none vs opg+ccr (`reach`), each success with its Wilson interval and each
-intervention's paired difference to none (bootstrap interval over episodes, McNemar's exact p)."""
+(`reach-control`, trained without the confounder), the plain pi0.5 fine-tune none vs opg (`reach-plain`) and the
+CofactVLA fine-tune none vs opg+ccr (`reach`), each success with its Wilson interval and each intervention's paired
+difference to none (bootstrap interval over episodes, McNemar's exact p)."""
 
 from __future__ import annotations
 

@@ -120,7 +120,8 @@ def saved_checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("ckpt", nargs="*", help="checkpoint directories or bundled names (reach, reach-control)")
+    p.add_argument("ckpt", nargs="*",
+                   help="checkpoint directories or bundled names (reach, reach-plain, reach-control)")
     p.add_argument("--train-dir", type=Path, default=None,
                    help="probe every checkpoint lerobot-train saved there (world from RUN/dataset)")
     p.add_argument("--scenes", type=int, default=PROBE_SCENES)
