@@ -122,6 +122,17 @@ def share_dataset(run: Path, siblings: list[Path]) -> None:
             return
 
 
+def keep_niceness(pid: int) -> None:
+    """A new session is a new scheduling autogroup on Linux, where the niceness it inherited counts only against its
+    own processes: give the group the driver's, so that a niced driver's training stays in the background."""
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
+    if nice > 0:
+        try:
+            Path(f"/proc/{pid}/autogroup").write_text(str(nice))
+        except OSError:  # no autogroups (another OS, or a kernel without them)
+            pass
+
+
 def train_reach(run: Path, flags: list[str], stop_at_save: int | None = None) -> int:
     """cofact-train-reach --out RUN FLAGS, its console in RUN.log; with stop_at_save, stopped once that save is
     assembled. Returns its exit status (0 when stopped at the save); marks the run done."""
@@ -131,6 +142,7 @@ def train_reach(run: Path, flags: list[str], stop_at_save: int | None = None) ->
     log(f"  $ cofact-train-reach --out {run} {' '.join(flags)}")
     with open(run.with_suffix(".log"), "w") as console:
         proc = subprocess.Popen(cmd, stdout=console, stderr=subprocess.STDOUT, start_new_session=True)
+        keep_niceness(proc.pid)
         try:
             while proc.poll() is None:
                 time.sleep(5)

@@ -321,9 +321,10 @@ def confounders_md() -> str | None:
     evaluated = {k: v for k, v in cells.items() if v[1]}
     parts = ["### Across confounders and training seeds\n\n"
              "Each cell is one confounder and training seed, run end to end by `python bench/bench_confounders.py "
-             "--root runs/confounders --cells brightness:0 place:0 brightness:1 place:1 size:1 --episodes 200` "
-             "(size seed 0 is the run above), its models diagnosed by `python bench/reach_diagnosis.py --ckpt CKPT "
-             "--name NAME --episodes 200 --out runs/confounders/diag/CELL`, and collected here by `python "
+             "--root runs/confounders --cells brightness:0 place:0 brightness:1 place:1 size:1 --episodes 200 "
+             "--save-every 100` (size seed 0 is the run above; brightness seed 0 saved every 200 steps), its models "
+             "diagnosed by the driver's diag stage (`python bench/reach_diagnosis.py --ckpt CKPT --name NAME "
+             "--episodes 200 --out runs/confounders/diag/CELL`), and collected here by `python "
              "bench/reach_report.py --collect-confounders runs/confounders` (records in `docs/reach/confounders/`). "
              "Success [95% Wilson] on 200 paired episodes, evaluation seed 7; the difference to `none` as above. "
              "A cell that did not finish is listed as not run.\n\n" + cells_md(cells)]
