@@ -339,7 +339,6 @@ class Cell:
                     raise RuntimeError(f"bench_reach.py exited {rc} for {self.name} {arm}")
         return "ran"
 
-
     def diagnose(self) -> str:
         if self.diag_done():
             return "done"
