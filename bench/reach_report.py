@@ -233,21 +233,22 @@ def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
     return "\n".join(rows)
 
 
-def pooled(cells: dict[str, tuple[dict, dict]], arm: str, name: str, split: str, resamples: int = 4000) -> dict | None:
-    """An intervention's difference to none pooled over the evaluated cells: the episode-weighted mean difference,
-    a 95% interval from a bootstrap over cells and then episodes within them, and the exact stratified McNemar
-    test (under no effect every discordant episode, in whichever cell, favours either arm with p = 1/2)."""
+def pooled(cells: dict[str, tuple[dict, dict]], arm: str, name: str, split: str, against: str = "none",
+           resamples: int = 4000) -> dict | None:
+    """An intervention's difference to another (none by default) pooled over the evaluated cells: the
+    episode-weighted mean difference, a 95% interval from a bootstrap over cells and then episodes within them, and
+    the exact stratified McNemar test (under no effect every discordant episode, in whichever cell, favours either
+    arm with p = 1/2)."""
     import numpy as np
 
-    sys.path.insert(0, str(ROOT / "sim_clients"))
     from cofact_client.paired_stats import mcnemar_exact
 
     diffs = []
     for _, results in cells.values():
         res = results.get(arm)
-        if not res or name not in res["table"] or split not in res["table"][name]:
+        if not res or any(split not in res["table"].get(n, {}) for n in (name, against)):
             continue
-        base, other = res["table"]["none"][split]["outcomes"], res["table"][name][split]["outcomes"]
+        base, other = res["table"][against][split]["outcomes"], res["table"][name][split]["outcomes"]
         shared = sorted(set(base) & set(other))
         diffs.append(np.array([int(other[e]) - int(base[e]) for e in shared]))
     if not diffs:
@@ -264,14 +265,18 @@ def pooled(cells: dict[str, tuple[dict, dict]], arm: str, name: str, split: str,
             "p_value": mcnemar_exact(only_none, only_this), "only_none": only_none, "only_this": only_this}
 
 
+# the pooled table's rows: each intervention against none, then the paper's own claim, OPG against CFG
+POOLED_ROWS = [(name, "none") for name in CELL_INTERVENTIONS[1:]] + [("opg", "cfg")]
+
+
 def pooled_md(cells: dict[str, tuple[dict, dict]]) -> str:
-    head = " | ".join(f"{s}: pooled difference to none [95%], p (cells, episodes)" for s in CELL_SPLITS)
-    rows = [f"| model | intervention | {head} |", "|---|---|" + "---|" * len(CELL_SPLITS)]
+    head = " | ".join(f"{s}: pooled difference [95%], p (cells, episodes)" for s in CELL_SPLITS)
+    rows = [f"| model | intervention (against) | {head} |", "|---|---|" + "---|" * len(CELL_SPLITS)]
     for arm, label in ARM_LABELS.items():
-        for name in CELL_INTERVENTIONS[1:]:
+        for name, against in POOLED_ROWS:
             parts = []
             for split in CELL_SPLITS:
-                r = pooled(cells, arm, name, split)
+                r = pooled(cells, arm, name, split, against)
                 if r is None:
                     parts.append("")
                     continue
@@ -279,8 +284,47 @@ def pooled_md(cells: dict[str, tuple[dict, dict]]) -> str:
                 parts.append(f"{mark}{100 * r['difference']:+.1f}{mark} [{100 * r['ci95'][0]:+.1f}, "
                              f"{100 * r['ci95'][1]:+.1f}], p={r['p_value']:.2g} ({r['cells']}, {r['episodes']})")
             if any(parts):
-                rows.append(f"| {label} | {name} | " + " | ".join(parts) + " |")
+                rows.append(f"| {label} | {name} ({against}) | " + " | ".join(parts) + " |")
     return "\n".join(rows)
+
+
+def plot_gains(cells: dict[str, tuple[dict, dict]], path: Path, split: str = "conflict") -> None:
+    """Each intervention's paired difference to none on one split, per evaluated cell and pooled, with 95%
+    intervals: one panel per fine-tune."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = CELL_INTERVENTIONS[1:]
+    rows = [*cells, "pooled"]
+    fig, axes = plt.subplots(1, len(ARM_LABELS), figsize=(10, 0.55 * len(rows) + 1.6), sharey=True)
+    for ax, (arm, label) in zip(axes, ARM_LABELS.items()):
+        for j, name in enumerate(names):
+            ys, xs, lo, hi = [], [], [], []
+            for i, key in enumerate(rows):
+                if key == "pooled":
+                    r = pooled(cells, arm, name, split)
+                    d = r and {"difference": r["difference"], "ci95": r["ci95"]}
+                else:
+                    d = cells[key][1].get(arm, {}).get("table", {}).get(name, {}).get(split, {}).get("vs_none")
+                if not d:
+                    continue
+                ys.append(i + 0.15 * (j - (len(names) - 1) / 2))  # a small offset keeps the interventions apart
+                xs.append(100 * d["difference"])
+                lo.append(100 * (d["difference"] - d["ci95"][0]))
+                hi.append(100 * (d["ci95"][1] - d["difference"]))
+            ax.errorbar(xs, ys, xerr=[lo, hi], fmt="o", ms=4, capsize=2, label=name)
+        ax.axvline(0, color="grey", lw=1)
+        ax.axhline(len(rows) - 1.5, color="grey", lw=0.5, ls=":")
+        ax.set(xlabel=f"{split}: success minus none (points), 95% CI", title=label)
+        ax.grid(alpha=0.3, axis="x")
+    axes[0].set_yticks(range(len(rows)), rows)
+    axes[0].invert_yaxis()
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def diagnosis_md(folder: Path, key: str) -> str:
@@ -329,7 +373,11 @@ def confounders_md() -> str | None:
              "Success [95% Wilson] on 200 paired episodes, evaluation seed 7; the difference to `none` as above. "
              "A cell that did not finish is listed as not run.\n\n" + cells_md(cells)]
     if evaluated:
-        parts.append("Pooled over the evaluated cells (" + ", ".join(evaluated) + "):\n\n" + pooled_md(evaluated))
+        plot_gains(evaluated, CONF / "gains.png")
+        parts.append("Pooled over the evaluated cells (" + ", ".join(evaluated) + "); the last rows compare OPG with "
+                     "CFG on the same episodes:\n\n" + pooled_md(evaluated)
+                     + f"\n\n![every intervention against none, per cell and pooled]"
+                       f"({(CONF / 'gains.png').relative_to(ROOT)})")
     variants = {f.name: cell_results(f) for f in sorted(CONF.glob("*_s[0-9]_*")) if f.is_dir()}
     if variants:
         parts.append("Stage 2 of a cell rerun another way (`python bench/bench_confounders.py --root ROOT --cells "
@@ -384,7 +432,6 @@ def report() -> str:
 def collect(runs: list[str], choice: str | None) -> None:
     """Copy each training run's probes and loss curve into docs/reach (NAME=RUN_DIR), and list the fine-tunes
     (the runs that started from a checkpoint) in finetune_sweep.json, with their settings and every probe."""
-    sys.path.insert(0, str(ROOT / "sim_clients"))
     from cofact_lab.reach_train import LOSS_LINE, plot_curve
 
     sweep = {"runs": [], "choice": choice}

@@ -1,0 +1,48 @@
+"""bench/reach_report.py's pooled comparison across confounder cells: what it pools, against which arm, and its test."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import reach_report  # noqa: E402
+from cofact_client.paired_stats import mcnemar_exact  # noqa: E402
+
+
+def cell(**outcomes: list[int]) -> tuple[dict, dict]:
+    """A cell whose plain fine-tune has these conflict outcomes (one list of 0/1 per intervention, episode i at i)."""
+    table = {name: {"conflict": {"outcomes": {str(i): bool(o) for i, o in enumerate(out)}}}
+             for name, out in outcomes.items()}
+    return {}, {"plain": {"table": table}}
+
+
+def test_pooled_difference_counts_every_cells_discordant_episodes_against_the_arm_asked():
+    cells = {
+        "size_s0": cell(none=[0, 0, 0, 1, 1, 0], cfg=[1, 0, 0, 1, 1, 0], opg=[1, 1, 1, 1, 0, 0]),
+        "place_s0": cell(none=[0, 0, 1, 1], cfg=[0, 0, 1, 1], opg=[1, 0, 1, 1]),
+        "brightness_s0": cell(none=[1, 1], cfg=[1, 1]),  # no opg here: left out of opg's pool, not counted as 0
+    }
+    r = reach_report.pooled(cells, "plain", "opg", "conflict", resamples=200)
+    # size: opg wins 3 and loses 1 against none; place: wins 1
+    assert (r["cells"], r["episodes"], r["only_this"], r["only_none"]) == (2, 10, 4, 1)
+    assert r["difference"] == pytest.approx(3 / 10)
+    assert r["p_value"] == pytest.approx(mcnemar_exact(1, 4))
+    assert r["ci95"][0] <= r["difference"] <= r["ci95"][1]
+    vs_cfg = reach_report.pooled(cells, "plain", "opg", "conflict", against="cfg", resamples=200)
+    # against cfg, size's first episode is no longer a win
+    assert (vs_cfg["only_this"], vs_cfg["only_none"], vs_cfg["difference"]) == (3, 1, pytest.approx(2 / 10))
+    assert reach_report.pooled(cells, "cofact", "opg", "conflict") is None
+
+
+def test_the_pooled_table_and_the_gains_plot_name_the_opg_against_cfg_comparison(tmp_path, monkeypatch):
+    cells = {"size_s0": cell(none=[0, 0, 1], cfg=[1, 0, 1], opg=[1, 1, 1], ccr=[0, 0, 1])}
+    for c in cells.values():  # the plot reads each cell's own paired figures
+        for name in ("cfg", "opg", "ccr"):
+            c[1]["plain"]["table"][name]["conflict"]["vs_none"] = {"difference": 0.1, "ci95": [0.0, 0.2]}
+    md = reach_report.pooled_md(cells)
+    assert "| pi0.5 fine-tune (plain loss) | opg (cfg) | +33.3 [" in md
+    assert "| pi0.5 fine-tune (plain loss) | opg (none) | +66.7 [" in md
+    assert "CofactVLA" not in md and "opg+ccr" not in md  # nothing measured, no row
+    reach_report.plot_gains(cells, tmp_path / "gains.png")
+    assert (tmp_path / "gains.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
