@@ -6,9 +6,12 @@ A cell is one confounder and one training seed, in ROOT/<confounder>_s<seed>/:
                                once the word-swap probe reaches --until-probe; a run that ends (or was stopped) before
                                that is continued from its last save (--init-from) in the next folder, so the binding
                                step is found by the probe, not by a step budget
+  refine_<segment>_<step>/     where no save is within --refine-within of --init-probe (the probe jumps past it between
+                               two saves), stage 1 resumed from the save below the jump (lerobot's optimizer, schedule
+                               and data order) with --refine-saves saves up to the one above it
   ft_plain/, ft_cofact/        both confounded fine-tunes (plain loss, CofactVLA's CCR + language dropout) from the
-                               control's save whose probe is nearest --init-probe; each model is the step
-                               --model-step save of a --ft-steps fine-tune (the run stops once that save exists)
+                               control's save (or refined save) whose probe is nearest --init-probe; each model is the
+                               step --model-step save of a --ft-steps fine-tune (the run stops once that save exists)
   eval/                        bench_reach.py on both models against the bound control: the interventions on paired
                                conflict and aligned episodes (evaluation seed 7)
   ROOT/diag/<cell>/            reach_diagnosis.py on both models: what OPG has to work with on the conflict episodes
@@ -45,6 +48,7 @@ STAGES = ("stage1", "stage2", "eval", "diag")
 # The benchmark's protocol (docs/benchmark.md): the control stops at probe 0.8; both fine-tunes start from the control
 # run's save at probe 32.5% (its step 1000), rate 0.9, lr 5e-4 over 600 steps, and the models are the step-200 saves.
 UNTIL_PROBE, INIT_PROBE = 0.8, 0.325
+STAGE1_LR = "1e-3"
 FT_STEPS, MODEL_STEP, FT_RATE, FT_LR = 600, 200, 0.9, 5e-4
 EVAL_INTERVENTIONS = ("none", "cfg", "opg", "opg+ccr", "ccr")
 EVAL_SPLITS = ("conflict", "aligned")
@@ -89,6 +93,11 @@ def trainings_under(root: Path) -> int:
     """How many cofact-train-reach processes (ours are waited for, so these are other drivers') write below ROOT."""
     here = root.resolve()
     return sum(here in o.parents for o in training_outs())
+
+
+def training_now(run: Path) -> bool:
+    """Whether a cofact-train-reach (a driver that stopped, or another one) is writing RUN now: it is waited for."""
+    return run.resolve() in training_outs()
 
 
 @contextmanager
@@ -186,6 +195,36 @@ class Cell:
             offset += max(found, default=0)
         return out
 
+    def refined_saves(self) -> list[dict]:
+        """The saves of stage 1's refinements, in global steps (the folder names the segment it resumed)."""
+        offsets, offset = {}, 0
+        for seg in self.segments():
+            offsets[seg.name] = offset
+            offset += max(probes(seg), default=0)
+        out = []
+        for run in sorted(self.dir.glob("refine_*")):
+            seg = run.name.removeprefix("refine_").rsplit("_", 1)[0]
+            out += [{"step": offsets.get(seg, 0) + s, "segment": run.name, "path": str(run / "saves" / str(s)),
+                     "probe": p} for s, p in sorted(probes(run).items())]
+        return out
+
+    def refine_bracket(self) -> tuple[dict, dict] | None:
+        """Two successive saves of one stage-1 segment, up to the bound one, whose probes straddle --init-probe
+        while no save is within --refine-within of it: stage 1 jumped past the level between them."""
+        b = self.bound()
+        if b is None:
+            return None
+        upto = [s for s in self.stage1_saves() + self.refined_saves() if s["step"] <= b["step"]]
+        target = self.args.init_probe
+        if any(abs(s["probe"]["swap_changes_pick"] - target) <= self.args.refine_within for s in upto):
+            return None
+        saves = [s for s in self.stage1_saves() if s["step"] <= b["step"]]
+        for lo, hi in zip(saves, saves[1:]):
+            if lo["segment"] == hi["segment"] and hi["step"] - lo["step"] > 1 \
+                    and lo["probe"]["swap_changes_pick"] < target <= hi["probe"]["swap_changes_pick"]:
+                return lo, hi
+        return None
+
     def bound(self) -> dict | None:
         """The first stage-1 save whose probe reaches the bar (the control), or None."""
         return next((s for s in self.stage1_saves() if s["probe"]["swap_changes_pick"] >= self.args.until_probe),
@@ -196,7 +235,7 @@ class Cell:
         b = self.bound()
         if b is None:
             return None
-        upto = [s for s in self.stage1_saves() if s["step"] <= b["step"]]
+        upto = [s for s in self.stage1_saves() + self.refined_saves() if s["step"] <= b["step"]]
         return min(upto, key=lambda s: (abs(s["probe"]["swap_changes_pick"] - self.args.init_probe), s["step"]))
 
     def model(self, arm: str) -> Path:
@@ -229,7 +268,7 @@ class Cell:
     def summary(self) -> dict:
         b, init = self.bound(), self.init_save()
         s = {"confounder": self.confounder, "seed": self.seed, "stage1_saves": self.stage1_saves(),
-             "control": b, "init": init, "stage2": {}}
+             "refined_saves": self.refined_saves(), "control": b, "init": init, "stage2": {}}
         for arm, (folder, _) in ARMS.items():
             s["stage2"][arm] = {"probes": {str(k): v for k, v in probes(self.dir / folder).items()},
                                 "model": str(self.model(arm)) if (self.model(arm) / "cofact_world.json").is_file()
@@ -251,7 +290,7 @@ class Cell:
             return "done"
         segs = self.segments()
         last = segs[-1]
-        if trainings_under(self.dir.parent) >= self.args.trainings:  # --trainings at a time on the machine
+        if training_now(last) or trainings_under(self.dir.parent) >= self.args.trainings:  # --trainings at a time
             return "waiting"
         with locked(self.dir / "stage1.lock") as mine:
             if not mine:
@@ -276,7 +315,7 @@ class Cell:
                 extra = ["--init-from", init["path"], "--steps", str(self.args.continue_steps)]
             log(f"{self.name}: stage 1 in {last}")
             share_dataset(last, segs)
-            rc = train_reach(last, [*self.world_flags(0.0), "--no-cofact", "--lr", "1e-3", *extra,
+            rc = train_reach(last, [*self.world_flags(0.0), "--no-cofact", "--lr", STAGE1_LR, *extra,
                                     "--save-every", str(self.args.save_every),
                                     "--until-probe", str(self.args.until_probe)])
             self.write_summary()
@@ -285,21 +324,54 @@ class Cell:
                 return "failed"
         return "ran"
 
+    def refine(self) -> str:
+        """Resumes stage 1 from the save below a jump past --init-probe, with finer saves up to the one above."""
+        bracket = self.refine_bracket()
+        if bracket is None:
+            return "done"
+        lo, hi = (int(Path(s["path"]).name) for s in bracket)  # the steps within their segment
+        seg = self.dir / bracket[0]["segment"]
+        run = self.dir / f"refine_{seg.name}_{lo}"
+        if finished(run):
+            return "done"
+        if training_now(run):
+            return "waiting"
+        checkpoint = seg / "train" / "checkpoints" / f"{lo:06d}"
+        if not checkpoint.is_dir():
+            log(f"{self.name}: no lerobot checkpoint {checkpoint} to refine from; stage 2 starts from the nearest save")
+            return "done"
+        if trainings_under(self.dir.parent) >= self.args.trainings:
+            return "waiting"
+        every = max(1, (hi - lo) // self.args.refine_saves)
+        log(f"{self.name}: no save within {self.args.refine_within:.0%} of probe {self.args.init_probe:.1%} (step "
+            f"{bracket[0]['step']}: {100 * bracket[0]['probe']['swap_changes_pick']:.1f}%, step {bracket[1]['step']}: "
+            f"{100 * bracket[1]['probe']['swap_changes_pick']:.1f}%): resuming {seg.name} at its step {lo} with a save "
+            f"every {every} steps")
+        rc = train_reach(run, [*self.world_flags(0.0), "--no-cofact", "--lr", STAGE1_LR, "--resume-from",
+                               str(checkpoint), "--save-every", str(every), "--stop-at", str(hi)])
+        if rc != 0:  # marked done: not retried; stage 2 takes the nearest of whatever saves it assembled
+            (run / ".done").write_text(f"exited {rc}\n")
+            log(f"{self.name}: the refinement exited {rc} (see {run}.log); stage 2 starts from the nearest save")
+        self.write_summary()
+        return "ran"
+
     def stage2(self) -> str:
         if self.stage2_done():
             return "done"
-        init = self.init_save()
-        if init is None:
+        if self.init_save() is None:
             return "waiting"
         with locked(self.dir / "stage2.lock") as mine:
             if not mine:
                 return "waiting"
+            if self.refine() == "waiting":
+                return "waiting"
+            init = self.init_save()
             for arm in self.args.arms:
                 folder, flags = ARMS[arm]
                 if (self.model(arm) / "cofact_world.json").is_file():
                     continue
                 run = self.dir / folder
-                if trainings_under(self.dir.parent) >= self.args.trainings:
+                if training_now(run) or trainings_under(self.dir.parent) >= self.args.trainings:
                     return "waiting"
                 log(f"{self.name}: stage 2 {arm} from step {init['step']} "
                     f"(probe {100 * init['probe']['swap_changes_pick']:.1f}%)")
@@ -392,6 +464,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--save-every", type=int, default=200, help="stage 1's save (and probe) interval")
     p.add_argument("--until-probe", type=float, default=UNTIL_PROBE)
     p.add_argument("--init-probe", type=float, default=INIT_PROBE)
+    p.add_argument("--refine-within", type=float, default=0.1,
+                   help="refine stage 1 between two saves when no save's probe is this close to --init-probe")
+    p.add_argument("--refine-saves", type=int, default=10, help="saves of a refinement between those two saves")
     p.add_argument("--ft-steps", type=int, default=FT_STEPS)
     p.add_argument("--ft-save-every", type=int, default=100)
     p.add_argument("--ft-rate", type=float, default=FT_RATE)

@@ -219,6 +219,10 @@ def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
             continue
         calib = next(iter(results.values()))["calibration"]
         ctl = f"control (probe {100 * calib['probe']['swap_changes_pick']:.1f}%)"
+        init = record.get("init")
+        if init:  # where stage 2 started: the save (or refined save) nearest the protocol's level
+            ctl += (f"; fine-tunes from step {init['step']} ({100 * init['probe']['swap_changes_pick']:.1f}%"
+                    f"{', refined' if init['segment'].startswith('refine_') else ''})")
         rows.append(f"| {conf} | {seed} | {ctl} | none | "
                     + " | ".join(pct(calib["none"][s]) if s in calib["none"] else "" for s in CELL_SPLITS) + " |")
         for arm, res in results.items():
@@ -491,6 +495,8 @@ def collect_confounders(root: Path, variant: str | None = None) -> None:
         (dest / "cell.json").write_text(json.dumps(record, indent=1) + "\n")
         if not variant:  # a variant shares its cell's stage 1
             curves[cell.name] = {str(s["step"]): s["probe"] for s in record.get("stage1_saves", [])}
+            if record.get("refined_saves"):  # stage 1 resumed between two saves with finer ones
+                curves[f"{cell.name} refined"] = {str(s["step"]): s["probe"] for s in record["refined_saves"]}
         for arm in ARM_LABELS:
             f = cell / "eval" / arm / "results.json"
             if f.is_file():

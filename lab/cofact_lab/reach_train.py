@@ -14,7 +14,12 @@ With --save-every, every checkpoint lerobot-train saves is probed (the word-swap
 results go to DIR/probe.json, and each save is assembled as a servable checkpoint in DIR/saves/STEP;
 --until-probe P stops training at the first save whose probe reaches P, and that checkpoint is the run's.
 --init-from fine-tunes a checkpoint (lerobot-train --policy.path) instead of training from scratch, as the
-paper fine-tunes a pretrained pi0.5.
+paper fine-tunes a pretrained pi0.5. --resume-from RUN/train/checkpoints/STEP goes on with a run from one of its
+saves (lerobot-train --resume: its optimizer, schedule and data order) up to --stop-at, on the run's own
+demonstrations, e.g. with finer saves than the run had:
+
+    cofact-train-reach --out runs/base_fine --resume-from runs/base/train/checkpoints/000200 --save-every 10 \
+        --stop-at 300 --confounder-rate 0 --n-colours 2 --no-cofact
 """
 
 from __future__ import annotations
@@ -73,21 +78,64 @@ def lerobot_train_args(dataset: Path, out: Path, args: argparse.Namespace, world
 
 
 
-def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> Path:
-    """The demonstrations for this world and seed; rewritten when what is on disk differs."""
-    from cofact_lab.reach_dataset import FORMAT, write_reach_dataset
+def dataset_differs(root: Path, world: WorldConfig, episodes: int, seed: int) -> list[str]:
+    """What of world, seed, count and format the demonstrations in ROOT do not share (["dataset"]: none there)."""
+    from cofact_lab.reach_dataset import FORMAT
 
     meta = root / "cofact_world.json"
-    if meta.is_file():
-        saved = json.loads(meta.read_text())
-        if saved.get("world") == json.loads(json.dumps(asdict(world))) and saved.get("seed") == seed \
-                and saved.get("episodes") == episodes and saved.get("format") == FORMAT:
+    if not meta.is_file():
+        return ["dataset"]
+    saved = json.loads(meta.read_text())
+    want = {"world": json.loads(json.dumps(asdict(world))), "seed": seed, "episodes": episodes, "format": FORMAT}
+    return [k for k, v in want.items() if saved.get(k) != v]
+
+
+def ensure_dataset(root: Path, world: WorldConfig, episodes: int, seed: int) -> Path:
+    """The demonstrations for this world and seed; rewritten when what is on disk differs."""
+    from cofact_lab.reach_dataset import write_reach_dataset
+
+    if (root / "cofact_world.json").is_file():
+        if not dataset_differs(root, world, episodes, seed):
             print(f"dataset: reusing {root}", flush=True)
             return root
         shutil.rmtree(root)
     print(f"dataset: {episodes} expert episodes -> {root}", flush=True)
     write_reach_dataset(root, episodes, world, seed=seed)
     return root
+
+
+def lerobot_resume_args(checkpoint: Path, dataset: Path, out: Path, args: argparse.Namespace) -> list[str]:
+    """lerobot-train --resume from one of its own checkpoints: the run's config, optimizer, schedule (its --steps
+    kept, as lerobot's cosine schedule rescales to a shorter run) and data order; only the saves and logs differ."""
+    return [f"--config_path={checkpoint / 'pretrained_model' / 'train_config.json'}", "--resume=true",
+            f"--dataset.root={dataset}", f"--output_dir={out}", f"--save_freq={args.save_every}",
+            f"--log_freq={args.log_freq}"]
+
+
+def resumed_run(checkpoint: Path, world: WorldConfig, args: argparse.Namespace) -> tuple[Path, int]:
+    """The demonstrations and the step of the run that wrote lerobot checkpoint RUN/train/checkpoints/STEP; the run's
+    world, seed, count and loss must be this command's (it goes on with that run, on the same data)."""
+    state = checkpoint / "training_state" / "training_step.json"
+    config = checkpoint / "pretrained_model" / "train_config.json"
+    if not (state.is_file() and config.is_file()):
+        raise RuntimeError(f"--resume-from {checkpoint}: not a lerobot-train checkpoint (RUN/train/checkpoints/STEP "
+                           "with pretrained_model/ and training_state/)")
+    dataset = checkpoint.resolve().parents[2] / "dataset"
+    differ = dataset_differs(dataset, world, args.episodes, args.seed)
+    saved = json.loads(config.read_text())
+    policy, info = saved["policy"], run_info(args)
+    # the training record names this command's settings: they must be the resumed run's
+    for flag, theirs, ours in (("--no-cofact", policy.get("train_ccr"), info["train_ccr"]),
+                               ("--language-dropout", policy.get("language_dropout"), info["language_dropout"]),
+                               ("--beta", policy.get("cofact_beta"), info["cofact_beta"]),
+                               ("--lr", policy.get("optimizer_lr"), info["lr"]),
+                               ("--batch-size", saved.get("batch_size"), info["batch_size"])):
+        if theirs != ours:
+            differ.append(flag)
+    if differ:
+        raise RuntimeError(f"--resume-from {checkpoint}: that run trained otherwise ({', '.join(differ)} differ "
+                           f"from {dataset}); pass its own flags")
+    return dataset, int(json.loads(state.read_text())["step"])
 
 
 def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
@@ -131,11 +179,12 @@ class SaveProber:
     each save as a checkpoint cofact-serve and the reach client can use as it is (saves/STEP)."""
 
     def __init__(self, train_dir: Path, world: WorldConfig, record: Path, until: float | None,
-                 info: dict | None = None):
-        self.train_dir, self.world, self.record, self.until = train_dir, world, record, until
+                 info: dict | None = None, stop_at: int | None = None):
+        self.train_dir, self.world, self.record, self.until, self.stop_at = train_dir, world, record, until, stop_at
         self.info = info or {}
         self.results: dict[int, dict] = {}
         self.passed_at: int | None = None
+        self.why = ""
 
     def poll(self) -> None:
         from cofact_lab.reach_probe import probe_checkpoint, saved_checkpoints
@@ -150,13 +199,17 @@ class SaveProber:
             assemble_checkpoint(self.train_dir, self.record.parent / "saves" / str(step), self.world,
                                 {**self.info, "steps": step, "probe": vars(r)}, step)
             if self.until is not None and self.passed_at is None and r.swap_changes_pick >= self.until:
-                self.passed_at = step
+                self.passed_at, self.why = step, f"probe passed {self.until:.0%}"
                 return  # later saves are past the stopping point
+            if self.stop_at is not None and self.passed_at is None and step >= self.stop_at:
+                self.passed_at, self.why = step, f"--stop-at {self.stop_at}"
+                return
 
 
 def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
-                      log_freq: int, prober: SaveProber | None = None) -> list[tuple[int, float]]:
-    """lerobot-train in a subprocess (its own progress bar on the console); returns (step, loss) pairs.
+                      log_freq: int, prober: SaveProber | None = None, first_step: int = 0) -> list[tuple[int, float]]:
+    """lerobot-train in a subprocess (its own progress bar on the console); returns (step, loss) pairs, counted
+    from first_step (a resumed run's).
 
     With a prober, each saved checkpoint is probed as it appears; once the prober's bar is passed,
     lerobot-train is stopped."""
@@ -166,21 +219,24 @@ def run_lerobot_train(cli_args: list[str], log_file: Path, threads: int | None,
     if threads:
         env["OMP_NUM_THREADS"] = str(threads)
     curve: list[tuple[int, float]] = []
+    stopping = False
     with open(log_file, "w") as log, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                                       env=env, text=True, bufsize=1) as proc:
-        for line in proc.stdout:
+        for line in proc.stdout:  # to its end: what lerobot wrote before it stopped stays in the log
             log.write(line)
             m = LOSS_LINE.search(line)
             if m:
-                curve.append(((len(curve) + 1) * log_freq, float(m.group(1))))
+                curve.append((first_step + (len(curve) + 1) * log_freq, float(m.group(1))))
                 print(f"  step {curve[-1][0]}  loss {curve[-1][1]:.4f}", flush=True)
-            if prober is not None and m:  # a cheap look for a new save at every log line
+            if prober is not None and m and not stopping:  # a cheap look for a new save at every log line
                 prober.poll()
                 if prober.passed_at is not None:
-                    print(f"  probe passed {prober.until:.0%} at step {prober.passed_at}: stopping", flush=True)
+                    print(f"  {prober.why} at step {prober.passed_at}: stopping", flush=True)
                     proc.terminate()
-                    break
+                    stopping = True
         rc = proc.wait()
+    if stopping:  # the run's curve ends at its checkpoint, not where lerobot-train was stopped
+        curve = [c for c in curve if c[0] <= prober.passed_at]
     if prober is not None and prober.passed_at is None:
         prober.poll()  # the final save
     if rc != 0 and not (prober is not None and prober.passed_at is not None):
@@ -225,21 +281,26 @@ def train(args: argparse.Namespace) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     world = world_from_args(args)
+    resume = Path(args.resume_from) if args.resume_from else None
     init = prepare_init(args.init_from, out / "init", world) if args.init_from else None
-    dataset = ensure_dataset(out / "dataset", world, args.episodes, args.seed)
+    # a resumed run goes on with the other run's own demonstrations (checked to be this command's)
+    dataset, first_step = resumed_run(resume, world, args) if resume else \
+        (ensure_dataset(out / "dataset", world, args.episodes, args.seed), 0)
     train_dir = out / "train"
     if train_dir.exists():  # lerobot-train refuses an existing output directory unless resuming
         shutil.rmtree(train_dir)
-    prober = SaveProber(train_dir, world, out / "probe.json", args.until_probe, run_info(args)) \
+    prober = SaveProber(train_dir, world, out / "probe.json", args.until_probe, run_info(args), args.stop_at) \
         if args.save_every else None
     t0 = time.perf_counter()
-    print(f"{'fine-tuning ' + str(args.init_from) + ' for' if init else 'training'} {args.steps} steps at batch "
-          f"{args.batch_size} on {args.device} "
+    what = f"resuming {resume} at step {first_step} up to step {args.stop_at}" if resume else \
+        f"{'fine-tuning ' + str(args.init_from) + ' for' if init else 'training'} {args.steps} steps"
+    print(f"{what} at batch {args.batch_size} on {args.device} "
           f"({'plain pi0.5 loss' if args.no_cofact else f'CCR beta={args.beta}, language dropout '
               f'{args.language_dropout}'})",
           flush=True)
-    curve = run_lerobot_train(lerobot_train_args(dataset, train_dir, args, world, init), out / "train.log",
-                              args.threads, args.log_freq, prober)
+    cli = lerobot_resume_args(resume, dataset, train_dir, args) if resume else \
+        lerobot_train_args(dataset, train_dir, args, world, init)
+    curve = run_lerobot_train(cli, out / "train.log", args.threads, args.log_freq, prober, first_step)
     minutes = (time.perf_counter() - t0) / 60
     stop = prober.passed_at if prober is not None else None
     info = {**run_info(args), "steps": stop or args.steps, "train_minutes": round(minutes, 2),
@@ -261,7 +322,8 @@ def run_info(args: argparse.Namespace) -> dict:
     return {"seed": args.seed, "steps": args.steps, "batch_size": args.batch_size, "episodes": args.episodes,
             "train_ccr": not args.no_cofact, "language_dropout": 0.0 if args.no_cofact else args.language_dropout,
             "cofact_beta": args.beta, "lr": args.lr, "device": args.device,
-            "init_from": _init_record(args.init_from) if args.init_from else None}
+            "init_from": _init_record(args.init_from) if args.init_from else None,
+            **({"resumed_from": str(args.resume_from)} if args.resume_from else {})}
 
 
 def _init_record(ckpt: str) -> dict:
@@ -295,6 +357,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --save-every: stop at the first save whose word-swap probe reaches this share")
     p.add_argument("--init-from", default=None,
                    help="fine-tune this checkpoint (a directory or bundled name) instead of training from scratch")
+    p.add_argument("--resume-from", type=Path, default=None,
+                   help="go on with the run that saved this lerobot checkpoint (RUN/train/checkpoints/STEP), with "
+                        "its optimizer, schedule and data; needs --save-every and --stop-at")
+    p.add_argument("--stop-at", type=int, default=None, help="with --save-every: stop once the save at this step "
+                                                             "is probed")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -303,6 +370,10 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     if args.until_probe is not None and not args.save_every:
         p.error("--until-probe needs --save-every (the probe runs on each save)")
+    if args.stop_at is not None and not args.save_every:
+        p.error("--stop-at needs --save-every (the run stops at a save)")
+    if args.resume_from and (args.init_from or args.stop_at is None):
+        p.error("--resume-from needs --stop-at and no --init-from (it goes on with that run's own model)")
     try:
         train(args)
     except RuntimeError as exc:
