@@ -208,14 +208,21 @@ def cell_status(record: dict) -> str:
             f"{', '.join(done) or 'neither model'}")
 
 
+def overridden(per: dict) -> str:
+    """The share of conflict episodes that ended on the confounder's object: the override itself, where a failure
+    can also be a reach that ends on neither object."""
+    c = per.get("conflict", {})
+    return f"{100 * c['ended_on_dominant']:.1f}" if "ended_on_dominant" in c else ""
+
+
 def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
     """Confounder x seed x model x intervention: success [95% Wilson] and the paired difference to none."""
-    rows = ["| confounder | seed | model (probe) | intervention | " + " | ".join(CELL_SPLITS) + " |",
-            "|---|---|---|---|" + "---|" * len(CELL_SPLITS)]
+    rows = ["| confounder | seed | model (probe) | intervention | " + " | ".join(CELL_SPLITS)
+            + " | conflict: ended on the confounder's object |", "|---|---|---|---|" + "---|" * (len(CELL_SPLITS) + 1)]
     for key, (record, results) in cells.items():
         conf, _, seed = key.partition("_s")
         if not results:
-            rows.append(f"| {conf} | {seed} | | | {cell_status(record)} |" + " |" * (len(CELL_SPLITS) - 1))
+            rows.append(f"| {conf} | {seed} | | | {cell_status(record)} |" + " |" * len(CELL_SPLITS))
             continue
         calib = next(iter(results.values()))["calibration"]
         ctl = f"control (probe {100 * calib['probe']['swap_changes_pick']:.1f}%)"
@@ -224,7 +231,8 @@ def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
             ctl += (f"; fine-tunes from step {init['step']} ({100 * init['probe']['swap_changes_pick']:.1f}%"
                     f"{', refined' if init['segment'].startswith('refine_') else ''})")
         rows.append(f"| {conf} | {seed} | {ctl} | none | "
-                    + " | ".join(pct(calib["none"][s]) if s in calib["none"] else "" for s in CELL_SPLITS) + " |")
+                    + " | ".join(pct(calib["none"][s]) if s in calib["none"] else "" for s in CELL_SPLITS)
+                    + f" | {overridden(calib['none'])} |")
         for arm, res in results.items():
             label = f"{ARM_LABELS[arm]} ({100 * res['probe']['swap_changes_pick']:.1f}%)"
             for name in CELL_INTERVENTIONS:
@@ -232,7 +240,8 @@ def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
                 if not per:
                     continue
                 rows.append(f"| | | {label} | {name} | " + " | ".join(
-                    (pct(per[s]) + paired(per[s].get("vs_none"))) if s in per else "" for s in CELL_SPLITS) + " |")
+                    (pct(per[s]) + paired(per[s].get("vs_none"))) if s in per else "" for s in CELL_SPLITS)
+                    + f" | {overridden(per)} |")
                 label = ""
     return "\n".join(rows)
 

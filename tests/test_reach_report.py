@@ -46,3 +46,24 @@ def test_the_pooled_table_and_the_gains_plot_name_the_opg_against_cfg_comparison
     assert "CofactVLA" not in md and "opg+ccr" not in md  # nothing measured, no row
     reach_report.plot_gains(cells, tmp_path / "gains.png")
     assert (tmp_path / "gains.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_cells_table_says_how_many_conflict_episodes_ended_on_the_confounders_object():
+    """A failure is either an override (the reach ends on the confounder's object) or a reach that ends on neither:
+    the table tells them apart, for the control and for every intervention."""
+    def split(k: int, n: int, dominant: int) -> dict:
+        return {"episodes": n, "successes": k, "success": k / n, "ci95": [0.0, 1.0], "ended_on_dominant": dominant / n,
+                "outcomes": {}}
+
+    calib = {"probe": {"swap_changes_pick": 0.9}, "none": {"conflict": split(9, 10, 0), "aligned": split(10, 10, 10)}}
+    plain = {"probe": {"swap_changes_pick": 0.4}, "calibration": calib,
+             "table": {"none": {"conflict": split(4, 10, 2), "aligned": split(5, 10, 5)},
+                       "opg": {"conflict": split(5, 10, 1)}}}
+    md = reach_report.cells_md({"size_s1": ({}, {"plain": plain}), "place_s1": ({}, {})})
+    rows = md.splitlines()
+    assert rows[0].endswith("| conflict: ended on the confounder's object |")
+    assert all(r.count("|") == rows[0].count("|") for r in rows)  # every row fills every column
+    assert rows[2].endswith("| 90.0 [0, 100] | 100.0 [0, 100] | 0.0 |")  # the control
+    assert rows[3].endswith("| 40.0 [0, 100] | 50.0 [0, 100] | 20.0 |")
+    assert rows[4].endswith("| opg | 50.0 [0, 100] |  | 10.0 |")
+    assert "not run (not started)" in rows[5]
