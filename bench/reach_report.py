@@ -368,6 +368,64 @@ def diagnosis_md(folder: Path, key: str) -> str:
             + "\n".join(rows) + f"\n\n![diagnosis {key}]({(folder / 'diagnosis.png').relative_to(ROOT)})")
 
 
+def why_rows(cells: dict[str, tuple[dict, dict]]) -> list[dict]:
+    """Per cell and fine-tune (with a diagnosis): what the unguided conflict episodes did, what OPG gained, and what
+    the failing episodes' factual branch had for it to amplify (the first request of each, reach_diagnosis.py)."""
+    out = []
+    for key, (_, results) in cells.items():
+        f = CONF / key / "diagnosis.json"
+        if not f.is_file():
+            continue
+        diag = json.loads(f.read_text())
+        for arm, res in results.items():
+            none, opg = res["table"]["none"].get("conflict"), res["table"].get("opg", {}).get("conflict")
+            fail = diag.get(arm, {}).get("fail", {})
+            if not (none and opg and fail.get("first")):
+                continue
+            first, gamma = fail["first"], f"{res['gamma']:g}"
+            failures = none["episodes"] - none["successes"]
+            on = first["on_target"]
+            out.append({"cell": key, "arm": arm, "none": none["success"], "failures": failures,
+                        "overridden": none["ended_on_dominant"] * none["episodes"] / max(failures, 1),
+                        "opg": opg["vs_none"], "perp": first["perp_ratio_mean"], "angle": first["angle_deg_mean"],
+                        "word": first["swap_changes_pick"], "on_target": on, "gamma": gamma,
+                        # the points OPG could win if every failing episode ended where its first chunk does
+                        "recoverable": failures / none["episodes"] * (on[gamma] - on["0"]),
+                        "recoverable_all": failures / none["episodes"]
+                        * (fail["all"]["on_target"][gamma] - fail["all"]["on_target"]["0"])})
+    return out
+
+
+def why_md(cells: dict[str, tuple[dict, dict]]) -> str:
+    import numpy as np
+
+    rows = why_rows(cells)
+    if not rows:
+        return ""
+    lines = ["| cell | model | conflict, none | its failures ending on the confounder's object | OPG's gain [95%] | "
+             "failing episodes: ‖v_perp‖ / ‖v_cond‖, angle | word swap moves their pick | their first chunk on the "
+             "named target at γ = 0 / benchmark γ / 10 | points their chunks recover at the benchmark γ: first "
+             "request; every request |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        d, on = r["opg"], r["on_target"]
+        lines.append(f"| {r['cell']} | {r['arm']} | {100 * r['none']:.1f} | {100 * r['overridden']:.0f}% of "
+                     f"{r['failures']} | {100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, "
+                     f"{100 * d['ci95'][1]:+.1f}] | {r['perp']:.3f}, {r['angle']:.1f} | {100 * r['word']:.0f}% | "
+                     f"{100 * on['0']:.0f}% / {100 * on[r['gamma']]:.0f}% / {100 * on['10']:.0f}% | "
+                     f"{100 * r['recoverable']:+.1f}; {100 * r['recoverable_all']:+.1f} |")
+    text = "\n".join(lines)
+    if len(rows) >= 3:
+        gain = np.array([r["opg"]["difference"] for r in rows])
+        pairs = {"the first chunk's recovered points": [r["recoverable"] for r in rows],
+                 "every request's": [r["recoverable_all"] for r in rows],
+                 "the failing episodes' orthogonal share": [r["perp"] for r in rows],
+                 "the share of failures ending on the confounder's object": [r["overridden"] for r in rows]}
+        text += f"\n\nAcross these {len(rows)} rows, OPG's measured gain correlates (Pearson r) with " + "; ".join(
+            f"{name} r = {np.corrcoef(gain, np.array(v))[0, 1]:+.2f}" for name, v in pairs.items()
+            if np.ptp(v) > 0) + "."  # a figure the same in every row has no correlation
+    return text
+
+
 def confounders_md() -> str | None:
     if not CONF.is_dir():
         return None
@@ -401,6 +459,9 @@ def confounders_md() -> str | None:
     diags = [diagnosis_md(CONF / k, k) for k in [*cells, *variants] if (CONF / k / "diagnosis.json").is_file()]
     if diags:
         parts.append("### What OPG has to work with (conflict episodes)\n\n" + "\n\n".join(diags))
+    why = why_md({**evaluated, **variants})
+    if why:
+        parts.append("### Where OPG gains, and what the failing episodes carried (every diagnosed cell)\n\n" + why)
     return "\n\n".join(parts)
 
 

@@ -67,3 +67,31 @@ def test_the_cells_table_says_how_many_conflict_episodes_ended_on_the_confounder
     assert rows[3].endswith("| 40.0 [0, 100] | 50.0 [0, 100] | 20.0 |")
     assert rows[4].endswith("| opg | 50.0 [0, 100] |  | 10.0 |")
     assert "not run (not started)" in rows[5]
+
+
+def test_the_why_table_sets_opgs_gain_beside_what_the_failing_episodes_chunks_reach(tmp_path, monkeypatch):
+    """Per diagnosed cell: OPG's gain, and the points the failing episodes' chunks would recover at the benchmark's
+    gamma (failures / episodes x the rise of their on-target share from gamma 0); r across the rows."""
+    import json
+
+    monkeypatch.setattr(reach_report, "CONF", tmp_path)
+    cells = {}
+    for i, (key, gain, rise) in enumerate([("size_s0", 0.01, 0.0), ("place_s0", 0.09, 0.2), ("size_s1", 0.05, 0.1)]):
+        on = {"0": 0.2, "2": 0.2 + rise, "5": 0.3, "10": 0.5}
+        group = {"perp_ratio_mean": 0.1 * (i + 1), "angle_deg_mean": 5.0, "swap_changes_pick": 0.25, "on_target": on}
+        (tmp_path / key).mkdir()
+        (tmp_path / key / "diagnosis.json").write_text(json.dumps({"plain": {"fail": {"first": group, "all": group}}}))
+        conflict = {"episodes": 200, "successes": 50, "success": 0.25, "ended_on_dominant": 0.6}
+        cells[key] = ({}, {"plain": {"gamma": 2.0, "table": {
+            "none": {"conflict": conflict},
+            "opg": {"conflict": {**conflict, "vs_none": {"difference": gain, "ci95": [gain - 0.03, gain + 0.03]}}}}}})
+    cells["brightness_s0"] = ({}, {"plain": cells["size_s0"][1]["plain"]})  # no diagnosis: not a row
+    rows = reach_report.why_rows(cells)
+    assert [r["cell"] for r in rows] == ["size_s0", "place_s0", "size_s1"]
+    assert rows[1]["overridden"] == pytest.approx(120 / 150)  # 0.6 x 200 of the 150 failures
+    assert rows[1]["recoverable"] == pytest.approx(150 / 200 * 0.2)
+    md = reach_report.why_md(cells)
+    assert "| place_s0 | plain | 25.0 | 80% of 150 | +9.0 [+6.0, +12.0] | 0.200, 5.0 | 25% | 20% / 40% / 50% | +15.0; +15.0 |" in md
+    # the gain rises with the recovered points exactly; a figure that is the same in every row has no r
+    assert "recovered points r = +1.00" in md and "orthogonal share r = +0.50" in md  # x 1, 2, 3 against y 1, 9, 5
+    assert "confounder's object" not in md.split("\n\n")[-1]
