@@ -243,7 +243,23 @@ def cells_md(cells: dict[str, tuple[dict, dict]]) -> str:
                     (pct(per[s]) + paired(per[s].get("vs_none"))) if s in per else "" for s in CELL_SPLITS)
                     + f" | {overridden(per)} |")
                 label = ""
+            if all(n in res["table"] for n in ("opg", "cfg")):  # the paper's own claim, on the same episodes
+                rows.append("| | | | opg against cfg | "
+                            + " | ".join(opg_against_cfg(res["table"], s) for s in CELL_SPLITS) + " | |")
     return "\n".join(rows)
+
+
+def opg_against_cfg(table: dict, split: str) -> str:
+    """OPG's success minus CFG's on the same episodes, with its interval and exact McNemar p."""
+    from cofact_client.paired_stats import paired_difference
+
+    if any(split not in table[n] for n in ("opg", "cfg")):
+        return ""
+    d = paired_difference({int(e): v for e, v in table["cfg"][split]["outcomes"].items()},
+                          {int(e): v for e, v in table["opg"][split]["outcomes"].items()})
+    mark = "**" if d.p_value < 0.05 else ""
+    return (f"{mark}{100 * d.difference:+.1f}{mark} [{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}] "
+            f"(p={d.p_value:.2g})")
 
 
 def pooled(cells: dict[str, tuple[dict, dict]], arm: str, name: str, split: str, against: str = "none",

@@ -69,6 +69,27 @@ def test_the_cells_table_says_how_many_conflict_episodes_ended_on_the_confounder
     assert "not run (not started)" in rows[5]
 
 
+
+def test_the_cells_table_compares_opg_with_cfg_on_the_same_episodes_in_each_cell():
+    """The paper's claim (OPG beats CFG) per cell: OPG's success minus CFG's over the episodes both ran, signed so
+    that OPG ahead is positive, only on the splits both were run on."""
+    def split(outcomes: list[int]) -> dict:
+        k = sum(outcomes)
+        return {"episodes": len(outcomes), "successes": k, "success": k / len(outcomes), "ci95": [0.0, 1.0],
+                "outcomes": {str(i): bool(o) for i, o in enumerate(outcomes)}}
+
+    calib = {"probe": {"swap_changes_pick": 0.9}, "none": {"conflict": split([1, 1, 1, 1])}}
+    plain = {"probe": {"swap_changes_pick": 0.4}, "calibration": calib,
+             "table": {"none": {"conflict": split([0, 0, 0, 0]), "aligned": split([1, 1, 1, 1])},
+                       "cfg": {"conflict": split([1, 0, 0, 0]), "aligned": split([1, 1, 1, 1])},
+                       "opg": {"conflict": split([1, 1, 1, 0])}}}
+    rows = reach_report.cells_md({"size_s1": ({}, {"plain": plain})}).splitlines()
+    assert all(r.count("|") == rows[0].count("|") for r in rows)
+    assert rows[-1].startswith("| | | | opg against cfg | +50.0 [")
+    assert rows[-1].endswith("(p=0.5) |  | |")  # 2 episodes only OPG solved: exact McNemar p = 0.5; no aligned opg
+    cfg_only = {**plain, "table": {k: v for k, v in plain["table"].items() if k != "opg"}}
+    assert "opg against cfg" not in reach_report.cells_md({"size_s1": ({}, {"plain": cfg_only})})
+
 def test_the_why_table_sets_opgs_gain_beside_what_the_failing_episodes_chunks_reach(tmp_path, monkeypatch):
     """Per diagnosed cell: OPG's gain, and the points the failing episodes' chunks would recover at the benchmark's
     gamma (failures / episodes x the rise of their on-target share from gamma 0); r across the rows."""
