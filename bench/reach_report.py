@@ -408,8 +408,24 @@ def why_rows(cells: dict[str, tuple[dict, dict]]) -> list[dict]:
                         # the points OPG could win if every failing episode ended where its first chunk does
                         "recoverable": failures / none["episodes"] * (on[gamma] - on["0"]),
                         "recoverable_all": failures / none["episodes"]
-                        * (fail["all"]["on_target"][gamma] - fail["all"]["on_target"]["0"])})
+                        * (fail["all"]["on_target"][gamma] - fail["all"]["on_target"]["0"]),
+                        # the same over every episode: what guidance moves off the target in the succeeding ones
+                        # counts against it, as it does in the measured gain
+                        "net": sum(group_shift(diag[arm], g, gamma, "first") for g in ("fail", "succeed"))
+                        / none["episodes"],
+                        "net_all": sum(group_shift(diag[arm], g, gamma, "all") for g in ("fail", "succeed"))
+                        / none["episodes"]})
     return out
+
+
+def group_shift(diag: dict, group: str, gamma: str, requests: str) -> float:
+    """How many of a group's episodes (failing or succeeding unguided) guidance at gamma moves onto the named
+    target, by where their chunks end (their first request, or every request's share), net of those it moves off."""
+    g = diag.get(group, {})
+    if not g.get(requests):
+        return 0.0
+    on = g[requests]["on_target"]
+    return g["episodes"] * (on[gamma] - on["0"])
 
 
 def why_md(cells: dict[str, tuple[dict, dict]]) -> str:
@@ -421,19 +437,23 @@ def why_md(cells: dict[str, tuple[dict, dict]]) -> str:
     lines = ["| cell | model | conflict, none | its failures ending on the confounder's object | OPG's gain [95%] | "
              "failing episodes: ‖v_perp‖ / ‖v_cond‖, angle | word swap moves their pick | their first chunk on the "
              "named target at γ = 0 / benchmark γ / 10 | points their chunks recover at the benchmark γ: first "
-             "request; every request |", "|---|---|---|---|---|---|---|---|---|"]
+             "request; every request | net of what it moves off target in the succeeding episodes: first; every |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         d, on = r["opg"], r["on_target"]
         lines.append(f"| {r['cell']} | {r['arm']} | {100 * r['none']:.1f} | {100 * r['overridden']:.0f}% of "
                      f"{r['failures']} | {100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, "
                      f"{100 * d['ci95'][1]:+.1f}] | {r['perp']:.3f}, {r['angle']:.1f} | {100 * r['word']:.0f}% | "
                      f"{100 * on['0']:.0f}% / {100 * on[r['gamma']]:.0f}% / {100 * on['10']:.0f}% | "
-                     f"{100 * r['recoverable']:+.1f}; {100 * r['recoverable_all']:+.1f} |")
+                     f"{100 * r['recoverable']:+.1f}; {100 * r['recoverable_all']:+.1f} | "
+                     f"{100 * r['net']:+.1f}; {100 * r['net_all']:+.1f} |")
     text = "\n".join(lines)
     if len(rows) >= 3:
         gain = np.array([r["opg"]["difference"] for r in rows])
         pairs = {"the first chunk's recovered points": [r["recoverable"] for r in rows],
                  "every request's": [r["recoverable_all"] for r in rows],
+                 "the first chunk's net points (successes moved off target subtracted)": [r["net"] for r in rows],
+                 "every request's net": [r["net_all"] for r in rows],
                  "the failing episodes' orthogonal share": [r["perp"] for r in rows],
                  "the share of failures ending on the confounder's object": [r["overridden"] for r in rows]}
         text += f"\n\nAcross these {len(rows)} rows, OPG's measured gain correlates (Pearson r) with " + "; ".join(
@@ -452,9 +472,11 @@ def confounders_md() -> str | None:
     evaluated = {k: v for k, v in cells.items() if v[1]}
     parts = ["### Across confounders and training seeds\n\n"
              "Each cell is one confounder and training seed, run end to end by `python bench/bench_confounders.py "
-             "--root runs/confounders --cells brightness:0 place:0 brightness:1 place:1 size:1 --episodes 200 "
-             "--save-every 100` (size seed 0 is the run above; brightness seed 0 saved every 200 steps), its models "
-             "diagnosed by the driver's diag stage (`python bench/reach_diagnosis.py --ckpt CKPT --name NAME "
+             "--root runs/confounders --cells place:0 size:1 brightness:1 place:1 --episodes 200 --save-every 100` "
+             "and `... --cells brightness:0 --save-every 200` (size seed 0 is the run above). Where no stage-1 save "
+             "is within 10 points of the 32.5% level, stage 1 is resumed from the save below the jump with ten finer "
+             "saves up to the one above it, and stage 2 starts from the refined save nearest the level. The models "
+             "are diagnosed by the driver's diag stage (`python bench/reach_diagnosis.py --ckpt CKPT --name NAME "
              "--episodes 200 --out runs/confounders/diag/CELL`), and collected here by `python "
              "bench/reach_report.py --collect-confounders runs/confounders` (records in `docs/reach/confounders/`). "
              "Success [95% Wilson] on 200 paired episodes, evaluation seed 7; the difference to `none` as above. "
@@ -467,10 +489,13 @@ def confounders_md() -> str | None:
                        f"({(CONF / 'gains.png').relative_to(ROOT)})")
     variants = {f.name: cell_results(f) for f in sorted(CONF.glob("*_s[0-9]_*")) if f.is_dir()}
     if variants:
-        parts.append("Stage 2 of a cell rerun another way (`python bench/bench_confounders.py --root ROOT --cells "
-                     "CELL --init-probe P` on a root whose CELL/stage1 is the cell's own, collected by `python "
-                     "bench/reach_report.py --collect-confounders ROOT --variant NAME`; the seed column carries the "
-                     "variant's name): the same control, other fine-tunes. Reported apart, not pooled.\n\n"
+        parts.append("Stage 2 of a cell run another way: the same control, other fine-tunes, reported apart and not "
+                     "pooled (the seed column carries the variant's name). `_init66`: from the step-1000 save "
+                     "(`python bench/bench_confounders.py --root ROOT --cells CELL --init-probe 0.66` on a root whose "
+                     "CELL/stage1 is the cell's own, collected by `python bench/reach_report.py "
+                     "--collect-confounders ROOT --variant NAME`); `_init9`, `_init21`: the first runs of those "
+                     "cells, from the unrefined save nearest the level (9.0% and 21.0%), before the protocol "
+                     "refined such jumps.\n\n"
                      + cells_md(variants))
     diags = [diagnosis_md(CONF / k, k) for k in [*cells, *variants] if (CONF / k / "diagnosis.json").is_file()]
     if diags:

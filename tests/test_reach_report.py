@@ -92,7 +92,8 @@ def test_the_cells_table_compares_opg_with_cfg_on_the_same_episodes_in_each_cell
 
 def test_the_why_table_sets_opgs_gain_beside_what_the_failing_episodes_chunks_reach(tmp_path, monkeypatch):
     """Per diagnosed cell: OPG's gain, and the points the failing episodes' chunks would recover at the benchmark's
-    gamma (failures / episodes x the rise of their on-target share from gamma 0); r across the rows."""
+    gamma (failures / episodes x the rise of their on-target share from gamma 0), also net of the succeeding episodes'
+    chunks it moves off the target; r across the rows."""
     import json
 
     monkeypatch.setattr(reach_report, "CONF", tmp_path)
@@ -101,7 +102,11 @@ def test_the_why_table_sets_opgs_gain_beside_what_the_failing_episodes_chunks_re
         on = {"0": 0.2, "2": 0.2 + rise, "5": 0.3, "10": 0.5}
         group = {"perp_ratio_mean": 0.1 * (i + 1), "angle_deg_mean": 5.0, "swap_changes_pick": 0.25, "on_target": on}
         (tmp_path / key).mkdir()
-        (tmp_path / key / "diagnosis.json").write_text(json.dumps({"plain": {"fail": {"first": group, "all": group}}}))
+        # guidance moves half as many of the 50 succeeding episodes' chunks off the target
+        succeed = {"on_target": {"0": 0.8, "2": 0.8 - rise / 2, "5": 0.8, "10": 0.8}}
+        (tmp_path / key / "diagnosis.json").write_text(json.dumps({"plain": {
+            "fail": {"episodes": 150, "first": group, "all": group},
+            "succeed": {"episodes": 50, "first": succeed, "all": succeed}}}))
         conflict = {"episodes": 200, "successes": 50, "success": 0.25, "ended_on_dominant": 0.6}
         cells[key] = ({}, {"plain": {"gamma": 2.0, "table": {
             "none": {"conflict": conflict},
@@ -111,8 +116,9 @@ def test_the_why_table_sets_opgs_gain_beside_what_the_failing_episodes_chunks_re
     assert [r["cell"] for r in rows] == ["size_s0", "place_s0", "size_s1"]
     assert rows[1]["overridden"] == pytest.approx(120 / 150)  # 0.6 x 200 of the 150 failures
     assert rows[1]["recoverable"] == pytest.approx(150 / 200 * 0.2)
+    assert rows[1]["net"] == pytest.approx((150 * 0.2 - 50 * 0.1) / 200)
     md = reach_report.why_md(cells)
-    assert "| place_s0 | plain | 25.0 | 80% of 150 | +9.0 [+6.0, +12.0] | 0.200, 5.0 | 25% | 20% / 40% / 50% | +15.0; +15.0 |" in md
+    assert "| place_s0 | plain | 25.0 | 80% of 150 | +9.0 [+6.0, +12.0] | 0.200, 5.0 | 25% | 20% / 40% / 50% | +15.0; +15.0 | +12.5; +12.5 |" in md
     # the gain rises with the recovered points exactly; a figure that is the same in every row has no r
     assert "recovered points r = +1.00" in md and "orthogonal share r = +0.50" in md  # x 1, 2, 3 against y 1, 9, 5
     assert "confounder's object" not in md.split("\n\n")[-1]
