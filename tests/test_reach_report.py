@@ -69,7 +69,6 @@ def test_the_cells_table_says_how_many_conflict_episodes_ended_on_the_confounder
     assert "not run (not started)" in rows[5]
 
 
-
 def test_the_cells_table_compares_opg_with_cfg_on_the_same_episodes_in_each_cell():
     """The paper's claim (OPG beats CFG) per cell: OPG's success minus CFG's over the episodes both ran, signed so
     that OPG ahead is positive, only on the splits both were run on."""
@@ -89,6 +88,7 @@ def test_the_cells_table_compares_opg_with_cfg_on_the_same_episodes_in_each_cell
     assert rows[-1].endswith("(p=0.5) |  | |")  # 2 episodes only OPG solved: exact McNemar p = 0.5; no aligned opg
     cfg_only = {**plain, "table": {k: v for k, v in plain["table"].items() if k != "opg"}}
     assert "opg against cfg" not in reach_report.cells_md({"size_s1": ({}, {"plain": cfg_only})})
+
 
 def test_the_why_table_sets_opgs_gain_beside_what_the_failing_episodes_chunks_reach(tmp_path, monkeypatch):
     """Per diagnosed cell: OPG's gain, and the points the failing episodes' chunks would recover at the benchmark's
