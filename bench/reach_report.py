@@ -490,8 +490,8 @@ def confounders_md() -> str | None:
     variants = {f.name: cell_results(f) for f in sorted(CONF.glob("*_s[0-9]_*")) if f.is_dir()}
     if variants:
         parts.append("Stage 2 of a cell run another way: the same control, other fine-tunes, reported apart and not "
-                     "pooled (the seed column carries the variant's name). `_init66`: from the step-1000 save "
-                     "(`python bench/bench_confounders.py --root ROOT --cells CELL --init-probe 0.66` on a root whose "
+                     "pooled (the seed column carries the variant's name). `_init66`, `_init55`: from a later save (`python "
+                     "bench/bench_confounders.py --root ROOT --cells CELL --init-probe 0.66` (or 0.55) on a root whose "
                      "CELL/stage1 is the cell's own, collected by `python bench/reach_report.py "
                      "--collect-confounders ROOT --variant NAME`); `_init9`, `_init21`: the first runs of those "
                      "cells, from the unrefined save nearest the level (9.0% and 21.0%), before the protocol "
@@ -621,9 +621,12 @@ def collect_confounders(root: Path, variant: str | None = None) -> None:
         for f in (root / "diag").glob(f"*/{name}"):
             if (CONF / f.parent.name).is_dir() and not (root / f.parent.name / "cell.json").is_file():
                 shutil.copy(f, CONF / f.parent.name / name)
-    for f in CONF.glob("*/cell.json"):  # the cells recorded here but run elsewhere (the original size seed-0 cell)
+    for f in CONF.glob("*/cell.json"):  # the cells recorded here but not in this root (run elsewhere or earlier)
         if f.parent.name not in curves and f.parent.name.count("_") == 1:
-            curves[f.parent.name] = {str(s["step"]): s["probe"] for s in json.loads(f.read_text())["stage1_saves"]}
+            record = json.loads(f.read_text())
+            curves[f.parent.name] = {str(s["step"]): s["probe"] for s in record["stage1_saves"]}
+            if record.get("refined_saves"):
+                curves[f"{f.parent.name} refined"] = {str(s["step"]): s["probe"] for s in record["refined_saves"]}
     if curves:
         plot_probes(curves, CONF / "probes.png")
 
