@@ -490,8 +490,9 @@ def confounders_md() -> str | None:
     variants = {f.name: cell_results(f) for f in sorted(CONF.glob("*_s[0-9]_*")) if f.is_dir()}
     if variants:
         parts.append("Stage 2 of a cell run another way: the same control, other fine-tunes, reported apart and not "
-                     "pooled (the seed column carries the variant's name). `_init66`, `_init55`: from a later save (`python "
-                     "bench/bench_confounders.py --root ROOT --cells CELL --init-probe 0.66` (or 0.55) on a root whose "
+                     "pooled (the seed column carries the variant's name). `_init66`, `_init55`: from a later save "
+                     "(`python bench/bench_confounders.py --root ROOT --cells CELL --init-probe 0.66` (or 0.55) on a "
+                     "root whose "
                      "CELL/stage1 is the cell's own, collected by `python bench/reach_report.py "
                      "--collect-confounders ROOT --variant NAME`); `_init9`, `_init21`: the first runs of those "
                      "cells, from the unrefined save nearest the level (9.0% and 21.0%), before the protocol "
