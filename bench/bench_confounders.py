@@ -185,23 +185,25 @@ class Cell:
             k += 1
         return segs
 
-    def stage1_saves(self) -> list[dict]:
-        """Every stage-1 save in training order: global step, probe, path (continuations counted on)."""
-        out, offset = [], 0
-        for seg in self.segments():
-            found = probes(seg)
-            out += [{"step": offset + s, "segment": seg.name, "path": str(seg / "saves" / str(s)), "probe": p}
-                    for s, p in sorted(found.items())]
-            offset += max(found, default=0)
-        return out
-
-    def refined_saves(self) -> list[dict]:
-        """The saves of stage 1's refinements, in global steps (the folder names the segment it resumed)."""
+    def segment_offsets(self) -> dict[str, int]:
+        """Each stage-1 segment's first global step: a continuation counts on from its predecessor's last save."""
         offsets, offset = {}, 0
         for seg in self.segments():
             offsets[seg.name] = offset
             offset += max(probes(seg), default=0)
+        return offsets
+
+    def stage1_saves(self) -> list[dict]:
+        """Every stage-1 save in training order: global step, probe, path (continuations counted on)."""
         out = []
+        for seg, offset in zip(self.segments(), self.segment_offsets().values()):
+            out += [{"step": offset + s, "segment": seg.name, "path": str(seg / "saves" / str(s)), "probe": p}
+                    for s, p in sorted(probes(seg).items())]
+        return out
+
+    def refined_saves(self) -> list[dict]:
+        """The saves of stage 1's refinements, in global steps (the folder names the segment it resumed)."""
+        offsets, out = self.segment_offsets(), []
         for run in sorted(self.dir.glob("refine_*")):
             seg = run.name.removeprefix("refine_").rsplit("_", 1)[0]
             out += [{"step": offsets.get(seg, 0) + s, "segment": run.name, "path": str(run / "saves" / str(s)),

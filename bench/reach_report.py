@@ -399,22 +399,19 @@ def why_rows(cells: dict[str, tuple[dict, dict]]) -> list[dict]:
             if not (none and opg and fail.get("first")):
                 continue
             first, gamma = fail["first"], f"{res['gamma']:g}"
-            failures = none["episodes"] - none["successes"]
-            on = first["on_target"]
+            failures, n = none["episodes"] - none["successes"], none["episodes"]
+            # the points OPG could win if every failing episode ended where its chunks do; "net": over every
+            # episode, what guidance moves off the target in the succeeding ones counts against it, as it does in
+            # the measured gain
+            shift = {(g, req): group_shift(diag[arm], g, gamma, req) / n
+                     for g in ("fail", "succeed") for req in ("first", "all")}
             out.append({"cell": key, "arm": arm, "none": none["success"], "failures": failures,
-                        "overridden": none["ended_on_dominant"] * none["episodes"] / max(failures, 1),
+                        "overridden": none["ended_on_dominant"] * n / max(failures, 1),
                         "opg": opg["vs_none"], "perp": first["perp_ratio_mean"], "angle": first["angle_deg_mean"],
-                        "word": first["swap_changes_pick"], "on_target": on, "gamma": gamma,
-                        # the points OPG could win if every failing episode ended where its first chunk does
-                        "recoverable": failures / none["episodes"] * (on[gamma] - on["0"]),
-                        "recoverable_all": failures / none["episodes"]
-                        * (fail["all"]["on_target"][gamma] - fail["all"]["on_target"]["0"]),
-                        # the same over every episode: what guidance moves off the target in the succeeding ones
-                        # counts against it, as it does in the measured gain
-                        "net": sum(group_shift(diag[arm], g, gamma, "first") for g in ("fail", "succeed"))
-                        / none["episodes"],
-                        "net_all": sum(group_shift(diag[arm], g, gamma, "all") for g in ("fail", "succeed"))
-                        / none["episodes"]})
+                        "word": first["swap_changes_pick"], "on_target": first["on_target"], "gamma": gamma,
+                        "recoverable": shift["fail", "first"], "recoverable_all": shift["fail", "all"],
+                        "net": shift["fail", "first"] + shift["succeed", "first"],
+                        "net_all": shift["fail", "all"] + shift["succeed", "all"]})
     return out
 
 
@@ -589,6 +586,15 @@ def _portable(value, root: Path):
     return value
 
 
+def probe_curves(name: str, record: dict) -> dict[str, dict]:
+    """A cell's stage-1 probe curve (step -> probe) from its record, and its refinement's, where stage 1 was resumed
+    between two saves with finer ones."""
+    curves = {name: {str(s["step"]): s["probe"] for s in record.get("stage1_saves", [])}}
+    if record.get("refined_saves"):
+        curves[f"{name} refined"] = {str(s["step"]): s["probe"] for s in record["refined_saves"]}
+    return curves
+
+
 def collect_confounders(root: Path, variant: str | None = None) -> None:
     """Copy each cell's record, results and diagnosis from a bench_confounders.py root into docs/reach/confounders,
     and plot every cell's stage-1 probe curve (probes.png). `variant`: the root reruns stage 2 of existing cells
@@ -606,9 +612,7 @@ def collect_confounders(root: Path, variant: str | None = None) -> None:
         record = _portable(json.loads((cell / "cell.json").read_text()), root)
         (dest / "cell.json").write_text(json.dumps(record, indent=1) + "\n")
         if not variant:  # a variant shares its cell's stage 1
-            curves[cell.name] = {str(s["step"]): s["probe"] for s in record.get("stage1_saves", [])}
-            if record.get("refined_saves"):  # stage 1 resumed between two saves with finer ones
-                curves[f"{cell.name} refined"] = {str(s["step"]): s["probe"] for s in record["refined_saves"]}
+            curves.update(probe_curves(cell.name, record))
         for arm in ARM_LABELS:
             f = cell / "eval" / arm / "results.json"
             if f.is_file():
@@ -624,10 +628,7 @@ def collect_confounders(root: Path, variant: str | None = None) -> None:
                 shutil.copy(f, CONF / f.parent.name / name)
     for f in CONF.glob("*/cell.json"):  # the cells recorded here but not in this root (run elsewhere or earlier)
         if f.parent.name not in curves and f.parent.name.count("_") == 1:
-            record = json.loads(f.read_text())
-            curves[f.parent.name] = {str(s["step"]): s["probe"] for s in record["stage1_saves"]}
-            if record.get("refined_saves"):
-                curves[f"{f.parent.name} refined"] = {str(s["step"]): s["probe"] for s in record["refined_saves"]}
+            curves.update(probe_curves(f.parent.name, json.loads(f.read_text())))
     if curves:
         plot_probes(curves, CONF / "probes.png")
 
