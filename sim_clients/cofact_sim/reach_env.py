@@ -79,6 +79,7 @@ class ReachEnvironment(SimulatorEnvironment):
         self.reset()
 
     def reset(self) -> None:
+        self.executed: list[list[float]] = []  # the 2-D actions applied, for the out-of-distribution figures
         rng = np.random.default_rng([self.seed, rw.EVAL_SPLITS.index(self.spec.condition),
                                      self.spec.episode])
         self.scene = rw.sample_scene(self.world, self.spec.condition, rng)
@@ -105,6 +106,8 @@ class ReachEnvironment(SimulatorEnvironment):
                 self.meta.prompt_key: self.scene.instruction}
 
     def apply_action(self, action: np.ndarray | None) -> None:
+        if action is not None:
+            self.executed.append([round(float(a), 4) for a in np.asarray(action, dtype=np.float64)[:2]])
         rw.step(self.scene, action, self.world)
 
     def done(self) -> bool:
@@ -118,7 +121,11 @@ class ReachEnvironment(SimulatorEnvironment):
         return {"target_is_dominant": scene.target == scene.dominant,
                 "final_distance": float(np.linalg.norm(scene.gripper - scene.target_object.position)),
                 "ended_on_dominant": bool(np.linalg.norm(scene.gripper - scene.objects[scene.dominant].position)
-                                          <= world.success_radius)}
+                                          <= world.success_radius),
+                # ending farther than the success radius from every object: on neither the named one nor another
+                "nearest_object_distance": float(min(np.linalg.norm(scene.gripper - o.position)
+                                                     for o in scene.objects)),
+                "executed_actions": self.executed}
 
 
 def add_subcommand(subparsers) -> argparse.ArgumentParser:

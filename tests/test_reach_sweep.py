@@ -1,0 +1,90 @@
+"""The guidance sweep's pieces: what a reach episode records for the out-of-distribution figures, the sweep's plan,
+a cell's summary, and the report's figures across gamma."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cofact_sim import reach_world as rw
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+
+def reach_env(episode=3):
+    from cofact_client.metadata import AppliedDefaults, ServerMetadata
+    from cofact_sim.reach_env import ReachEnvironment
+    from cofact_sim.simulator import EpisodeSpec
+
+    meta = ServerMetadata(policy_type="pi05", checkpoint="x", image_keys=("top",), state_key="state",
+                          prompt_key="prompt", cofact_key="cofact", action_dim=2, chunk_size=10, state_dim=4,
+                          image_resolution=(64, 64), defaults=AppliedDefaults("none", 0.0, 0.0), modes=("none",))
+    return ReachEnvironment(rw.WorldConfig(n_objects=2, n_colours=2, layout="slots"),
+                            EpisodeSpec("conflict", 0, episode), meta, seed=7)
+
+
+def test_a_reach_record_carries_the_executed_actions_and_how_far_the_gripper_ended_from_every_object():
+    env = reach_env()
+    target = env.scene.target_object.position
+    far = np.array([2.0, -1.0, 9.0])  # outside the table: the world clips the move, the record keeps the command
+    for _ in range(3):
+        env.apply_action(far)
+    while not env.done():
+        env.apply_action(np.array([*target, 0.0]))
+    rec = env.record()
+    assert len(rec["executed_actions"]) == env.world.max_steps
+    assert rec["executed_actions"][0] == [2.0, -1.0]
+    assert rec["executed_actions"][-1] == [round(float(target[0]), 4), round(float(target[1]), 4)]
+    nearest = min(np.linalg.norm(env.scene.gripper - o.position) for o in env.scene.objects)
+    assert rec["nearest_object_distance"] == pytest.approx(nearest) and nearest <= env.world.success_radius
+    env.reset()  # a new episode starts with no executed actions
+    assert env.record()["executed_actions"] == []
+
+
+def test_the_plan_runs_none_first_then_matched_opg_and_cfg_pairs_and_always_names_gamma_and_beta():
+    from reach_sweep import GAMMAS, plan
+
+    cells = plan(["reach-plain", "reach"], [7, 8], ["conflict", "aligned"], ["core", "ccr"])
+    first = [c for c in cells if c.seed == 7 and c.split == "conflict" and c.model == "reach-plain"]
+    assert first[0].arm.name == "none_g0_b0" and first[0].arm.mode == "none"
+    core = [c.arm for c in first[1:1 + 2 * len(GAMMAS)]]
+    assert [(a.label, a.gamma) for a in core[:4]] == [("opg", 0.0), ("cfg", 0.0), ("opg", 0.5), ("cfg", 0.5)]
+    assert all(a.beta == 0.0 for a in core)
+    # every seed's whole plan before the next seed's; no cell twice (none is shared by both tiers)
+    assert max(i for i, c in enumerate(cells) if c.seed == 7) < min(i for i, c in enumerate(cells) if c.seed == 8)
+    assert len(cells) == len(set(cells))
+    ccr = {(c.arm.label, c.arm.gamma, c.arm.beta) for c in cells if c.arm.label in ("ccr", "opg+ccr")}
+    assert ccr == {("ccr", 0.0, 0.15), ("ccr", 0.0, 0.5), ("ccr", 0.0, 1.0),
+                   ("opg+ccr", 2.0, 0.15), ("opg+ccr", 2.0, 0.5), ("opg+ccr", 2.0, 1.0)}
+    with pytest.raises(ValueError, match="unknown tier 'bogus'"):
+        plan(["reach"], [7], ["conflict"], ["bogus"])
+
+
+def test_a_cell_summary_counts_actions_outside_the_training_range_and_episodes_ending_on_no_object():
+    from reach_sweep import cell_summary
+
+    inside = [[0.5, 0.5]] * 4
+    records = [
+        {"episode": 1, "success": True, "executed_actions": inside, "nearest_object_distance": 0.02,
+         "ended_on_dominant": False, "seam_mean": 0.1, "seam_max": 0.2, "jerk_mean": 0.0},
+        {"episode": 0, "success": False, "executed_actions": [[0.5, 0.5], [0.9, 0.5], [0.5, 0.1], [0.5, 0.5]],
+         "nearest_object_distance": 0.3, "ended_on_dominant": False, "seam_mean": 0.3, "seam_max": 0.4,
+         "jerk_mean": None},
+    ]
+    s = cell_summary(records, ([0.2, 0.2], [0.8, 0.8]), radius=0.1)
+    assert s["outcomes"] == "01" and s["successes"] == 1 and s["success"] == 0.5
+    assert s["actions"] == 8 and s["actions_outside_training_range"] == pytest.approx(2 / 8)
+    assert s["mean_distance_outside"] == pytest.approx((0.1 + 0.1) / 8)
+    assert s["ended_on_no_object"] == 0.5 and s["ended_on_dominant"] == 0.0
+    assert s["seam_mean"] == pytest.approx(0.2) and s["jerk2_mean"] == 0.0
+    assert s["jerk3_mean"] == pytest.approx(np.mean([0.0, np.linalg.norm(np.diff(
+        np.array(records[1]["executed_actions"]), n=3, axis=0))]))
+
+
+def test_the_bundled_models_training_action_range_is_read_from_their_statistics():
+    from reach_sweep import training_action_range
+
+    lo, hi = training_action_range("reach-plain")
+    # the expert's targets are object positions on the four slots (centres 0.25 / 0.75, jitter 0.03, noise 0.005)
+    assert all(0.19 < v < 0.22 for v in lo) and all(0.78 < v < 0.81 for v in hi)
