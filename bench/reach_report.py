@@ -268,30 +268,19 @@ def pooled(cells: dict[str, tuple[dict, dict]], arm: str, name: str, split: str,
     episode-weighted mean difference, a 95% interval from a bootstrap over cells and then episodes within them, and
     the exact stratified McNemar test (under no effect every discordant episode, in whichever cell, favours either
     arm with p = 1/2)."""
-    import numpy as np
+    from cofact_client.paired_stats import stratified_difference
 
-    from cofact_client.paired_stats import mcnemar_exact
-
-    diffs = []
+    pairs = []
     for _, results in cells.values():
         res = results.get(arm)
         if not res or any(split not in res["table"].get(n, {}) for n in (name, against)):
             continue
-        base, other = res["table"][against][split]["outcomes"], res["table"][name][split]["outcomes"]
-        shared = sorted(set(base) & set(other))
-        diffs.append(np.array([int(other[e]) - int(base[e]) for e in shared]))
-    if not diffs:
+        pairs.append((res["table"][against][split]["outcomes"], res["table"][name][split]["outcomes"]))
+    if not pairs:
         return None
-    rng = np.random.default_rng(0)
-    boot = []
-    for _ in range(resamples):
-        picked = [diffs[i] for i in rng.integers(0, len(diffs), len(diffs))]
-        boot.append(np.concatenate([d[rng.integers(0, len(d), len(d))] for d in picked]).mean())
-    allx = np.concatenate(diffs)
-    only_none, only_this = int((allx < 0).sum()), int((allx > 0).sum())
-    return {"cells": len(diffs), "episodes": len(allx), "difference": float(allx.mean()),
-            "ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
-            "p_value": mcnemar_exact(only_none, only_this), "only_none": only_none, "only_this": only_this}
+    d = stratified_difference(pairs, resamples)
+    return {"cells": d.strata, "episodes": d.episodes, "difference": d.difference, "ci95": list(d.ci95),
+            "p_value": d.p_value, "only_none": d.only_a, "only_this": d.only_b}
 
 
 # the pooled table's rows: each intervention against none, then the paper's own claim, OPG against CFG
@@ -539,6 +528,11 @@ def report() -> str:
     conf = confounders_md()
     if conf:
         parts.append(conf)
+    from reach_sweep_report import sweep_md  # bench/reach_sweep.py's records (docs/reach/sweep/)
+
+    sweep = sweep_md()
+    if sweep:
+        parts.append(sweep)
     return "\n\n".join(parts) + "\n"
 
 

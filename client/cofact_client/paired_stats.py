@@ -55,3 +55,36 @@ def paired_difference(a: dict[int, bool], b: dict[int, bool], resamples: int = 2
     only_a, only_b = int((x < 0).sum()), int((x > 0).sum())
     return PairedDifference(len(x), float(x.mean()), (float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))),
                             only_a, only_b, mcnemar_exact(only_a, only_b))
+
+
+@dataclass
+class StratifiedDifference:
+    strata: int
+    episodes: int
+    difference: float  # episode-weighted mean of success(b) - success(a) over every stratum's shared episodes
+    ci95: tuple[float, float]  # bootstrap over strata, then over episodes within each
+    only_a: int
+    only_b: int
+    p_value: float  # exact McNemar over every stratum's discordant episodes
+
+
+def stratified_difference(pairs: list[tuple[dict, dict]], resamples: int = 4000, seed: int = 0) -> StratifiedDifference:
+    """b against a pooled over strata (cells, evaluation seeds), each an (a, b) pair of episode id -> success: under no
+    effect every discordant episode, in whichever stratum, favours either arm with p = 1/2."""
+    diffs = []
+    for a, b in pairs:
+        shared = sorted(set(a) & set(b))
+        if shared:
+            diffs.append(np.array([int(b[e]) - int(a[e]) for e in shared], dtype=np.float64))
+    if not diffs:
+        raise ValueError("no episodes in common")
+    rng = np.random.default_rng(seed)
+    boot = []
+    for _ in range(resamples):
+        picked = [diffs[i] for i in rng.integers(0, len(diffs), len(diffs))]
+        boot.append(np.concatenate([d[rng.integers(0, len(d), len(d))] for d in picked]).mean())
+    x = np.concatenate(diffs)
+    only_a, only_b = int((x < 0).sum()), int((x > 0).sum())
+    return StratifiedDifference(len(diffs), len(x), float(x.mean()),
+                                (float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))), only_a, only_b,
+                                mcnemar_exact(only_a, only_b))
