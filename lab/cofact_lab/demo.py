@@ -24,6 +24,11 @@ REACH_ROWS = (("reach-control", "control (plain loss, no confounder)", ("none",)
               ("reach-plain", "pi0.5 fine-tune (plain loss, confounded)", ("none", "opg")),
               ("reach", "CofactVLA fine-tune (CCR + language dropout)", ("none", "opg+ccr")))
 BENCHMARK_SEED = 7  # the benchmark's evaluation seed: the demo's episodes are the benchmark's first ones
+# where OPG and CFG part (docs/benchmark.md, "Guidance at every scale"): reach-plain at gamma 5, gamma and beta explicit
+SCALE_CKPT, SCALE_GAMMA = "reach-plain", 5.0
+SCALE_ARMS = {f"{m}@{SCALE_GAMMA:g}": ["--mode", m, "--gamma", f"{SCALE_GAMMA:g}", "--beta", "0"]
+              for m in ("opg", "cfg")}
+INTERVENTIONS.update(SCALE_ARMS)
 
 
 def libero_episode(args) -> int:
@@ -60,6 +65,27 @@ def rate(outcomes: dict[int, bool]) -> str:
     return f"{100 * k / n:5.1f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def scale_line(args) -> str | None:
+    """The plain fine-tune at gamma 5: OPG against CFG on the same conflict episodes (None: a cell failed)."""
+    from cofact_client.paired_stats import paired_difference
+
+    server = start_server("--ckpt", SCALE_CKPT, "--threads", "2", "--device", "cpu", "--max-batch", "32", grpc=False,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        server.wait_ready(300)
+        cells = {name: reach_cell(server.port, Path(args.out) / "reach" / SCALE_CKPT / name.replace("@", "_g"), name,
+                                  args.reach_episodes) for name in SCALE_ARMS}
+    finally:
+        server.stop()
+    if any(c is None for c in cells.values()):
+        return None
+    opg, cfg = (cells[f"{m}@{SCALE_GAMMA:g}"] for m in ("opg", "cfg"))
+    d = paired_difference(cfg, opg)
+    what = f"pi0.5 fine-tune at gamma {SCALE_GAMMA:g}, opg against cfg"
+    return (f"  {what:<46} ({SCALE_CKPT:<13}) cfg {rate(cfg)}   opg {rate(opg)}: {100 * d.difference:+.1f} points "
+            f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
+
+
 def reach_comparison(args) -> int:
     from cofact_client.paired_stats import paired_difference
 
@@ -85,6 +111,12 @@ def reach_comparison(args) -> int:
             d = paired_difference(cells["none"], cells[name])
             line += (f"   {name} {rate(cells[name])}: {100 * d.difference:+.1f} points "
                      f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
+        lines.append(line)
+        print(line, flush=True)
+    if SCALE_CKPT in [r[0] for r in rows]:
+        line = scale_line(args)
+        if line is None:
+            return 1
         lines.append(line)
         print(line, flush=True)
     missing = [ckpt for ckpt, _, _ in REACH_ROWS if ckpt not in [r[0] for r in rows]]
