@@ -88,3 +88,69 @@ def test_the_bundled_models_training_action_range_is_read_from_their_statistics(
     lo, hi = training_action_range("reach-plain")
     # the expert's targets are object positions on the four slots (centres 0.25 / 0.75, jitter 0.03, noise 0.005)
     assert all(0.19 < v < 0.22 for v in lo) and all(0.78 < v < 0.81 for v in hi)
+
+
+def test_the_stratified_difference_pools_every_strata_discordant_episodes():
+    from cofact_client.paired_stats import mcnemar_exact, paired_difference, stratified_difference
+
+    a1, b1 = {0: True, 1: False, 2: False, 3: True}, {0: True, 1: True, 2: True, 3: False}
+    a2, b2 = {0: False, 1: False}, {0: True, 1: False}
+    one = stratified_difference([(a1, b1)])
+    assert one.difference == paired_difference(a1, b1).difference and one.p_value == paired_difference(a1, b1).p_value
+    both = stratified_difference([(a1, b1), (a2, b2)])
+    assert (both.strata, both.episodes, both.only_a, both.only_b) == (2, 6, 1, 3)
+    assert both.difference == pytest.approx(2 / 6) and both.p_value == mcnemar_exact(1, 3)
+    assert both.ci95[0] <= both.difference <= both.ci95[1]
+    with pytest.raises(ValueError, match="no episodes in common"):
+        stratified_difference([({0: True}, {1: True})])
+
+
+def sweep_cell(label, gamma, successes, seed=7, split="conflict", beta=0.0, n=20):
+    return {"model": "reach-plain", "seed": seed, "split": split, "label": label, "gamma": gamma, "beta": beta,
+            "episodes": n, "successes": successes, "outcomes": "1" * successes + "0" * (n - successes)}
+
+
+def test_a_modes_best_gamma_and_the_range_above_none_leave_out_what_is_not_guidance():
+    from reach_sweep_report import Sweep, best_and_range
+
+    cells = [sweep_cell("none", 0.0, 10)]
+    cells += [sweep_cell("opg", g, k) for g, k in ((0.0, 10), (1.0, 12), (2.0, 15), (5.0, 15), (10.0, 8))]
+    # cfg's gamma 0 (the instruction removed) and 1 (none itself) are no guidance, whatever they score
+    cells += [sweep_cell("cfg", g, k) for g, k in ((0.0, 19), (1.0, 10), (2.0, 11), (5.0, 9), (10.0, 12))]
+    sw = Sweep(cells)
+    opg = best_and_range(sw, "reach-plain", "conflict", "opg", 7)
+    assert opg["gamma"] == 2.0 and opg["success"] == (15, 20) and opg["range"] == (1.0, 5.0)
+    assert opg["vs_none"][0] == pytest.approx(0.25)
+    cfg = best_and_range(sw, "reach-plain", "conflict", "cfg", 7)
+    assert cfg["gamma"] == 10.0 and cfg["range"] == (10.0, 10.0)
+    worse = Sweep([sweep_cell("none", 0.0, 10), sweep_cell("sub", 1.0, 2)])
+    assert best_and_range(worse, "reach-plain", "conflict", "sub", 7)["range"] is None
+
+
+def test_pooled_over_seeds_is_stratified_and_needs_every_seed():
+    from reach_sweep_report import POOLED, Sweep
+
+    cells = [sweep_cell("none", 0.0, 10, seed=s) for s in (7, 8)] + [sweep_cell("opg", 5.0, 14, seed=7)]
+    sw = Sweep(cells)
+    assert sw.success("reach-plain", "conflict", "opg", 5.0, 0.0, POOLED) is None  # seed 8's cell did not run
+    sw = Sweep(cells + [sweep_cell("opg", 5.0, 12, seed=8)])
+    assert sw.success("reach-plain", "conflict", "opg", 5.0, 0.0, POOLED) == (26, 40)
+    diff, ci, p, episodes = sw.against("reach-plain", "conflict", "opg", 5.0, 0.0, POOLED)
+    assert episodes == 40 and diff == pytest.approx(6 / 40) and ci[0] <= diff <= ci[1]
+
+
+def test_the_premise_probe_finds_a_planted_direction_and_measures_its_share_in_a_basis():
+    from reach_ccr_premise import probe_accuracy, probe_direction, share_in_basis
+
+    rng = np.random.default_rng(0)
+    y = rng.random(400) < 0.5
+    planted = np.array([0.0, 0.6, 0.8, 0.0])
+    x = rng.normal(0, 1, (400, 4)) + 3 * np.outer(y, planted)
+    w = probe_direction(x, y)
+    assert abs(w @ planted) > 0.95 and probe_accuracy(x, y) > 0.9
+    assert probe_accuracy(rng.normal(0, 1, (400, 4)), y) < 0.65  # nothing to find: chance
+    # a basis holding e1 and e2 (one sample) and only e3 (another, its unused column zero)
+    basis = np.zeros((2, 4, 2))
+    basis[0, 1, 0] = basis[0, 2, 1] = 1.0
+    basis[1, 3, 0] = 1.0
+    np.testing.assert_allclose(share_in_basis(planted, basis), [1.0, 0.0])
