@@ -131,8 +131,8 @@ def gamma_table(sw: Sweep, model: str, split: str, seed) -> str:
 
 
 def best_and_range(sw: Sweep, model: str, split: str, mode: str, seed, beta: float = 0.0) -> dict | None:
-    """The mode's best gamma (highest success; the smallest such gamma on ties) and the contiguous run of tested
-    gammas around it over which its success stays above none's."""
+    """The mode's best gamma (highest success; the smallest such gamma on ties), the runs of consecutive tested
+    gammas over which its success stays above none's, and the widest of them (on ties the one holding the best)."""
     none = sw.success(model, split, "none", 0, 0, seed)
     # gamma 0 of cfg is the instruction removed and gamma 1 is none: neither is guidance
     tested = [g for g in sw.gammas(model, split, mode, beta) if g > (1.0 if mode == "cfg" else 0.0)]
@@ -142,22 +142,24 @@ def best_and_range(sw: Sweep, model: str, split: str, mode: str, seed, beta: flo
     base = none[0] / none[1]
     rates = [sk[0] / sk[1] for _, sk in points]
     best = max(range(len(points)), key=lambda i: (rates[i], -points[i][0]))
-    lo = hi = best
-    if rates[best] > base:
-        while lo > 0 and rates[lo - 1] > base:
-            lo -= 1
-        while hi < len(points) - 1 and rates[hi + 1] > base:
-            hi += 1
-    above = rates[best] > base
+    runs, start = [], None
+    for i, r in enumerate(rates + [base]):  # the sentinel closes the last run
+        if r > base and i < len(rates) and start is None:
+            start = i
+        elif (r <= base or i == len(rates)) and start is not None:
+            runs.append((start, i - 1))
+            start = None
+    widest = max(runs, key=lambda r: (points[r[1]][0] - points[r[0]][0], r[0] <= best <= r[1]), default=None)
     return {"gamma": points[best][0], "success": points[best][1], "vs_none": sw.against(model, split, mode,
                                                                                         points[best][0], beta, seed),
-            "range": (points[lo][0], points[hi][0]) if above else None,
+            "runs": [(points[a][0], points[b][0]) for a, b in runs],
+            "range": (points[widest[0]][0], points[widest[1]][0]) if widest else None,
             "significant": [g for g, _ in points if (d := sw.against(model, split, mode, g, beta, seed))
                             and d[0] > 0 and d[2] < 0.05]}
 
 
 def best_md(sw: Sweep, seed) -> str:
-    rows = ["| model | split | mode | best γ | success there | against none | γ range above none (width) | "
+    rows = ["| model | split | mode | best γ | success there | against none | tested γ above none (widest run) | "
             "γ with p < 0.05 above none |", "|---|---|---|---|---|---|---|---|"]
     for model in sw.models:
         for split in SPLITS:
@@ -166,8 +168,8 @@ def best_md(sw: Sweep, seed) -> str:
                 b = best_and_range(sw, model, split, mode, seed, beta)
                 if b is None:
                     continue
-                rng = (f"{b['range'][0]:g} to {b['range'][1]:g} ({b['range'][1] - b['range'][0]:g})" if b["range"]
-                       else "none above")
+                runs = ", ".join(f"{lo:g}" if lo == hi else f"{lo:g}-{hi:g}" for lo, hi in b["runs"])
+                rng = (f"{runs} (widest {b['range'][1] - b['range'][0]:g})" if b["range"] else "none above")
                 sig = ", ".join(f"{g:g}" for g in b["significant"]) or "none"
                 rows.append(f"| {MODEL_LABELS.get(model, model)} | {split} | {mode} | {b['gamma']:g} | "
                             f"{rate(b['success'])} | {diff_md(b['vs_none'])} | {rng} | {sig} |")

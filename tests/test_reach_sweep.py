@@ -114,15 +114,16 @@ def test_a_modes_best_gamma_and_the_range_above_none_leave_out_what_is_not_guida
     from reach_sweep_report import Sweep, best_and_range
 
     cells = [sweep_cell("none", 0.0, 10)]
-    cells += [sweep_cell("opg", g, k) for g, k in ((0.0, 10), (1.0, 12), (2.0, 15), (5.0, 15), (10.0, 8))]
+    cells += [sweep_cell("opg", g, k) for g, k in ((0.0, 10), (1.0, 12), (2.0, 15), (5.0, 15), (7.0, 9), (10.0, 16))]
     # cfg's gamma 0 (the instruction removed) and 1 (none itself) are no guidance, whatever they score
     cells += [sweep_cell("cfg", g, k) for g, k in ((0.0, 19), (1.0, 10), (2.0, 11), (5.0, 9), (10.0, 12))]
     sw = Sweep(cells)
     opg = best_and_range(sw, "reach-plain", "conflict", "opg", 7)
-    assert opg["gamma"] == 2.0 and opg["success"] == (15, 20) and opg["range"] == (1.0, 5.0)
-    assert opg["vs_none"][0] == pytest.approx(0.25)
+    # the best gamma stands alone; the widest run above none is another
+    assert opg["gamma"] == 10.0 and opg["success"] == (16, 20) and opg["vs_none"][0] == pytest.approx(0.3)
+    assert opg["runs"] == [(1.0, 5.0), (10.0, 10.0)] and opg["range"] == (1.0, 5.0)
     cfg = best_and_range(sw, "reach-plain", "conflict", "cfg", 7)
-    assert cfg["gamma"] == 10.0 and cfg["range"] == (10.0, 10.0)
+    assert cfg["gamma"] == 10.0 and cfg["runs"] == [(2.0, 2.0), (10.0, 10.0)] and cfg["range"] == (10.0, 10.0)
     worse = Sweep([sweep_cell("none", 0.0, 10), sweep_cell("sub", 1.0, 2)])
     assert best_and_range(worse, "reach-plain", "conflict", "sub", 7)["range"] is None
 
