@@ -82,6 +82,7 @@ def measure(ckpt: str, per_split: int, seed: int, threads: int = 1) -> dict:
     from cofact_server.model.checkpoints.loading import load_policy, resolve_checkpoint, training_record
     from cofact_server.model.engine.cofact_pi05 import CofactPI05
     from cofact_server.model.engine.counterfactual import CCRSettings, prefix_with_counterfactual
+    from cofact_server.model.engine.options import EngineOptions
     from cofact_server.model.method import ccr
     from cofact_server.model.params import CofactParams
     from cofact_sim import reach_world as rw
@@ -93,11 +94,12 @@ def measure(ckpt: str, per_split: int, seed: int, threads: int = 1) -> dict:
     sc = scenes(world, seed, per_split)
     confounder = np.array([s.objects[s.dominant].colour == palette[0] for _, _, s in sc])
     target = np.array([s.target_object.colour == palette[0] for _, _, s in sc])
-    engine = CofactPI05(load_policy(ckpt, device="cpu"))
+    b = len(sc)
+    # row buckets that hold the whole batch (each request a factual and a task-masked row)
+    engine = CofactPI05(load_policy(ckpt, device="cpu"), EngineOptions().for_max_batch(2 * b))
     default = engine.ccr
     obs = [observation(s, world, engine, s.instruction) for _, _, s in sc]
     seeds = [request_seed(seed, split, e, 0) for split, e, _ in sc]
-    b = len(sc)
 
     with torch.no_grad():  # the factual and task-masked K/V of every layer, no CCR
         prepared = engine.prepare(obs, [CofactParams(mode="none", gamma=0.0, beta=1.0, seed=s) for s in seeds])

@@ -345,7 +345,8 @@ def sweep_md(folder: Path = SWEEP) -> str | None:
                          + best_md(sw, seed))
             parts.append(f"OPG minus CFG on the same episodes at each γ, {seed_tag(seed)} (β 0; bootstrap 95% "
                          "interval, exact McNemar p" + ("; pooled: stratified by seed" if seed == POOLED else "")
-                         + "):\n\n" + opg_cfg_md(sw, seed))
+                         + "; at γ ≤ 1 CFG interpolates toward the instruction-free velocity, so only γ > 1 compares "
+                         "two extrapolations):\n\n" + opg_cfg_md(sw, seed))
         for model in sw.models:
             for seed in sw.seeds:
                 parts.append(f"**Out of distribution: {MODEL_LABELS.get(model, model)}, seed {seed}.** The training "
