@@ -358,6 +358,8 @@ def sweep_md(folder: Path = SWEEP) -> str | None:
             parts.append("#### CCR over its range (β), alone and under OPG at γ 2\n\n"
                          + "\n\n".join(f"{seed_tag(s)}:\n\n{c}" for s, c in zip(seed_views(sw), ccr)
                                        if c.count("\n") > 1))
+    if sw.cells:
+        parts.append(not_run_md(sw))
     if premise:
         parts.append("#### CCR's premise: what U_bias spans (`python bench/reach_ccr_premise.py --ckpt reach-plain "
                      "--name plain --ckpt reach --name cofact --out docs/reach/sweep`)\n\n" + premise)
@@ -371,3 +373,22 @@ def not_run(sw: Sweep, expected: list) -> list:
         have[k[:3]].add(k[3:])
     return [c for c in expected if (c.model, c.seed, c.split) not in have
             or (c.arm.label, c.arm.gamma, c.arm.beta) not in have[(c.model, c.seed, c.split)]]
+
+
+def not_run_md(sw: Sweep) -> str:
+    """The cells bench/reach_sweep.py plans (every tier, seed 7 and every seed collected) that have no record."""
+    from reach_sweep import MODELS, TIERS, plan
+
+    missing = not_run(sw, plan(list(MODELS), sorted({7, *sw.seeds}), list(SPLITS), list(TIERS)))
+    others = ("The sweep on the other confounder cells (size seed 1, brightness and place x 2 seeds; their models are "
+              "not bundled) was not run.")
+    if not missing:
+        return "Every planned cell of the collected evaluation seeds ran. " + others
+    groups = defaultdict(list)
+    for c in missing:
+        groups[(c.model, c.seed, c.split, c.arm.label)].append(c.arm)
+    lines = [f"- {model}, seed {seed}, {split}: {label} at "
+             + ", ".join(f"γ {a.gamma:g} β {a.beta:g}" for a in arms) for (model, seed, split, label), arms in
+             sorted(groups.items())]
+    return ("Not run this round (planned by `bench/reach_sweep.py`, no record):\n\n" + "\n".join(lines) + "\n\n"
+            + others)

@@ -155,3 +155,13 @@ def test_the_premise_probe_finds_a_planted_direction_and_measures_its_share_in_a
     basis[0, 1, 0] = basis[0, 2, 1] = 1.0
     basis[1, 3, 0] = 1.0
     np.testing.assert_allclose(share_in_basis(planted, basis), [1.0, 0.0])
+
+
+def test_the_report_lists_every_planned_cell_without_a_record_as_not_run():
+    from reach_sweep import plan
+    from reach_sweep_report import Sweep, not_run
+
+    expected = plan(["reach-plain"], [7], ["conflict"], ["addsub"])  # none, then add and sub at 0.5, 1, 2
+    ran = [sweep_cell("none", 0.0, 10), sweep_cell("add", 0.5, 3), sweep_cell("sub", 2.0, 1)]
+    missing = {(c.arm.label, c.arm.gamma) for c in not_run(Sweep(ran), expected)}
+    assert missing == {("sub", 0.5), ("add", 1.0), ("sub", 1.0), ("add", 2.0)}
