@@ -380,10 +380,12 @@ def not_run_md(sw: Sweep) -> str:
     from reach_sweep import MODELS, TIERS, plan
 
     missing = not_run(sw, plan(list(MODELS), sorted({7, *sw.seeds}), list(SPLITS), list(TIERS)))
-    others = ("The sweep on the other confounder cells (size seed 1, brightness and place x 2 seeds; their models are "
-              "not bundled) was not run.")
+    seeds = sorted({7, *sw.seeds})
+    others = (f"Evaluation seeds other than {', '.join(map(str, seeds))} were not run. The sweep on the other "
+              "confounder cells (size seed 1, brightness and place x 2 seeds; their models are not "
+              "bundled) was not run.")
     if not missing:
-        return "Every planned cell of the collected evaluation seeds ran. " + others
+        return f"Every planned cell of evaluation seed(s) {', '.join(map(str, seeds))} ran. " + others
     groups = defaultdict(list)
     for c in missing:
         groups[(c.model, c.seed, c.split, c.arm.label)].append(c.arm)
