@@ -86,6 +86,23 @@ def test_rtc_hands_lerobot_a_prefix_as_wide_as_x_t(tiny_engine, make_libero_obse
     assert shapes and all(x == prefix for x, prefix in shapes), shapes
 
 
+# ------------------------------------------------------------------ rotary frequencies in a bfloat16 model
+def test_a_bfloat16_load_keeps_every_rotary_table_in_float32(bf16_engine):
+    """lerobot's bfloat16 cast casts the rotary inv_freq buffers too (an angle 0.75 rad off at position 544 at
+    head_dim 256); the load recomputes them in float32, equal to the float32 model's."""
+    from cofact_server.model.checkpoints.rotary import rotary_modules
+
+    fp32 = dict(rotary_modules(load_policy(device="cpu", dtype="float32").policy))
+    bf16 = rotary_modules(bf16_engine.policy)
+    backbone = bf16_engine.model.paligemma_with_expert.paligemma.model.language_model.layers[0]
+    assert backbone.self_attn.q_proj.weight.dtype == torch.bfloat16  # the model is bfloat16
+    assert len(bf16) == 2  # the backbone's and the expert's
+    for name, module in bf16:
+        for table in ("inv_freq", "original_inv_freq"):
+            assert getattr(module, table).dtype == torch.float32, (name, table)
+            assert torch.equal(getattr(module, table), getattr(fp32[name], table))
+
+
 # ------------------------------------------------------------------ row buckets and the warm-up
 def test_buckets_come_from_max_batch_and_hold_its_largest_batch():
     from cofact_server.model.engine.options import EngineOptionError, EngineOptions, RowsAboveBuckets

@@ -36,6 +36,7 @@ from cofact_server.model.checkpoints.prompt_tokenizer import (
     resolve_tokenizer,
     tokenizer_step_name,
 )
+from cofact_server.model.checkpoints.rotary import keep_rotary_float32
 from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
 from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
@@ -301,6 +302,7 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     log.info("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
              device)
     load_weights(policy, weights)
+    keep_rotary_float32(policy)  # lerobot's bfloat16 cast also cast the rotary frequency tables
     policy.to(device).eval()
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device},
                                      tokenizer_step_name(path): {"tokenizer": prompt_tokenizer}, **pre_stats}
