@@ -88,3 +88,32 @@ def test_compose_wires_clients_to_the_server():
     assert cmd[cmd.index("--port") + 1] == str(defaults.port)
     assert client["depends_on"]["server"]["condition"] == "service_healthy"
     assert "/readyz" in " ".join(server["healthcheck"]["test"])
+
+
+def test_server_image_can_compile_and_installs_the_torch_its_driver_runs():
+    """Triton builds a C launcher on --compile's first call (a compiler and the Python headers); torch comes from
+    the index cuda_build.py names for the image's CUDA_DRIVER, installed before the project so it is kept."""
+    from cofact_server import cuda_build
+
+    ops = instructions("docker/server.Dockerfile")
+    packages = " ".join(a for op, a in ops if op == "RUN" and "apt-get install" in a).split()
+    assert {"build-essential", "python3.12-dev"} <= set(packages)
+    (arg,) = [a for op, a in ops if op == "ARG" and a.startswith("CUDA_DRIVER=")]
+    runs = [a for op, a in ops if op == "RUN"]
+    torch_step = next(i for i, a in enumerate(runs) if 'cuda_build.py --driver "$CUDA_DRIVER"' in a)
+    project_step = next(i for i, a in enumerate(runs) if a.startswith("pip install \".[server"))
+    assert torch_step < project_step
+    default = cuda_build.build_for_driver(arg.split("=", 1)[1])
+    assert default.index is not None and default.cuda.startswith("12")  # CUDA 12: the drivers labs run
+    assert not any(op == "FROM" and "nvidia/cuda" in a for op, a in ops)  # no CUDA of its own to require a driver
+
+
+def test_docker_readme_documents_the_driver_each_build_needs():
+    from cofact_server import cuda_build
+
+    text = (ROOT / "docker" / "README.md").read_text()
+    for threshold in (cuda_build.DRIVER_FOR_CUDA13[:1], cuda_build.DRIVER_FOR_CU128, cuda_build.DRIVER_FOR_CU126):
+        assert ".".join(map(str, threshold)) in text
+    for index in ("cu126", "cu128"):
+        assert f"https://download.pytorch.org/whl/{index}" in text
+    assert "build-essential" in text and "python3.12-dev" in text

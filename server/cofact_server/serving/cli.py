@@ -8,6 +8,7 @@ import logging
 import os
 import sys
 
+from cofact_server.cuda_build import cuda_unusable_reason
 from cofact_server.model.engine.options import EngineOptionError
 from cofact_server.model.params import InvalidParams
 from cofact_server.serving.config import API_KEY_ENV, CKPT_ENV, ServeConfig, add_flags, from_args
@@ -47,8 +48,8 @@ def _check_combinations(cfg: ServeConfig) -> None:
         import torch
 
         device = torch.device(cfg.device)
-        if device.type == "cuda" and not torch.cuda.is_available():
-            _fail(f"--device {cfg.device}: no CUDA GPU is available here (use --device cpu)")
+        if device.type == "cuda" and (reason := cuda_unusable_reason()):
+            _fail(f"--device {cfg.device}: {reason}")
         engine = cfg.engine.check_device(device)
     except (EngineOptionError, RuntimeError) as exc:
         _fail(f"--device {cfg.device}: {_one_line(exc)}")
