@@ -2,10 +2,12 @@
 256 x 256 float32 (covariance differences of real-looking K/V: a small positive part beside a large negative one).
 
 Prints, per solver and batch size, the median milliseconds of ccr.covariance_bias_basis (the whole solve, copies
-included), per request, and each solver's time over the first one's, measured interleaved in one run. On the CPU
-both solvers run LAPACK on the same matrices ("eigh-cpu" only adds a copy that is a no-op there), so the CPU figures
-say what "eigh-cpu" costs a CUDA server's host, not which solver wins on a GPU: run it with --device cuda there
-(bench/gpu_check.sh does). Writes JSON to --out.
+included), per request, each solver's time over the first one's (measured interleaved in one run), and the largest
+distance (spectral norm) between its kept subspace's projector U U^T and eigh's. Then, on the bundled tiny
+checkpoint, the distance between the opg+ccr actions each solver gives (max |a - a_eigh| / max |a_eigh|). On the CPU
+"eigh" and "eigh-cpu" run the same LAPACK call ("eigh-cpu" only adds a copy that is a no-op there); "eigh-threads"
+splits the batch over the host's cores. On a GPU run it with --device cuda (bench/gpu_check.sh does). Writes JSON to
+--out.
 
     python bench/bench_ccr_solver.py [--device cuda] [--threads 1] [--batches 1,4,8,16]
 """
@@ -22,7 +24,8 @@ from pathlib import Path
 
 import torch
 
-from cofact_server.model.method import ccr
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cofact_server.model.method import ccr  # noqa: E402
 
 HEAD_DIM, MATRICES_PER_REQUEST = 256, 4  # pi0.5: head_dim 256; CCR at 2 layers x (K, V) x 1 kv-head
 
@@ -43,14 +46,37 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def projector_distance(basis: torch.Tensor, reference: torch.Tensor) -> float:
+    """The largest spectral-norm distance between the projectors onto two kept subspaces ([..., d, k] bases with
+    zero columns for directions not kept)."""
+    p, q = (b.double() @ b.double().transpose(-1, -2) for b in (basis, reference))
+    return float(torch.linalg.matrix_norm(p - q, ord=2).max())
+
+
+def action_distances(device: str, batch: int = 8) -> dict[str, float]:
+    """max |a - a_eigh| / max |a_eigh| of the tiny checkpoint's opg+ccr actions, per solver."""
+    from bench_bf16_gap import observations, relative_gap
+    from cofact_server.model.checkpoints.loading import load_policy
+    from cofact_server.model.engine.cofact_pi05 import CofactPI05
+    from cofact_server.model.params import CofactParams
+
+    engine = CofactPI05(load_policy(device=device, dtype="float32"))
+    obs, params = observations(engine, batch), [CofactParams("opg", 2.0, 0.15, seed=i) for i in range(batch)]
+    base, actions = engine.ccr, {}
+    for name in ccr.SOLVERS:
+        engine.ccr = base.overridden(solver=name)
+        actions[name] = engine.predict(obs, params)
+    return {name: relative_gap(a, actions["eigh"]) for name, a in actions.items()}
+
+
 def time_solvers(batches: list[int], device: torch.device, repeats: int, top_k: int = 16) -> list[dict]:
-    """Per batch size, the median seconds of each solver's covariance_bias_basis, interleaved repeat by repeat."""
+    """Per batch size, the median seconds of each solver's covariance_bias_basis, interleaved repeat by repeat, and
+    each solver's projector distance to eigh's."""
     rows = []
     for b in batches:
         delta = kv_like_deltas(b * MATRICES_PER_REQUEST).to(device)
         times: dict[str, list[float]] = {name: [] for name in ccr.SOLVERS}
-        for name in ccr.SOLVERS:  # warm-up: lazy library init
-            ccr.covariance_bias_basis(delta, top_k=top_k, solver=name)
+        bases = {name: ccr.covariance_bias_basis(delta, top_k=top_k, solver=name) for name in ccr.SOLVERS}
         for _ in range(repeats):
             for name in ccr.SOLVERS:
                 _sync(device)
@@ -59,7 +85,8 @@ def time_solvers(batches: list[int], device: torch.device, repeats: int, top_k: 
                 _sync(device)
                 times[name].append(time.perf_counter() - t0)
         rows.append({"batch": b, "matrices": b * MATRICES_PER_REQUEST,
-                     **{name: statistics.median(ts) for name, ts in times.items()}})
+                     **{name: statistics.median(ts) for name, ts in times.items()},
+                     "projector_distance": {name: projector_distance(u, bases["eigh"]) for name, u in bases.items()}})
     return rows
 
 
@@ -70,6 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batches", default="1,4,8,16")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
+    parser.add_argument("--skip-actions", action="store_true", help="no action comparison on the tiny checkpoint")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -77,17 +105,25 @@ def main(argv: list[str] | None = None) -> dict:
     load = os.getloadavg()
     names = list(ccr.SOLVERS)
     print(f"CCR eigen-solve at d = {HEAD_DIM}, {MATRICES_PER_REQUEST} matrices per request: device {device}, "
-          f"torch {torch.__version__}, {torch.get_num_threads()} torch thread(s), {os.cpu_count()} CPUs, "
+          f"torch {torch.__version__}, {torch.get_num_threads()} torch thread(s), {os.cpu_count()} CPUs "
+          f"({ccr.host_workers()} eigh-threads workers), "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, median of {args.repeats}")
-    print(f"{'batch':>5} {'matrices':>8} " + " ".join(f"{n + ' ms':>13} {'per req':>8}" for n in names)
-          + "".join(f" {n + '/' + names[0]:>16}" for n in names[1:]))
+    print(f"{'batch':>5} {'matrices':>8} " + " ".join(f"{n + ' ms':>17} {'per req':>8}" for n in names)
+          + "".join(f" {n + '/' + names[0]:>20}" for n in names[1:])
+          + "".join(f" {'|P-P_eigh| ' + n:>23}" for n in names[1:]))
     rows = time_solvers(batches, device, args.repeats)
     for r in rows:
         print(f"{r['batch']:>5} {r['matrices']:>8} "
-              + " ".join(f"{r[n] * 1e3:13.1f} {r[n] * 1e3 / r['batch']:8.1f}" for n in names)
-              + "".join(f" {r[n] / r[names[0]]:15.2f}x" for n in names[1:]), flush=True)
-    result = {"device": str(device), "threads": torch.get_num_threads(), "load_average": load,
-              "torch": torch.__version__, "rows": rows, "argv": sys.argv[1:] if argv is None else argv}
+              + " ".join(f"{r[n] * 1e3:17.1f} {r[n] * 1e3 / r['batch']:8.1f}" for n in names)
+              + "".join(f" {r[n] / r[names[0]]:19.2f}x" for n in names[1:])
+              + "".join(f" {r['projector_distance'][n]:23.1e}" for n in names[1:]), flush=True)
+    actions = action_distances(args.device) if not args.skip_actions else {}
+    if actions:
+        print("tiny checkpoint, opg+ccr at B = 8, max |a - a_eigh| / max |a_eigh|: "
+              + ", ".join(f"{n} {d:.1e}" for n, d in actions.items()))
+    result = {"device": str(device), "threads": torch.get_num_threads(), "host_workers": ccr.host_workers(),
+              "load_average": load, "torch": torch.__version__, "rows": rows, "action_distance": actions,
+              "argv": sys.argv[1:] if argv is None else argv}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"bench_ccr_solver_{device.type}.json").write_text(json.dumps(result, indent=2))
     return result

@@ -175,3 +175,17 @@ def test_statistics_run_in_float32_for_bfloat16_features():
 def test_unknown_solver_is_rejected():
     with pytest.raises(ValueError, match="unknown CCR solver"):
         ccr.covariance_bias_basis(torch.eye(3), solver="magic")
+
+
+def test_the_threaded_solve_is_eighs_own_result_split_over_threads():
+    """eigh-threads: the same LAPACK call per matrix, the batch split over worker threads (an uneven split here),
+    every leading dimension kept; the server offers it as --ccr-solver."""
+    from cofact_server.serving.cli import parser as serve_parser
+
+    delta = symmetric(spectrum("kv", 7)).reshape(7, 1, D, D)
+    evals, evecs = ccr.eigh_threaded(delta, workers=3)
+    reference = torch.linalg.eigh(delta)
+    assert evals.shape == (7, 1, D) and evecs.shape == (7, 1, D, D)
+    assert torch.equal(evals, reference.eigenvalues) and torch.equal(evecs, reference.eigenvectors)
+    assert torch.equal(ccr.covariance_bias_basis(delta, solver="eigh-threads"), ccr.covariance_bias_basis(delta))
+    assert serve_parser().parse_args(["--ccr-solver", "eigh-threads"]).ccr_solver == "eigh-threads"

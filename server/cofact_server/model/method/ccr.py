@@ -7,7 +7,9 @@ so the whole eigen-solve for a batch is one call. Statistics are computed in flo
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -28,16 +30,64 @@ def eigh_on_cpu(delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return evals.to(delta.device), evecs.to(delta.device)
 
 
+def host_workers() -> int:
+    """The cores this process may run on (its CPU affinity), for the threaded solve."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    if workers not in _pools:
+        _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="ccr-eigh")
+    return _pools[workers]
+
+
+def _pinned_copy(t: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """t on `device`; from or to CUDA through page-locked host memory, non-blocking (the caller syncs)."""
+    if t.device == device:
+        return t
+    if device.type == "cpu":
+        host = torch.empty(t.shape, dtype=t.dtype, pin_memory=True)
+        return host.copy_(t, non_blocking=True)
+    return (t if t.is_pinned() else t.pin_memory()).to(device, non_blocking=True)
+
+
+def eigh_threaded(delta: torch.Tensor, workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """torch.linalg.eigh on the host's cores: the batch split into one slice per worker thread (LAPACK releases the
+    GIL), copied each way through pinned memory when the matrices are on CUDA. Exact: each matrix gets the same
+    LAPACK call as in one serial eigh."""
+    shape, d = delta.shape, delta.shape[-1]
+    flat = delta.reshape(-1, d, d)
+    host = _pinned_copy(flat, torch.device("cpu"))
+    if flat.is_cuda:
+        torch.cuda.current_stream(flat.device).synchronize()  # the copy must land before LAPACK reads it
+    workers = max(1, min(len(host), workers or host_workers()))
+    if workers == 1:
+        evals, evecs = torch.linalg.eigh(host)
+    else:
+        parts = list(_pool(workers).map(torch.linalg.eigh, host.tensor_split(workers)))
+        evals, evecs = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    return (_pinned_copy(evals, delta.device).reshape(shape[:-1]),
+            _pinned_copy(evecs, delta.device).reshape(shape))
+
+
 # The one list of solvers (flags and checks derive from it); both are exact. On CUDA, torch batches eigh only for
 # matrices up to 32 x 32: at d = 256 it solves them one at a time and ends with a host sync, where the CPU's LAPACK
 # takes the ~4 matrices of a request (2 layers x K/V) after a ~1 MB copy each way. Which is faster depends on the
-# GPU and the host (bench/bench_ccr_solver.py, bench/gpu_check.sh). A block-power "subspace" solver was removed: at
-# d = 256 it kept too few directions, some with negative Rayleigh quotients, whenever the positive part of the
-# spectrum is small beside the negative one, as in real K/V deltas.
+# GPU and the host (bench/bench_ccr_solver.py, bench/gpu_check.sh). "eigh-threads" spreads that LAPACK work over the
+# host's cores. A block-power "subspace" solver was removed: at d = 256 it kept too few directions, some with
+# negative Rayleigh quotients, whenever the positive part of the spectrum is small beside the negative one, as in real
+# K/V deltas; a Chebyshev-filtered subspace iteration (degree 8-16, 6-12 rounds, block 32) still left the kept
+# subspace's projector 0.06-0.3 from eigh's on such deltas at 3x eigh's CPU time (the gap between the 16th and 17th
+# eigenvalue is 6e-4 of the spectrum's width), so none is offered.
 SOLVERS: dict[str, Solver] = {
     "eigh": Solver("eigh", "torch.linalg.eigh on the model's device, exact and batched", torch.linalg.eigh),
     "eigh-cpu": Solver("eigh-cpu", "torch.linalg.eigh on the CPU, a copy each way (for CUDA, whose eigh solves "
                        "matrices above 32 x 32 one at a time)", eigh_on_cpu),
+    "eigh-threads": Solver("eigh-threads", "torch.linalg.eigh on the CPU's cores, the batch split over one thread "
+                           "per core, pinned non-blocking copies from and to CUDA", eigh_threaded),
 }
 # Where in the backbone pass CCR acts (counterfactual.py). "forward": each chosen layer's factual K/V are cleaned as
 # that layer computes them, before its attention uses them, so later layers and the cache see the cleaned states
