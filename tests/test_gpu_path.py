@@ -132,6 +132,8 @@ def test_a_batch_above_the_largest_bucket_runs_in_parts_that_fit(tiny_engine, ma
 
 
 def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypatch, caplog):
+    """Every row bucket at every prompt bucket a batch can be cut to (the tiny checkpoint's 48-token budget: 32 and
+    48; 16 is below any prompt with the state written into it), its time in the log."""
     from cofact_server.model.engine.options import EngineOptions
     from cofact_server.serving.schema import InputSpec
     from cofact_server.serving.worker import PolicyWorker
@@ -140,14 +142,92 @@ def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypat
     spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
     padded, run = [], eng.euler.run
     monkeypatch.setattr(eng.euler, "run", lambda cache, pad, noise, plan, rtc=None: (
-        padded.append(plan.padded_rows), run(cache, pad, noise, plan, rtc))[1])
+        padded.append((plan.padded_rows, pad.shape[1])), run(cache, pad, noise, plan, rtc))[1])
     worker = PolicyWorker(eng, spec, CofactParams(), max_batch=2)
     with caplog.at_level("INFO", logger="cofact_server.serving.worker"):
         seconds = worker.warmup(every_bucket=True)
-    assert sorted(padded) == [1, 2, 4] and seconds > 0
+    n_image = padded[0][1] - 32
+    assert sorted(padded) == [(rows, n_image + prompt) for rows in (1, 2, 4) for prompt in (32, 48)]
+    assert seconds > 0 and eng.euler.serving and eng.euler.shapes == sorted(padded)
     assert [r.getMessage().split(":")[0] for r in caplog.records if r.getMessage().startswith("warm-up ")] == [
-        "warm-up 1/3", "warm-up 2/3", "warm-up 3/3"]
-    assert any(r.getMessage().startswith("warmed up in ") for r in caplog.records)
+        f"warm-up {i}/6" for i in range(1, 7)]
+    assert any(r.getMessage().startswith("warmed up in ") and "6 shapes" in r.getMessage() for r in caplog.records)
+
+
+LONG_TASK = " ".join(["pick up the black bowl next to the cookie box and place it on the plate"] * 6)
+
+
+def test_no_shape_is_first_met_after_ready_for_a_mix_of_prompts_and_batch_sizes(tiny_engine, make_observations):
+    """After the full warm-up, batches of 1 and 2 requests, plain and guided, with empty, short and over-budget
+    prompts, meet no shape the warm-up did not: cofact_after_ready_total stays 0 for every kind. The same mix after
+    a one-batch warm-up is counted (the counter sees what a narrower warm-up misses)."""
+    import asyncio
+
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.serving.batcher import DynamicBatcher
+    from cofact_server.serving.metrics import ServerMetrics
+    from cofact_server.serving.schema import InputSpec
+    from cofact_server.serving.worker import PolicyWorker
+
+    obs = make_observations(tiny_engine, 8, seed=12)
+    tasks = ["", "go", "put the red cube on the plate", LONG_TASK]
+    mix = [({**o, "task": tasks[i % 4]}, CofactParams(("none", "opg", "opg")[i % 3], 2.0, 0.15 * (i % 3 == 2),
+                                                      seed=i)) for i, o in enumerate(obs)]
+
+    def served(every_bucket: bool) -> tuple[PolicyWorker, ServerMetrics]:
+        eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
+        spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+        worker, metrics = PolicyWorker(eng, spec, CofactParams(), max_batch=2), ServerMetrics()
+        worker.warmup(every_bucket=every_bucket)
+        worker.count_after_ready(metrics)
+
+        async def serve():
+            batcher = DynamicBatcher(worker, max_batch=2, max_wait_s=0.005, metrics=metrics)
+            batcher.start()
+            try:
+                for size in (1, 2, 2, 1, 2):  # batches of 1 and of 2, one wave at a time
+                    wave, mix[:] = mix[:size], mix[size:] + mix[:size]
+                    await asyncio.gather(*(batcher.submit(o, p) for o, p in wave))
+            finally:
+                await batcher.close()
+
+        asyncio.run(serve())
+        return worker, metrics
+
+    worker, metrics = served(every_bucket=True)
+    text = metrics.render().decode()
+    for kind in ("shape", "compile", "capture"):
+        assert f'cofact_after_ready_total{{kind="{kind}"}} 0.0' in text
+    assert sum(worker.engine.euler.after_ready.values()) == 0
+    narrow, narrow_metrics = served(every_bucket=False)
+    assert narrow.engine.euler.after_ready["shape"] > 0
+    assert f'cofact_after_ready_total{{kind="shape"}} {float(narrow.engine.euler.after_ready["shape"])}' in \
+        narrow_metrics.render().decode()
+
+
+def test_what_a_shape_met_after_ready_makes_is_counted_once(tiny_engine, caplog):
+    """With --compile and --cuda-graphs a new shape while serving is a compile and a capture (an RTC batch runs the
+    eager loop: no capture); each said once, as a warning."""
+    from cofact_server.model.engine.euler_loop import EulerRunner
+    from cofact_server.model.engine.expert_step import ExpertStep
+    from cofact_server.model.engine.options import EngineOptions
+
+    runner = EulerRunner(ExpertStep(tiny_engine.model, "sdpa"), tiny_engine.action_dim,
+                         EngineOptions(compile=True, cuda_graphs=True))
+    runner._first_meeting((2, 100), rtc=False)  # noqa: SLF001  (before ready: the warm-up's own)
+    runner.serving = True
+    seen = []
+    runner.on_after_ready = seen.append
+    with caplog.at_level("WARNING", logger="cofact_server.model.engine.euler_loop"):
+        for key, rtc in [((2, 100), False), ((4, 100), False), ((4, 100), False), ((8, 100), True)]:
+            runner._first_meeting(key, rtc=rtc)  # noqa: SLF001
+    assert seen == ["shape", "compile", "capture", "shape", "compile"]
+    assert dict(runner.after_ready) == {"shape": 2, "compile": 2, "capture": 1}
+    assert [r.getMessage() for r in caplog.records] == [
+        "first batch of 4 rows x 100 prefix tokens after ready: compile and capture while serving (the warm-up did "
+        "not cover this shape)",
+        "first batch of 8 rows x 100 prefix tokens after ready: compile while serving (the warm-up did not cover "
+        "this shape)"]
 
 
 # ------------------------------------------------------------------ the hand-off of a prepared batch
@@ -187,7 +267,7 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
     eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
     attempts = []
 
-    def failing_capture(runner, static, x0, plan):
+    def failing_capture(runner, static, x0, plan, pool=None):
         attempts.append((plan.padded_rows, eng._preparing.locked()))  # noqa: SLF001
         raise RuntimeError("operation not permitted when stream is capturing")
 
@@ -211,7 +291,9 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
         np.testing.assert_allclose(r.actions, tiny_engine.predict([obs[i]], [params[i]])[0], atol=1e-5, rtol=1e-5)
     assert attempts and all(locked for _, locked in attempts)
     assert len({rows for rows, _ in attempts}) == len(attempts)  # one attempt per bucket, then eager
-    assert sum("CUDA graph capture failed" in r.getMessage() for r in caplog.records) == 1
+    failed = [r.getMessage() for r in caplog.records if "CUDA graph capture failed" in r.getMessage()]
+    assert len(failed) == len(attempts)  # each shape said once, and graphs stay off for it
+    assert all("CUDA graphs are off for that shape for the rest of the process" in m for m in failed)
 
 
 # ------------------------------------------------------------------ the benchmarks' GPU parts
@@ -373,3 +455,21 @@ def test_row_buckets_below_max_batch_are_refused_at_the_command_line(capsys):
     err = capsys.readouterr().err.strip()
     assert exited.value.code == 2 and "\n" not in err
     assert err.startswith("cofact-serve: --row-buckets: the largest, 8 rows, is below the 32 rows")
+
+
+def test_compile_is_allowed_a_compile_per_shape(tiny_engine):
+    """TorchDynamo stops compiling a function after 8 shapes and runs it eagerly without a word; a compiled engine
+    raises that limit to its shapes (row buckets x prompt buckets)."""
+    import torch._dynamo.config as dynamo
+
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.model.engine.prefix_layout import prompt_buckets
+
+    before = dynamo.recompile_limit
+    try:
+        eng = CofactPI05(tiny_engine.loaded, EngineOptions(compile=True).for_max_batch(16),
+                         ccr_settings=tiny_engine.ccr)
+        shapes = len(eng.options.buckets) * len(prompt_buckets(eng.config.tokenizer_max_length))
+        assert shapes == 18 and dynamo.recompile_limit >= shapes > before
+    finally:
+        dynamo.recompile_limit = before

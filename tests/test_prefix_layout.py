@@ -6,7 +6,7 @@ import torch
 
 from cofact_server.model.engine.cofact_pi05 import CofactPI05
 from cofact_server.model.engine.options import EngineOptions
-from cofact_server.model.engine.prefix_layout import PROMPT_BUCKET, prompt_length_bucket, trim_prompts
+from cofact_server.model.engine.prefix_layout import PROMPT_BUCKET, prompt_buckets, prompt_length_bucket, trim_prompts
 from cofact_server.model.params import CofactParams
 
 MIXED = [("none", 0.0, 0.0), ("opg", 2.0, 0.15), ("cfg", 1.5, 0.0), ("add", 0.5, 0.1), ("sub", 0.7, 0.0),
@@ -45,7 +45,9 @@ def observations_of(engine, make_observations, b, seed, empty_camera, prompts=No
 
 def test_prompt_buckets():
     assert [prompt_length_bucket(n, 48) for n in (0, 1, 16, 17, 33, 48, 60)] == [16, 16, 16, 32, 48, 48, 48]
-    assert prompt_length_bucket(190, 200) == 192 and prompt_length_bucket(195, 200) == 200
+    assert [prompt_length_bucket(n, 200) for n in (33, 64, 65, 129, 190)] == [64, 64, 128, 200, 200]
+    assert prompt_buckets(200) == (16, 32, 64, 128, 200) and prompt_buckets(48) == (16, 32, 48)
+    assert {prompt_length_bucket(n, 200) for n in range(300)} == set(prompt_buckets(200))
     masks = torch.tensor([[True] * 3 + [False] * 45, [True] * 20 + [False] * 28])
     cut, ids = trim_prompts(48, masks, torch.arange(96).view(2, 48))
     assert cut.shape == ids.shape == (2, 32) and torch.equal(ids, torch.arange(96).view(2, 48)[:, :32])

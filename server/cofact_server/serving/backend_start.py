@@ -17,6 +17,7 @@ async def start_local_backend(cfg: ServeConfig, metrics: ServerMetrics) -> Start
     worker = await asyncio.get_running_loop().run_in_executor(None, build_worker, cfg)
     batcher = DynamicBatcher(worker, cfg.max_batch, cfg.max_wait_ms / 1e3, cfg.limits.max_queue, metrics)
     await batcher.run_in_worker(worker.warmup)  # on the thread that will run every batch
+    worker.count_after_ready(metrics)
     batcher.start()
     return StartedBackend(batcher, worker.spec, worker.metadata(), "in process")
 

@@ -6,6 +6,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+AFTER_READY_KINDS = ("shape", "compile", "capture")
 
 
 class ServerMetrics:
@@ -29,6 +30,11 @@ class ServerMetrics:
         self.queued = Gauge("cofact_queued_requests", "Requests waiting for a batch", registry=r)
         self.model_info = Info("cofact_model", "The served checkpoint", registry=r)
         self.ready = Gauge("cofact_ready", "1 when the model is loaded and warmed", registry=r)
+        self.after_ready = Counter("cofact_after_ready", "Shapes (row bucket x prefix length) first met after /readyz "
+                                   "(kind=shape), and the compiles and CUDA graph captures they caused while serving",
+                                   ["kind"], registry=r)
+        for kind in AFTER_READY_KINDS:
+            self.after_ready.labels(kind)  # exposed at 0 from the start
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

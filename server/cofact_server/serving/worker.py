@@ -25,6 +25,21 @@ from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
 log = logging.getLogger(__name__)
 
 
+def prompts_per_bucket(engine: CofactPI05, observation: dict[str, Any]) -> dict[int, str]:
+    """{prompt length: a task whose batch gets it}: one task per prompt bucket the engine can cut a batch to, found
+    by lengthening a task word by word (its tokens depend on the tokenizer and on the state written into it)."""
+    budget = engine.config.tokenizer_max_length
+    found: dict[int, str] = {}
+    words: list[str] = []
+    for _ in range(4 * budget):  # a word is at least one token: the budget is reached well before this
+        task = " ".join(words)
+        found.setdefault(engine.preparer.prompt_length([{**observation, "task": task}]), task)
+        if max(found) >= budget:
+            break
+        words.append(("pick", "the", "red", "cube", "and", "place", "it", "on", "plate")[len(words) % 9])
+    return dict(sorted(found.items()))
+
+
 def warmup_params(rows: int, plain: CofactParams, guided: CofactParams) -> list[CofactParams]:
     """A batch of exactly `rows` loop rows: guided requests (a factual and a counterfactual row each), one plain
     request when `rows` is odd."""
@@ -74,9 +89,10 @@ class PolicyWorker(StagedBatchWorker):
         return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
 
     def warmup(self, every_bucket: bool | None = None) -> float:
-        """Run plain and counterfactual + CCR requests so the first client pays nothing: a batch filling each row
-        bucket a batch of up to max_batch requests can reach when something is made per bucket (a compiled step, a
-        CUDA graph, CUDA's kernel choices; every_bucket None), else one batch. Returns the seconds it took."""
+        """Run plain and counterfactual + CCR requests so the first client pays nothing: a batch for every (row
+        bucket, prompt bucket) a batch of up to max_batch requests can reach when something is made per shape (a
+        compiled step, a CUDA graph, CUDA's kernel choices; every_bucket None), else one batch. From then on the
+        engine counts any shape it meets for the first time (EulerRunner.after_ready). Returns the seconds it took."""
         from cofact_server.model.engine.synthetic import synthetic_observation
 
         plain = CofactParams(**PRESETS["none"], seed=0)
@@ -90,17 +106,27 @@ class PolicyWorker(StagedBatchWorker):
         obs = synthetic_observation(self.engine, "warm up", 0)
         for feature in self.spec.empty_images:  # served empty: warm the path requests will take
             obs.pop(feature, None)
-        log.info("warming up: %d batch(es), plain and counterfactual + CCR requests, row buckets %s ...",
-                 len(rows), ", ".join(map(str, buckets)) if every_bucket else "(eager: one batch)")
+        prompts = prompts_per_bucket(self.engine, obs) if every_bucket else {0: "warm up"}
+        shapes = [(n, task) for task in prompts.values() for n in rows]
+        log.info("warming up: %d batch(es), plain and counterfactual + CCR requests, %s ...", len(shapes),
+                 f"row buckets {', '.join(map(str, buckets))} x prompt buckets {', '.join(map(str, prompts))}"
+                 if every_bucket else "one batch (eager on the CPU: nothing is made per shape)")
         t0 = time.perf_counter()
-        for i, n in enumerate(rows, 1):
+        for i, (n, task) in enumerate(shapes, 1):
             t, params = time.perf_counter(), warmup_params(n, plain, guided)
-            self.engine.predict([obs] * len(params), params)
-            log.info("warm-up %d/%d: %d rows (%d requests) in %.1f s", i, len(rows), n, len(params),
-                     time.perf_counter() - t)
+            self.engine.predict([{**obs, "task": task}] * len(params), params)
+            log.info("warm-up %d/%d: %d rows (%d requests) in %.1f s", i, len(shapes), n, len(params),
+                      time.perf_counter() - t)
         seconds = time.perf_counter() - t0
-        log.info("warmed up in %.1f s", seconds)
+        self.engine.euler.serving = True
+        log.info("warmed up in %.1f s: %d shapes (row bucket x prefix length) ready", seconds,
+                 len(self.engine.euler.shapes))
         return seconds
+
+    def count_after_ready(self, metrics) -> None:
+        """Shapes the engine meets for the first time after the warm-up, and what they compile or capture while
+        serving, counted in the server's metrics (cofact_after_ready_total{kind})."""
+        self.engine.euler.on_after_ready = lambda kind: metrics.after_ready.labels(kind).inc()
 
     def metadata(self) -> ServerMetadata:
         cfg = self.engine.config

@@ -41,6 +41,7 @@ from cofact_server.model.engine.counterfactual import (
 from cofact_server.model.engine.euler_loop import EulerRunner, RowPlan, bucket_sized_parts, plan_rows
 from cofact_server.model.engine.expert_step import ExpertStep
 from cofact_server.model.engine.options import EngineOptions
+from cofact_server.model.engine.prefix_layout import prompt_buckets
 from cofact_server.model.engine.preparation import BatchPreparer, Handoff, ModelInputs
 from cofact_server.model.engine.rtc import RTCGuide, RTCPlanner
 from cofact_server.model.engine.vision_dtype import set_vision_dtype
@@ -105,6 +106,8 @@ class CofactPI05:
                               max_action_dim=self.config.max_action_dim)
         self.euler = EulerRunner(ExpertStep(self.model, options.attention), self.action_dim, options,
                                  device_lock=self._preparing)
+        if options.compile:  # one compile per shape the warm-up makes; past Dynamo's limit it would run eagerly
+            allow_compiles_for(len(self.options.buckets) * len(prompt_buckets(self.config.tokenizer_max_length)))
         self.profile = False
         self.timings = StepTimings()
         self._fresh_noise = torch.Generator(device="cpu").manual_seed(int(time.time_ns()) & 0xFFFF_FFFF)
@@ -230,6 +233,15 @@ class _Timer:
         if self.engine.profile:
             _sync(self.engine.device)
             self.engine.timings.add(self.name, time.perf_counter() - self.start)
+
+
+def allow_compiles_for(shapes: int) -> None:
+    """Raise TorchDynamo's per-function recompile limit (8 by default, after which a function silently runs eagerly)
+    to the number of shapes the compiled step will meet, with room for one camera set more."""
+    import torch._dynamo.config as dynamo
+
+    dynamo.recompile_limit = max(dynamo.recompile_limit, 2 * shapes)
+    dynamo.accumulated_recompile_limit = max(dynamo.accumulated_recompile_limit, 4 * shapes)
 
 
 def _sync(device: torch.device) -> None:

@@ -10,8 +10,9 @@ captured as one CUDA graph per bucket or compiled once per bucket.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Callable, Sequence
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager, nullcontext, suppress
 from dataclasses import dataclass
 
 import torch
@@ -105,9 +106,13 @@ def euler_loop(velocity, x: torch.Tensor, conditioning: Sequence[StepConditionin
 class EulerRunner:
     """Runs the loop for a batch: eager, with the expert step compiled, or replayed from a CUDA graph per bucket.
 
-    A bucket is captured on its first batch (the server's warm-up runs one per bucket before it serves), holding
-    `device_lock` (the engine's preparation lock, so no other thread of the engine issues device work meanwhile).
-    A bucket whose capture fails runs eagerly from then on, said once in the log."""
+    A shape (row bucket, prefix length) is captured, or compiled, on its first batch (the server's warm-up runs one
+    per row bucket and prompt bucket before it serves), holding `device_lock` (the engine's preparation lock, so no
+    other thread of the engine issues device work meanwhile). Every graph allocates from one shared memory pool. A
+    shape whose capture fails runs eagerly for the rest of the process, each such shape said in the log.
+
+    Once `serving` is set (after the warm-up), a shape met for the first time is counted in `after_ready` ("shape",
+    and "compile" / "capture" when it compiles or captures while serving), logged, and passed to `on_after_ready`."""
 
     def __init__(self, expert: ExpertStep, action_dim: int, options: EngineOptions,
                  device_lock: AbstractContextManager | None = None,
@@ -121,6 +126,33 @@ class EulerRunner:
         self._device_lock = device_lock if device_lock is not None else nullcontext()
         self._capture = capture or CapturedEulerLoop
         self.eager_shapes: set[tuple[int, int]] = set()  # (row bucket, prefix length) whose capture failed
+        self._met: set[tuple[int, int]] = set()
+        self.serving = False
+        self.after_ready: Counter[str] = Counter()
+        self.on_after_ready: Callable[[str], None] | None = None
+        self._pool = None  # torch.cuda.graph_pool_handle(), made on the first capture
+
+    @property
+    def shapes(self) -> list[tuple[int, int]]:
+        """The (row bucket, prefix length) shapes met so far, in order."""
+        return sorted(self._met)
+
+    def _first_meeting(self, key: tuple[int, int], rtc: bool) -> None:
+        if key in self._met:
+            return
+        self._met.add(key)
+        if not self.serving:
+            return
+        kinds = ["shape"] + ["compile"] * self.options.compile
+        kinds += ["capture"] * (self.options.cuda_graphs and not rtc and key not in self.eager_shapes)
+        for kind in kinds:
+            self.after_ready[kind] += 1
+            if self.on_after_ready is not None:
+                self.on_after_ready(kind)
+        made = " and ".join(k for k in kinds if k != "shape")
+        (log.warning if made else log.info)(
+            "first batch of %d rows x %d prefix tokens after ready%s", *key,
+            f": {made} while serving (the warm-up did not cover this shape)" if made else "")
 
     def static_for(self, rows: int, prefix_len: int, device: torch.device) -> StaticPrefixCache:
         static = self._static.get((rows, prefix_len))
@@ -137,6 +169,7 @@ class EulerRunner:
         if plan.keep_rows is not None:  # counterfactual rows only CCR needed are left out of the loop
             cache_rows, pad_masks = _select(cache, plan.keep_rows), pad_masks.index_select(0, plan.keep_rows)
         static = self.static_for(plan.padded_rows, pad_masks.shape[1], pad_masks.device)
+        self._first_meeting((plan.padded_rows, static.prefix_len), rtc is not None)
         self.expert.fill(static, cache_rows, pad_masks)
         x0 = torch.zeros((plan.padded_rows, *noise.shape[1:]), dtype=noise.dtype, device=noise.device)
         x0[:plan.requests] = noise
@@ -155,12 +188,14 @@ class EulerRunner:
                   plan: RowPlan) -> CapturedEulerLoop | None:
         with self._device_lock:
             try:
-                graph = self._graphs[key] = self._capture(self, static, x0, plan)
+                if self._pool is None and self.options.cuda_graphs and x0.is_cuda:
+                    self._pool = torch.cuda.graph_pool_handle()
+                graph = self._graphs[key] = self._capture(self, static, x0, plan, pool=self._pool)
                 return graph
             except Exception as exc:  # noqa: BLE001  (a shape that cannot be captured still runs, eagerly)
-                if not self.eager_shapes:
-                    log.warning("CUDA graph capture failed for %d rows x %d prefix tokens (%s: %s); that shape runs "
-                                "eagerly, as will any other whose capture fails", *key, type(exc).__name__, exc)
+                log.warning("CUDA graph capture failed for %d rows x %d prefix tokens (%s: %s); CUDA graphs are off "
+                            "for that shape for the rest of the process: it runs eagerly", *key, type(exc).__name__,
+                            " ".join(str(exc).split()))
                 self.eager_shapes.add(key)
                 self._graphs.pop(key, None)
                 return None
@@ -188,9 +223,14 @@ class _Rows:
 
 class CapturedEulerLoop:
     """The whole Euler loop of one bucket as a CUDA graph. Its inputs are the bucket's static prefix cache (filled in
-    place before each replay), the noise and the plan's index tensors, copied into the graph's own tensors."""
+    place before each replay), the noise and the plan's index tensors, copied into the graph's own tensors.
 
-    def __init__(self, runner: EulerRunner, static: StaticPrefixCache, x0: torch.Tensor, plan: RowPlan):
+    `pool`: the memory pool every graph of the runner allocates from (one pool, not one per graph). Sharing it is safe
+    here because replays are never concurrent (one stream, one model thread) and each replay's output is cloned
+    before any other graph replays; every input a graph reads is allocated outside the pool."""
+
+    def __init__(self, runner: EulerRunner, static: StaticPrefixCache, x0: torch.Tensor, plan: RowPlan,
+                 pool=None):
         self.static = static
         self.x0 = x0.clone()
         self.index = [t.clone() for t in (plan.source, plan.uncond, plan.modes, plan.gammas)]
@@ -208,8 +248,12 @@ class CapturedEulerLoop:
         self.graph = torch.cuda.CUDAGraph()
         stream = torch.cuda.current_stream()
         try:  # thread_local: another thread's allocations (cudaMalloc after the capture emptied the cache) stay legal
-            with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
+            with torch.cuda.graph(self.graph, pool=pool, capture_error_mode="thread_local"):
                 self.out = run()
+        except Exception:
+            with suppress(Exception):  # give back what the failed capture holds, so the allocator can recycle it
+                self.graph.reset()
+            raise
         finally:
             # a failed capture_end leaves torch.cuda.graph's capture stream current, and later work there would not
             # wait for what is queued on this one

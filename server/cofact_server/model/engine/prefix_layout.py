@@ -5,8 +5,8 @@ prompt padded to `tokenizer_max_length` (padding masked). A masked token is no k
 positions lerobot gives real tokens are the cumulative sum of the pad mask, so leaving masked tokens out changes
 no real token's result, the counterfactual's task mask, CCR's token sets or the action expert's attention:
   - a camera masked in every row of the batch (an empty camera) contributes no tokens and skips the vision tower;
-  - the prompt (right-padded) is cut to the longest prompt of the batch, rounded up to a multiple of
-    PROMPT_BUCKET (at most the tokenizer's budget), so prefix shapes repeat batch after batch.
+  - the prompt (right-padded) is cut to the longest prompt of the batch, rounded up to a prompt bucket (powers of
+    two from PROMPT_BUCKET, the tokenizer's budget last), so prefix shapes repeat batch after batch.
 A camera masked in some rows only stays (its tokens are real in the other rows).
 """
 
@@ -14,15 +14,28 @@ from __future__ import annotations
 
 import torch
 
-# Prompt lengths are rounded up to a multiple of this many tokens: few enough shapes for --compile and
-# --cuda-graphs (13 at pi0.5's 200), little padding (at most 15 tokens a row).
+# The smallest prompt bucket; the others double up to the tokenizer's budget: 16, 32, 64, 128, 200 at pi0.5's 200.
+# Few enough shapes that the warm-up can compile or capture every (row bucket, prompt bucket) before serving (5 x 6
+# at --max-batch 16, where multiples of 16 made 13 x 6); the padding is under 2x the prompt, beside 256 image tokens
+# a camera.
 PROMPT_BUCKET = 16
 
 
 def prompt_length_bucket(longest: int, max_length: int, step: int = PROMPT_BUCKET) -> int:
-    """The prompt length a batch whose longest prompt has `longest` tokens is cut to: a multiple of `step` (at
-    least one step), capped at the tokenizer's `max_length`."""
-    return min(max_length, max(step, -(-longest // step) * step))
+    """The prompt length a batch whose longest prompt has `longest` tokens is cut to: the smallest of `step`,
+    2 x step, 4 x step, ... that holds it, capped at the tokenizer's `max_length`."""
+    bucket = step
+    while bucket < longest:
+        bucket *= 2
+    return min(max_length, bucket)
+
+
+def prompt_buckets(max_length: int, step: int = PROMPT_BUCKET) -> tuple[int, ...]:
+    """Every prompt length a batch can be cut to (what a warm-up must cover)."""
+    buckets = [min(max_length, step)]
+    while buckets[-1] < max_length:
+        buckets.append(min(max_length, buckets[-1] * 2))
+    return tuple(buckets)
 
 
 def trim_prompts(max_length: int, token_masks: torch.Tensor, *per_token: torch.Tensor) -> list[torch.Tensor]:

@@ -129,6 +129,13 @@ class BatchPreparer:
         to_device = self.transfer
         return ModelInputs(images, image_masks, to_device(tokens), to_device(token_masks), to_device(task_masks))
 
+    def prompt_length(self, observations: Sequence[Mapping[str, Any]]) -> int:
+        """The prompt length (tokens, after the cut to a prompt bucket) a batch of these observations gets; only
+        their state and task are read."""
+        state = torch.from_numpy(np.stack([np.asarray(o[OBS_STATE], dtype=np.float32) for o in observations]))
+        processed = self.state_and_prompt({OBS_STATE: state, "task": [str(o["task"]) for o in observations]})
+        return self.tokenize(processed["task"])[0].shape[1]
+
     def tokenize(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(ids, attention mask, task mask) [B, L] in one tokeniser pass, with the tokenizer step's settings."""
         step = self.tokenizer_step
