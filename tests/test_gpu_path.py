@@ -324,34 +324,65 @@ def test_bench_models_vision_comparison_runs_float32_against_bfloat16_on_one_mod
     assert all(after[k].dtype == torch.bfloat16 and torch.equal(after[k], v) for k, v in before.items())
 
 
-@pytest.mark.slow
-def test_gpu_checks_dry_run_does_everything_up_to_the_first_cuda_call(tmp_path):
-    import json
+def _gpu_check(tmp_path, *args: str, **env: str):
+    import os
     import subprocess
     import sys
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "bench" / "gpu_check.sh"
-    done = subprocess.run([str(script), "--dry-run", "--out", str(tmp_path)], capture_output=True, text=True,
-                          env={**__import__("os").environ, "PYTHON": sys.executable}, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    report = json.loads((tmp_path / "gpu_check.json").read_text())
-    rows = report["rows"]
-    measured = {(r["checkpoint"], r["measure"], r["mode"]) for r in rows if r["value"] is not None}
-    assert {("tiny", "latency", m) for m in ("none", "opg", "opg+ccr")} <= measured
-    assert {("tiny", "ccr_share", "opg+ccr")} <= measured
-    assert {r["variant"] for r in rows if r["measure"] == "ccr_share"} == {"solver eigh", "solver eigh-cpu"}
-    assert any(r["checkpoint"] == "full-size random" and r["value"] is None for r in rows)
-    table = (tmp_path / "gpu_check.md").read_text()
-    assert "| tiny | latency | eager | 1 | opg+ccr |" in table and "dry run on the CPU" in table
-    assert "cofact_server.model.checkpoints.make_random_pi05 --out" in done.stdout
+    return subprocess.run([str(script), "--dry-run", "--out", str(tmp_path / "out"), "--ckpt", str(tmp_path / "ckpt"),
+                           *args], capture_output=True, text=True, env={**os.environ, "PYTHON": sys.executable, **env},
+                          timeout=900)
 
 
-def test_gpu_check_without_cuda_says_so_in_one_line():
+@pytest.mark.slow
+def test_gpu_checks_dry_run_runs_every_step_on_a_libero_layout_checkpoint(tmp_path):
+    """Every step of bench/gpu_check.sh on the CPU (tiny dimensions, B = 1 and 2, no graphs): each writes its rows,
+    the server's log is kept, nothing is recorded as failed, and the report holds it all."""
+    import json
+
+    done = _gpu_check(tmp_path)
+    out = tmp_path / "out"
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert (out / "failures.txt").read_text() == "", (out / "failures.txt").read_text()
+    config = json.loads((tmp_path / "ckpt" / "config.json").read_text())  # pi05_libero_finetuned's layout
+    shapes = {k: v["shape"] for k, v in config["input_features"].items() if v["type"] == "VISUAL"}
+    assert sorted(shapes.values()) == [[3, 224, 224], [3, 256, 256], [3, 256, 256]]
+    assert config["tokenizer_max_length"] == 200
+    rows = json.loads((out / "gpu_check.json").read_text())["rows"]
+    have = {(r["measure"], r["variant"], r["batch"], r["mode"]) for r in rows if r["value"] is not None}
+    assert {("latency", "eager", b, m) for b in (1, 2) for m in ("none", "opg", "opg+ccr")} <= have
+    assert {("ccr_share", "solver eigh", b, "opg+ccr") for b in (1, 2)} <= have
+    assert {r["variant"] for r in rows if r["measure"] == "solve"} == {"eigh", "eigh-cpu", "eigh-threads"}
+    assert {("bf16_gap", t, 0, m) for t in ("float32 rotary", "bfloat16 rotary") for m in ("none", "opg", "opg+ccr")
+            } <= have
+    assert {("throughput", "server", c, "mixed") for c in (1, 2)} <= have
+    assert {r["mode"] for r in rows if r["measure"] == "after_ready"} == {'{kind="shape"}', '{kind="compile"}',
+                                                                          '{kind="capture"}'}
+    assert "cofact-serve ready" in (out / "server.log").read_text()
+    table = (out / "gpu_check.md").read_text()
+    assert "dry run on the CPU" in table and "| latency | eager | 2 | opg+ccr |" in table
+    assert "Attention kernels: " in table and "Failures: none" in table
+
+
+def test_gpu_check_records_what_it_could_not_run_and_still_reports(tmp_path):
+    """With its time spent (TOTAL_S=0), every step is recorded as "FAILED: <step>: ..." and the report is still
+    written, listing them."""
+    done = _gpu_check(tmp_path, TOTAL_S="0")
+    assert done.returncode == 0, done.stdout[-2000:]
+    failures = (tmp_path / "out" / "failures.txt").read_text().splitlines()
+    assert failures == ["FAILED: driver: not run, the check's 0 s are spent"]
+    assert "- FAILED: driver: not run" in (tmp_path / "out" / "gpu_check.md").read_text()
+
+
+def test_gpu_checks_driver_step_without_cuda_says_why_in_one_line(tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present")
     gpu_check = _bench_module("gpu_check")
-    assert gpu_check.main(["--skip-fullsize"]) == 2
+    assert gpu_check.main(["driver", "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "NVIDIA driver not found" in err and f"built for CUDA {torch.version.cuda}" in err
 
 
 # ------------------------------------------------------------------ on CUDA (skipped without it)
@@ -473,3 +504,70 @@ def test_compile_is_allowed_a_compile_per_shape(tiny_engine):
         assert shapes == 18 and dynamo.recompile_limit >= shapes > before
     finally:
         dynamo.recompile_limit = before
+
+
+# ------------------------------------------------------------------ what crosses to the device, and when
+def test_images_of_another_size_go_to_the_device_as_uint8_and_are_resized_there(tiny_engine):
+    """pi05_libero_finetuned's 256 px cameras for a 224 px model: the host stacks uint8 (a quarter of float32's
+    bytes, no float conversion or resize on the host), the device converts and resizes, with lerobot's own resize
+    giving the same pixels as on the host before."""
+    from lerobot.policies.common.vla_utils import resize_with_pad_torch
+
+    from cofact_server.model.engine.preparation import DeviceTransfer, model_pixels
+
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for _ in range(3)]
+    images.append(rng.integers(0, 256, (3, 240, 320), dtype=np.uint8))  # another size, channels first
+    uploaded = []
+
+    class Recording(DeviceTransfer):
+        def __call__(self, host):
+            uploaded.append((host.dtype, tuple(host.shape)))
+            return super().__call__(host)
+
+    pixels = model_pixels(images, (224, 224), torch.device("cpu"), Recording(torch.device("cpu")))
+    assert uploaded == [(torch.uint8, (3, 256, 256, 3)), (torch.uint8, (1, 3, 240, 320))]
+    host_way = [resize_with_pad_torch(torch.from_numpy(a).permute(2, 0, 1)[None].float() / 255.0, 224, 224)
+                for a in images[:3]]
+    host_way.append(resize_with_pad_torch(torch.from_numpy(images[3])[None].float() / 255.0, 224, 224))
+    torch.testing.assert_close(pixels, torch.cat(host_way) * 2.0 - 1.0, atol=1e-6, rtol=0)
+    assert pixels.shape == (4, 3, 224, 224)
+
+
+def test_the_prefix_pass_makes_no_tensor_from_python_data_of_its_own(tiny_engine, make_observations):
+    """The counterfactual rows' index, CCR's rows and betas and the loop's plan are made while the batch is prepared
+    (pinned, non-blocking copies on CUDA), none inside the prefix pass (a host-to-device copy, a sync on CUDA).
+    lerobot's embed_prefix builds its own attention-mask list there; only the project's own frames are counted."""
+    import traceback
+
+    from torch.overrides import TorchFunctionMode
+
+    class Factories(TorchFunctionMode):
+        def __init__(self):
+            super().__init__()
+            self.ours = []
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func in (torch.tensor, torch.as_tensor, torch.asarray, torch.from_numpy):
+                caller = traceback.extract_stack()[-2]
+                if "cofact_server" in caller.filename:
+                    self.ours.append(f"{caller.filename.rsplit('/', 1)[-1]}:{caller.lineno}")
+            return func(*args, **(kwargs or {}))
+
+    obs = make_observations(tiny_engine, 3, seed=4)
+    params = [GUIDED, PLAIN, CofactParams("none", 0.0, 0.2, seed=2)]  # a guided row, a CCR-only row
+    batch = tiny_engine.prepare(obs, params)
+    assert batch.cf_index is not None and batch.cf_index.tolist() == batch.plan.cf_of == [0, 2]
+    recorder, prefix = Factories(), tiny_engine._prefix  # noqa: SLF001
+
+    def recorded(*args, **kwargs):
+        with recorder:
+            return prefix(*args, **kwargs)
+
+    tiny_engine._prefix = recorded  # noqa: SLF001
+    try:
+        actions = tiny_engine.sample_actions(batch)
+    finally:
+        del tiny_engine._prefix  # noqa: SLF001
+    assert recorder.ours == []
+    torch.testing.assert_close(actions, tiny_engine.sample_actions(tiny_engine.prepare(obs, params)))

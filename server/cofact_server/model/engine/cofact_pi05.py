@@ -61,6 +61,7 @@ class PreparedBatch(ModelInputs):
     noise: torch.Tensor | None = None
     plan: RowPlan | None = None
     ccr_request: CCRRequest | None = None
+    cf_index: torch.Tensor | None = None  # plan.cf_of on the device: the rows the counterfactual prefix repeats
     rtc: RTCGuide | None = None  # real-time chunking for the requests that asked for it
     ready: Handoff | None = None  # what the model thread waits on before it reads the batch
 
@@ -136,10 +137,12 @@ class CofactPI05:
             inputs = self.preparer(observations)
             if params is None:
                 return PreparedBatch(**vars(inputs), ready=ready)
+            to_device = self.preparer.transfer  # every index and mask tensor of the batch made here, not in the pass
             noise = self.noise_for(params)
-            plan = plan_rows(params, self.options, self.device)
+            plan = plan_rows(params, self.options, self.device, to_device)
+            cf_index = to_device(torch.tensor(plan.cf_of, dtype=torch.long)) if plan.cf_of else None
             return PreparedBatch(**vars(inputs), params=list(params), noise=noise, plan=plan,
-                                 ccr_request=self._ccr_request(len(params), plan.cf_of, params),
+                                 ccr_request=self._ccr_request(len(params), plan.cf_of, params), cf_index=cf_index,
                                  rtc=self.rtc.plan([p.rtc for p in params]), ready=ready)
 
     def noise_for(self, params: Sequence[CofactParams]) -> torch.Tensor:
@@ -149,7 +152,7 @@ class CofactPI05:
         for p in params:
             gen = torch.Generator(device="cpu").manual_seed(p.seed) if p.seed is not None else self._fresh_noise
             rows.append(torch.randn(shape, generator=gen, dtype=torch.float32))
-        return torch.stack(rows).to(self.device)
+        return self.preparer.transfer(torch.stack(rows))
 
     # ---------------------------------------------------------------- the model
     @torch.no_grad()
@@ -166,8 +169,9 @@ class CofactPI05:
         self.timings = StepTimings()
         if batch.ready is not None:
             batch.ready.wait(batch)
+        cf_index = None
         if prepared and batch.plan is not None:
-            plan, ccr_request, rtc = batch.plan, batch.ccr_request, batch.rtc
+            plan, ccr_request, rtc, cf_index = batch.plan, batch.ccr_request, batch.rtc, batch.cf_index
             noise = batch.noise if noise is None else noise
         else:
             plan = plan_rows(params, self.options, self.device)
@@ -175,25 +179,25 @@ class CofactPI05:
             rtc = self.rtc.plan([p.rtc for p in params])
         noise = self.noise_for(params) if noise is None else noise
         with self._timed("prefix"):  # includes "ccr"
-            pad_masks, cache = self._prefix(batch, plan.cf_of, ccr_request)
+            pad_masks, cache = self._prefix(batch, plan.cf_of, ccr_request, cf_index)
         with self._timed("denoise"):
             return self.euler.run(cache, pad_masks, noise, plan, rtc)
 
-    def _prefix(self, batch: ModelInputs, cf_of: list[int],
-                ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
+    def _prefix(self, batch: ModelInputs, cf_of: list[int], ccr_request: CCRRequest | None = None,
+                cf_index: torch.Tensor | None = None) -> tuple[torch.Tensor, DynamicCache]:
         return prefix_with_counterfactual(self.model, batch.images, batch.image_masks, batch.tokens,
                                           batch.token_masks, batch.task_masks, cf_of, self.options.attention,
-                                          ccr_request)
+                                          ccr_request, cf_index)
 
     def _ccr_request(self, b: int, cf_of: list[int], params: Sequence[CofactParams]) -> CCRRequest | None:
         """CCR for the requests with beta > 0: row i against its counterfactual row b + cf_of.index(i)."""
         cleaned = [i for i in cf_of if params[i].beta > 0]
         if not cleaned:
             return None
-        dev = self.device
-        return CCRRequest(torch.tensor(cleaned, dtype=torch.long, device=dev),
-                          torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long, device=dev),
-                          torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32, device=dev),
+        to_device = self.preparer.transfer
+        return CCRRequest(to_device(torch.tensor(cleaned, dtype=torch.long)),
+                          to_device(torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long)),
+                          to_device(torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32)),
                           self.ccr, timed=lambda: self._timed("ccr"))
 
     # ---------------------------------------------------------------- end to end

@@ -113,13 +113,15 @@ def default_ccr_settings(model) -> CCRSettings:
 
 def prefix_with_counterfactual(model, images, image_masks, tokens: torch.Tensor, token_masks: torch.Tensor,
                                task_masks: torch.Tensor, cf_of: list[int], attention: str = "sdpa",
-                               ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
+                               ccr_request: CCRRequest | None = None, cf_index: torch.Tensor | None = None
+                               ) -> tuple[torch.Tensor, DynamicCache]:
     """Embed the B prefixes once, append the rows `cf_of` again with their task tokens masked out of
     attention (state and scaffold kept), and fill the KV cache of all B + len(cf_of) rows in one pass,
-    with CCR as `ccr_request` says (row indices into that B + len(cf_of))."""
+    with CCR as `ccr_request` says (row indices into that B + len(cf_of)). `cf_index`: cf_of already on the
+    device (made while the batch was prepared, so the pass makes no host-to-device copy of its own)."""
     embs, pad_masks, att_masks = model.embed_prefix(images, image_masks, tokens, token_masks)
     if cf_of:
-        idx = torch.tensor(cf_of, dtype=torch.long, device=pad_masks.device)
+        idx = cf_index if cf_index is not None else torch.tensor(cf_of, dtype=torch.long, device=pad_masks.device)
         cf_pad = pad_masks[idx].clone()
         n_lang = tokens.shape[1]  # language tokens close the prefix
         cf_pad[:, -n_lang:] &= ~task_masks[idx]

@@ -61,7 +61,11 @@ def bucket_sized_parts(params: Sequence[CofactParams], largest: int) -> list[sli
     return [*parts, slice(start, len(params))]
 
 
-def plan_rows(params: Sequence[CofactParams], options: EngineOptions, device: torch.device) -> RowPlan:
+def plan_rows(params: Sequence[CofactParams], options: EngineOptions, device: torch.device,
+              to_device: Callable[[torch.Tensor], torch.Tensor] | None = None) -> RowPlan:
+    """The batch's RowPlan; its index tensors are copied to `device` by `to_device` when given (the preparation's
+    pinned, non-blocking copies)."""
+    to_device = to_device or (lambda t: t.to(device))
     b = len(params)
     cf_of = [i for i, p in enumerate(params) if p.needs_counterfactual]
     guided = [i for i in cf_of if params[i].guides_actions]
@@ -75,10 +79,10 @@ def plan_rows(params: Sequence[CofactParams], options: EngineOptions, device: to
         source[b + j], uncond[i] = i, b + j
     for i, p in enumerate(params):
         modes[i], gammas[i] = MODE_CODES[p.mode], float(p.gamma)
-    index = torch.tensor([source, uncond, modes], dtype=torch.long).to(device)
-    keep_rows = None if len(keep) == b + len(cf_of) else torch.tensor(keep, dtype=torch.long).to(device)
+    index = to_device(torch.tensor([source, uncond, modes], dtype=torch.long))
+    keep_rows = None if len(keep) == b + len(cf_of) else to_device(torch.tensor(keep, dtype=torch.long))
     return RowPlan(b, cf_of, keep, padded, index[0], index[1], index[2],
-                   torch.tensor(gammas, dtype=torch.float32).to(device), keep_rows)
+                   to_device(torch.tensor(gammas, dtype=torch.float32)), keep_rows)
 
 
 def euler_loop(velocity, x: torch.Tensor, conditioning: Sequence[StepConditioning], static: StaticPrefixCache,

@@ -175,30 +175,27 @@ def model_pixels(images: Sequence[Any], resolution: tuple[int, int], device: tor
                  to_device: DeviceTransfer | None = None) -> torch.Tensor:
     """[B, 3, H, W] float32 in [-1, 1] from one camera's images: uint8 [H, W, 3] / [3, H, W] or float [0, 1].
 
-    The common case, uint8 at the model's resolution, is one stacked uint8 copy, moved to the device as
-    uint8 and converted there. Other sizes are resized with lerobot's resize_with_pad_torch in float
-    (what the reference path did per image), one batch per source size.
+    Images are stacked on the host as they come (uint8 stays uint8: a quarter of float32's bytes) in one group per
+    source size and layout, copied to the device, and converted there; a size other than the model's is resized
+    there too, with lerobot's resize_with_pad_torch in float (what the reference path did per image on the host).
     """
     to_device = to_device or DeviceTransfer(device)
     arrays = [np.asarray(img) for img in images]
     hw_last = [a.ndim == 3 and a.shape[-1] == 3 and a.shape[0] != 3 for a in arrays]
-    if all(a.dtype == np.uint8 for a in arrays) and all(hw_last) and all(a.shape[:2] == resolution for a in arrays):
-        stacked = np.ascontiguousarray(np.stack(arrays).transpose(0, 3, 1, 2))  # [B, 3, H, W] uint8
-        u8 = to_device(torch.from_numpy(stacked))
-        return (u8.float() / 255.0) * 2.0 - 1.0
-    unit = [_unit_chw(a, last) for a, last in zip(arrays, hw_last)]  # float [3, h, w] in [0, 1]
-    out: list[torch.Tensor | None] = [None] * len(unit)
-    for shape in {tuple(u.shape) for u in unit}:
-        idx = [i for i, u in enumerate(unit) if tuple(u.shape) == shape]
-        group = torch.stack([unit[i] for i in idx])
-        if shape[1:] != resolution:
-            group = resize_with_pad_torch(group, *resolution)
+    groups: dict[tuple, list[int]] = {}
+    for i, (a, last) in enumerate(zip(arrays, hw_last)):
+        groups.setdefault((a.shape, a.dtype == np.uint8, last), []).append(i)
+    out: list[torch.Tensor | None] = [None] * len(arrays)
+    for (_, is_u8, last), idx in groups.items():
+        host = torch.from_numpy(np.stack([arrays[i] if is_u8 else arrays[i].astype(np.float32, copy=False)
+                                          for i in idx]))
+        group = to_device(host)
+        group = group.permute(0, 3, 1, 2) if last else group  # [n, 3, h, w]
+        group = group.float() / 255.0 if is_u8 else group.float()
+        if tuple(group.shape[-2:]) != tuple(resolution):
+            group = resize_with_pad_torch(group.contiguous(), *resolution)
+        if len(groups) == 1:
+            return group.contiguous() * 2.0 - 1.0
         for i, img in zip(idx, group):
             out[i] = img
-    return to_device(torch.stack(out)) * 2.0 - 1.0
-
-
-def _unit_chw(array: np.ndarray, hw_last: bool) -> torch.Tensor:
-    t = torch.from_numpy(np.array(array, copy=True))
-    t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
-    return (t.permute(2, 0, 1) if hw_last else t).contiguous()
+    return torch.stack(out) * 2.0 - 1.0
