@@ -259,7 +259,7 @@ def step_solver(args) -> int:
 def step_bf16_gap(args) -> int:
     from bench_bf16_gap import bf16_gaps
 
-    gaps = bf16_gaps(str(args.ckpt), device_of(args), 2 if args.dry_run else 4)
+    gaps = bf16_gaps(str(args.ckpt), device_of(args), 1 if args.dry_run else 4)
     rows = [Row("libero-layout random", "bf16_gap", table, 0, mode, g, "max|diff|/max|a|",
                 "bfloat16 against float32 actions")
             for mode, by_table in gaps.items() for table, g in by_table.items()]

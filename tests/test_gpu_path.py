@@ -337,6 +337,7 @@ def _gpu_check(tmp_path, *args: str, **env: str):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # seven steps, each its own process importing torch and lerobot; minutes on a loaded machine
 def test_gpu_checks_dry_run_runs_every_step_on_a_libero_layout_checkpoint(tmp_path):
     """Every step of bench/gpu_check.sh on the CPU (tiny dimensions, B = 1 and 2, no graphs): each writes its rows,
     the server's log is kept, nothing is recorded as failed, and the report holds it all."""
