@@ -114,3 +114,11 @@ def test_cuda_on_a_machine_without_it_is_one_line_naming_why_and_exit_2(capsys):
 ])
 def test_the_advice_follows_the_driver_and_the_installed_build(driver, torch_cuda, advice):
     assert advice in cuda_build.what_to_do(driver, torch_cuda)
+
+
+def test_the_kernel_modules_version_is_read_without_nvidia_smi():
+    closed = "NVRM version: NVIDIA UNIX x86_64 Kernel Module  550.54.15  Tue Mar  5 22:23:56 UTC 2024\nGCC version: gcc"
+    open_modules = "NVRM version: NVIDIA UNIX Open Kernel Module for x86_64  570.86.15  Release Build  (dvs-builder@U16)"
+    assert cuda_build.driver_from_proc(closed) == "550.54.15"
+    assert cuda_build.driver_from_proc(open_modules) == "570.86.15"
+    assert cuda_build.driver_from_proc("no driver here") is None

@@ -84,11 +84,14 @@ def nvidia_driver() -> str | None:
         except (OSError, subprocess.SubprocessError):
             pass
     proc = Path("/proc/driver/nvidia/version")
-    if proc.is_file():
-        match = re.search(r"Kernel Module\s+(?:for \S+\s+)?(\d+\.\d+(?:\.\d+)?)", proc.read_text())
-        if match:
-            return match.group(1)
-    return None
+    return driver_from_proc(proc.read_text()) if proc.is_file() else None
+
+
+def driver_from_proc(text: str) -> str | None:
+    """The version in /proc/driver/nvidia/version ("... Kernel Module  550.54.15 ..." or, for the open modules,
+    "... Open Kernel Module for x86_64  570.86.15 ...")."""
+    match = re.search(r"Kernel Module\s+(?:for \S+\s+)?(\d+\.\d+(?:\.\d+)?)", text)
+    return match.group(1) if match else None
 
 
 def cuda_unusable_reason() -> str | None:
