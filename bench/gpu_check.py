@@ -194,17 +194,18 @@ def step_engine(args) -> int:
         engine = CofactPI05(loaded, EngineOptions(**VARIANTS[variant]).for_max_batch(MAX_BATCH))
         for b in batches:
             obs = observations(engine, b)
-            before = torch.cuda.memory_allocated() if device == "cuda" else None
+            before = (torch.cuda.memory_allocated(), torch.cuda.memory_reserved()) if device == "cuda" else None
             t = time.perf_counter()
             for p in MODES.values():  # the first batch of a bucket allocates its buffers (and captures its graph)
                 engine.predict(obs, seeded(p, b))
             sync(device)
             first = time.perf_counter() - t
-            if before is not None:
-                added = (torch.cuda.memory_allocated() - before) / 2**20
+            if before is not None:  # allocated: live tensors; reserved: the allocator's and graph pools' blocks
+                added = (torch.cuda.memory_allocated() - before[0]) / 2**20
+                reserved = (torch.cuda.memory_reserved() - before[1]) / 2**20
                 rows.append(Row(name, "memory", variant, b, "all", added, "MiB",
-                                f"the bucket's buffers{' and graph' if variant == 'cuda-graphs' else ''}; "
-                                f"first batches {first:.1f} s"))
+                                f"allocated by the bucket's buffers{' and graph' if variant == 'cuda-graphs' else ''}"
+                                f"; reserved +{reserved:.0f} MiB; first batches {first:.1f} s"))
             none_ms = None
             for mode, p in MODES.items():
                 params = seeded(p, b)

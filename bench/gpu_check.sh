@@ -70,7 +70,7 @@ step() {
 }
 
 if step driver 30; then
-  if step checkpoint 120; then
+  if step checkpoint 150; then
     step engine 170
     step serve 140
   else
