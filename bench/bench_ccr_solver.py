@@ -3,8 +3,9 @@
 
 Prints, per solver and batch size, the median milliseconds of ccr.covariance_bias_basis (the whole solve, copies
 included), per request, each solver's time over the first one's (measured interleaved in one run), and the largest
-distance (spectral norm) between its kept subspace's projector U U^T and eigh's. Then, on the bundled tiny
-checkpoint, the distance between the opg+ccr actions each solver gives (max |a - a_eigh| / max |a_eigh|). On the CPU
+distance (spectral norm) between its kept subspace's projector U U^T and eigh's. Then, on the tiny model with
+pi0.5's head_dim of 256 (random weights), the distance between the opg+ccr actions each solver gives
+(max |a - a_eigh| / max |a_eigh|). On the CPU
 "eigh" and "eigh-cpu" run the same LAPACK call ("eigh-cpu" only adds a copy that is a no-op there); "eigh-threads"
 splits the batch over the host's cores. On a GPU run it with --device cuda (bench/gpu_check.sh does). Writes JSON to
 --out.
@@ -53,14 +54,40 @@ def projector_distance(basis: torch.Tensor, reference: torch.Tensor) -> float:
     return float(torch.linalg.matrix_norm(p - q, ord=2).max())
 
 
+def wide_head_checkpoint(out: Path) -> Path:
+    """The tiny checkpoint's model with pi0.5's head_dim of 256 (CCR's matrices at their real size, 16 directions
+    kept), random weights."""
+    import copy
+
+    from cofact_server.model.checkpoints.loading import save_checkpoint
+    from cofact_server.model.checkpoints.make_tiny import TINY_DIMENSIONS, identity_quantile_stats, tiny_config
+    from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
+    from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
+    from cofact_server.model.lerobot_type.processor_cofact_pi05 import make_processors
+
+    torch.manual_seed(0)
+    config = tiny_config()
+    dims = copy.deepcopy(TINY_DIMENSIONS)
+    dims["vlm"]["head_dim"] = dims["expert"]["head_dim"] = HEAD_DIM
+    config.model_dimensions = dims
+    config.__post_init__()
+    tokenizer = build_tokenizer(dims["vocab_size"])
+    pre, post = make_processors(config, identity_quantile_stats(), tokenizer)
+    return save_checkpoint(CofactPI05Policy(config), pre, post, tokenizer, out)
+
+
 def action_distances(device: str, batch: int = 8) -> dict[str, float]:
-    """max |a - a_eigh| / max |a_eigh| of the tiny checkpoint's opg+ccr actions, per solver."""
+    """max |a - a_eigh| / max |a_eigh| of opg+ccr actions per solver, on the tiny model with head_dim 256."""
+    import tempfile
+
     from bench_bf16_gap import observations, relative_gap
     from cofact_server.model.checkpoints.loading import load_policy
     from cofact_server.model.engine.cofact_pi05 import CofactPI05
     from cofact_server.model.params import CofactParams
 
-    engine = CofactPI05(load_policy(device=device, dtype="float32"))
+    ckpt = wide_head_checkpoint(Path(tempfile.mkdtemp(prefix="ccr_head256_")) / "ckpt")
+    engine = CofactPI05(load_policy(str(ckpt), device=device, dtype="float32"))
+    print(f"action distance on {ckpt} (head_dim {HEAD_DIM}; CCR {engine.ccr.describe()})")
     obs, params = observations(engine, batch), [CofactParams("opg", 2.0, 0.15, seed=i) for i in range(batch)]
     base, actions = engine.ccr, {}
     for name in ccr.SOLVERS:
@@ -119,7 +146,7 @@ def main(argv: list[str] | None = None) -> dict:
               + "".join(f" {r['projector_distance'][n]:23.1e}" for n in names[1:]), flush=True)
     actions = action_distances(args.device) if not args.skip_actions else {}
     if actions:
-        print("tiny checkpoint, opg+ccr at B = 8, max |a - a_eigh| / max |a_eigh|: "
+        print("tiny model at head_dim 256, opg+ccr at B = 8, max |a - a_eigh| / max |a_eigh|: "
               + ", ".join(f"{n} {d:.1e}" for n, d in actions.items()))
     result = {"device": str(device), "threads": torch.get_num_threads(), "host_workers": ccr.host_workers(),
               "load_average": load, "torch": torch.__version__, "rows": rows, "action_distance": actions,

@@ -189,3 +189,30 @@ def test_the_threaded_solve_is_eighs_own_result_split_over_threads():
     assert torch.equal(evals, reference.eigenvalues) and torch.equal(evecs, reference.eigenvectors)
     assert torch.equal(ccr.covariance_bias_basis(delta, solver="eigh-threads"), ccr.covariance_bias_basis(delta))
     assert serve_parser().parse_args(["--ccr-solver", "eigh-threads"]).ccr_solver == "eigh-threads"
+
+
+def test_the_subspace_solve_is_fixed_work_on_the_device_with_no_host_sync():
+    """No `.item()`, `nonzero` or data-dependent shape: the same ops for any matrices (what CUDA needs to run it
+    without a sync, and what a graph could capture); its kept subspace is eigh's on K/V-shaped deltas."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Ops(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.names = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.names.append(func.overloadpacket.__name__)
+            return func(*args, **(kwargs or {}))
+
+    runs = []
+    for seed in (3, 4):
+        delta = symmetric(spectrum("kv", 2), seed=seed)
+        with Ops() as ops:
+            basis = ccr.covariance_bias_basis(delta, solver="subspace")
+        runs.append(ops.names)
+        reference = ccr.covariance_bias_basis(delta).double()
+        distance = torch.linalg.matrix_norm(basis.double() @ basis.double().mT - reference @ reference.mT, ord=2)
+        assert distance.max() < 1e-3
+    assert runs[0] == runs[1] and len(runs[0]) > 100
+    assert not {"_local_scalar_dense", "item", "nonzero", "masked_select"} & set(runs[0])

@@ -14,14 +14,26 @@ from dataclasses import dataclass
 
 import torch
 
+from cofact_server.model.method.subspace import top_eigenpairs
+
 
 @dataclass(frozen=True)
 class Solver:
-    """A symmetric eigensolver: [..., d, d] -> (eigenvalues ascending [..., d], eigenvectors [..., d, d])."""
+    """A symmetric eigensolver: `solve` [..., d, d] -> (eigenvalues ascending [..., d], eigenvectors [..., d, d]), or
+    `top` (matrices, k) -> (the k largest eigenvalues descending, their eigenvectors [..., d, k], max |lambda|)."""
 
     name: str
     doc: str
-    solve: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+    solve: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None
+    top: Callable[[torch.Tensor, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None
+
+    def top_k(self, delta: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(the k largest eigenvalues, descending [..., k]; their eigenvectors [..., d, k]; max |lambda| [..., 1])."""
+        k = min(k, delta.shape[-1])
+        if self.top is not None:
+            return self.top(delta, k)
+        evals, evecs = self.solve(delta)
+        return evals[..., -k:].flip(-1), evecs[..., -k:].flip(-1), evals.abs().amax(-1, keepdim=True)
 
 
 def eigh_on_cpu(delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -73,21 +85,24 @@ def eigh_threaded(delta: torch.Tensor, workers: int | None = None) -> tuple[torc
             _pinned_copy(evecs, delta.device).reshape(shape))
 
 
-# The one list of solvers (flags and checks derive from it); both are exact. On CUDA, torch batches eigh only for
-# matrices up to 32 x 32: at d = 256 it solves them one at a time and ends with a host sync, where the CPU's LAPACK
-# takes the ~4 matrices of a request (2 layers x K/V) after a ~1 MB copy each way. Which is faster depends on the
-# GPU and the host (bench/bench_ccr_solver.py, bench/gpu_check.sh). "eigh-threads" spreads that LAPACK work over the
-# host's cores. A block-power "subspace" solver was removed: at d = 256 it kept too few directions, some with
-# negative Rayleigh quotients, whenever the positive part of the spectrum is small beside the negative one, as in real
-# K/V deltas; a Chebyshev-filtered subspace iteration (degree 8-16, 6-12 rounds, block 32) still left the kept
-# subspace's projector 0.06-0.3 from eigh's on such deltas at 3x eigh's CPU time (the gap between the 16th and 17th
-# eigenvalue is 6e-4 of the spectrum's width), so none is offered.
+# The one list of solvers (flags and checks derive from it). On CUDA, torch batches eigh only for matrices up to
+# 32 x 32: at d = 256 it solves them one at a time and ends with a host sync, where the CPU's LAPACK takes the ~4
+# matrices of a request (2 layers x K/V) after a ~1 MB copy each way; "eigh-threads" spreads that LAPACK work over
+# the host's cores. The three are exact. "subspace" (subspace.py) is iterative: batched matmuls on the model's
+# device; at its degree 12 x 24 rounds its kept subspace's projector is within 2e-5 of eigh's on K/V-shaped deltas
+# (the 16th and 17th eigenvalues 6e-4 of the spectrum's width apart; fewer rounds left 0.06-0.3), at about 8x eigh's
+# time on a CPU: its case is a GPU. Which is fastest there depends on the GPU and the host (bench/bench_ccr_solver.py,
+# bench/gpu_check.sh). An earlier block-power "subspace" solver was removed: with no filter and a shift by a row-sum
+# bound it kept too few directions, some with negative Rayleigh quotients, whenever the positive part of the spectrum
+# is small beside the negative one, as in real K/V deltas.
 SOLVERS: dict[str, Solver] = {
-    "eigh": Solver("eigh", "torch.linalg.eigh on the model's device, exact and batched", torch.linalg.eigh),
+    "eigh": Solver("eigh", "torch.linalg.eigh on the model's device, exact and batched", solve=torch.linalg.eigh),
     "eigh-cpu": Solver("eigh-cpu", "torch.linalg.eigh on the CPU, a copy each way (for CUDA, whose eigh solves "
-                       "matrices above 32 x 32 one at a time)", eigh_on_cpu),
+                       "matrices above 32 x 32 one at a time)", solve=eigh_on_cpu),
     "eigh-threads": Solver("eigh-threads", "torch.linalg.eigh on the CPU's cores, the batch split over one thread "
-                           "per core, pinned non-blocking copies from and to CUDA", eigh_threaded),
+                           "per core, pinned non-blocking copies from and to CUDA", solve=eigh_threaded),
+    "subspace": Solver("subspace", "Chebyshev-filtered subspace iteration for the top-k eigenpairs: batched matmuls "
+                       "and 32 x 32 solves on the model's device, no host sync (for CUDA)", top=top_eigenpairs),
 }
 # Where in the backbone pass CCR acts (counterfactual.py). "forward": each chosen layer's factual K/V are cleaned as
 # that layer computes them, before its attention uses them, so later layers and the cache see the cleaned states
@@ -113,7 +128,11 @@ def masked_covariance(features: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
 
 def bias_threshold(evals: torch.Tensor, eps: float, eps_mode: str) -> torch.Tensor:
     """The eigenvalue a bias direction must exceed, per matrix ([..., 1]); never below 0."""
-    radius = evals.abs().amax(-1, keepdim=True)
+    return threshold_for_radius(evals.abs().amax(-1, keepdim=True), eps, eps_mode)
+
+
+def threshold_for_radius(radius: torch.Tensor, eps: float, eps_mode: str) -> torch.Tensor:
+    """bias_threshold from max |lambda| ([..., 1])."""
     if eps_mode == "relative":
         threshold = eps * radius
     elif eps_mode == "absolute":
@@ -131,11 +150,8 @@ def covariance_bias_basis(delta: torch.Tensor, top_k: int = 16, eps: float = 1e-
     """
     if solver not in SOLVERS:
         raise ValueError(f"unknown CCR solver {solver!r}; expected one of {tuple(SOLVERS)}")
-    evals, evecs = SOLVERS[solver].solve(delta.float())
-    k = min(top_k, evals.shape[-1])
-    vals = evals[..., -k:].flip(-1)
-    vecs = evecs[..., -k:].flip(-1)
-    keep = vals > bias_threshold(evals, eps, eps_mode)
+    vals, vecs, radius = SOLVERS[solver].top_k(delta.float(), top_k)
+    keep = vals > threshold_for_radius(radius, eps, eps_mode)
     return vecs * keep[..., None, :].to(vecs.dtype)
 
 
