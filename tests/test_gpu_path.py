@@ -355,7 +355,9 @@ def test_gpu_checks_dry_run_runs_every_step_on_a_libero_layout_checkpoint(tmp_pa
     have = {(r["measure"], r["variant"], r["batch"], r["mode"]) for r in rows if r["value"] is not None}
     assert {("latency", "eager", b, m) for b in (1, 2) for m in ("none", "opg", "opg+ccr")} <= have
     assert {("ccr_share", "solver eigh", b, "opg+ccr") for b in (1, 2)} <= have
-    assert {r["variant"] for r in rows if r["measure"] == "solve"} == {"eigh", "eigh-cpu", "eigh-threads"}
+    from cofact_server.model.method.ccr import SOLVERS
+
+    assert {r["variant"] for r in rows if r["measure"] == "solve"} == set(SOLVERS)
     assert {("bf16_gap", t, 0, m) for t in ("float32 rotary", "bfloat16 rotary") for m in ("none", "opg", "opg+ccr")
             } <= have
     assert {("throughput", "server", c, "mixed") for c in (1, 2)} <= have
