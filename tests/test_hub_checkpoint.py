@@ -129,7 +129,30 @@ BAD_INPUTS = {
                                    "policy_preprocessor_step_3_normalizer_processor.safetensors: cannot be read"),
     "chunk_size 0 in the config": (lambda d: ["--ckpt", str(_chunk_size_0(d))],
                                    "n_action_steps (10) cannot be greater than chunk_size (0)"),
+    "config.json a JSON list": (lambda d: ["--ckpt", str(_config_edited(d, lambda c: [c]))],
+                                "config.json: expected a JSON object (a lerobot policy config), got a JSON list"),
+    "chunk_size 1e12 in the config": (lambda d: ["--ckpt", str(_config_edited(d, lambda c: {**c, "chunk_size": 10**12}))],
+                                      "chunk_size is 1000000000000; it must be a whole number in [1, 1024]"),
+    "num_inference_steps 0 in the config": (
+        lambda d: ["--ckpt", str(_config_edited(d, lambda c: {**c, "num_inference_steps": 0}))],
+        "num_inference_steps is 0; it must be a whole number in [1, 1000]"),
+    "a state of shape [0] in the config": (lambda d: ["--ckpt", str(_config_edited(d, _state_shape_0))],
+                                           "feature observation.state has shape [0]; it must be [n] with 1 <= n"),
 }
+
+
+def _config_edited(directory, edit):
+    """The tiny checkpoint with config.json replaced by edit(its content)."""
+    ckpt = make_tiny_checkpoint(directory / "edited")
+    config = json.loads((ckpt / "config.json").read_text())
+    (ckpt / "config.json").write_text(json.dumps(edit(config)))
+    return ckpt
+
+
+def _state_shape_0(config):
+    features = config["input_features"]
+    return {**config, "input_features": {**features, "observation.state": {**features["observation.state"],
+                                                                           "shape": [0]}}}
 
 
 def _torn_normaliser(directory):

@@ -53,11 +53,15 @@ def array_from_bytes(data: bytes, dtype: np.dtype, shape: Sequence[Any], name: s
     return np.frombuffer(data, dtype=dtype).reshape(dims)
 
 
-def numeric_array(value: Any, name: str, dtype: Any = None) -> np.ndarray:
+def numeric_array(value: Any, name: str, dtype: Any = None, shape: Sequence[int] | None = None) -> np.ndarray:
     """`value` (an ndarray or nested lists of numbers) as an ndarray of numbers, or ArrayError naming `name`:
-    the one conversion every value taken from the wire goes through (np.asarray raises on ragged lists)."""
+    the one conversion every value taken from the wire goes through (np.asarray raises on ragged lists).
+    With `shape`, nested lists are checked against it before they are converted, in time bounded by the shape
+    (converting a list costs about a microsecond an item)."""
     if isinstance(value, (str, bytes, dict)):
         raise ArrayError(f"{name}: expected an array of numbers, got {type(value).__name__}")
+    if shape is not None and isinstance(value, (list, tuple)):
+        _check_list_shape(value, list(shape), name, list(shape))
     try:
         arr = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -66,3 +70,16 @@ def numeric_array(value: Any, name: str, dtype: Any = None) -> np.ndarray:
     if arr.dtype.kind not in "biuf" or arr.ndim > MAX_DIMS:
         raise ArrayError(f"{name}: expected an array of numbers, got dtype {arr.dtype}")
     return arr
+
+
+def _check_list_shape(value: list | tuple, shape: list[int], name: str, whole: list[int]) -> None:
+    """Each level of nested lists has the length `shape` says, and holds no lists below its last level."""
+    if not shape:
+        raise ArrayError(f"{name}: expected shape {whole}, got lists nested deeper")
+    if len(value) != shape[0]:
+        raise ArrayError(f"{name}: expected shape {whole}, got a list of {len(value)} items")
+    for item in value:
+        if isinstance(item, (list, tuple)):
+            _check_list_shape(item, shape[1:], name, whole)
+        elif len(shape) > 1:
+            raise ArrayError(f"{name}: expected shape {whole}, got a number where a list of {shape[1]} belongs")

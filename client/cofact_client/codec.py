@@ -48,11 +48,41 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_pack_default)
 
 
-def unpackb(data: bytes) -> Any:
-    """Decode one frame; raises DecodeError on anything that is not valid msgpack-numpy."""
+def unpackb(data: bytes, max_items: int | None = None) -> Any:
+    """Decode one frame; raises DecodeError on anything that is not valid msgpack-numpy.
+
+    With `max_items`, a frame whose lists and maps hold more than that many items in all is refused after
+    decoding at most about twice that many (a longer single list or map on its header alone): what decoding a
+    frame costs is then bounded by what a request can hold, not by the frame's size in bytes (8 MB of one-byte
+    integers is 8 million Python objects)."""
+    if max_items is None:
+        hooks: dict[str, Any] = {"object_hook": _unpack_hook}
+    else:
+        left = [max_items]
+
+        def count(n: int) -> None:
+            left[0] -= n
+            if left[0] < 0:
+                raise DecodeError(f"frame refused: its lists and maps hold more than {max_items} items in all, "
+                                  "more than any request carries")
+
+        def list_hook(items: list) -> list:
+            count(len(items))
+            return items
+
+        def object_hook(obj: dict) -> Any:
+            count(len(obj))
+            return _unpack_hook(obj)
+
+        hooks = {"object_hook": object_hook, "list_hook": list_hook, "max_array_len": max_items,
+                 "max_map_len": max_items}
     try:
-        return msgpack.unpackb(data, object_hook=_unpack_hook, strict_map_key=False)
+        return msgpack.unpackb(data, strict_map_key=False, **hooks)
     except DecodeError:
         raise
+    except ValueError as exc:
+        if max_items is not None and "exceeds max_" in str(exc):  # msgpack's own refusal on a container's header
+            raise DecodeError(f"frame refused: a list or map longer than any request carries ({exc})") from None
+        raise DecodeError(f"undecodable msgpack frame ({type(exc).__name__}: {exc})") from exc
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise DecodeError(f"undecodable msgpack frame ({type(exc).__name__}: {exc})") from exc

@@ -16,6 +16,7 @@ from cofact_server.serving.schema import RequestError
 from cofact_server.serving.service import CofactService
 
 log = logging.getLogger(__name__)
+LARGE_FRAME_BYTES = 1 << 20  # frames above this are decoded on a thread, off the event loop
 
 
 def create_app(service: CofactService) -> FastAPI:
@@ -112,7 +113,10 @@ async def _answer(service: CofactService, message: dict, session: str) -> bytes 
                 raise RequestError("expected a binary msgpack frame, got a text frame")
             service.check_size(len(data))
             try:
-                observation = unpackb(data)
+                if len(data) > LARGE_FRAME_BYTES:  # copying megabytes out of a frame would hold the event loop
+                    observation = await asyncio.to_thread(unpackb, data, service.max_frame_items)
+                else:
+                    observation = unpackb(data, service.max_frame_items)
             except DecodeError as exc:
                 raise RequestError(str(exc)) from exc
         return packb(await service.infer(observation, "ws", session))

@@ -42,6 +42,13 @@ class InputSpec:
     chunk_size: int = 0
 
     @property
+    def max_wire_items(self) -> int:
+        """List items and map entries one request can hold in all (its keys, cofact fields, each array's map and
+        shape, the state as a list, the RTC prefix actions as nested lists), with room to spare: the bound a frame
+        is decoded under."""
+        return 4096 + self.state_dim + self.chunk_size * (self.action_dim + 1)
+
+    @property
     def wire_keys(self) -> dict[str, str]:
         return {**self.image_keys, self.state_key[0]: self.state_key[1]}
 
@@ -101,7 +108,7 @@ def _state(key: str, value: Any, dim: int) -> np.ndarray:
     if value is None:
         raise RequestError(f"{key}: missing (the robot state, {dim} floats)")
     try:
-        arr = numeric_array(value, key)
+        arr = numeric_array(value, key, shape=(dim,))  # a list's length is checked before it is converted
     except ArrayError as exc:
         raise RequestError(str(exc)) from None
     if arr.dtype.kind not in "fiu":

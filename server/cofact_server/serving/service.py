@@ -72,6 +72,11 @@ class CofactService:
             with self.counted(transport):
                 raise RequestError("missing or wrong api key", code="UNAUTHENTICATED")
 
+    @property
+    def max_frame_items(self) -> int:
+        """The list items and map entries a websocket frame may hold (codec.unpackb's max_items)."""
+        return self._spec.max_wire_items if self._spec is not None else 4096
+
     def check_size(self, n_bytes: int) -> None:
         if n_bytes > self.limits.max_message_bytes:
             raise RequestError(f"message of {n_bytes} bytes exceeds the limit of {self.limits.max_message_bytes} bytes",

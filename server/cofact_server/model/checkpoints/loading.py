@@ -28,6 +28,7 @@ from lerobot.processor.converters import policy_action_to_transition, transition
 from safetensors import SafetensorError, safe_open
 
 from cofact_server.model.checkpoints import hub
+from cofact_server.model.checkpoints.config_limits import check_config_sizes
 from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
@@ -145,16 +146,22 @@ def _read_config(path: Path) -> PI05Config:
     if not config_file.is_file():
         raise CheckpointError(f"{path}: no config.json; is this a lerobot checkpoint directory?")
     try:
-        kind = json.loads(config_file.read_text()).get("type")
+        raw = json.loads(config_file.read_text())
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{config_file}: not valid JSON ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{config_file}: expected a JSON object (a lerobot policy config), "
+                              f"got a JSON {type(raw).__name__}")
+    kind = raw.get("type")
     if kind not in ("pi05", "cofact_pi05"):
         raise CheckpointError(f"{config_file}: policy type {kind!r} is not pi0.5 (expected 'pi05' or 'cofact_pi05')")
     try:
-        return PreTrainedConfig.from_pretrained(path, local_files_only=True)
+        config = PreTrainedConfig.from_pretrained(path, local_files_only=True)
     except DraccusException as exc:  # the config's own check (chunk_size: 0, ...), wrapped by draccus
         reason = exc.__cause__ or exc
         raise CheckpointError(f"{config_file}: {type(reason).__name__}: {' '.join(str(reason).split())}") from exc
+    check_config_sizes(config, config_file)
+    return config
 
 
 def build_policy(config: PI05Config) -> PI05Policy:
