@@ -137,14 +137,28 @@ def test_a_torn_last_line_is_cut_on_resume_and_the_next_record_is_kept(tmp_path)
     import sys
 
     # a writer killed mid-record: one whole record, then half of the next
-    code = ("import json, os, sys; f = open(sys.argv[1], 'w'); f.write(json.dumps({'x': 1}) + '\\n'); "
-            "f.write(json.dumps({'x': 2})[:7]); f.flush(); os._exit(9)")
+    whole, torn = json.dumps(rec(0, 0, "failure")), json.dumps(rec(0, 1, "failure"))[:7]
+    code = (f"import os, sys; f = open(sys.argv[1], 'w'); f.write({whole!r} + '\\n'); "
+            f"f.write({torn!r}); f.flush(); os._exit(9)")
     (tmp_path / "episodes.jsonl").touch()
     subprocess.run([sys.executable, "-c", code, str(tmp_path / "episodes.jsonl")], timeout=60)
     log = EpisodeLog(tmp_path)
     log.append(rec(0, 1, "success"))
     records = EpisodeLog(tmp_path).records()
-    assert records[0] == {"x": 1} and records[1]["status"] == "success" and len(records) == 2
+    assert records[0] == rec(0, 0, "failure") and records[1]["status"] == "success" and len(records) == 2
+
+
+@pytest.mark.parametrize("line", ["{}", '{"condition": "none", "task_id": 0}', "[1, 2]", "7", "null",
+                                  json.dumps(rec(0, 1, "maybe")), json.dumps({**rec(0, 1, "success"), "episode": [1]})])
+def test_a_valid_but_incomplete_last_record_is_treated_like_a_torn_line(tmp_path, line):
+    """A last line that is JSON but not a whole record (`{}`) is skipped as a torn one is: that episode runs again,
+    and reading the log (done, latest, the summary) raises nothing."""
+    (tmp_path / "episodes.jsonl").write_text(json.dumps(rec(0, 0, "success")) + "\n" + line + "\n")
+    log = EpisodeLog(tmp_path)
+    assert log.done() == {("none", 0, 0)}
+    assert log.latest() == [rec(0, 0, "success")]
+    log.append(rec(0, 1, "failure"))
+    assert summarize(EpisodeLog(tmp_path).latest())["conditions"]["none"]["episodes"] == 2
 
 
 def test_the_applied_parameters_leave_out_episodes_that_errored_before_any_reply():

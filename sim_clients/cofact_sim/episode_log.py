@@ -10,11 +10,13 @@ Used by every simulated client (LIBERO, reach). The interface:
   whose latest record is an error count as not done, so they run again.
 - `log.latest(keys)`: one record per episode key (the latest: a retried error is replaced).
 - `summarize` / `summary_table` / `write_summary`: success rates as openpi counts them.
-Records need "condition", "task_id", "episode", "status" (success | failure | error), "task", "steps".
+Records need "condition", "task_id", "episode", "status" (success | failure | error), "task", "steps"; a line
+without them (`{}`, written by hand or by another tool) is skipped like a torn one, so that episode runs again.
 """
 
 from __future__ import annotations
 
+import collections.abc
 import json
 import os
 from collections import defaultdict
@@ -28,6 +30,16 @@ SETTINGS_FILE = "settings.json"
 
 class SettingsMismatch(ValueError):
     """The output directory holds episodes run with other settings; the message names them."""
+
+
+REQUIRED_FIELDS = ("condition", "task_id", "episode", "status", "task")
+STATUSES = ("success", "failure", "error")
+
+
+def is_record(value: Any) -> bool:
+    """Whether a line of the log is a whole episode record (what every reader of the log relies on)."""
+    return (isinstance(value, dict) and all(k in value for k in REQUIRED_FIELDS) and value["status"] in STATUSES
+            and all(isinstance(value[k], collections.abc.Hashable) for k in ("condition", "task_id", "episode")))
 
 
 def episode_key(record: dict[str, Any]) -> tuple:
@@ -65,9 +77,11 @@ class EpisodeLog:
         out = []
         for line in self.path.read_text().splitlines():
             try:
-                out.append(json.loads(line))
+                record = json.loads(line)
             except json.JSONDecodeError:  # a line cut short by a crash: that episode runs again
                 continue
+            if is_record(record):  # valid JSON but not a whole record (`{}`): as a torn line
+                out.append(record)
         return out
 
     def latest(self, keys: Iterable[tuple] | None = None) -> list[dict[str, Any]]:

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
+
+import numpy as np
 
 from cofact_client.rtc_inputs import InvalidRTC, RtcInputs
 from cofact_client.vocabulary import (
@@ -44,15 +47,19 @@ class CofactParams:
             raise InvalidParams(f"cofact.mode: expected a mode name, got {type(self.mode).__name__}")
         if self.mode not in MODE_CODES:
             raise InvalidParams(f"cofact.mode: unknown mode {self.mode!r}; expected one of {sorted(MODE_CODES)}")
+        # numpy scalars count as numbers (numpy registers them as numbers.Real / numbers.Integral) and are kept as
+        # Python floats and ints, so replies and logs carry plain numbers
         for name, value in (("gamma", self.gamma), ("beta", self.beta)):
             lo, hi = PARAMETER_RANGES[name]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            if _is_bool(value) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise InvalidParams(f"cofact.{name}: expected a finite number, got {value!r}")
             if not lo <= value <= hi:
                 raise InvalidParams(f"cofact.{name}: {value} is outside [{lo}, {hi}]")
-        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int)
-                                      or not 0 <= self.seed <= MAX_SEED):
-            raise InvalidParams(f"cofact.seed: expected a non-negative integer or null, got {self.seed!r}")
+            object.__setattr__(self, name, float(value))
+        if self.seed is not None:
+            if _is_bool(self.seed) or not isinstance(self.seed, numbers.Integral) or not 0 <= self.seed <= MAX_SEED:
+                raise InvalidParams(f"cofact.seed: expected a non-negative integer or null, got {self.seed!r}")
+            object.__setattr__(self, "seed", int(self.seed))
 
     @property
     def needs_counterfactual(self) -> bool:
@@ -75,10 +82,11 @@ class CofactParams:
                 values["rtc"] = RtcInputs.from_wire(values["rtc"])
             except InvalidRTC as exc:
                 raise InvalidParams(str(exc)) from None
-        for name in ("gamma", "beta"):
-            if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
-                values[name] = float(values[name])
         return replace(self, **values)
+
+
+def _is_bool(value: Any) -> bool:
+    return isinstance(value, (bool, np.bool_))
 
 
 PLAIN = CofactParams(mode="none", gamma=0.0, beta=0.0)

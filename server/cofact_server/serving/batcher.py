@@ -85,6 +85,7 @@ class DynamicBatcher:
         self._inflight = 0
         self._idle = asyncio.Event()
         self._idle.set()
+        self.metrics.queued.set_function(lambda: self.queued)  # read at each scrape: it follows the queue
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._loop(), name="dynamic-batcher")
@@ -118,7 +119,6 @@ class DynamicBatcher:
         self._idle.clear()
         self.metrics.inflight.set(self._inflight)
         self._queue.put_nowait(pending)
-        self.metrics.queued.set(self._queue.qsize())
         try:
             return await asyncio.wait_for(pending.future, timeout_s)
         except TimeoutError:
@@ -165,7 +165,6 @@ class DynamicBatcher:
                     await computing
                 batch = await self._next_batch(computing)
                 self._held = len(batch)
-                self.metrics.queued.set(self.queued)
                 live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
                 if not live:
                     self._held = 0
@@ -202,7 +201,8 @@ class DynamicBatcher:
             if p.future.done():
                 continue
             if isinstance(result, BaseException):
-                p.future.set_exception(RequestError(f"inference failed: {result}", code="INTERNAL"))
+                # the exception's text is the server's business (logged by the worker), not the client's
+                p.future.set_exception(RequestError("inference failed (logged by the server)", code="INTERNAL"))
             else:
                 p.future.set_result(InferResult(result, start - p.enqueued, compute, len(live)))
 

@@ -56,6 +56,9 @@ def _check_combinations(cfg: ServeConfig) -> None:
         engine.for_max_batch(cfg.max_batch)
     except EngineOptionError as exc:
         _fail(_one_line(exc))
+    if cfg.api_key == "" or (cfg.api_key is None and os.environ.get(API_KEY_ENV) == ""):
+        _fail(f"the api key (--api-key or ${API_KEY_ENV}) is empty, which would serve without authentication; "
+              f"give a key, or set neither to serve without one")
     if cfg.api_key is not None and (cfg.api_key != cfg.api_key.strip() or not cfg.api_key.isprintable()
                                     or not cfg.api_key.isascii()):
         _fail(f"the api key (--api-key or ${API_KEY_ENV}) holds whitespace at its ends or non-printable or "

@@ -69,6 +69,20 @@ def number(lo: float, hi: float, *, low_open: bool = False) -> Callable[[str], f
     return parse
 
 
+def megabytes(hi: float, min_bytes: int = 1024) -> Callable[[str], float]:
+    """A parser for a size in MB (MiB) in (0, hi] that is at least `min_bytes` bytes once counted in bytes."""
+    within = number(0.0, hi, low_open=True)
+
+    def parse(text: str) -> float:
+        value = within(text)
+        if int(value * 1024 * 1024) < min_bytes:  # 1e-300 is above 0 but is 0 bytes
+            raise argparse.ArgumentTypeError(f"must be at least {min_bytes} bytes ({min_bytes / 1024 / 1024:g} MB), "
+                                             f"got {text}")
+        return value
+    parse.__name__ = "megabytes"
+    return parse
+
+
 positive_int = integer(1, 1_000_000)
 positive_float = number(0.0, 1e6, low_open=True)
 non_negative_float = number(0.0, 1e6)
@@ -89,10 +103,10 @@ def layer_list(text: str) -> tuple[int, ...]:
 @dataclass
 class Limits:
     max_message_mb: float = setting(8.0, "largest accepted request (at most 1024: gRPC's lengths are 32-bit)",
-                                    parse=number(0.0, 1024.0, low_open=True))
+                                    parse=megabytes(1024.0))
     max_inflight_mb: float = setting(
         128.0, "memory the partly received websocket frames of all connections may take together; the connection "
-               "whose frame would go beyond is closed (code 1013)", parse=number(0.0, 65536.0, low_open=True))
+               "whose frame would go beyond is closed (code 1013)", parse=megabytes(65536.0))
     max_queue: int = setting(256, "queued requests before answering 'overloaded'", parse=integer(1, 1_000_000))
     request_timeout_s: float = setting(30.0, "a request without its result by then is answered DEADLINE_EXCEEDED",
                                        parse=seconds)

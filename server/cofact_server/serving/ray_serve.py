@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import logging
 import time
 import uuid
 from typing import Any
@@ -36,6 +37,7 @@ from cofact_server.serving.worker import build_worker
 BOARD_NAME, NAMESPACE = "cofact-metrics-board", "cofact"
 APP_NAME = "cofact"
 RETRIES_ON_REPLICA_FAILURE = 3
+log = logging.getLogger(__name__)
 
 
 @ray.remote(num_cpus=0)
@@ -138,7 +140,8 @@ class RayServeBackend:
                     cause = exc.as_instanceof_cause()
                     if isinstance(cause, RequestError):
                         raise RequestError(str(cause), code=cause.code) from None
-                    raise RequestError(f"inference failed: {cause}", code="INTERNAL") from exc
+                    log.error("inference failed on a replica: %s", cause)  # its text is not the client's business
+                    raise RequestError("inference failed (logged by the server)", code="INTERNAL") from exc
         finally:
             self._inflight -= 1
         raise AssertionError("unreachable")

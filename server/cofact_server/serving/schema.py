@@ -40,6 +40,7 @@ class InputSpec:
     empty_images: tuple[str, ...] = ()  # image features no request feeds: padded and masked as lerobot does
     action_dim: int = 0  # what RTC prefix actions are checked against (0: not known, RTC inputs are refused)
     chunk_size: int = 0
+    image_resolution: tuple[int, int] = (0, 0)  # (height, width) images are resized to with padding (0: not known)
 
     @property
     def max_wire_items(self) -> int:
@@ -55,12 +56,12 @@ class InputSpec:
     @classmethod
     def for_checkpoint(cls, image_features: list[str], state_dim: int,
                        wire_keys: Mapping[str, str | None] | None = None, action_dim: int = 0,
-                       chunk_size: int = 0) -> InputSpec:
+                       chunk_size: int = 0, image_resolution: tuple[int, int] = (0, 0)) -> InputSpec:
         """From a key map (key_maps.py; None: a preset matching the checkpoint's cameras, else openpi's LIBERO
         keys onto its first cameras). Raises KeyMapError naming what does not fit."""
         mapping = wire_keys or key_maps.default_key_map(list(image_features))
         images, empty, state = key_maps.split_key_map(mapping, list(image_features))
-        return cls(images, state, state_dim, empty, action_dim, chunk_size)
+        return cls(images, state, state_dim, empty, action_dim, chunk_size, tuple(image_resolution))
 
 
 def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[dict[str, Any], CofactParams]:
@@ -69,7 +70,7 @@ def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[di
         raise RequestError(f"the request must be a map of observation keys, got {type(obs).__name__}")
     out: dict[str, Any] = {}
     for wire, feature in spec.image_keys.items():
-        out[feature] = _image(wire, obs.get(wire))
+        out[feature] = _image(wire, obs.get(wire), spec.image_resolution)
     wire, feature = spec.state_key
     out[feature] = _state(wire, obs.get(wire), spec.state_dim)
     out["task"] = _prompt(obs.get(PROMPT_KEY))
@@ -85,7 +86,7 @@ def parse_request(spec: InputSpec, obs: Any, defaults: CofactParams) -> tuple[di
     return out, params
 
 
-def _image(key: str, value: Any) -> np.ndarray:
+def _image(key: str, value: Any, resolution: tuple[int, int] = (0, 0)) -> np.ndarray:
     if value is None:
         raise RequestError(f"{key}: missing (an image, uint8 [H, W, 3])")
     if not isinstance(value, np.ndarray):
@@ -95,6 +96,10 @@ def _image(key: str, value: Any) -> np.ndarray:
     side = value.shape[:2] if value.shape[-1] == 3 else value.shape[1:]
     if min(side) < 8 or max(side) > MAX_IMAGE_SIDE:
         raise RequestError(f"{key}: image sides must be between 8 and {MAX_IMAGE_SIDE}, got {list(side)}")
+    if all(resolution) and min(_resized(side, resolution)) < 1:  # it would fail the whole batch it joined
+        raise RequestError(f"{key}: a {side[0]}x{side[1]} image resized with padding to the model's "
+                           f"{resolution[0]}x{resolution[1]} would have a side of 0 pixels; send an image whose "
+                           f"aspect ratio is at most {min(resolution)}:1")
     if value.dtype == np.uint8:
         return value
     if value.dtype in (np.float32, np.float64):
@@ -102,6 +107,12 @@ def _image(key: str, value: Any) -> np.ndarray:
             raise RequestError(f"{key}: float images must be finite and in [0, 1]")
         return value
     raise RequestError(f"{key}: expected dtype uint8 (or float32 in [0, 1]), got {value.dtype}")
+
+
+def _resized(side: tuple[int, int], resolution: tuple[int, int]) -> tuple[int, int]:
+    """The size lerobot's resize_with_pad_torch gives an image of `side` (height, width) before padding."""
+    ratio = max(side[1] / resolution[1], side[0] / resolution[0])
+    return int(side[0] / ratio), int(side[1] / ratio)
 
 
 def _state(key: str, value: Any, dim: int) -> np.ndarray:

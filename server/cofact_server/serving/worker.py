@@ -148,5 +148,5 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
     pc = loaded.policy.config
     wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
     spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys, engine.action_dim,
-                                    engine.config.chunk_size)
+                                    engine.config.chunk_size, tuple(engine.config.image_resolution))
     return PolicyWorker(engine, spec, cfg.defaults, cfg.max_batch)
