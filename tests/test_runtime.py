@@ -375,6 +375,40 @@ def test_a_run_where_episodes_errored_exits_1_says_how_many_and_waits_only_wait_
     assert code == 1 and "2 of 3 episodes ended in an error" in err, (code, err)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_server_found_gone_is_waited_for_once_and_the_rest_are_errors(workers, tmp_path, launch_server, capsys):
+    """The server dies after episode 0 of 10 (--wait-s 3): the run waits for it once, records the 9 episodes left as
+    errors (those after the first without trying the server) and exits 1; before, each episode waited --wait-s
+    again (9 x 3 s)."""
+    import argparse
+    import json
+    import time
+
+    from cofact_sim.evaluation import add_subcommand
+
+    CrashingRoom.server = server = launch_server(tmp_path)
+    parser = argparse.ArgumentParser()
+    add_subcommand(parser.add_subparsers(), CrashingRoom)
+    out = tmp_path / "gone"
+    args = parser.parse_args(["crashing", "--port", str(server.port), "--wait-s", "3", "--episodes", "10",
+                              "--workers", str(workers), "--mode", "none", "--out", str(out)])
+    t0 = time.monotonic()
+    try:
+        code = args.run(args)
+    finally:
+        server.stop()
+    elapsed = time.monotonic() - t0
+    err = capsys.readouterr().err
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    errors = [r["error"] for r in records if r["status"] == "error"]
+    assert len(records) == 10 and len(errors) >= 9 - workers, records
+    assert elapsed < 3 * 4, f"{elapsed:.0f} s for 10 episodes with --wait-s 3 after the server died: {errors}"
+    assert all("ServerUnavailable" in e for e in errors), errors
+    assert sum("found gone by an earlier episode" in e for e in errors) >= len(errors) - workers, errors
+    assert code == 1 and f"{len(errors)} of 10 episodes ended in an error" in err, (code, err)
+
+
 def test_a_simulator_is_its_environment_class_on_the_shared_evaluation(server, tmp_path, capsys):
     import json
 

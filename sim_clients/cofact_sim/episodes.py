@@ -8,6 +8,7 @@ difference, by default all dims and the second, for velocity-like actions)."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 from cofact_client.runtime import ChunkBroker, Runtime, SmoothnessMeter
@@ -24,10 +25,11 @@ def error_record(condition: str, task_id: int, episode: int, error: str, **field
             "success": False, "steps": 0, "error": error}
 
 
-def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) -> dict[str, Any]:
+def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any],
+                 on_error: Callable[[Exception], None] | None = None) -> dict[str, Any]:
     """Run one episode and add its outcome to `record`: status success/failure/error, steps, wall time, the
     error, the parameters the server applied (its replies' "cofact" map; the record's own where none came
-    back) and the environment's own fields."""
+    back) and the environment's own fields. `on_error` is told the exception an episode ended in."""
     env = runtime.environment
     meter = SmoothnessMeter(broker, getattr(env, "jerk_order", 2), getattr(env, "smoothness_dims", None))
     runtime.subscribers.append(meter)
@@ -37,6 +39,8 @@ def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) 
         status = "success" if runtime.run_episode().success else "failure"
     except Exception as exc:  # noqa: BLE001  (the policy call failed after the client's retries)
         status, error = "error", error_text(exc)
+        if on_error is not None:
+            on_error(exc)
     applied = (broker.last_reply or {}).get("cofact") or {}
     record.update({k: applied.get(k, record.get(k)) for k in PARAMETERS})
     record.update(status=status, success=status == "success", steps=runtime.steps, wall_s=time.perf_counter() - t0,

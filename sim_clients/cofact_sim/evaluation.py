@@ -58,7 +58,8 @@ def run_settings(args: argparse.Namespace, meta: ServerMetadata, cofact: dict[st
 
 # ------------------------------------------------------------------ one episode, one worker
 def run_episode(env: SimulatorEnvironment, spec: EpisodeSpec, args: argparse.Namespace, policy,
-                progress: Progress | None = None) -> dict[str, Any]:
+                progress: Progress | None = None, on_error: Callable[[Exception], None] | None = None
+                ) -> dict[str, Any]:
     """One episode on the client runtime; returns its log record: which episode, what was asked
     (`requested`) and what the server applied (mode/gamma/beta from its replies), the outcome, and the
     time spent waiting on the policy (`policy_s`)."""
@@ -75,20 +76,45 @@ def run_episode(env: SimulatorEnvironment, spec: EpisodeSpec, args: argparse.Nam
     record = {**type(env).describe(env.setup, spec), "task_id": spec.task_id, "episode": spec.episode,
               "condition": spec.condition, "prompt": env.prompt, "seed": args.seed, "requested": dict(cofact),
               **{k: cofact.get(k) for k in PARAMETERS}}
-    run_recorded(Runtime(env, broker, limit), broker, record)
+    run_recorded(Runtime(env, broker, limit), broker, record, on_error)
     record["policy_s"] = broker.infer_s
     env.finish(record)
     return record
 
 
+SERVER_GONE = ("ServerUnavailableError: not run: the policy server was found gone by an earlier episode of this run "
+               "(after waiting --wait-s for it); rerun with --retry-errors once it is back")
+
+
+class ServerWatch:
+    """Whether this run has found its policy server gone, shared by its workers (threads, or spawned processes
+    through a multiprocessing Event): an episode that waited --wait-s for a lost server in vain says so, and the
+    episodes after it are recorded as errors at once instead of each waiting --wait-s again."""
+
+    def __init__(self, event=None):
+        self._gone = event if event is not None else threading.Event()
+
+    @property
+    def gone(self) -> bool:
+        return self._gone.is_set()
+
+    def noticed(self, exc: BaseException) -> None:
+        from cofact_client import ServerUnavailableError
+
+        if isinstance(exc, ServerUnavailableError):  # the client raises it after waiting --wait-s
+            self._gone.set()
+
+
 class EpisodeWorker:
     """One worker's episodes: its connection, opened at its first episode (and again after one that could not
     connect), and what the simulator keeps across episodes. An episode that cannot run, for want of a
-    server or of a scene, becomes an error record; the worker goes on to the next."""
+    server or of a scene, becomes an error record; the worker goes on to the next (once the run's server is
+    found gone, without trying it)."""
 
     def __init__(self, cls: type[SimulatorEnvironment], setup: Any, args: argparse.Namespace, meta: ServerMetadata,
-                 progress: Progress | None = None):
+                 progress: Progress | None = None, watch: ServerWatch | None = None):
         self.cls, self.setup, self.args, self.meta, self.progress = cls, setup, args, meta, progress
+        self.watch = watch or ServerWatch()
         self.state = cls.open_worker(setup, args)
         self.policy = None
 
@@ -97,12 +123,16 @@ class EpisodeWorker:
         from cofact_client.cli_args import connect_from_args
         from cofact_sim.episodes import error_record, error_text
 
+        if self.watch.gone:
+            return error_record(spec.condition, spec.task_id, spec.episode, SERVER_GONE,
+                                **self.cls.describe(self.setup, spec))
         try:
             if self.policy is None:
                 self.policy = connect_from_args(self.args)
             env = self.cls.create(self.setup, spec, self.meta, self.args, self.state)
-            return run_episode(env, spec, self.args, self.policy, self.progress)
+            return run_episode(env, spec, self.args, self.policy, self.progress, self.watch.noticed)
         except PolicyError as exc:  # the server went away after the start-up check
+            self.watch.noticed(exc)
             error = error_text(exc)
         except Exception:  # noqa: BLE001  (a simulator failure: report it, keep the worker)
             error = traceback.format_exc(limit=3)
@@ -122,11 +152,11 @@ def _failed(cls, setup, spec: EpisodeSpec, error: str) -> dict[str, Any]:
 
 # ------------------------------------------------------------------ the pools
 def _run_on_threads(cls, setup, jobs, args, meta, on_record, progress) -> None:
-    local, lock, workers = threading.local(), threading.Lock(), []
+    local, lock, workers, watch = threading.local(), threading.Lock(), [], ServerWatch()
 
     def one(spec: EpisodeSpec) -> None:
         if not hasattr(local, "worker"):
-            local.worker = EpisodeWorker(cls, setup, args, meta, progress)
+            local.worker = EpisodeWorker(cls, setup, args, meta, progress, watch)
             with lock:
                 workers.append(local.worker)
         record = local.worker.run(spec)
@@ -144,13 +174,13 @@ def _run_on_threads(cls, setup, jobs, args, meta, on_record, progress) -> None:
 _process_worker: EpisodeWorker | None = None
 
 
-def _init_process(cls, setup, args, meta, steps_queue) -> None:
+def _init_process(cls, setup, args, meta, steps_queue, gone) -> None:
     global _process_worker
 
     def report(spec: EpisodeSpec, steps: int, limit: int) -> None:
         steps_queue.put((spec, steps, limit))
 
-    _process_worker = EpisodeWorker(cls, setup, args, meta, report)
+    _process_worker = EpisodeWorker(cls, setup, args, meta, report, ServerWatch(gone))
 
 
 def _run_in_process(spec: EpisodeSpec) -> dict[str, Any]:
@@ -159,9 +189,9 @@ def _run_in_process(spec: EpisodeSpec) -> dict[str, Any]:
 
 def _run_on_processes(cls, setup, jobs, args, meta, on_record, progress) -> None:
     context = mp.get_context("spawn")  # spawn: MuJoCo's GL contexts do not survive fork
-    steps_queue = context.Queue()
+    steps_queue, gone = context.Queue(), context.Event()
     with ProcessPoolExecutor(args.workers, mp_context=context, initializer=_init_process,
-                             initargs=(cls, setup, args, meta, steps_queue)) as pool:
+                             initargs=(cls, setup, args, meta, steps_queue, gone)) as pool:
         # jobs come sorted by task, so consecutive jobs on a worker mostly reuse what it keeps
         pending = {pool.submit(_run_in_process, spec): spec for spec in jobs}
         try:
