@@ -71,7 +71,7 @@ def test_a_failed_preparation_fails_only_its_batch():
 
     ok, failed, ok2 = asyncio.run(main())
     assert float(ok.actions[0, 0]) == 0 and float(ok2.actions[0, 0]) == 2
-    assert "bad image" in str(failed) and failed.code == "INTERNAL"
+    assert failed.code == "INTERNAL" and "bad image" not in str(failed)  # the exception's text stays in the server
 
 
 def test_policy_worker_stages_give_run_batch_results_and_isolate_a_bad_request(tiny_engine, make_observations):

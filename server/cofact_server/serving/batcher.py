@@ -11,6 +11,7 @@ previous batch's compute.
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from abc import abstractmethod
 from collections.abc import Callable, Sequence
@@ -23,6 +24,7 @@ from cofact_server.serving.backend import InferResult
 from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.schema import RequestError
 
+log = logging.getLogger(__name__)
 RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
 
 
@@ -192,6 +194,7 @@ class DynamicBatcher:
             else:
                 results = await loop.run_in_executor(self._executor, self.run_batch, observations, params)
         except Exception as exc:  # noqa: BLE001  (the worker isolates per-request failures; this is a worker bug)
+            log.exception("the batch worker failed")
             results = [exc] * len(live)
         compute = time.perf_counter() - start
         self.metrics.compute_duration.observe(compute)
