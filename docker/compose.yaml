@@ -14,7 +14,7 @@ services:
       - "8000:8000"
       - "50051:50051"
     environment:
-      COFACT_API_KEY: ${COFACT_API_KEY:-}
+      COFACT_API_KEY:  # passed on only when set: cofact-serve refuses an empty key (it would serve without one)
       COFACT_CKPT: /ckpt
     deploy:
       resources:
