@@ -99,7 +99,7 @@ def _image(key: str, value: Any, resolution: tuple[int, int] = (0, 0)) -> np.nda
     if all(resolution) and min(_resized(side, resolution)) < 1:  # it would fail the whole batch it joined
         raise RequestError(f"{key}: a {side[0]}x{side[1]} image resized with padding to the model's "
                            f"{resolution[0]}x{resolution[1]} would have a side of 0 pixels; send an image whose "
-                           f"aspect ratio is at most {min(resolution)}:1")
+                           f"aspect ratio is at most about {min(resolution)}:1")
     if value.dtype == np.uint8:
         return value
     if value.dtype in (np.float32, np.float64):
