@@ -11,6 +11,7 @@ previous batch's compute.
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from abc import abstractmethod
 from collections.abc import Callable, Sequence
@@ -23,6 +24,7 @@ from cofact_server.serving.backend import InferResult
 from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.schema import RequestError
 
+log = logging.getLogger(__name__)
 RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
 
 
@@ -85,6 +87,7 @@ class DynamicBatcher:
         self._inflight = 0
         self._idle = asyncio.Event()
         self._idle.set()
+        self.metrics.queued.set_function(lambda: self.queued)  # read at each scrape: it follows the queue
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._loop(), name="dynamic-batcher")
@@ -118,7 +121,6 @@ class DynamicBatcher:
         self._idle.clear()
         self.metrics.inflight.set(self._inflight)
         self._queue.put_nowait(pending)
-        self.metrics.queued.set(self._queue.qsize())
         try:
             return await asyncio.wait_for(pending.future, timeout_s)
         except TimeoutError:
@@ -165,7 +167,6 @@ class DynamicBatcher:
                     await computing
                 batch = await self._next_batch(computing)
                 self._held = len(batch)
-                self.metrics.queued.set(self.queued)
                 live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
                 if not live:
                     self._held = 0
@@ -193,6 +194,7 @@ class DynamicBatcher:
             else:
                 results = await loop.run_in_executor(self._executor, self.run_batch, observations, params)
         except Exception as exc:  # noqa: BLE001  (the worker isolates per-request failures; this is a worker bug)
+            log.exception("the batch worker failed")
             results = [exc] * len(live)
         compute = time.perf_counter() - start
         self.metrics.compute_duration.observe(compute)
@@ -202,7 +204,8 @@ class DynamicBatcher:
             if p.future.done():
                 continue
             if isinstance(result, BaseException):
-                p.future.set_exception(RequestError(f"inference failed: {result}", code="INTERNAL"))
+                # the exception's text is the server's business (logged by the worker), not the client's
+                p.future.set_exception(RequestError("inference failed (logged by the server)", code="INTERNAL"))
             else:
                 p.future.set_result(InferResult(result, start - p.enqueued, compute, len(live)))
 
