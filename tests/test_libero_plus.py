@@ -41,6 +41,21 @@ def test_the_dimension_rule_gives_the_published_classification(suite):
     assert counts == PUBLISHED_COUNTS[suite] and len(names) == sum(counts.values())
 
 
+def test_every_tasks_instruction_is_the_packages_task_language():
+    """The instruction a record names (its `task`, the summary's) is the one sent: the package's Task.language for
+    all 10,030 tasks, libero_10's without the "KITCHEN SCENE4 ..." of their names (the package's own parse)."""
+    code = ("from cofact_sim import libero_plus as lp; lp.prepare(); "
+            "from liberoplus.liberoplus.benchmark import task_maps; "
+            "bad = [(s, n) for s, suite in lp.SUITES.items() for n, t in task_maps[suite].items() "
+            "if lp.instruction(s, n) != t.language]; "
+            "print('checked', sum(map(len, (task_maps[v] for v in lp.SUITES.values()))), 'bad', len(bad), bad[:3])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "checked 10030 bad 0 []", done.stdout[-2000:]
+    assert lp.instruction("10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it_table_1") == \
+        "turn on the stove and put the moka pot on it table 1"
+
+
 def test_the_rule_on_each_name_pattern():
     stem = "open_the_middle_drawer_of_the_cabinet"
     assert lp.dimension(f"{stem}_view_0_0_100_2_4_initstate_0") == "camera"
@@ -239,11 +254,12 @@ def test_the_projects_own_perturbations_are_labelled_approximations_and_plus_con
 
 
 def test_the_table_has_the_papers_shape_with_intervals_and_paired_differences():
+    from cofact_client.vocabulary import PRESETS
     from cofact_sim.libero_plus_report import format_table, table
 
     records = [{"plus": d, "plus_task": f"{d}_{i}", "mode": m, "success": (i + (m == "opg")) % 2 == 0}
                for m in ("none", "opg") for d in ("camera", "noise") for i in range(4)]
-    t = table(records)
+    t = table([{**r, **PRESETS[r["mode"]]} for r in records])
     assert list(t["rows"]) == ["none", "opg"]
     none, opg = t["rows"]["none"], t["rows"]["opg"]
     assert none["camera"]["episodes"] == 4 and none["total"]["episodes"] == 8 and "light" not in none
@@ -251,3 +267,33 @@ def test_the_table_has_the_papers_shape_with_intervals_and_paired_differences():
     assert opg["paired_to_none"]["total"]["tasks"] == 8 and opg["paired_to_none"]["total"]["difference"] == 0.0
     text = format_table(t)
     assert "opg - none, total" in text and "pi0 (paper" in text and "53.6" in text
+
+
+def test_runs_of_different_parameters_are_different_rows_named_by_what_was_applied(tmp_path, capsys):
+    """opg (beta 0) and opg+ccr (beta 0.15) share the server mode opg: the combiner keeps them apart (it once keyed
+    rows by the mode, so one overwrote the other), names each row by its applied parameters, fills an episode that
+    ended before any reply from its run's settings.json, and pairs every row with none."""
+    from cofact_client.vocabulary import PRESETS
+    from cofact_sim import libero_plus_report
+
+    runs = {}
+    for name, won in (("none", 0), ("opg", 1), ("opg+ccr", 2)):
+        run = tmp_path / f"plus_{name.replace('+', '_')}"
+        run.mkdir()
+        (run / "settings.json").write_text(json.dumps({**PRESETS[name], "checkpoint": "tiny"}))
+        lines = [{"plus": "camera", "plus_task": f"t{i}", "condition": "plus:camera", "task_id": i, "episode": 0,
+                  "status": "success" if i < won else "failure", "success": i < won, **PRESETS[name]}
+                 for i in range(3)]
+        lines[2] = {k: v for k, v in lines[2].items() if k not in ("mode", "gamma", "beta")}  # no reply came
+        (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+        runs[name] = run
+    assert libero_plus_report.main([str(r) for r in runs.values()] + ["--out", str(tmp_path / "t2")]) == 0
+    t = json.loads((tmp_path / "t2" / "table2.json").read_text())
+    assert list(t["rows"]) == ["none", "opg", "opg+ccr"]
+    assert t["rows"]["opg"]["parameters"] == {"mode": "opg", "gamma": 2.0, "beta": 0.0}
+    assert t["rows"]["opg+ccr"]["parameters"] == {"mode": "opg", "gamma": 2.0, "beta": 0.15}
+    assert [t["rows"][n]["total"]["successes"] for n in ("none", "opg", "opg+ccr")] == [0, 1, 2]
+    assert all(t["rows"][n]["total"]["episodes"] == 3 for n in t["rows"])
+    assert t["rows"]["opg+ccr"]["paired_to_none"]["total"]["difference"] == pytest.approx(2 / 3)
+    out = capsys.readouterr().out
+    assert "opg+ccr (gamma 2, beta 0.15)" in out and "opg (gamma 2, beta 0)" in out

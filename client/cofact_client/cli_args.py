@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from cofact_client.metadata import MetadataError, ServerMetadata
-from cofact_client.vocabulary import PARAMETERS
+from cofact_client.vocabulary import INTERVENTIONS, PARAMETERS, PRESETS
 
 SECRET_FLAGS = ("--api-key",)
 
@@ -29,9 +29,15 @@ def add_connection_arguments(p: argparse.ArgumentParser, wait_s: float = 60.0) -
 
 
 def add_intervention_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", default=None, help="CofactVLA mode (default: the server's)")
-    p.add_argument("--gamma", type=float, default=None, help="guidance scale (default: the server's)")
-    p.add_argument("--beta", type=float, default=None, help="CCR strength (default: the server's)")
+    p.add_argument("--mode", default=None, metavar="INTERVENTION",
+                   help=f"the intervention ({', '.join(INTERVENTIONS)}); each pins its server mode, gamma and beta "
+                   "(none: plain pi0.5, gamma 0 and beta 0; ccr: CCR alone at beta 0.15; opg, cfg, add, sub: "
+                   "gamma 2 and beta 0; opg+ccr: gamma 2, beta 0.15). Without --mode: the server's defaults")
+    p.add_argument("--gamma", type=float, default=None, help="guidance scale: replaces the --mode's (or the "
+                   "server's default) as given")
+    p.add_argument("--beta", type=float, default=None, help="CCR strength: replaces the --mode's (or the "
+                   "server's default) as given; the records and reports name what was applied (--mode none "
+                   "--beta 0.15 is ccr)")
 
 
 def add_chunking_arguments(p: argparse.ArgumentParser, simulated_delay: bool = True) -> None:
@@ -140,8 +146,14 @@ def _wire(meta: ServerMetadata | Mapping[str, Any]) -> Mapping[str, Any]:
 
 # ------------------------------------------------------------------ the intervention parameters
 def cofact_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The CofactVLA parameters given on the command line (the server's defaults for the rest)."""
-    return {k: getattr(args, k) for k in PARAMETERS if getattr(args, k, None) is not None}
+    """The CofactVLA parameters the command line asks for: a --mode that names an intervention pins its server mode,
+    gamma and beta, and --gamma/--beta, where given, replace them as given (what is on a command line is sent);
+    without --mode, the server's defaults for what is not given. A --mode that is no intervention is sent as it is
+    (and refused by params_or_report unless the server has such a mode)."""
+    name = getattr(args, "mode", None)
+    params: dict[str, Any] = dict(PRESETS[name]) if name in PRESETS else ({"mode": name} if name else {})
+    params.update({k: getattr(args, k) for k in ("gamma", "beta") if getattr(args, k, None) is not None})
+    return params
 
 
 def check_params_against_metadata(cofact: dict[str, Any], meta: ServerMetadata | Mapping[str, Any]) -> str | None:
@@ -151,7 +163,8 @@ def check_params_against_metadata(cofact: dict[str, Any], meta: ServerMetadata |
     meta = _wire(meta)
     modes = meta.get("modes")
     if "mode" in cofact and modes is not None and cofact["mode"] not in modes:
-        return f"--mode {cofact['mode']!r} is not a mode this server has; expected one of {', '.join(modes)}"
+        known = [n for n in INTERVENTIONS if PRESETS[n]["mode"] in modes]
+        return f"--mode {cofact['mode']!r} is not a mode this server has; expected one of {', '.join(known)}"
     ranges = meta.get("parameter_ranges") or {}
     for name in ("gamma", "beta"):
         if name not in cofact:

@@ -167,11 +167,15 @@ def summary_table(summary: dict[str, Any]) -> str:
 
 
 def applied_parameters(records: Iterable[dict[str, Any]]) -> str:
-    """The CofactVLA parameters the server applied in these episodes, e.g. "mode opg, gamma 2, beta 0.15"."""
+    """The CofactVLA parameters the server applied in these episodes, with the intervention they are, e.g.
+    "opg+ccr: mode opg, gamma 2, beta 0.15"."""
+    from cofact_client.vocabulary import intervention_label
+
     # an episode that errored before any reply holds the requested mode, but no applied gamma or beta
     seen = sorted({(r.get("mode"), r.get("gamma"), r.get("beta")) for r in records
                    if None not in (r.get("mode"), r.get("gamma"), r.get("beta"))}, key=str)
-    return "; ".join(f"mode {m}, gamma {g:g}, beta {b:g}" for m, g, b in seen) or "parameters unknown"
+    return "; ".join(f"{intervention_label(m, g, b)}: mode {m}, gamma {g:g}, beta {b:g}"
+                     for m, g, b in seen) or "parameters unknown"
 
 
 def write_summary(out_dir: Path, records: list[dict[str, Any]], title: str,

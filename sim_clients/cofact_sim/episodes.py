@@ -11,7 +11,7 @@ import time
 from typing import Any
 
 from cofact_client.runtime import ChunkBroker, Runtime, SmoothnessMeter
-from cofact_client.vocabulary import PARAMETERS
+from cofact_client.vocabulary import PARAMETERS, intervention_label
 
 
 def error_text(exc: BaseException) -> str:
@@ -27,7 +27,8 @@ def error_record(condition: str, task_id: int, episode: int, error: str, **field
 def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) -> dict[str, Any]:
     """Run one episode and add its outcome to `record`: status success/failure/error, steps, wall time, the
     error, the parameters the server applied (its replies' "cofact" map; the record's own where none came
-    back) and the environment's own fields."""
+    back) with the intervention they are (`intervention`: none, opg+ccr, ... or the values where they are no
+    preset's) and the environment's own fields."""
     env = runtime.environment
     meter = SmoothnessMeter(broker, getattr(env, "jerk_order", 2), getattr(env, "smoothness_dims", None))
     runtime.subscribers.append(meter)
@@ -39,6 +40,7 @@ def run_recorded(runtime: Runtime, broker: ChunkBroker, record: dict[str, Any]) 
         status, error = "error", error_text(exc)
     applied = (broker.last_reply or {}).get("cofact") or {}
     record.update({k: applied.get(k, record.get(k)) for k in PARAMETERS})
+    record["intervention"] = intervention_label(record.get("mode"), record.get("gamma"), record.get("beta"))
     record.update(status=status, success=status == "success", steps=runtime.steps, wall_s=time.perf_counter() - t0,
                   error=error)
     record.update(meter.figures())

@@ -193,7 +193,7 @@ class LiberoEnvironment(SimulatorEnvironment):
             return None
         from cofact_sim import libero_plus_report
 
-        t = libero_plus_report.table([r for r in records if r.get("plus")])
+        t = libero_plus_report.table(libero_plus_report.with_rows([r for r in records if r.get("plus")], out))
         summary["table2"] = t
         return libero_plus_report.write(t, out)
 

@@ -39,6 +39,7 @@ FETCH_COMMAND = "python -m cofact_sim.libero_plus_assets"
 
 _VIEW = re.compile(r"_view_(\d+)_(\d+)_(\d+)_(\d+)_(\d+)_initstate_(\d+)(?:_noise_(\d+))?$")
 _DEFAULT_VIEW = ("0", "0", "100", "0", "0")
+_SCENE_PREFIX = re.compile(r"^[A-Z][A-Z_]*?SCENE\d+_")  # LIBERO-100's names: KITCHEN_SCENE4_put_the_...
 # the task kinds whose scenes use files only LIBERO-plus's asset release has (lights, table textures, new objects)
 _EXTRA_ASSET_KINDS = {"light": re.compile(r"_light_\d+$"), "background": re.compile(r"_(table|tb)_\d+$"),
                       "layout": re.compile(r"_add_\d+$")}
@@ -101,9 +102,10 @@ def task_names(suite: str) -> list[str]:
 
 def instruction(suite: str, name: str) -> str:
     """The instruction LIBERO-plus's benchmark gives the task (`Task.language`, what an openpi-style evaluation
-    sends): the task's name in words, or for a language task the rewrite in its bddl's (:language ...)."""
+    sends): the task's name in words (libero_10's and libero_90's without their "KITCHEN_SCENE4_" scene prefix, as
+    the package parses them), or for a language task the rewrite in its bddl's (:language ...)."""
     if "_language_" not in name:
-        return " ".join(name.split("_"))
+        return " ".join(_SCENE_PREFIX.sub("", name).split("_"))
     bddl = package_dir() / "bddl_files" / SUITES[suite] / (name.split("_view_")[0] + ".bddl")
     match = re.search(r"\(:language\s+([^)]*)\)", bddl.read_text())
     return " ".join(match.group(1).split()).lower() if match else ""  # the package's bddl parser lowercases it

@@ -1,10 +1,11 @@
-"""LIBERO-Plus results in the shape of the paper's table 2: one row per intervention (the records' applied
-mode: none, cfg, opg, opg+ccr, ...), one column per dimension and Total, each a success rate with its 95%
-Wilson interval; beside each row but none, its paired difference to none over the tasks both ran (bootstrap
-interval, McNemar's exact p). Reads any number of `cofact-client libero --plus` runs (one per intervention, or
-several in one), writes table2.json and table2.png:
+"""LIBERO-Plus results in the shape of the paper's table 2: one row per intervention (the parameters the server
+applied, mode, gamma and beta, named by cofact_client.vocabulary.intervention_label: none, cfg, opg, opg+ccr, ...,
+or the values where they are no preset's; two parameter sets are never one row), one column per dimension and
+Total, each a success rate with its 95% Wilson interval; beside each row but none, its paired difference to none
+over the tasks both ran (bootstrap interval, McNemar's exact p). Reads any number of `cofact-client libero --plus`
+runs (one per intervention, or several in one), writes table2.json and table2.png:
 
-    python -m cofact_sim.libero_plus_report out/plus_none out/plus_opg --out out/plus_table2
+    python -m cofact_sim.libero_plus_report out/plus_none out/plus_opg out/plus_opg_ccr --out out/plus_table2
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from cofact_client.paired_stats import paired_difference, wilson
+from cofact_client.vocabulary import PARAMETERS, intervention_label
 from cofact_sim.libero_plus import DIMENSIONS, PUBLISHED
 
 COLUMNS = (*DIMENSIONS, "total")
@@ -27,36 +29,57 @@ PAPER_ROWS = {"CofactVLA (paper)": {"total": 69.1}, "pi0 (paper; LIBERO-plus lea
 
 
 def load_records(runs: list[Path]) -> list[dict[str, Any]]:
-    """The last record of each (mode, task) across the runs' episode logs, LIBERO-Plus episodes only."""
+    """The LIBERO-Plus episodes of the runs' logs, each with its `row`: the intervention its parameters are (the
+    server's applied mode, gamma and beta; for an episode that ended before any reply, its run's settings.json).
+    The last record of each (row, task) across the runs is kept."""
     latest: dict[tuple, dict] = {}
     for run in runs:
         log = run / "episodes.jsonl"
         if not log.is_file():
             raise ValueError(f"{run}: no episodes.jsonl (not a cofact-client libero output folder)")
-        for line in log.read_text().splitlines():
-            if line.strip() and (r := json.loads(line)).get("plus"):
-                latest[(r.get("mode") or "?", r["plus"], r["plus_task"])] = r
+        records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        for r in with_rows([r for r in records if r.get("plus")], run):
+            latest[(r["row"], r["plus"], r["plus_task"])] = r
     if not latest:
         raise ValueError(f"no LIBERO-Plus episodes in {', '.join(map(str, runs))} (run cofact-client libero --plus)")
     return list(latest.values())
 
 
-def table(records: list[dict[str, Any]]) -> dict[str, Any]:
-    by_mode: dict[str, dict[str, dict[str, bool]]] = {}
+def with_rows(records: list[dict[str, Any]], run: Path) -> list[dict[str, Any]]:
+    """The records, each with its parameters (the applied ones, else its run's settings.json) and its `row`."""
+    settings_file = Path(run) / "settings.json"
+    settings = json.loads(settings_file.read_text()) if settings_file.is_file() else {}
+    out = []
     for r in records:
-        by_mode.setdefault(r.get("mode") or "?", {}).setdefault(r["plus"], {})[r["plus_task"]] = bool(r["success"])
+        params = {k: r[k] if r.get(k) is not None else settings.get(k) for k in PARAMETERS}
+        out.append({**r, **params, "row": intervention_label(params["mode"], params["gamma"], params["beta"])})
+    return out
+
+
+def row_of(record: dict[str, Any]) -> str:
+    return record.get("row") or intervention_label(record.get("mode"), record.get("gamma"), record.get("beta"))
+
+
+def table(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Rows by intervention (row_of: the applied parameters), each with its mode, gamma and beta."""
+    by_row: dict[str, dict[str, dict[str, bool]]] = {}
+    params: dict[str, dict[str, Any]] = {}
+    for r in records:
+        name = row_of(r)
+        by_row.setdefault(name, {}).setdefault(r["plus"], {})[r["plus_task"]] = bool(r["success"])
+        params[name] = {k: r.get(k) for k in PARAMETERS}
     rows: dict[str, Any] = {}
-    for mode, dims in sorted(by_mode.items(), key=lambda kv: (kv[0] != "none", kv[0])):
-        row: dict[str, Any] = {}
+    for name, dims in sorted(by_row.items(), key=lambda kv: (kv[0] != "none", kv[0])):
+        row: dict[str, Any] = {"parameters": params[name]}
         for col in COLUMNS:
             outcomes = [s for d, tasks in dims.items() if col in ("total", d) for s in tasks.values()]
             if outcomes:
                 k, n = sum(outcomes), len(outcomes)
                 row[col] = {"rate": k / n, "successes": k, "episodes": n, "ci95": list(wilson(k, n))}
-        if mode != "none" and "none" in by_mode:
+        if name != "none" and "none" in by_row:
             row["paired_to_none"] = {}
             for col in COLUMNS:
-                a = {(d, t): s for d, tasks in by_mode["none"].items() if col in ("total", d) for t, s in tasks.items()}
+                a = {(d, t): s for d, tasks in by_row["none"].items() if col in ("total", d) for t, s in tasks.items()}
                 b = {(d, t): s for d, tasks in dims.items() if col in ("total", d) for t, s in tasks.items()}
                 if set(a) & set(b):
                     keyed_a = {i: a[k] for i, k in enumerate(sorted(set(a) & set(b)))}
@@ -64,7 +87,7 @@ def table(records: list[dict[str, Any]]) -> dict[str, Any]:
                     diff = paired_difference(keyed_a, keyed_b)
                     row["paired_to_none"][col] = {"difference": diff.difference, "ci95": list(diff.ci95),
                                                   "tasks": diff.episodes, "mcnemar_p": diff.p_value}
-        rows[mode] = row
+        rows[name] = row
     return {"columns": list(COLUMNS), "published_names": PUBLISHED, "rows": rows, "paper": PAPER_ROWS}
 
 
@@ -72,10 +95,12 @@ def format_table(t: dict[str, Any]) -> str:
     head = f"{'intervention':<34}" + "".join(f"{c:>19}" for c in t["columns"])
     lines = ["LIBERO-Plus, success % (95% Wilson interval; n tasks)", head]
     for mode, row in t["rows"].items():
+        p = row.get("parameters") or {}
+        shown = mode if "(" in mode else f"{mode} (gamma {p['gamma']:g}, beta {p['beta']:g})"  # a preset's values
         cells = "".join(f"{'':>19}" if c not in row else
                         f"{100 * row[c]['rate']:5.1f} [{100 * row[c]['ci95'][0]:3.0f}-{100 * row[c]['ci95'][1]:3.0f}] "
                         f"n{row[c]['episodes']:<3}" for c in t["columns"])
-        lines.append(f"{mode:<34}{cells}")
+        lines.append(f"{shown:<34}{cells}")
         for c, d in row.get("paired_to_none", {}).items():
             lines.append(f"  {mode} - none, {c}: {100 * d['difference']:+.1f} points "
                          f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}] on {d['tasks']} tasks, "

@@ -15,16 +15,16 @@ from typing import Any, Literal
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from cofact_client.vocabulary import DEFAULT_BETA, DEFAULT_GAMMA
+from cofact_client.vocabulary import DEFAULT_BETA, INTERVENTIONS, UnknownIntervention, intervention_params
 from cofact_server.model.engine.counterfactual import CCRSettings, default_ccr_layers, default_ccr_top_k
-from cofact_server.model.method import guidance
 from cofact_server.model.params import CofactParams
 
 GEMMA_FIELDS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
 VISION_FIELDS = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size", "patch_size")
-# The action-level modes by name: a Literal, so lerobot's command line refuses an unknown --policy.cofact_mode as
-# argparse does (its usage, one error line naming the choices, exit 2).
-CofactMode = Literal[tuple(guidance.GUIDANCE_MODES)]
+# The interventions by name (cofact_client.vocabulary: none, ccr, opg, opg+ccr, cfg, add, sub): a Literal, so lerobot's
+# command line refuses an unknown --policy.cofact_mode as argparse does (its usage, one error line naming the choices,
+# exit 2).
+CofactMode = Literal[INTERVENTIONS]
 
 
 @dataclass
@@ -57,9 +57,15 @@ class CofactPI05Config(PI05Config):
     """pi0.5 plus the CofactVLA defaults (paper, table 5) and optional model dimensions."""
 
     model_dimensions: dict[str, Any] | None = None
-    cofact_mode: CofactMode = "opg"
-    cofact_gamma: float = DEFAULT_GAMMA
-    cofact_beta: float = DEFAULT_BETA
+    # The intervention of lerobot's own loops (lerobot-eval, -record, the async server): a name pins its server mode,
+    # gamma and beta (cofact_client.vocabulary.PRESETS). cofact_gamma and cofact_beta are strengths: None is the
+    # name's own; a number sets the strength of a part the name turns on, and never turns on a part it leaves off,
+    # because a checkpoint's saved values and the command line's are merged before the config sees them (so none is
+    # plain pi0.5 and opg has no CCR, whatever a checkpoint saved). cofact_beta is also the training forward's CCR
+    # strength (train_ccr), None meaning the paper's 0.15.
+    cofact_mode: CofactMode = "opg+ccr"
+    cofact_gamma: float | None = None
+    cofact_beta: float | None = None
     # Backbone layers whose K/V CCR cleans; None = the paper's 15 and 16 of 18 at the same relative depth
     # (counterfactual.default_ccr_layers: only the last layer of a 4-layer backbone).
     ccr_layers: list[int] | None = None
@@ -89,12 +95,22 @@ class CofactPI05Config(PI05Config):
         super().__post_init__()
         if not 0.0 <= self.language_dropout <= 1.0:
             raise ValueError(f"language_dropout must be in [0, 1], got {self.language_dropout}")
-        if self.cofact_beta < 0:
-            raise ValueError(f"cofact_beta must be >= 0, got {self.cofact_beta}")
-        try:  # names a bad mode, gamma or beta when the config is made
-            CofactParams(self.cofact_mode, self.cofact_gamma, self.cofact_beta)
+        try:  # names a bad mode, gamma or beta when the config is made (a strength the mode does not use too)
+            self.cofact_params()
+            CofactParams("opg", 0.0 if self.cofact_gamma is None else self.cofact_gamma, self.ccr_strength)
+        except UnknownIntervention as exc:
+            raise ValueError(f"cofact_mode: {exc}") from None
         except ValueError as exc:
             raise ValueError(str(exc).replace("cofact.", "cofact_")) from None
+
+    def cofact_params(self) -> CofactParams:
+        """What lerobot's loops apply: the named intervention at the configured strengths (None: the name's own)."""
+        return CofactParams(**intervention_params(self.cofact_mode, self.cofact_gamma, self.cofact_beta))
+
+    @property
+    def ccr_strength(self) -> float:
+        """The training forward's CCR strength (train_ccr): cofact_beta, or the paper's 0.15."""
+        return DEFAULT_BETA if self.cofact_beta is None else float(self.cofact_beta)
         # names a bad CCR field when the config is made (the layers are checked against the depth later)
         CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
                     self.ccr_placement, self.ccr_solver)

@@ -37,7 +37,6 @@ from cofact_server.model.engine.prefix_layout import compact_prefix_inputs
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config, ModelDimensions
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import load_tokenizer, make_processors
 from cofact_server.model.method.prompt_mask import task_token_mask
-from cofact_server.model.params import CofactParams
 
 _construction_lock = threading.Lock()
 
@@ -98,8 +97,8 @@ class CofactPI05Policy(PI05Policy):
     def predict_action_chunk(self, batch: dict[str, Any], noise: torch.Tensor | None = None,
                              **kwargs) -> torch.Tensor:
         """Action chunks for a preprocessed batch (lerobot's own loops: lerobot-eval, lerobot-record, the async
-        server), run by CofactVLA's counterfactual engine with the config's cofact_mode, cofact_gamma and
-        cofact_beta. Mode none with beta 0 is lerobot's pi0.5, the same noise drawn the same way."""
+        server), run by CofactVLA's counterfactual engine with the config's intervention (cofact_mode at the strengths
+        cofact_gamma and cofact_beta). Mode none is lerobot's pi0.5, the same noise drawn the same way."""
         if kwargs:  # lerobot's real-time chunking arguments: its own path
             return super().predict_action_chunk(batch, noise=noise, **kwargs)
         self.eval()
@@ -111,7 +110,7 @@ class CofactPI05Policy(PI05Policy):
             noise = self.model.sample_noise((b, c.chunk_size, c.max_action_dim), tokens.device)
         task_masks = task_token_mask(self.tokenizer, list(batch["task"]), tokens.shape[1],
                                      expected_ids=tokens).to(tokens.device)
-        params = [CofactParams(c.cofact_mode, c.cofact_gamma, c.cofact_beta)] * b
+        params = [c.cofact_params()] * b
         prepared = PreparedBatch(images, img_masks, tokens, masks.bool(), task_masks)
         with torch.no_grad():
             actions = self.engine.sample_actions(prepared, params, noise=noise)
@@ -135,7 +134,7 @@ class CofactPI05Policy(PI05Policy):
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[torch.Tensor, dict]:
         """lerobot's pi0.5 flow-matching loss, with language dropout and CCR when training."""
         c = self.config
-        ccr_on = c.train_ccr and c.cofact_beta > 0
+        ccr_on = c.train_ccr and c.ccr_strength > 0
         if not self.training or (not ccr_on and c.language_dropout == 0):
             return super().forward(batch, reduction)
         images, img_masks = self._preprocess_images(batch)
@@ -173,7 +172,7 @@ class CofactPI05Policy(PI05Policy):
         b, dev = tokens.shape[0], tokens.device
         rows = list(range(b))
         request = CCRRequest(torch.arange(b, device=dev), torch.arange(b, 2 * b, device=dev),
-                             torch.full((b,), float(self.config.cofact_beta), device=dev),
+                             torch.full((b,), self.config.ccr_strength, device=dev),
                              self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model)))
         pad_masks, cache = prefix_with_counterfactual(self.model, images, img_masks, tokens, masks, task_masks, rows,
                                                       ccr_request=request)
