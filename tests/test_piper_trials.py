@@ -34,10 +34,29 @@ def test_an_odd_trial_count_ends_with_a_half_block():
 
 def test_modes_become_cofact_parameters():
     assert mode_params("none", None, None) == {"mode": "none", "beta": 0.0, "gamma": 0.0}
+    assert mode_params("none", 0.2, 3.0) == {"mode": "none", "beta": 0.0, "gamma": 0.0}  # plain whatever the flags
     assert mode_params("opg+ccr", 0.2, 3.0) == {"mode": "opg", "beta": 0.2, "gamma": 3.0}
-    assert mode_params("opg+ccr", None, None) == {"mode": "opg"}  # the server's defaults
-    with pytest.raises(ValueError, match="optionally with \\+ccr"):
+    assert mode_params("opg+ccr", None, None) == {"mode": "opg", "gamma": 2.0, "beta": 0.15}  # pinned, not the server's
+    assert mode_params("opg", 0.2, None) == {"mode": "opg", "gamma": 2.0, "beta": 0.0}
+    with pytest.raises(ValueError, match="--modes: 'opg\\+xyz' is not an intervention; expected one of none, ccr"):
         mode_params("opg+xyz", None, None)
+
+
+def test_a_mode_run_at_other_parameters_is_a_row_of_its_own():
+    """Two parameter sets are never one row: trials of opg+ccr the server ran at beta 0.1 are not pooled with those
+    it ran at 0.15."""
+    plan = trial_plan(["IV"], ["standard"], ["none", "opg+ccr"], trials=4, seed=0)
+    pinned = {"none": mode_params("none", None, None), "opg+ccr": mode_params("opg+ccr", None, None)}
+    records = []
+    for i, t in enumerate(plan):
+        applied = dict(pinned[t["mode"]])
+        if t["mode"] == "opg+ccr" and i >= 4:
+            applied["beta"] = 0.1
+        records.append({**record(t), "cofact": pinned[t["mode"]], "applied": applied})
+    cells = {c["mode"]: c for c in summarize(plan, records, ["none", "opg+ccr"])["cells"]}
+    assert set(cells) == {"none", "opg+ccr", "opg+ccr: opg+ccr (gamma 2, beta 0.1)"}
+    assert cells["opg+ccr"]["trials"] + cells["opg+ccr: opg+ccr (gamma 2, beta 0.1)"]["trials"] == 4
+    assert cells["opg+ccr"]["parameters"]["beta"] == 0.15
 
 
 def record(t, status="done", success=True):

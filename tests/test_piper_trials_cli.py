@@ -75,3 +75,68 @@ def test_ctrl_c_mid_trial_holds_records_it_aborted_and_a_rerun_resumes(server, t
     args = trials_args(server, channel, out, "--max-steps", "300")
     assert args.run(args) == 2
     assert capsys.readouterr().err.strip().endswith("(max_steps: 600 there, 300 now); use another --out")
+
+
+def operator_stopping_after_an_action(out, labels, then=()):
+    """Standard input of an operator who starts each trial, stops it (s) once it has executed an action (so a reply
+    has come), labels it, then types `then`."""
+    def lines():
+        for label in labels:
+            before = sum(len(f.read_text().splitlines()) for f in (out / "trials").glob("*/steps.jsonl"))
+            yield "\n"
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and sum(
+                    len(f.read_text().splitlines()) for f in (out / "trials").glob("*/steps.jsonl")) <= before:
+                time.sleep(0.05)
+            yield "s\n"
+            yield label + "\n"
+        yield from (t + "\n" for t in then)
+    return lines()
+
+
+def test_each_mode_sends_and_records_its_parameters_the_operator_sees_no_figure_until_the_end(tmp_path, monkeypatch,
+                                                                                            capsys):
+    """Against a server whose defaults are gamma 0 and beta 0: opg+ccr still runs OPG at 2 with CCR at 0.15 (it once
+    sent only {"mode": "opg"}, and the server's beta 0 dropped CCR unrecorded); each trial records what it sent and
+    what the server applied. `q` pauses without a per-mode figure (the block order would tell the modes left); the
+    finished session prints its report; --report-only needs only --out."""
+    from conftest import start_server
+
+    server = start_server(tmp_path, "--gamma", "0", "--beta", "0")
+    channel = f"vcan-{uuid.uuid4().hex[:8]}"
+    out = tmp_path / "session"
+    try:
+        with FakePiper(channel):
+            monkeypatch.setattr("sys.stdin", operator_stopping_after_an_action(out, ["y"], ["q"]))  # then pause
+            args = trials_args(server, channel, out, "--max-steps", "600")
+            assert args.run(args) == 0
+            paused = capsys.readouterr().out
+            assert "1 of 2 trials done" in paused and "--report-only" in paused
+            assert "%" not in paused and "paired" not in paused and not (out / "report.json").exists()
+            monkeypatch.setattr("sys.stdin", operator_stopping_after_an_action(out, ["n"]))
+            args = trials_args(server, channel, out, "--max-steps", "600")
+            assert args.run(args) == 0
+            finished = capsys.readouterr().out
+    finally:
+        server.stop()
+    records = {r["mode"]: r for r in map(json.loads, (out / "trials.jsonl").read_text().splitlines())}
+    sent = {"none": {"mode": "none", "gamma": 0.0, "beta": 0.0}, "opg+ccr": {"mode": "opg", "gamma": 2.0, "beta": 0.15}}
+    for mode, params in sent.items():
+        assert records[mode]["cofact"] == params and records[mode]["applied"] == params
+    assert "paired" in finished and "mode opg, gamma 2, beta 0.15" in finished
+    cells = {c["mode"]: c for c in json.loads((out / "report.json").read_text())["cells"]}
+    assert set(cells) == {"none", "opg+ccr"} and cells["opg+ccr"]["parameters"] == sent["opg+ccr"]
+    assert json.loads((out / "plan.json").read_text())["settings"]["interventions"] == sent
+
+    (out / "report.json").unlink()
+    p = argparse.ArgumentParser()
+    from cofact_piper.trials_cli import add_trials_parser
+
+    add_trials_parser(p.add_subparsers())
+    args = p.parse_args(["trials", "--out", str(out), "--report-only"])  # no --task, --max-steps, ... repeated
+    assert args.run(args) == 0
+    assert "opg+ccr" in capsys.readouterr().out and (out / "report.json").exists()
+    args = p.parse_args(["trials", "--out", str(tmp_path / "nothing"), "--report-only"])
+    assert args.run(args) == 2
+    assert capsys.readouterr().err.strip() == (f"cofact-client piper trials: {tmp_path / 'nothing'}: no trial session "
+                                               "here (no plan.json); pass the --out of a session")

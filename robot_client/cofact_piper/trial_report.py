@@ -1,7 +1,11 @@
 """The trial series' report: success per task x condition x mode with Wilson intervals (done trials only;
 aborted ones are counted apart, never as failures), paired comparisons of each mode against the first on
 the trials that share a set-up (same task, condition and half-block), and a plot in the paper's figure's
-shape (bars per task, one colour per mode, one panel per condition, 95% intervals)."""
+shape (bars per task, one colour per mode, one panel per condition, 95% intervals).
+
+A row is a mode at one parameter set: the mode, gamma and beta the server applied (a record's `applied`, else
+what it sent), so trials of one mode name run at other parameters (a server that applied something else) are a
+row of their own, labelled with what they were, never merged."""
 
 from __future__ import annotations
 
@@ -12,8 +16,17 @@ from cofact_client.paired_stats import paired_difference, wilson
 
 
 def latest(records: list[dict]) -> list[dict]:
-    """The last record of every trial."""
-    return list({r["index"]: r for r in records}.values())
+    """The last record of every trial, each with its `arm`: its mode's name, or the name with the intervention it
+    was where its applied parameters are not the name's."""
+    from cofact_client.vocabulary import intervention_label
+
+    out = []
+    for r in {r["index"]: r for r in records}.values():
+        params = r.get("applied") or r.get("cofact")
+        label = intervention_label(params.get("mode"), params.get("gamma"), params.get("beta")) if params else None
+        out.append({**r, "arm": r["mode"] if label in (None, r["mode"]) else f"{r['mode']}: {label}",
+                    "parameters": params})
+    return out
 
 
 def summarize(plan: list[dict], records: list[dict], modes: list[str], conditions: list[str] | None = None) -> dict:
@@ -25,25 +38,33 @@ def summarize(plan: list[dict], records: list[dict], modes: list[str], condition
     tasks = list(dict.fromkeys(t["task"] for t in plan))
     keys = [(task, condition) for task in tasks for condition in conditions]
     for task, condition in keys:
+        arms = []  # each mode's rows, in the modes' order
         for mode in modes:
-            rows = [r for r in done if (r["task"], r["condition"], r["mode"]) == (task, condition, mode)]
+            seen = list(dict.fromkeys(r["arm"] for r in recs if r["mode"] == mode
+                                      and (r["task"], r["condition"]) == (task, condition)))
+            arms += [(mode, arm) for arm in seen or [mode]]
+        for mode, arm in arms:
+            rows = [r for r in done if (r["task"], r["condition"], r["arm"]) == (task, condition, arm)]
             planned = sum(1 for t in plan if (t["task"], t["condition"], t["mode"]) == (task, condition, mode))
             k, n = sum(r["success"] for r in rows), len(rows)
             lo, hi = wilson(k, n)
             aborted = sum(1 for r in recs if r["status"] == "aborted"
-                          and (r["task"], r["condition"], r["mode"]) == (task, condition, mode))
-            cells.append({"task": task, "condition": condition, "mode": mode, "trials": n, "planned": planned,
-                          "successes": k, "success_rate": k / n if n else None, "wilson95": [lo, hi] if n else None,
-                          "aborted": aborted,
+                          and (r["task"], r["condition"], r["arm"]) == (task, condition, arm))
+            params = next((r["parameters"] for r in recs if (r["task"], r["condition"], r["arm"]) ==
+                           (task, condition, arm)), None)
+            cells.append({"task": task, "condition": condition, "mode": arm, "parameters": params, "trials": n,
+                          "planned": planned, "successes": k, "success_rate": k / n if n else None,
+                          "wilson95": [lo, hi] if n else None, "aborted": aborted,
                           "limited_commands": sum(r.get("limited_commands", 0) for r in rows),
                           "latency_ms_mean": _mean([r.get("latency_ms_mean") for r in rows]),
                           "seam_mean": _mean([r.get("seam_mean") for r in rows])})
-        for mode in modes[1:]:
-            a = _by_pair(done, task, condition, modes[0])
-            b = _by_pair(done, task, condition, mode)
+        first = arms[0][1]
+        for _, arm in arms[1:]:
+            a = _by_pair(done, task, condition, first)
+            b = _by_pair(done, task, condition, arm)
             if set(a) & set(b):
                 d = paired_difference(a, b)
-                comparisons.append({"task": task, "condition": condition, "a": modes[0], "b": mode, "pairs": d.episodes,
+                comparisons.append({"task": task, "condition": condition, "a": first, "b": arm, "pairs": d.episodes,
                                     "difference": d.difference, "ci95": list(d.ci95), "only_a": d.only_a,
                                     "only_b": d.only_b, "mcnemar_p": d.p_value})
     return {"trials_planned": len(plan), "trials_done": len(done),
@@ -51,8 +72,8 @@ def summarize(plan: list[dict], records: list[dict], modes: list[str], condition
             "paired": comparisons}
 
 
-def _by_pair(done: list[dict], task: str, condition: str, mode: str) -> dict[str, bool]:
-    return {r["pair"]: r["success"] for r in done if (r["task"], r["condition"], r["mode"]) == (task, condition, mode)}
+def _by_pair(done: list[dict], task: str, condition: str, arm: str) -> dict[str, bool]:
+    return {r["pair"]: r["success"] for r in done if (r["task"], r["condition"], r["arm"]) == (task, condition, arm)}
 
 
 def _mean(values):
@@ -61,12 +82,15 @@ def _mean(values):
 
 
 def table(summary: dict) -> str:
-    lines = [f"{'task':>5} {'condition':>9} {'mode':>10} {'success':>8} {'95% Wilson':>14} {'n':>4} {'aborted':>7}"]
+    lines = [f"{'task':>5} {'condition':>9} {'mode':>10} {'success':>8} {'95% Wilson':>14} {'n':>4} {'aborted':>7}"
+             "  parameters applied"]
     for c in summary["cells"]:
         rate = "-" if c["success_rate"] is None else f"{100 * c['success_rate']:.0f}%"
         ci = "-" if c["wilson95"] is None else f"[{100 * c['wilson95'][0]:.0f}, {100 * c['wilson95'][1]:.0f}]%"
+        p = c.get("parameters") or {}
+        applied = ", ".join(f"{k} {p[k]:g}" if isinstance(p[k], float) else f"{k} {p[k]}" for k in p) or "unknown"
         lines.append(f"{c['task']:>5} {c['condition']:>9} {c['mode']:>10} {rate:>8} {ci:>14} {c['trials']:>4} "
-                     f"{c['aborted']:>7}")
+                     f"{c['aborted']:>7}  {applied}")
     for p in summary["paired"]:
         lines.append(f"paired {p['task']}/{p['condition']}: {p['b']} - {p['a']} = {100 * p['difference']:+.0f} points "
                      f"[{100 * p['ci95'][0]:+.0f}, {100 * p['ci95'][1]:+.0f}] over {p['pairs']} pairs, McNemar p = "
@@ -91,7 +115,10 @@ def plot(summary: dict, path: Path, title: str) -> None:
         for j, mode in enumerate(modes):
             xs, ys, errs, labels = [], [], [[], []], []
             for i, task in enumerate(tasks):
-                c = next(c for c in cells if (c["task"], c["condition"], c["mode"]) == (task, condition, mode))
+                c = next((c for c in cells if (c["task"], c["condition"], c["mode"]) == (task, condition, mode)),
+                         None)
+                if c is None:  # a parameter set that ran in another task or condition only
+                    continue
                 rate = c["success_rate"] or 0.0
                 lo, hi = c["wilson95"] or (0.0, 0.0)
                 xs.append(i + (j - (len(modes) - 1) / 2) * width)

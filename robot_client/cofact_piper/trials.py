@@ -37,22 +37,15 @@ class SessionError(ValueError):
 
 
 def mode_params(mode: str, beta: float | None, gamma: float | None) -> dict:
-    """A trial mode as CofactVLA parameters: "none" (plain pi0.5), "opg", "cfg", ... and "+ccr" for CCR
-    (e.g. "opg+ccr", "none+ccr"); gamma/beta: the command line's (the server's defaults when not given)."""
-    base, _, extra = mode.partition("+")
-    if extra not in ("", "ccr") or not base:
-        raise ValueError(f"mode {mode!r}: expected a server mode, optionally with +ccr (e.g. none, opg+ccr)")
-    params: dict = {"mode": base}
-    if extra:
-        if beta is not None:
-            params["beta"] = beta
-    else:
-        params["beta"] = 0.0
-    if base != "none" and gamma is not None:
-        params["gamma"] = gamma
-    if base == "none":
-        params["gamma"] = 0.0
-    return params
+    """A trial mode as the CofactVLA parameters it sends: an intervention's name (cofact_client.vocabulary: none,
+    ccr, opg, opg+ccr, cfg, add, sub), which pins its server mode, gamma and beta; --gamma/--beta set the strengths of
+    the parts each mode turns on (a series' flags apply to all its modes: none stays plain pi0.5, opg without CCR)."""
+    from cofact_client.vocabulary import UnknownIntervention, intervention_params
+
+    try:
+        return intervention_params(mode, gamma, beta)
+    except UnknownIntervention as exc:
+        raise ValueError(f"--modes: {exc}") from None
 
 
 def trial_plan(tasks: list[str], conditions: list[str], modes: list[str], trials: int, seed: int) -> list[dict]:

@@ -5,9 +5,12 @@ Enter; the trial runs to --max-steps or until the operator types `s` + Enter; th
 y/n (a note may follow). The operator is not told the mode (blind labels). Modes and conditions are
 interleaved in a seeded, balanced order (trials.py). Each trial is recorded under OUT/trials/NNN: both
 cameras as video, steps.jsonl; OUT/trials.jsonl gets its record (steps, round trip, seams, safety clamps,
-label). Rerunning the same command resumes; other settings are refused. Ctrl-C mid-trial: the arm holds,
-the trial is recorded as aborted (run again on resume, never counted as a failure), exit 2.
-The report (report.json, report.txt, report.png) is written at the end, or alone with --report-only.
+label, the parameters sent and those the server applied). Rerunning the same command resumes; other settings
+are refused. Ctrl-C mid-trial: the arm holds, the trial is recorded as aborted (run again on resume, never
+counted as a failure), exit 2. Each mode is an intervention's name (none, ccr, opg, opg+ccr, cfg, add, sub),
+which pins its server mode, gamma and beta. The report (report.json, report.txt, report.png) is written when the
+session ends, every trial done: until then the operator sees no figure per mode (the block order would tell
+the modes of the trials left). `--report-only --out DIR` writes it from the session folder alone, at any time.
 """
 
 from __future__ import annotations
@@ -32,17 +35,24 @@ def add_trials_parser(subparsers) -> argparse.ArgumentParser:
     add_arguments(p)
     p.add_argument("--trials", type=int, default=100, help="trials per task x condition x mode")
     p.add_argument("--conditions", default="standard", help="comma-separated, e.g. standard,ood")
-    p.add_argument("--modes", default="none,opg+ccr", help="comma-separated: a server mode, optionally +ccr")
+    p.add_argument("--modes", default="none,opg+ccr", help="comma-separated interventions (none, ccr, opg, opg+ccr, "
+                   "cfg, add, sub), each pinning its mode, gamma and beta; --gamma/--beta set the strengths of the "
+                   "parts each one turns on")
     p.add_argument("--seed", type=int, default=0, help="seeds the trial order")
     p.add_argument("--out", required=True, help="session directory (rerun the same command to resume)")
-    p.add_argument("--report-only", action="store_true", help="write the report of OUT and exit")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the report of the session in --out and exit (the other flags are not needed)")
     p.set_defaults(run=run_trials, max_steps=300)
     return p
 
 
 def settings_of(args: argparse.Namespace, tasks: list[str], conditions: list[str], modes: list[str]) -> dict:
-    """What a resumed session must share with the one it continues."""
-    return {"tasks": tasks, "conditions": conditions, "modes": modes, "trials": args.trials, "seed": args.seed,
+    """What a resumed session must share with the one it continues (each mode's parameters among them)."""
+    from cofact_piper.trials import mode_params
+
+    return {"tasks": tasks, "conditions": conditions, "modes": modes,
+            "interventions": {m: mode_params(m, args.beta, args.gamma) for m in modes},
+            "trials": args.trials, "seed": args.seed,
             "max_steps": args.max_steps, "hz": args.hz, "action_deadline_s": args.action_deadline_s,
             "replan_steps": args.replan_steps, "gamma": args.gamma, "beta": args.beta, "rtc": args.rtc,
             "rtc_horizon": args.rtc_horizon, "instruction": args.instruction}
@@ -57,6 +67,8 @@ def run_trials(args: argparse.Namespace) -> int:
     from cofact_piper.tasks import TASKS
     from cofact_piper.trials import Session, SessionError, mode_params, remaining, trial_plan
 
+    if args.report_only:
+        return _report_only(Path(args.out))
     tasks = [t.strip() for t in (args.task or "").split(",") if t.strip()]
     conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -75,14 +87,31 @@ def run_trials(args: argparse.Namespace) -> int:
         records = session.open(plan)
     except SessionError as exc:
         return _fail(str(exc))
-    title = f"PiPer trials, {len(plan)} planned ({args.trials} per task x condition x mode)"
-    if args.report_only:
-        return _report(session, plan, modes, title)
+    title = _title(plan, args.trials)
     todo = remaining(plan, records)
     if not todo:
         print(f"all {len(plan)} trials of {args.out} are done")
         return _report(session, plan, modes, title)
     return _run_session(args, session, plan, todo, modes, title)
+
+
+def _title(plan: list[dict], trials: int) -> str:
+    return f"PiPer trials, {len(plan)} planned ({trials} per task x condition x mode)"
+
+
+def _report_only(out: Path) -> int:
+    """The report of a session folder, from its plan.json alone (the settings it was started with)."""
+    from cofact_piper.trials import Session
+
+    plan_file = out / "plan.json"
+    try:
+        saved = json.loads(plan_file.read_text())
+        settings, plan = saved["settings"], saved["plan"]
+    except FileNotFoundError:
+        return _fail(f"{out}: no trial session here (no plan.json); pass the --out of a session")
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        return _fail(f"{plan_file}: not a trial session's plan ({type(exc).__name__}: {exc})")
+    return _report(Session(out, settings), plan, settings["modes"], _title(plan, settings["trials"]))
 
 
 def _report(session, plan, modes, title) -> int:
@@ -99,7 +128,7 @@ def _run_session(args, session, plan, todo, modes, title) -> int:
     from cofact_piper.cameras import CameraError
     from cofact_piper.piper_arm import PiperArm
     from cofact_piper.piper_cli import _cameras, policy_or_report
-    from cofact_piper.trials import Operator
+    from cofact_piper.trials import Operator, remaining
 
     fake_arm = None
     if args.fake_arm:
@@ -130,6 +159,11 @@ def _run_session(args, session, plan, todo, modes, title) -> int:
     finally:
         if fake_arm:
             fake_arm.stop()
+    left = remaining(plan, session.records())
+    if left:  # blind: no figure per mode while trials are left (the block order would tell their modes)
+        print(f"{len(plan) - len(left)} of {len(plan)} trials done; the report is written once every trial is done "
+              f"(or now with: {PROG} --out {session.out} --report-only)")
+        return code
     _report(session, plan, modes, title)
     return code
 
@@ -224,7 +258,9 @@ class TrialRunner:
                     hold_on_exit(self.arm)  # between trials the arm holds where the trial left it
                 top.finish()
                 wrist.finish()
-        record = {**trial, "instruction": instruction, "cofact": cofact, "started": started,
+        applied = (loop.broker.last_reply or {}).get("cofact") or {}
+        applied = {k: applied[k] for k in ("mode", "gamma", "beta") if k in applied} or None
+        record = {**trial, "instruction": instruction, "cofact": cofact, "applied": applied, "started": started,
                   "duration_s": time.time() - started, "steps": report.steps, "stopped_by":
                   "operator" if watcher.stopped else ("emergency stop" if self.estopped else report.stopped_by),
                   "latency_ms_mean": report.latency_ms_mean, "seams": report.seams, "seam_mean": report.seam_mean,
