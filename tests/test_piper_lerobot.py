@@ -116,15 +116,23 @@ def test_the_fake_camera_plays_back_recorded_frames_and_refuses_a_wrong_shape(tm
 @pytest.mark.parametrize("raise_it, expected", [
     ("ArmError('no leader arm on leader0: no joint commands on the bus within 1 s')",
      "no leader arm on leader0: no joint commands on the bus within 1 s"),
-    ("FileExistsError(17, 'File exists', '/data/piper_iv')",
-     "/data/piper_iv exists: pass --resume=true to add to that recording, or another --dataset.root"),
+    ("FileExistsError(17, 'File exists', '{root}/piper_iv')",
+     "{root}/piper_iv exists: pass --resume=true to add to that recording, or another --dataset.root"),
+    ("FileExistsError(17, 'File exists', '{root}/empty')",
+     "{root}/empty exists but holds no recorded episode (a start that failed): remove it, or pass another "
+     "--dataset.root"),
 ])
-def test_a_setup_mistake_in_lerobots_tools_is_one_line_and_exit_2(raise_it, expected):
+def test_a_setup_mistake_in_lerobots_tools_is_one_line_and_exit_2(raise_it, expected, tmp_path):
     """What the plugins install for lerobot-record/-replay (cofact_piper/tool_errors.py): a mistake a person fixes
     ends the program in one line and exit 2; anything else keeps its traceback and exit 1."""
+    import json
     import subprocess
     import sys
 
+    for name, episodes in (("piper_iv", 2), ("empty", 0)):
+        (tmp_path / name / "meta").mkdir(parents=True)
+        (tmp_path / name / "meta" / "info.json").write_text(json.dumps({"total_episodes": episodes}))
+    raise_it, expected = raise_it.format(root=tmp_path), expected.format(root=tmp_path)
     code = ("import sys; from cofact_piper import tool_errors; from cofact_piper.arm import ArmError; "
             "tool_errors.install(); sys.argv[0] = 'lerobot-record'; ")
     done = subprocess.run([sys.executable, "-c", code + f"raise {raise_it}"], capture_output=True, text=True,
@@ -133,3 +141,30 @@ def test_a_setup_mistake_in_lerobots_tools_is_one_line_and_exit_2(raise_it, expe
     bug = subprocess.run([sys.executable, "-c", code + "raise KeyError('a bug')"], capture_output=True, text=True,
                          timeout=60)
     assert bug.returncode == 1 and "Traceback" in bug.stderr and "KeyError: 'a bug'" in bug.stderr
+
+
+def test_lerobot_record_without_can_names_every_missing_interface_and_leaves_no_folder(tmp_path):
+    """No CAN adapter: lerobot connects the leader arm first, and its error alone named only that interface and
+    suggested cofact-client's --fake-arm; the one line names both, with lerobot's own flags. lerobot-record had made
+    the dataset folder before connecting, so the same command run again was refused (pass --resume=true); the
+    folder of a start that recorded nothing is removed, and the rerun gives the same line."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = tmp_path / "piper_iv"
+    cmd = [str(Path(sys.executable).parent / "lerobot-record"), "--robot.type=cofact_piper", "--robot.can_name=nocan0",
+           "--robot.cameras={top: {type: cofact_fake, width: 64, height: 48, fps: 10}}",
+           "--teleop.type=cofact_piper_leader", "--teleop.can_name=nocan1", "--dataset.repo_id=local/piper_iv",
+           f"--dataset.root={root}", "--dataset.single_task=pick", "--dataset.num_episodes=1", "--dataset.fps=10",
+           "--dataset.push_to_hub=false", "--display_data=false", "--play_sounds=false"]
+    expected = ("lerobot-record: no CAN interface nocan1 (--teleop.can_name), nocan0 (--robot.can_name) on this "
+                "machine (see `ip link`); without the arms, --teleop.fake=demo and --robot.fake_arm=true play "
+                f"simulated ones (nothing was recorded: the dataset folder {root} it had made is removed)")
+    for _ in range(2):
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 2 and done.stderr.strip().splitlines()[-1] == expected, done.stderr[-2000:]
+        assert not root.exists()
+        # torchcodec's loading tracebacks (about 40 lines where FFmpeg's libraries are missing) are one line
+        assert "Traceback" not in done.stderr and "libtorchcodec loading traceback" not in done.stderr
+        assert sum("torchcodec" in line for line in done.stderr.splitlines()) <= 1

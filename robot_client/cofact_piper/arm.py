@@ -18,6 +18,14 @@ class ArmError(RuntimeError):
     """The arm cannot be used as asked (no feedback, enable timed out, error status)."""
 
 
+class MissingCanInterface(ArmError):
+    """The CAN interface an arm is on does not exist on this machine."""
+
+    def __init__(self, can_name: str, message: str):
+        super().__init__(message)
+        self.can_name = can_name
+
+
 @dataclass(frozen=True)
 class ArmState:
     joints: np.ndarray  # [6] rad

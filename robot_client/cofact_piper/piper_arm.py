@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from piper_sdk import C_PiperInterface_V2
 
-from cofact_piper.arm import N_JOINTS, ArmError, ArmState
+from cofact_piper.arm import N_JOINTS, ArmError, ArmState, MissingCanInterface
 
 MILLIDEG_PER_RAD = math.degrees(1.0) * 1000.0  # the SDK's joint unit is 0.001 degree
 MICROMETRE_PER_M = 1e6  # the SDK's gripper unit is 0.001 mm
@@ -42,8 +42,8 @@ class PiperArm:
         self._last_can_stamp = 0.0
         self._last_stamp = 0.0
         if not virtual and not Path("/sys/class/net", can_name).exists():  # else the SDK logs its own line, then raises
-            raise ArmError(f"PiPer on {can_name}: no such CAN interface (see `ip link`; "
-                           "--fake-arm drives a simulated arm instead)")
+            raise MissingCanInterface(can_name, f"PiPer on {can_name}: no such CAN interface (see `ip link`; "
+                                      "--fake-arm drives a simulated arm instead)")
         try:
             if virtual:
                 # The SDK is a singleton per CAN name: a second PiperArm on the same name reuses its bus object.

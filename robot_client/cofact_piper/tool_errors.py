@@ -3,6 +3,11 @@ cofact-client's own commands do, when they drive the PiPer plugins: no arm or le
 is not connected, a dataset folder that holds another recording. lerobot's scripts let every exception reach the
 interpreter, which prints its traceback; the plugins install this hook when a PiPer device is made, and it only
 changes how those exceptions end the program (everything else keeps its traceback).
+
+A missing CAN interface is named with every other one the tool's devices need (lerobot connects the leader arm
+first, so its error alone would hide a missing follower), with lerobot's own flags for the simulated arms.
+lerobot-record makes its dataset folder before it connects the devices: when a start fails with nothing
+recorded, the folder it made is removed, so the same command can be run again without --resume.
 """
 
 from __future__ import annotations
@@ -10,12 +15,14 @@ from __future__ import annotations
 import ast
 import atexit
 import functools
+import json
 import os
 import re
+import shutil
 import sys
 from pathlib import Path
 
-from cofact_piper.arm import ArmError
+from cofact_piper.arm import ArmError, MissingCanInterface
 from cofact_piper.cameras import CameraError
 
 # lerobot's own refusals that name what to fix (lerobot 0.6.1): a dataset of other features on --resume
@@ -30,11 +37,79 @@ def is_setup_mistake(exc: BaseException) -> bool:
 
 def one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
+    if isinstance(exc, MissingCanInterface):
+        return missing_interfaces(exc.can_name)
     if isinstance(exc, FileExistsError) and exc.filename:
+        if not recorded_episodes(Path(exc.filename)):
+            return (f"{exc.filename} exists but holds no recorded episode (a start that failed): remove it, or pass "
+                    "another --dataset.root")
         return f"{exc.filename} exists: pass --resume=true to add to that recording, or another --dataset.root"
     if text.startswith(LEROBOT_MESSAGES):
         return features_mismatch(text)
     return text
+
+
+# The CAN interfaces this tool's devices use: (the lerobot flag naming it, its value, the flag that fakes the arm)
+_CAN_DEVICES: list[tuple[str, str, str]] = []
+
+
+def uses_can(flag: str, can_name: str, fake_flag: str) -> None:
+    """A device of this tool is on `can_name` (set by `flag`); `fake_flag` plays a simulated one instead."""
+    _CAN_DEVICES.append((flag, can_name, fake_flag))
+
+
+def missing_interfaces(failed: str) -> str:
+    """Every CAN interface the tool's devices need that this machine lacks, the one that failed first."""
+    missing = [d for d in _CAN_DEVICES if not Path("/sys/class/net", d[1]).exists()]
+    missing.sort(key=lambda d: d[1] != failed)
+    if not any(d[1] == failed for d in missing):
+        missing.insert(0, ("--robot.can_name", failed, "--robot.fake_arm=true"))
+    names = ", ".join(f"{name} ({flag})" for flag, name, _ in missing)
+    fakes = " and ".join(dict.fromkeys(fake for _, _, fake in missing))
+    return f"no CAN interface {names} on this machine (see `ip link`); without the arms, {fakes} play simulated ones"
+
+
+def recorded_episodes(root: Path) -> int:
+    """Episodes a lerobot dataset folder holds (0 for one that a failed start left with its metadata alone)."""
+    try:
+        info = json.loads((root / "meta" / "info.json").read_text())
+    except (OSError, ValueError):
+        info = {}
+    data = any((root / "data").rglob("*.parquet")) if (root / "data").is_dir() else False
+    return max(int(info.get("total_episodes") or 0), int(data))
+
+
+_new_dataset_root: Path | None = None
+
+
+def _dataset_root_from_argv(argv: list[str]) -> Path | None:
+    """lerobot-record's --dataset.root (or its default, HF_LEROBOT_HOME/--dataset.repo_id), None for other tools
+    and for --resume=true (the folder is the user's recording then)."""
+    if Path(argv[0]).name != "lerobot-record":
+        return None
+    flags: dict[str, str] = {}
+    for i, token in enumerate(argv[1:], 1):
+        key, eq, value = token.partition("=")
+        if key.startswith("--"):
+            flags[key] = value if eq else (argv[i + 1] if i + 1 < len(argv) else "")
+    if flags.get("--resume", "false").lower() in ("true", "1", "yes"):
+        return None
+    if flags.get("--dataset.root"):
+        return Path(flags["--dataset.root"])
+    if flags.get("--dataset.repo_id"):
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        return Path(HF_LEROBOT_HOME) / flags["--dataset.repo_id"]
+    return None
+
+
+def _remove_failed_start() -> str:
+    """Remove the dataset folder this lerobot-record made when it recorded nothing; what to add to the message."""
+    root = _new_dataset_root
+    if root is None or not root.is_dir() or recorded_episodes(root):
+        return ""
+    shutil.rmtree(root, ignore_errors=True)
+    return f" (nothing was recorded: the dataset folder {root} it had made is removed)"
 
 
 def features_mismatch(text: str) -> str:
@@ -61,7 +136,8 @@ def _hook(kind, exc, tb, previous):
     if not is_setup_mistake(exc):
         previous(kind, exc, tb)
         return
-    print(f"{Path(sys.argv[0]).name or 'lerobot'}: {one_line(exc)}", file=sys.stderr, flush=True)
+    print(f"{Path(sys.argv[0]).name or 'lerobot'}: {one_line(exc)}{_remove_failed_start()}", file=sys.stderr,
+          flush=True)
     sys.stdout.flush()
     atexit._run_exitfuncs()  # noqa: SLF001  (what a normal exit runs: lerobot's and the SDK's clean-ups)
     os._exit(2)  # the interpreter would exit 1 after any hook; 2 is a usage error, as everywhere in the project
@@ -71,8 +147,11 @@ _installed = False
 
 
 def install() -> None:
-    """Once per process, in front of whatever hook was there (which still gets every other exception)."""
-    global _installed
+    """Once per process, in front of whatever hook was there (which still gets every other exception). Made before
+    lerobot-record creates its dataset: notes whether that folder is new, so a failed start can remove it."""
+    global _installed, _new_dataset_root
     if not _installed:
         sys.excepthook = functools.partial(_hook, previous=sys.excepthook)
         _installed = True
+        root = _dataset_root_from_argv(sys.argv)
+        _new_dataset_root = root if root is not None and not root.exists() else None

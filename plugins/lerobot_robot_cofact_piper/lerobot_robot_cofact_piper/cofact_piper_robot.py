@@ -47,6 +47,8 @@ class CofactPiper(Robot):
     def __init__(self, config: CofactPiperConfig):
         super().__init__(config)
         tool_errors.install()  # in lerobot's tools, a missing arm or camera is one line and exit 2
+        if not (config.virtual or config.fake_arm):
+            tool_errors.uses_can("--robot.can_name", config.can_name, "--robot.fake_arm=true")
         self.config = config
         try:
             self.cameras = make_cameras_from_configs(config.cameras)

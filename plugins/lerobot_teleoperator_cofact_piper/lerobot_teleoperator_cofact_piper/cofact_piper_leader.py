@@ -26,6 +26,8 @@ class CofactPiperLeader(Teleoperator):
     def __init__(self, config: CofactPiperLeaderConfig):
         super().__init__(config)
         tool_errors.install()  # in lerobot's tools, no leader arm on the bus is one line and exit 2
+        if not (config.virtual or config.fake):
+            tool_errors.uses_can("--teleop.can_name", config.can_name, "--teleop.fake=demo")
         self.config = config
         self._leader = None
         self._fake = None
