@@ -140,3 +140,32 @@ def test_a_pi05_checkpoint_becomes_a_cofact_pi05_one_with_one_command(tmp_path, 
             as_cofact.main(argv)
         err = capsys.readouterr().err
         assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_fine_tuning_from_a_base_checkpoint_that_is_not_there_is_one_line_at_once(tmp_path):
+    """docs/piper.md's fine-tune from lerobot/pi05_base, offline and not cached: lerobot built the full-size model
+    (minutes), returned it with random weights and failed on policy_preprocessor.json with a traceback. Now one line
+    before any model is built, exit 2; so for a local folder without its weights."""
+    from cofact_lab.reach_dataset import write_reach_dataset
+    from cofact_sim.reach_world import WorldConfig
+
+    write_reach_dataset(tmp_path / "data", 1, WorldConfig(image_size=32), progress=False, frames_per_episode=4)
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "config.json").write_text("{}")
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_HUB_CACHE": str(tmp_path / "empty_cache")}
+    for base, expected in (
+            ("lerobot/pi05_base", f"lerobot/pi05_base: not in the hub cache ({tmp_path / 'empty_cache'}) and "
+                                  "HF_HUB_OFFLINE is set; download it where there is network (`hf download "
+                                  "lerobot/pi05_base`)"),
+            (str(tmp_path / "half"), f"{tmp_path / 'half'}: model.safetensors, policy_preprocessor.json, "
+                                     f"policy_postprocessor.json missing in {tmp_path / 'half'}")):
+        done = subprocess.run([str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=cofact_pi05",
+                               f"--policy.pretrained_path={base}", "--dataset.repo_id=local/cofact_reach",
+                               f"--dataset.root={tmp_path / 'data'}", "--steps=1", "--policy.device=cpu",
+                               "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0",
+                               f"--output_dir={tmp_path / 'train'}"], env=env, capture_output=True, text=True,
+                              timeout=600)
+        last = done.stderr.strip().splitlines()[-1]
+        assert done.returncode == 2 and last.startswith(f"lerobot-train: {expected}"), done.stderr[-3000:]
+        assert "Traceback" not in done.stderr and "Returning model without loading" not in done.stdout

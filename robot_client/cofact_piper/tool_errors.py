@@ -13,10 +13,7 @@ recorded, the folder it made is removed, so the same command can be run again wi
 from __future__ import annotations
 
 import ast
-import atexit
-import functools
 import json
-import os
 import re
 import shutil
 import sys
@@ -132,26 +129,17 @@ def features_mismatch(text: str) -> str:
             " (record into another --dataset.root, or with the same cameras)")
 
 
-def _hook(kind, exc, tb, previous):
-    if not is_setup_mistake(exc):
-        previous(kind, exc, tb)
-        return
-    print(f"{Path(sys.argv[0]).name or 'lerobot'}: {one_line(exc)}{_remove_failed_start()}", file=sys.stderr,
-          flush=True)
-    sys.stdout.flush()
-    atexit._run_exitfuncs()  # noqa: SLF001  (what a normal exit runs: lerobot's and the SDK's clean-ups)
-    os._exit(2)  # the interpreter would exit 1 after any hook; 2 is a usage error, as everywhere in the project
-
-
-_installed = False
-
-
 def install() -> None:
     """Once per process, in front of whatever hook was there (which still gets every other exception). Made before
     lerobot-record creates its dataset: notes whether that folder is new, so a failed start can remove it."""
     global _installed, _new_dataset_root
     if not _installed:
-        sys.excepthook = functools.partial(_hook, previous=sys.excepthook)
+        from cofact_client.lerobot_notes import end_in_one_line
+
+        end_in_one_line("piper", is_setup_mistake, lambda exc: one_line(exc) + _remove_failed_start())
         _installed = True
         root = _dataset_root_from_argv(sys.argv)
         _new_dataset_root = root if root is not None and not root.exists() else None
+
+
+_installed = False

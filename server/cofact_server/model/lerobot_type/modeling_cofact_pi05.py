@@ -24,7 +24,7 @@ from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.model.checkpoints.loaded import LoadedPolicy
+from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
 from cofact_server.model.engine.cofact_pi05 import CofactPI05, PreparedBatch
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
@@ -39,6 +39,23 @@ from cofact_server.model.lerobot_type.processor_cofact_pi05 import load_tokenize
 from cofact_server.model.method.prompt_mask import task_token_mask
 
 _construction_lock = threading.Lock()
+# what fine-tuning from a checkpoint reads besides its config: the weights and lerobot's processor pipelines
+CHECKPOINT_NEEDS = ("model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json")
+
+
+def checkpoint_to_load(spec) -> Path:
+    """The local directory of a checkpoint to load (a folder, a bundled name, a hub id: cached, or fetched where the
+    hub is reachable) holding CHECKPOINT_NEEDS; else CheckpointError, which lerobot's tools end with in one line."""
+    from cofact_client.lerobot_notes import end_in_one_line
+    from cofact_server.model.checkpoints.loading import resolve_checkpoint  # it imports this module
+
+    end_in_one_line("checkpoint", lambda exc: isinstance(exc, CheckpointError), lambda exc: " ".join(str(exc).split()))
+    path = resolve_checkpoint(spec)
+    missing = [name for name in CHECKPOINT_NEEDS if not (path / name).is_file()]
+    if missing:
+        raise CheckpointError(f"{spec}: {', '.join(missing)} missing in {path}; a checkpoint to load or fine-tune "
+                              "from is a lerobot policy folder with its weights and processor files")
+    return path
 
 
 @contextmanager
@@ -93,6 +110,15 @@ class CofactPI05Policy(PI05Policy):
         with pi05_dimensions(config.dimensions()):
             super().__init__(config, **kwargs)
         self._tokenizer = None
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """lerobot's loader (lerobot-train's --policy.pretrained_path, --policy.path), once the checkpoint is known
+        to be there: lerobot's own builds the whole model first, then returns it with random weights when
+        model.safetensors cannot be had, or fails later on the processor files. A checkpoint that is not there (a
+        hub id offline and not cached, a folder without its files) is one line at once, as `cofact-serve --check`
+        says it."""
+        return super().from_pretrained(checkpoint_to_load(pretrained_name_or_path), *args, **kwargs)
 
     def predict_action_chunk(self, batch: dict[str, Any], noise: torch.Tensor | None = None,
                              **kwargs) -> torch.Tensor:
