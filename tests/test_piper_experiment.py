@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.train]
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 CAMERAS = ("{top: {type: cofact_fake, width: 64, height: 48, fps: 10}, "
-           "wrist: {type: cofact_fake, width: 64, height: 48, fps: 10, seed: 1}}")
+           "wrist: {type: cofact_fake, width: 64, height: 48, fps: 10, view: wrist}}")
 ONE_CAMERA = "{top: {type: cofact_fake, width: 64, height: 48, fps: 10}}"
 WIRE_KEYS = json.dumps({"observation/image": "observation.images.top",
                         "observation/wrist_image": "observation.images.wrist", "observation/state": "observation.state"})

@@ -86,7 +86,7 @@ def _cameras(args: argparse.Namespace):
     from cofact_piper.cameras import RecordedCamera, SyntheticCamera, open_cameras
 
     if args.fake_cameras:
-        return SyntheticCamera("fake-top", seed=0), SyntheticCamera("fake-wrist", seed=1)
+        return SyntheticCamera("fake-top", seed=0), SyntheticCamera("fake-wrist", seed=1, view="wrist")
     if args.camera_playback:
         return RecordedCamera(args.camera_playback[0], "top"), RecordedCamera(args.camera_playback[1], "wrist")
     return open_cameras(args.top_camera, args.wrist_camera)

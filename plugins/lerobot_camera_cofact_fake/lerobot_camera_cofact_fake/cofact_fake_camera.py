@@ -1,5 +1,6 @@
 """Frames without a camera, for recording and replay dry runs: each read is the frame of the wall-clock
-time since connect (like a live camera); synthetic frames draw a small table scene, playback loops."""
+time since connect (like a live camera); synthetic frames draw one small table scene as the camera's view sees it
+(top or wrist), playback loops."""
 
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ class CofactFakeCamera(Camera):
         t = time.monotonic() - self._start
         if self._frames is not None:
             return self._frames[int(t * self.config.fps) % len(self._frames)]
-        return synthetic_frame(self.config.height, self.config.width, t, self.config.seed)
+        return synthetic_frame(self.config.height, self.config.width, t, self.config.seed, self.config.view)
 
     def async_read(self, timeout_ms: float = 200) -> np.ndarray:
         return self.read()
