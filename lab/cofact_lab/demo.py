@@ -60,12 +60,22 @@ def rate(outcomes: dict[int, bool]) -> str:
     return f"{100 * k / n:5.1f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def comparison_header(reach_episodes: int, control_episodes: int) -> str:
+    """What the comparison runs: each fine-tune's cells on the same conflict episodes, the control's on its own."""
+    return (f"the vision-override benchmark: {reach_episodes} paired conflict episodes per fine-tune cell, "
+            f"{control_episodes} for the control (the instruction names the object that is not visually dominant; "
+            f"evaluation seed {BENCHMARK_SEED})")
+
+
+def rate_of(outcomes: dict[int, bool]) -> str:
+    return f"{rate(outcomes)} ({sum(outcomes.values())}/{len(outcomes)})"
+
+
 def reach_comparison(args) -> int:
     from cofact_client.paired_stats import paired_difference
 
     rows = [row for row in REACH_ROWS if BUNDLED.get(row[0], Path("/nonexistent")).is_dir()]
-    print(f"\nthe vision-override benchmark, {args.reach_episodes} paired conflict episodes (the instruction names the "
-          f"object that is not visually dominant; evaluation seed {BENCHMARK_SEED})", flush=True)
+    print(f"\n{comparison_header(args.reach_episodes, args.control_episodes)}", flush=True)
     lines = []
     for ckpt, what, interventions in rows:
         server = start_server("--ckpt", ckpt, "--threads", "2", "--device", "cpu", "--max-batch", "32", grpc=False,
@@ -80,10 +90,10 @@ def reach_comparison(args) -> int:
                     return 1
         finally:
             server.stop()
-        line = f"  {what:<46} ({ckpt:<13}) none {rate(cells['none'])}"
+        line = f"  {what:<46} ({ckpt:<13}) none {rate_of(cells['none'])}"
         for name in interventions[1:]:
             d = paired_difference(cells["none"], cells[name])
-            line += (f"   {name} {rate(cells[name])}: {100 * d.difference:+.1f} points "
+            line += (f"   {name} {rate_of(cells[name])}: {100 * d.difference:+.1f} points "
                      f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
         lines.append(line)
         print(line, flush=True)
