@@ -104,7 +104,7 @@ META = {"modes": ["none", "opg", "cfg", "add", "sub"], "defaults": {"mode": "opg
 
 def test_parameters_are_checked_against_the_servers_metadata():
     assert check_params_against_metadata({"mode": "opg", "gamma": 1.0, "beta": 0.0}, META) is None
-    assert "not a mode this server has; expected one of none, opg" in check_params_against_metadata(
+    assert "not a mode this server has; expected one of none, ccr, opg" in check_params_against_metadata(
         {"mode": "opgg"}, META)
     assert "finite number >= 0" in check_params_against_metadata({"gamma": float("nan")}, META)
     assert "finite number >= 0" in check_params_against_metadata({"beta": -0.1}, META)
@@ -153,5 +153,5 @@ def test_the_applied_parameters_leave_out_episodes_that_errored_before_any_reply
 
     answered = {**rec(0, 0, "success"), "mode": "none", "gamma": 2.0, "beta": 0.15}
     unanswered = {**rec(0, 1, "error"), "mode": "none", "gamma": None, "beta": None}
-    assert applied_parameters([answered, unanswered]) == "mode none, gamma 2, beta 0.15"
+    assert applied_parameters([answered, unanswered]) == "ccr (gamma 2, beta 0.15): mode none, gamma 2, beta 0.15"
     assert applied_parameters([unanswered]) == "parameters unknown"

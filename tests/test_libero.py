@@ -160,7 +160,9 @@ def test_cli_runs_an_episode_and_writes_log_summary_plot_video(server, tmp_path)
     assert record["requested"] == {"mode": "cfg", "gamma": 1.5, "beta": 0.1}
     summary = json.loads((out / "summary.json").read_text())
     assert summary["conditions"]["none"]["episodes"] == 1
-    assert summary["parameters"] == "mode cfg, gamma 1.5, beta 0.1" and summary["checkpoint"]
+    assert summary["parameters"] == "cfg+ccr (gamma 1.5, beta 0.1): mode cfg, gamma 1.5, beta 0.1" and \
+        summary["checkpoint"]
+    assert record["intervention"] == "cfg+ccr (gamma 1.5, beta 0.1)"  # what was applied, named
     assert (out / "success_per_task.png").stat().st_size > 1000
     assert (tmp_path / "videos" / "goal_task00_ep000_none.mp4").stat().st_size > 1000
     assert "all" in done.stdout and "95% CI" in done.stdout

@@ -94,10 +94,11 @@ def test_reach_cli_runs_closed_loop_through_the_server_and_resumes(server, tmp_p
     assert sorted((r["condition"], r["episode"]) for r in records) == [("aligned", 0), ("aligned", 1),
                                                                          ("conflict", 0), ("conflict", 1)]
     assert all(r["status"] in ("success", "failure") and r["steps"] == 30 and r["mode"] == "opg" for r in records)
+    assert all(r["beta"] == 0.0 and r["intervention"] == "opg" for r in records)  # opg pins beta 0, not the server's
     assert all(r["target_is_dominant"] == (r["condition"] == "aligned") for r in records)
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["conditions"]) == {"aligned", "conflict"}
-    again = subprocess.run(reach_cmd(server, out), capture_output=True, text=True, timeout=300)
+    again = subprocess.run(reach_cmd(server, out, "--mode", "opg"), capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "4 already in" in again.stdout
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
 

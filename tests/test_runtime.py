@@ -441,7 +441,7 @@ def test_every_simulator_writes_run_json_and_records_what_was_asked_and_the_poli
     assert grey_room(["--port", str(server.port), "--episodes", "1", "--mode", "none", "--api-key", "k3y",
                       "--out", str(out)]) == 0
     (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert record["requested"] == {"mode": "none"} and record["policy_s"] > 0
+    assert record["requested"] == {"mode": "none", "gamma": 0.0, "beta": 0.0} and record["policy_s"] > 0
     run = json.loads((out / "run.json").read_text())
     assert run["config"]["mode"] == "none" and run["server"]["checkpoint"] and "k3y" not in json.dumps(run)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ast
 import json
+import os
 import re
 import shutil
 import sys
@@ -93,10 +94,9 @@ def _dataset_root_from_argv(argv: list[str]) -> Path | None:
         return None
     if flags.get("--dataset.root"):
         return Path(flags["--dataset.root"])
-    if flags.get("--dataset.repo_id"):
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        return Path(HF_LEROBOT_HOME) / flags["--dataset.repo_id"]
+    if flags.get("--dataset.repo_id"):  # lerobot's HF_LEROBOT_HOME, read as lerobot reads it (no lerobot import here)
+        home = os.environ.get("HF_LEROBOT_HOME") or Path(os.environ.get("HF_HOME", "~/.cache/huggingface")) / "lerobot"
+        return Path(home).expanduser() / flags["--dataset.repo_id"]
     return None
 
 

@@ -27,8 +27,8 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError, safe_open
 
-from cofact_server.model.checkpoints import hub
 from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
+from cofact_server.model.checkpoints.locate import BUNDLED, BUNDLED_TINY, resolve_checkpoint  # noqa: F401  (theirs)
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
     TOKENIZER_DIR,
@@ -46,44 +46,6 @@ POSTPROCESSOR_FILE = "policy_postprocessor.json"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
 TRAINING_RECORD = "cofact_world.json"
 log = logging.getLogger(__name__)
-BUNDLED_TINY = Path(__file__).parent / "tiny"
-# Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
-# "reach" (CofactVLA fine-tuned on the confounded reaching world), "reach-plain" (plain pi0.5 fine-tuned the same
-# way from the same save) and "reach-control" (plain pi0.5 trained without the confounder: the benchmark's calibration).
-BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
-           "reach-plain": BUNDLED_TINY.parent / "reach-plain", "reach-control": BUNDLED_TINY.parent / "reach-control"}
-
-
-# lerobot's published pi0.5 checkpoints (lerobot 0.6.1's docs and the hub), and the ids it renamed.
-PUBLISHED = ("lerobot/pi05_base", "lerobot/pi05_libero_base", "lerobot/pi05_libero_finetuned")
-RENAMED = {"lerobot/pi05_libero": "lerobot/pi05_libero_base"}
-PUBLISHED_NOTE = ("lerobot publishes pi0.5 as lerobot/pi05_base (to fine-tune from; no normalisation statistics), "
-                  "lerobot/pi05_libero_base and lerobot/pi05_libero_finetuned (the one its LIBERO results use)")
-
-
-def resolve_checkpoint(path: str | Path | None) -> Path:
-    """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
-    repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
-    if path is None:
-        return BUNDLED_TINY
-    spec = str(path)
-    if Path(spec).exists():
-        if not Path(spec).is_dir():
-            raise CheckpointError(f"{spec}: not a directory (a checkpoint is a directory with config.json)")
-        return Path(spec)
-    if spec in BUNDLED:
-        return BUNDLED[spec]
-    repo = hub.parse_repo_id(spec)
-    if repo is None:
-        raise CheckpointError(f"{spec}: no such directory, not a bundled checkpoint ({', '.join(BUNDLED)}) "
-                              "and not a hub repo id (org/name[@revision])")
-    if repo[0] in RENAMED:
-        raise CheckpointError(f"{repo[0]} was renamed {RENAMED[repo[0]]} (lerobot v0.6.1); {PUBLISHED_NOTE}")
-    try:
-        return hub.snapshot(*repo, allow_patterns=hub.CHECKPOINT_FILES, what="checkpoint")
-    except hub.HubError as exc:
-        note = f"; {PUBLISHED_NOTE}" if repo[0].startswith("lerobot/pi05") and repo[0] not in PUBLISHED else ""
-        raise CheckpointError(f"{exc}{note}") from exc
 
 
 def training_record(path: str | Path) -> dict[str, Any] | None:

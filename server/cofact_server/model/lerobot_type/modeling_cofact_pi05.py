@@ -25,6 +25,7 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
+from cofact_server.model.checkpoints.locate import resolve_checkpoint
 from cofact_server.model.engine.cofact_pi05 import CofactPI05, PreparedBatch
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
@@ -47,7 +48,6 @@ def checkpoint_to_load(spec) -> Path:
     """The local directory of a checkpoint to load (a folder, a bundled name, a hub id: cached, or fetched where the
     hub is reachable) holding CHECKPOINT_NEEDS; else CheckpointError, which lerobot's tools end with in one line."""
     from cofact_client.lerobot_notes import end_in_one_line
-    from cofact_server.model.checkpoints.loading import resolve_checkpoint  # it imports this module
 
     end_in_one_line("checkpoint", lambda exc: isinstance(exc, CheckpointError), lambda exc: " ".join(str(exc).split()))
     path = resolve_checkpoint(spec)
