@@ -6,7 +6,10 @@ episode index). Both execute 5 actions of each 10-action chunk (`--replan-steps 
 The action noise differs: cofact-client seeds each request from (seed, split, episode, step); lerobot-eval draws it
 from torch's generator seeded once. So the two rates estimate the same success probability, paired by scene.
 
-    python bench/bench_lerobot_eval_reach.py --episodes 50 --mode opg
+    python bench/bench_lerobot_eval_reach.py --episodes 50 --mode opg+ccr
+
+--mode names the intervention (cofact_client.vocabulary), --gamma/--beta its strengths; both tools get the same
+mode, gamma and beta (cofact-client as the resolved values, lerobot-eval as the name and its strengths).
 """
 
 from __future__ import annotations
@@ -42,10 +45,10 @@ def cofact_client_outcomes(ckpt: str, split: str, episodes: int, mode: str, gamm
     return {int(r["episode"]): bool(r["success"]) for r in records}
 
 
-def lerobot_eval_outcomes(ckpt_dir: str, split: str, episodes: int, mode: str, gamma: float, beta: float,
+def lerobot_eval_outcomes(ckpt_dir: str, split: str, episodes: int, name: str, gamma: float, beta: float,
                           out: Path) -> dict[int, bool]:
     cmd = ["lerobot-eval", "--env.type=cofact_reach", f"--env.split={split}", f"--env.scene_seed={SCENE_SEED}",
-           f"--policy.path={ckpt_dir}", f"--policy.cofact_mode={mode}", f"--policy.cofact_gamma={gamma}",
+           f"--policy.path={ckpt_dir}", f"--policy.cofact_mode={name}", f"--policy.cofact_gamma={gamma}",
            f"--policy.cofact_beta={beta}", "--policy.device=cpu", f"--policy.n_action_steps={REPLAN}",
            "--eval.batch_size=1", f"--eval.n_episodes={episodes}", "--seed=0", f"--output_dir={out}"]
     subprocess.run([str(Path(sys.executable).parent / cmd[0]), *cmd[1:]], check=True,
@@ -62,16 +65,23 @@ def main() -> None:
     p.add_argument("--ckpt", default="reach")
     p.add_argument("--split", default="conflict")
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--mode", default="opg")
-    p.add_argument("--gamma", type=float, default=2.0)
-    p.add_argument("--beta", type=float, default=0.15)
+    p.add_argument("--mode", default="opg+ccr", help="the intervention: none, ccr, opg, opg+ccr, cfg, add, sub")
+    p.add_argument("--gamma", type=float, default=None, help="its guidance scale (default: the intervention's)")
+    p.add_argument("--beta", type=float, default=None, help="its CCR strength (default: the intervention's)")
     p.add_argument("--out", type=Path, default=Path("bench/results/lerobot_eval_reach.json"))
     args = p.parse_args()
+    from cofact_client.vocabulary import intervention_params, uses
+
+    given = [k for k in ("gamma", "beta") if getattr(args, k) is not None and k not in uses(args.mode)]
+    if given:
+        p.error(f"--mode {args.mode} has no {' or '.join(given)} to set")
+    params = intervention_params(args.mode, args.gamma, args.beta)
+    mode, args.gamma, args.beta = params["mode"], params["gamma"], params["beta"]
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     ckpt_dir = str(resolve_checkpoint(args.ckpt))
     with tempfile.TemporaryDirectory() as tmp:
         t = time.time()
-        client = cofact_client_outcomes(args.ckpt, args.split, args.episodes, args.mode, args.gamma, args.beta,
+        client = cofact_client_outcomes(args.ckpt, args.split, args.episodes, mode, args.gamma, args.beta,
                                         Path(tmp) / "client")
         print(f"cofact-client reach: {args.episodes} episodes in {time.time() - t:.0f} s", flush=True)
         t = time.time()
