@@ -24,7 +24,8 @@ from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.model.checkpoints.loaded import LoadedPolicy
+from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
+from cofact_server.model.checkpoints.locate import resolve_checkpoint
 from cofact_server.model.engine.cofact_pi05 import CofactPI05, PreparedBatch
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
@@ -37,9 +38,24 @@ from cofact_server.model.engine.prefix_layout import compact_prefix_inputs
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config, ModelDimensions
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import load_tokenizer, make_processors
 from cofact_server.model.method.prompt_mask import task_token_mask
-from cofact_server.model.params import CofactParams
 
 _construction_lock = threading.Lock()
+# what fine-tuning from a checkpoint reads besides its config: the weights and lerobot's processor pipelines
+CHECKPOINT_NEEDS = ("model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json")
+
+
+def checkpoint_to_load(spec) -> Path:
+    """The local directory of a checkpoint to load (a folder, a bundled name, a hub id: cached, or fetched where the
+    hub is reachable) holding CHECKPOINT_NEEDS; else CheckpointError, which lerobot's tools end with in one line."""
+    from cofact_client.lerobot_notes import end_in_one_line
+
+    end_in_one_line("checkpoint", lambda exc: isinstance(exc, CheckpointError), lambda exc: " ".join(str(exc).split()))
+    path = resolve_checkpoint(spec)
+    missing = [name for name in CHECKPOINT_NEEDS if not (path / name).is_file()]
+    if missing:
+        raise CheckpointError(f"{spec}: {', '.join(missing)} missing in {path}; a checkpoint to load or fine-tune "
+                              "from is a lerobot policy folder with its weights and processor files")
+    return path
 
 
 @contextmanager
@@ -95,11 +111,20 @@ class CofactPI05Policy(PI05Policy):
             super().__init__(config, **kwargs)
         self._tokenizer = None
 
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """lerobot's loader (lerobot-train's --policy.pretrained_path, --policy.path), once the checkpoint is known
+        to be there: lerobot's own builds the whole model first, then returns it with random weights when
+        model.safetensors cannot be had, or fails later on the processor files. A checkpoint that is not there (a
+        hub id offline and not cached, a folder without its files) is one line at once, as `cofact-serve --check`
+        says it."""
+        return super().from_pretrained(checkpoint_to_load(pretrained_name_or_path), *args, **kwargs)
+
     def predict_action_chunk(self, batch: dict[str, Any], noise: torch.Tensor | None = None,
                              **kwargs) -> torch.Tensor:
         """Action chunks for a preprocessed batch (lerobot's own loops: lerobot-eval, lerobot-record, the async
-        server), run by CofactVLA's counterfactual engine with the config's cofact_mode, cofact_gamma and
-        cofact_beta. Mode none with beta 0 is lerobot's pi0.5, the same noise drawn the same way."""
+        server), run by CofactVLA's counterfactual engine with the config's intervention (cofact_mode at the strengths
+        cofact_gamma and cofact_beta). Mode none is lerobot's pi0.5, the same noise drawn the same way."""
         if kwargs:  # lerobot's real-time chunking arguments: its own path
             return super().predict_action_chunk(batch, noise=noise, **kwargs)
         self.eval()
@@ -111,7 +136,7 @@ class CofactPI05Policy(PI05Policy):
             noise = self.model.sample_noise((b, c.chunk_size, c.max_action_dim), tokens.device)
         task_masks = task_token_mask(self.tokenizer, list(batch["task"]), tokens.shape[1],
                                      expected_ids=tokens).to(tokens.device)
-        params = [CofactParams(c.cofact_mode, c.cofact_gamma, c.cofact_beta)] * b
+        params = [c.cofact_params()] * b
         prepared = PreparedBatch(images, img_masks, tokens, masks.bool(), task_masks)
         with torch.no_grad():
             actions = self.engine.sample_actions(prepared, params, noise=noise)
@@ -135,7 +160,7 @@ class CofactPI05Policy(PI05Policy):
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[torch.Tensor, dict]:
         """lerobot's pi0.5 flow-matching loss, with language dropout and CCR when training."""
         c = self.config
-        ccr_on = c.train_ccr and c.cofact_beta > 0
+        ccr_on = c.train_ccr and c.ccr_strength > 0
         if not self.training or (not ccr_on and c.language_dropout == 0):
             return super().forward(batch, reduction)
         images, img_masks = self._preprocess_images(batch)
@@ -173,7 +198,7 @@ class CofactPI05Policy(PI05Policy):
         b, dev = tokens.shape[0], tokens.device
         rows = list(range(b))
         request = CCRRequest(torch.arange(b, device=dev), torch.arange(b, 2 * b, device=dev),
-                             torch.full((b,), float(self.config.cofact_beta), device=dev),
+                             torch.full((b,), self.config.ccr_strength, device=dev),
                              self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model)))
         pad_masks, cache = prefix_with_counterfactual(self.model, images, img_masks, tokens, masks, task_masks, rows,
                                                       ccr_request=request)
