@@ -116,8 +116,9 @@ def test_unauthenticated_peers_hold_a_bounded_number_of_slots(small, make_libero
     other_peer = [_half_head(small.port, "127.0.0.2") for _ in range(2)]  # the 4th and 5th unfinished in all
     try:
         assert [_closed_within(s, 3.0) for s in extra] == [True] * 5  # beyond 3 per peer: closed at once
-        assert [_closed_within(s, 3.0) for s in other_peer] == [False, True]  # beyond 4 in all
-        assert not any(_closed_within(s, 0.1) for s in held)
+        assert [_closed_within(s, 1.0) for s in other_peer] == [False, False]
+        # the 5th in all evicted the oldest of the address holding the most
+        assert [_closed_within(s, 1.0) for s in held] == [True, False, False]
         for path in ("/healthz", "/readyz"):  # probes are never refused for lack of slots
             assert small.get(path)[0] == 200
         other_peer.pop().close()
@@ -156,7 +157,6 @@ def test_unauthenticated_peers_hold_a_bounded_number_of_slots(small, make_libero
         assert refused.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "127.0.0.1" in refused.details()
         kept = [i for i in range(4) if i != ended[0]]
         request = GrpcPolicy.request(make_libero_observation())
-        assert list(stub.Infer(request, timeout=30).actions.shape) == [10, 7]  # others are served meanwhile
         answered = []  # streams that sent a request hold a call slot each: with all 6 taken, /readyz says so
         for gate, stream in ((gates[i], streams[i]) for i in kept):
             gate.put(request)
@@ -169,6 +169,9 @@ def test_unauthenticated_peers_hold_a_bounded_number_of_slots(small, make_libero
             next(extra_streams[-1])
         status, body = small.get("/readyz")
         assert status == 503 and "gRPC call slot" in body, (status, body)
+        with pytest.raises(grpc.RpcError) as full:  # and a further call is refused, saying why
+            stub.Infer(request, timeout=30)
+        assert full.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "call slot" in full.value.details()
         for gate, stream in zip(gates, streams + extra_streams):
             gate.put(None)
             stream.cancel()

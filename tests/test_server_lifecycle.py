@@ -213,3 +213,102 @@ def test_grpc_calls_a_draining_server_cancels_are_server_unavailable(tmp_path, l
         t.join(60)
     assert answered[0] > 0 and errors
     assert [f"{type(e).__name__}: {e}" for e in errors if not isinstance(e, ServerUnavailableError)] == []
+
+
+def test_probes_answer_head_as_they_answer_get(keyed_server):
+    """Load balancers probe with HEAD: 200 and the GET's headers, no body, no key needed."""
+    import http.client
+
+    for path in ("/healthz", "/readyz"):
+        conn = http.client.HTTPConnection("127.0.0.1", keyed_server.port, timeout=10)
+        conn.request("HEAD", path)
+        reply = conn.getresponse()
+        assert (reply.status, reply.read()) == (200, b""), (path, reply.status)
+        assert reply.getheader("content-type") == "application/json"
+        conn.close()
+
+
+KEY_HEADERS = [  # (headers, accepted): the one rule, on every transport
+    ([("Authorization", "Api-Key s3cret")], True),
+    ([("authorization", "s3cret")], True),  # the bare key
+    ([("X-Api-Key", "s3cret")], True),
+    ([("Authorization", "Api-Key wrong"), ("X-Api-Key", "s3cret")], False),  # Authorization, when sent, decides
+    ([("Authorization", ""), ("X-Api-Key", "s3cret")], False),
+    ([("Authorization", "Api-Key s3cret"), ("Authorization", "Api-Key wrong")], False),  # several: refused
+    ([("Authorization", "Api-Key wrong"), ("Authorization", "Api-Key s3cret")], False),
+    ([("X-Api-Key", "s3cret"), ("X-Api-Key", "s3cret")], False),
+]
+
+
+def test_one_api_key_header_rule_on_every_transport(keyed_server):
+    import http.client
+
+    import grpc
+    import websockets.sync.client
+    from websockets.exceptions import InvalidStatus
+
+    from cofact.v1 import policy_pb2, policy_pb2_grpc
+
+    def over_http(headers):
+        conn = http.client.HTTPConnection("127.0.0.1", keyed_server.port, timeout=10)
+        conn.putrequest("GET", "/v1/metadata")
+        for name, value in headers:
+            conn.putheader(name, value)
+        conn.endheaders()
+        reply = conn.getresponse()
+        body = reply.read().decode()
+        conn.close()
+        return reply.status == 200, body
+
+    def over_websocket(headers):
+        try:
+            with websockets.sync.client.connect(f"ws://127.0.0.1:{keyed_server.port}", open_timeout=10,
+                                                additional_headers=headers) as ws:
+                ws.recv(timeout=10)
+                return True, ""
+        except InvalidStatus as exc:
+            return False, exc.response.body.decode()
+
+    def over_grpc(headers):
+        with grpc.insecure_channel(f"127.0.0.1:{keyed_server.grpc_port}") as channel:
+            try:
+                policy_pb2_grpc.PolicyStub(channel).GetMetadata(
+                    policy_pb2.MetadataRequest(), timeout=10, metadata=[(k.lower(), v) for k, v in headers])
+                return True, ""
+            except grpc.RpcError as exc:
+                assert exc.code() == grpc.StatusCode.UNAUTHENTICATED, exc
+                return False, exc.details()
+
+    for headers, accepted in KEY_HEADERS:
+        for transport in (over_http, over_websocket, over_grpc):
+            ok, why = transport(headers)
+            assert ok == accepted, (transport.__name__, headers, why)
+            if sum(name.lower() == headers[0][0].lower() for name, _ in headers) > 1:
+                assert "more than one" in why, (transport.__name__, headers, why)
+
+
+def test_readyz_is_503_from_the_moment_the_drain_starts(tmp_path, launch_server, make_libero_observation):
+    """A request waits for its batch (--max-wait-ms 3000) while SIGTERM drains: /readyz is 503 from the drain's
+    first moment, while the request in flight is still answered."""
+    server = launch_server(tmp_path, "--max-batch", "8", "--max-wait-ms", "3000")
+    answered = []
+    asker = threading.Thread(target=lambda: answered.append(
+        WebsocketPolicy("127.0.0.1", server.port).infer(make_libero_observation())))
+    asker.start()
+    deadline = time.monotonic() + 30
+    while server.metric("cofact_inflight_requests") < 1 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    server.proc.send_signal(signal.SIGTERM)
+    while "shutting down" not in server.log() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    probes = []
+    while not answered and server.proc.poll() is None:
+        try:
+            probes.append(server.get("/readyz"))
+        except OSError:
+            break
+        time.sleep(0.05)
+    asker.join(30)
+    assert server.proc.wait(60) == 0 and answered and answered[0]["actions"].shape == (10, 7)
+    assert probes and {status for status, _ in probes} == {503}, probes[:3]
+    assert '"status":"draining"' in probes[0][1]

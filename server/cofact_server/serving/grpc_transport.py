@@ -66,11 +66,17 @@ def _peer_address(peer: str) -> str:
 
 
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):
+    """Every method is served from the call's headers (gRPC would otherwise count a call from its headers but run
+    the handler only once its message is complete): a call without the key is refused at once; until its first
+    message a call is pending (`PendingPeers`: bounded per peer address and in total, the oldest of the busiest
+    address evicted for a newcomer) and must send it within handshake_timeout_s; only then does it take one of
+    max_connections call slots."""
+
     def __init__(self, service: CofactService):
         self.service = service
         conn = service.connections
-        self.pending = PendingPeers(conn.max_pending_per_peer, conn.max_pending)  # streams without a request yet
-        self.calls = 0  # in progress; gRPC refuses calls beyond maximum_concurrent_rpcs
+        self.pending = PendingPeers(conn.max_pending_per_peer, conn.max_pending)  # calls without a message yet
+        self.calls = 0  # past their first message, in progress
         service.capacity_checks.append(self._full)
 
     def _full(self) -> str | None:
@@ -86,11 +92,44 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             self.calls -= 1
 
     async def _check(self, context: grpc.aio.ServicerContext) -> None:
-        headers = dict(context.invocation_metadata() or ())
         try:
-            self.service.check_access(headers.get("authorization"), "grpc")
+            self.service.check_access(context.invocation_metadata() or (), "grpc")
         except RequestError as exc:
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
+
+    async def _refuse(self, context: grpc.aio.ServicerContext, message: str) -> None:
+        self.service.metrics.request_failure.labels("grpc", "RESOURCE_EXHAUSTED").inc()
+        await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, message)
+
+    async def _opened(self, requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
+        """A new call, from its headers to its first message (returned; None when the call ended without one).
+        Aborts a call without the key, beyond its address's share of pending calls, evicted for a newcomer,
+        silent for handshake_timeout_s, or beyond max_connections."""
+        await self._check(context)
+        peer = _peer_address(context.peer())
+        evicted = asyncio.Event()
+        token = self.pending.admit(peer, evicted.set)
+        if token is None:
+            await self._refuse(context, self.pending.refusal(peer))
+        wait_s = self.service.connections.handshake_timeout_s
+        reading = asyncio.ensure_future(anext(requests, None))
+        evicting = asyncio.ensure_future(evicted.wait())
+        try:
+            await asyncio.wait((reading, evicting), timeout=wait_s, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            self.pending.release(token)
+            evicting.cancel()
+            if not reading.done():
+                reading.cancel()
+        if evicted.is_set() and not reading.done():
+            await self._refuse(context, f"too many unfinished requests (limit {self.pending.total}); this call "
+                                        "had sent no request and was the oldest of its address's")
+        if not reading.done():
+            await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                f"no request for {wait_s:g} s after opening the call")
+        if full := self._full():
+            await self._refuse(context, full)
+        return reading.result()
 
     async def _reply(self, request: policy_pb2.InferRequest | bytes,
                      session: str | None = None) -> policy_pb2.InferResponse:
@@ -116,62 +155,47 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             applied=params_to_proto(reply["cofact"]),
         )
 
-    async def Infer(self, request, context):  # noqa: N802
+    async def Infer(self, requests, context):  # noqa: N802  (a unary call, served as a stream of one: see above)
+        raw = await self._opened(requests, context)
+        if raw is None:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the call ended without its InferRequest")
         with self._call():
-            await self._check(context)
             try:
-                return await self._reply(request)
+                return await self._reply(raw)
             except RequestError as exc:
                 await context.abort(grpc.StatusCode[exc.code], str(exc))
 
-    async def StreamInfer(self, request_iterator, context) -> AsyncIterator[policy_pb2.InferResponse]:  # noqa: N802
+    async def StreamInfer(self, requests, context) -> AsyncIterator[policy_pb2.InferResponse]:  # noqa: N802
         """One response per request, in order; a refused request is answered with `error` and the stream goes on.
-
-        Until its first request a stream is pending (`PendingPeers`: bounded per peer address and in total) and
-        must send it within handshake_timeout_s; after that it may be silent for idle_timeout_s."""
+        After its first request a stream may be silent for idle_timeout_s."""
+        raw = await self._opened(requests, context)
+        if raw is None:
+            return
+        session, idle_s = uuid.uuid4().hex, self.service.connections.idle_timeout_s  # one stream, one replica
         with self._call():
-            await self._check(context)
-            peer = _peer_address(context.peer())
-            if not self.pending.admit(peer):
-                self.service.metrics.request_failure.labels("grpc", "RESOURCE_EXHAUSTED").inc()
-                await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, self.pending.refusal(peer))
-            pending, session = True, uuid.uuid4().hex  # one stream, one replica
-            conn = self.service.connections
-            requests = aiter(request_iterator)
             try:
                 while True:
-                    wait_s = conn.handshake_timeout_s if pending else conn.idle_timeout_s
-                    try:
-                        raw = await asyncio.wait_for(anext(requests), wait_s)
-                    except StopAsyncIteration:
-                        return
-                    except TimeoutError:
-                        await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED,
-                                            f"no request for {wait_s:g} s" + (" after opening the stream" if pending
-                                                                               else ""))
-                    if pending:
-                        pending = False
-                        self.pending.release(peer)
                     try:
                         yield await self._reply(raw, session)
                     except RequestError as exc:
                         yield policy_pb2.InferResponse(error=policy_pb2.Error(code=exc.code, message=str(exc)),
                                                        request_id=_request_id(raw))
+                    try:
+                        raw = await asyncio.wait_for(anext(requests), idle_s)
+                    except StopAsyncIteration:
+                        return
+                    except TimeoutError:
+                        await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, f"no request for {idle_s:g} s")
             finally:
-                if pending:
-                    self.pending.release(peer)
                 self.service.end_session(session)
 
-    async def GetMetadata(self, request, context):  # noqa: N802
+    async def GetMetadata(self, requests, context):  # noqa: N802  (unary, served as a stream of one)
+        await self._opened(requests, context)
         with self._call():
-            return await self._metadata(context)
-
-    async def _metadata(self, context) -> policy_pb2.Metadata:
-        await self._check(context)
-        try:
-            meta = self.service.metadata_wire()
-        except RequestError as exc:
-            await context.abort(grpc.StatusCode.UNAVAILABLE, str(exc))
+            try:
+                meta = self.service.metadata_wire()
+            except RequestError as exc:
+                await context.abort(grpc.StatusCode.UNAVAILABLE, str(exc))
         d = meta["defaults"]
         return policy_pb2.Metadata(
             policy_type=meta["policy_type"], action_dim=meta["action_dim"], chunk_size=meta["chunk_size"],
@@ -188,13 +212,15 @@ def _request_id(raw: bytes) -> str:
 
 
 def add_servicer(servicer: PolicyServicer, server: grpc.aio.Server) -> None:
-    """policy_pb2_grpc.add_PolicyServicer_to_server, except that Infer and StreamInfer take their requests as
-    bytes and parse them in the handler (a parse error is then that request's INVALID_ARGUMENT)."""
+    """policy_pb2_grpc.add_PolicyServicer_to_server, except that every method is a request-streaming handler
+    (the wire is the same: a unary call is a stream of one message), so it runs at the call's headers rather
+    than once its message is complete; and Infer and StreamInfer take their requests as bytes, parsed in the
+    handler (a parse error is then that request's INVALID_ARGUMENT)."""
     response = policy_pb2.InferResponse.SerializeToString
     handlers = {
-        "Infer": grpc.unary_unary_rpc_method_handler(servicer.Infer, response_serializer=response),
+        "Infer": grpc.stream_unary_rpc_method_handler(servicer.Infer, response_serializer=response),
         "StreamInfer": grpc.stream_stream_rpc_method_handler(servicer.StreamInfer, response_serializer=response),
-        "GetMetadata": grpc.unary_unary_rpc_method_handler(
+        "GetMetadata": grpc.stream_unary_rpc_method_handler(
             servicer.GetMetadata, request_deserializer=policy_pb2.MetadataRequest.FromString,
             response_serializer=policy_pb2.Metadata.SerializeToString),
     }
@@ -202,19 +228,27 @@ def add_servicer(servicer: PolicyServicer, server: grpc.aio.Server) -> None:
     server.add_registered_method_handlers("cofact.v1.Policy", handlers)
 
 
+# HTTP/2 streams one connection may have open. gRPC core's default overload protection counts a stream until the
+# application has taken it, even once reset, so this also bounds what one connection's HEADERS + RST_STREAM burst
+# can put in the server-wide queue of calls not yet taken (beyond 1000 there, gRPC cancels calls at random).
+STREAMS_PER_CONNECTION = 100
+
+
 def server_options(service: CofactService) -> list[tuple[str, int]]:
     limit, conn = service.limits.max_message_bytes, service.connections
     return [("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
             ("grpc.so_reuseport", 0),  # grpcio's default lets a second server share the port silently
             ("grpc.server_handshake_timeout_ms", int(conn.handshake_timeout_s * 1000)),
-            ("grpc.max_connection_idle_ms", int(conn.idle_timeout_s * 1000))]
+            ("grpc.max_connection_idle_ms", int(conn.idle_timeout_s * 1000)),
+            ("grpc.max_concurrent_streams", STREAMS_PER_CONNECTION), ("grpc.http.overload_protection", 1)]
 
 
 def create_grpc_server(service: CofactService, host: str, port: int,
                        tls: TLSFiles | None = None) -> tuple[grpc.aio.Server, int]:
     """A gRPC server bound to host:port (StartupError when the port is taken), not yet started."""
-    server = grpc.aio.server(options=server_options(service),
-                             maximum_concurrent_rpcs=service.connections.max_connections)
+    # no maximum_concurrent_rpcs: it counts a call from its headers, so calls that never send their message
+    # would take every slot; the servicer counts calls once they have (see PolicyServicer)
+    server = grpc.aio.server(options=server_options(service))
     add_servicer(PolicyServicer(service), server)
     address = f"{host}:{port}"
     if port:

@@ -21,11 +21,12 @@ log = logging.getLogger(__name__)
 def create_app(service: CofactService) -> FastAPI:
     app = FastAPI(title="cofact-serve", docs_url=None, redoc_url=None, openapi_url=None)  # no open schema route
 
-    @app.get("/healthz")
+    # HEAD too: load balancers probe with it (Starlette sends a HEAD reply's headers without its body)
+    @app.api_route("/healthz", methods=["GET", "HEAD"])
     async def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz")
+    @app.api_route("/readyz", methods=["GET", "HEAD"])
     async def readyz():
         body = await service.readiness()
         if body is None:
@@ -33,7 +34,7 @@ def create_app(service: CofactService) -> FastAPI:
         return body if body["status"] == "ready" else JSONResponse(body, status_code=503)
 
     def check_access(request: Request) -> None:
-        service.check_access(request.headers.get("authorization") or request.headers.get("x-api-key"), "http")
+        service.check_access(request.headers.raw, "http")
 
     @app.get("/metrics")
     async def metrics(request: Request):
@@ -64,9 +65,12 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     is a text frame to this client only, and the session stays open. A session that sends nothing
     (or only part of a frame) for idle_timeout_s is closed with code 1001."""
     try:
-        service.check_access(ws.headers.get("authorization"), "ws")
+        service.check_access(ws.headers.raw, "ws")
     except RequestError as exc:
         await _deny(ws, 401, f"{exc.code}: {exc}")
+        return
+    if service.draining:
+        await _deny(ws, 503, "UNAVAILABLE: the server is shutting down")
         return
     if not service.ready:
         await _deny(ws, 503, "UNAVAILABLE: the model is not ready yet")

@@ -53,7 +53,7 @@ class _Uvicorn(uvicorn.Server):
 
 
 def web_config(cfg: ServeConfig, service: CofactService) -> uvicorn.Config:
-    http, ws = guarded_protocols(cfg.connections, cfg.limits.max_inflight_bytes)
+    http, ws = guarded_protocols(cfg.connections, cfg.limits.max_inflight_bytes, service.accepts)
     # websockets' own frame limit (max_size) refuses a frame on its declared length, before its payload is
     # read (close 1009). The graceful timeout only covers replies already computed: the batcher has drained by then.
     return uvicorn.Config(create_app(service), host=cfg.host, port=cfg.port, log_level="warning", http=http, ws=ws,

@@ -7,14 +7,14 @@ and every refusal is counted here (`counted`), once.
 from __future__ import annotations
 
 import dataclasses
-import hmac
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
 from cofact_client.metadata import ServerMetadata
 from cofact_server.model.params import CofactParams
+from cofact_server.serving.api_key import KeyHeaderError, key_matches, presented_key
 from cofact_server.serving.backend import Backend, StartedBackend
 from cofact_server.serving.config import ConnectionLimits, Limits
 from cofact_server.serving.metrics import ServerMetrics, merge_expositions
@@ -36,6 +36,7 @@ class CofactService:
         self._spec: InputSpec | None = None
         self._metadata: ServerMetadata | None = None
         self.ready = False
+        self.draining = False  # set when SIGTERM's drain starts: not ready from then on
         self.capacity_checks: list[Callable[[], str | None]] = []  # each: why no call can be taken now, or None
 
     def attach(self, started: StartedBackend) -> None:
@@ -62,15 +63,28 @@ class CofactService:
             self.metrics.request_failure.labels(transport, exc.code).inc()
             raise
 
-    def check_access(self, presented: str | None, transport: str) -> None:
-        """With an api key set, `presented` must be "Api-Key <key>" (openpi's header) or the bare key;
-        else RequestError UNAUTHENTICATED (counted)."""
+    def check_access(self, headers: Iterable[tuple[str | bytes, str | bytes]], transport: str) -> None:
+        """With an api key set, the request's headers must present it (`api_key.presented_key`: one rule on
+        every transport); else RequestError UNAUTHENTICATED (counted)."""
         if self.api_key is None:
             return
-        token = (presented or "").removeprefix("Api-Key ").strip()
-        if not presented or not hmac.compare_digest(token.encode(), self.api_key.encode()):
+        try:
+            presented = presented_key(headers)
+        except KeyHeaderError as exc:
+            with self.counted(transport):
+                raise RequestError(str(exc), code="UNAUTHENTICATED") from None
+        if not key_matches(presented, self.api_key):
             with self.counted(transport):
                 raise RequestError("missing or wrong api key", code="UNAUTHENTICATED")
+
+    def accepts(self, headers: Iterable[tuple[str | bytes, str | bytes]]) -> bool:
+        """Whether these headers present the key (always, without one): a connection guard's question, not counted."""
+        if self.api_key is None:
+            return True
+        try:
+            return key_matches(presented_key(headers), self.api_key)
+        except KeyHeaderError:
+            return False
 
     def check_size(self, n_bytes: int) -> None:
         if n_bytes > self.limits.max_message_bytes:
@@ -101,8 +115,10 @@ class CofactService:
             self._backend.end_session(session)
 
     async def readiness(self) -> dict[str, Any] | None:
-        """/readyz's body when ready, else None; {"status": "busy", "reason": ...} when a transport has no slot
-        left for a new call."""
+        """/readyz's body when ready, else None; {"status": "busy" | "draining", "reason": ...} when a transport has
+        no slot left for a new call or SIGTERM's drain has begun."""
+        if self.draining:
+            return {"status": "draining", "reason": f"shutting down: finishing {self.inflight} in flight"}
         if not self.ready or self._backend is None:
             return None
         if full := [why for check in self.capacity_checks if (why := check())]:
@@ -117,7 +133,9 @@ class CofactService:
         return self._backend.inflight if self._backend is not None else 0
 
     async def drain(self, timeout_s: float) -> None:
-        """No new requests; those accepted get their answers (within timeout_s); then not ready."""
+        """Not ready (/readyz 503) from now; no new requests; those accepted get their answers (within timeout_s)."""
+        self.draining = True
+        self.metrics.ready.set(0)
         if self._backend is not None:
             await self._backend.drain(timeout_s)
         self.ready = False
