@@ -203,6 +203,38 @@ ATTACKS = {"grpc-headers-only": (grpc_headers_only, "grpc"), "grpc-short-body": 
            "grpc-rapid-reset": (grpc_rapid_reset, "grpc")}
 
 
+def under_attack(server, name: str, seconds: float) -> list[tuple]:
+    """Rows (attack, transport, open/new, figures) for one attack (`none`: both transports, no attack)."""
+    new_connection = {"ws": lambda: new_websocket_request(server.port),
+                      "grpc": lambda: new_grpc_request(server.grpc_port)}
+    rows = []
+    # keyed clients connected before the attack, each asking again and again on its one connection
+    with WebsocketPolicy("127.0.0.1", server.port, api_key=KEY, recv_timeout_s=5) as ws, \
+            GrpcPolicy("127.0.0.1", server.grpc_port, api_key=KEY, recv_timeout_s=5) as grpc_client:
+        open_connection = {"ws": lambda: ws.infer(observation()), "grpc": lambda: grpc_client.infer(observation())}
+        if name == "none":
+            for transport in ("ws", "grpc"):
+                rows.append((name, transport, "open", measure(open_connection[transport], seconds)))
+                rows.append((name, transport, "new", measure(new_connection[transport], seconds)))
+            return rows
+        attack, attacked = ATTACKS[name]
+        spawn = multiprocessing.get_context("spawn")  # not fork: this process runs gRPC's threads
+        stop = spawn.Event()
+        attacker = spawn.Process(target=run_niced, args=(
+            attack, server.port if attacked == "ws" else server.grpc_port, stop), daemon=True)
+        attacker.start()
+        try:
+            time.sleep(2.0)  # the attack in place
+            rows.append((name, attacked, "open", measure(open_connection[attacked], seconds)))
+            rows.append((name, attacked, "new", measure(new_connection[attacked], seconds)))
+        finally:
+            stop.set()
+            attacker.join(30)
+            if attacker.is_alive():
+                attacker.kill()
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=6.0, help="keyed requests per attack and transport")
@@ -211,35 +243,14 @@ def main() -> None:
     import cofact_server
 
     print(f"server code: {Path(cofact_server.__file__).resolve().parents[2]}")
-    server = start_server("--threads", "1", "--device", "cpu", "--api-key", KEY,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
-    new_connection = {"ws": lambda: new_websocket_request(server.port),
-                      "grpc": lambda: new_grpc_request(server.grpc_port)}
     rows = []
-    try:
-        # keyed clients connected before any attack, each asking again and again on its one connection
-        with WebsocketPolicy("127.0.0.1", server.port, api_key=KEY, recv_timeout_s=5) as ws, \
-                GrpcPolicy("127.0.0.1", server.grpc_port, api_key=KEY, recv_timeout_s=5) as grpc_client:
-            open_connection = {"ws": lambda: ws.infer(observation()), "grpc": lambda: grpc_client.infer(observation())}
-            for transport in ("ws", "grpc"):
-                rows.append(("none", transport, "open", measure(open_connection[transport], args.seconds)))
-                rows.append(("none", transport, "new", measure(new_connection[transport], args.seconds)))
-            for name in args.attack:
-                attack, attacked = ATTACKS[name]
-                stop = multiprocessing.Event()
-                attacker = multiprocessing.Process(target=run_niced, args=(
-                    attack, server.port if attacked == "ws" else server.grpc_port, stop), daemon=True)
-                attacker.start()
-                time.sleep(2.0)  # the attack in place
-                rows.append((name, attacked, "open", measure(open_connection[attacked], args.seconds)))
-                rows.append((name, attacked, "new", measure(new_connection[attacked], args.seconds)))
-                stop.set()
-                attacker.join(30)
-                if attacker.is_alive():
-                    attacker.kill()
-                time.sleep(1.0)
-    finally:
-        server.stop()
+    for name in ["none", *args.attack]:  # a fresh server for each, so no attack leaves anything to the next
+        server = start_server("--threads", "1", "--device", "cpu", "--api-key", KEY,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
+        try:
+            rows += under_attack(server, name, args.seconds)
+        finally:
+            server.stop()
     print(f"\n{'attack':<18} {'client':<5} {'conn':<4} {'answered':>8} {'failed':>6} {'median s':>8} {'max s':>6}"
           "  first error")
     for name, transport, conn, r in rows:

@@ -115,14 +115,15 @@ class ConnectionLimits:
         300.0, "close a websocket session (gRPC: a connection without calls, a stream) silent this long",
         parse=seconds)
     max_connections: int = setting(
-        256, "concurrent websocket/HTTP connections (503 beyond) and concurrent gRPC calls",
-        parse=integer(1, 100_000))
+        256, "concurrent websocket/HTTP connections that have shown the api key (503 beyond) and concurrent gRPC "
+             "calls past their first message", parse=integer(1, 100_000))
     max_pending_per_peer: int = setting(
-        16, "connections (gRPC: calls) one peer address may hold before its first request is complete; "
-            "beyond, closed at once (HTTP: 503), /healthz and /readyz excepted", parse=integer(1, 100_000))
-    max_pending: int = setting(
-        64, "connections (gRPC: calls) all peers together may hold before their first request is complete",
+        16, "connections (gRPC: calls) one peer address may hold before a request has shown the api key (gRPC: "
+            "before the first message); beyond, closed at once (HTTP: 503), /healthz and /readyz excepted",
         parse=integer(1, 100_000))
+    max_pending: int = setting(
+        64, "connections (gRPC: calls) all peers together may hold so; beyond, a newcomer evicts the oldest of the "
+            "address holding the most", parse=integer(1, 100_000))
 
 
 @dataclass(frozen=True)
