@@ -90,23 +90,24 @@ def measure(request: Callable[[], None], seconds: float) -> dict:
 # ------------------------------------------------------------------ attacks: each runs until `stop` is set
 
 
-def grpc_unfinished_calls(port: int, stop, **call) -> None:
+def grpc_unfinished_calls(port: int, stop, in_place, **call) -> None:
     peer = H2Peer("127.0.0.1", port, source="127.0.0.9")
     while not stop.is_set():
         if peer.closed.is_set():
             peer.close()
             peer = H2Peer("127.0.0.1", port, source="127.0.0.9")
         peer.open_calls(max(0, 300 - peer.live_streams()), within_s=0.2, **call)
+        in_place.set()
         stop.wait(0.05)
     peer.close()
 
 
-def grpc_headers_only(port: int, stop) -> None:
-    grpc_unfinished_calls(port, stop)
+def grpc_headers_only(port: int, stop, in_place) -> None:
+    grpc_unfinished_calls(port, stop, in_place)
 
 
-def grpc_short_body(port: int, stop) -> None:
-    grpc_unfinished_calls(port, stop, declared=1000, sent=b"x" * 5)
+def grpc_short_body(port: int, stop, in_place) -> None:
+    grpc_unfinished_calls(port, stop, in_place, declared=1000, sent=b"x" * 5)
 
 
 def _open(sock: socket.socket) -> bool:
@@ -129,23 +130,15 @@ def _connect(port: int, source: str, first_bytes: bytes) -> socket.socket | None
         return None
 
 
-def held_connections(port: int, stop, sources: list[str], per_source: int, first_bytes: bytes,
-                     again: bytes = b"", again_every_s: float = 0.0) -> None:
+def held_connections(port: int, stop, in_place, sources: list[str], per_source: int, first_bytes: bytes) -> None:
     held: list[socket.socket | None] = [None] * (len(sources) * per_source)
-    last_again = time.monotonic()
     while not stop.is_set():
         for i, sock in enumerate(held):
             if sock is None or not _open(sock):
                 if sock is not None:
                     sock.close()
                 held[i] = _connect(port, sources[i // per_source], first_bytes)
-        if again and time.monotonic() - last_again > again_every_s:  # keep-alive: a probe now and then
-            for sock in filter(None, held):
-                try:
-                    sock.sendall(again)
-                except OSError:
-                    pass
-            last_again = time.monotonic()
+        in_place.set()
         stop.wait(0.05)
     for sock in held:
         if sock is not None:
@@ -155,7 +148,7 @@ def held_connections(port: int, stop, sources: list[str], per_source: int, first
 PROBE = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
 
 
-def http_probes_held(port: int, stop) -> None:
+def http_probes_held(port: int, stop, in_place) -> None:
     """One connection after another, each answered before the next opens, kept open (a probe every 3 s)."""
     held: list[socket.socket] = []
     last_again = time.monotonic()
@@ -176,26 +169,28 @@ def http_probes_held(port: int, stop) -> None:
                 except OSError:
                     pass
             last_again = time.monotonic()
+        in_place.set()
         stop.wait(0.05)
     for sock in held:
         sock.close()
 
 
-def http_half_open(port: int, stop) -> None:
-    held_connections(port, stop, [f"127.0.0.{i}" for i in (11, 12, 13, 14)], 16,
+def http_half_open(port: int, stop, in_place) -> None:
+    held_connections(port, stop, in_place, [f"127.0.0.{i}" for i in (11, 12, 13, 14)], 16,
                      b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\n")
 
 
-def grpc_rapid_reset(port: int, stop) -> None:
+def grpc_rapid_reset(port: int, stop, in_place) -> None:
+    in_place.set()
     while not stop.is_set():
         rapid_reset("127.0.0.1", port, count=20_000)
 
 
-def run_niced(attack: Callable, port: int, stop) -> None:
+def run_niced(attack: Callable, port: int, stop, in_place) -> None:
     """The attacker in its own process at the lowest priority: on loopback it shares this machine's cores with
     the server, which a remote attacker would not; its Python loop neither holds this client's GIL."""
     os.nice(19)
-    attack(port, stop)
+    attack(port, stop, in_place)
 
 
 ATTACKS = {"grpc-headers-only": (grpc_headers_only, "grpc"), "grpc-short-body": (grpc_short_body, "grpc"),
@@ -219,12 +214,13 @@ def under_attack(server, name: str, seconds: float) -> list[tuple]:
             return rows
         attack, attacked = ATTACKS[name]
         spawn = multiprocessing.get_context("spawn")  # not fork: this process runs gRPC's threads
-        stop = spawn.Event()
+        stop, in_place = spawn.Event(), spawn.Event()  # in place: the attacker has done its first round
         attacker = spawn.Process(target=run_niced, args=(
-            attack, server.port if attacked == "ws" else server.grpc_port, stop), daemon=True)
+            attack, server.port if attacked == "ws" else server.grpc_port, stop, in_place), daemon=True)
         attacker.start()
         try:
-            time.sleep(2.0)  # the attack in place
+            in_place.wait(60)
+            time.sleep(1.0)
             rows.append((name, attacked, "open", measure(open_connection[attacked], seconds)))
             rows.append((name, attacked, "new", measure(new_connection[attacked], seconds)))
         finally:

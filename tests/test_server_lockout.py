@@ -55,8 +55,9 @@ def timed_keyed_grpc_calls(port: int, observation: dict, n: int = 3) -> list[flo
 
 def test_grpc_calls_opened_as_headers_only_cannot_lock_out_a_keyed_client(keyed, make_libero_observation):
     """300 calls opened as HEADERS only without a key, and 300 keyed calls whose message declares 1000 bytes and
-    sends 5, each on one connection: the server ends what it cannot keep (a call without the key at its headers,
-    an unfinished one beyond its address's share), a client with the key is served meanwhile and /readyz agrees."""
+    sends 5, each on one connection (opened again as the server ends them): the server refuses a call without the
+    key at its headers and an unfinished one beyond its address's share, a client with the key is served meanwhile
+    and /readyz agrees."""
     bare = H2Peer("127.0.0.1", keyed.grpc_port, source="127.0.0.2")
     partial = H2Peer("127.0.0.1", keyed.grpc_port, source="127.0.0.3")
     try:
@@ -67,7 +68,11 @@ def test_grpc_calls_opened_as_headers_only_cannot_lock_out_a_keyed_client(keyed,
         took = timed_keyed_grpc_calls(keyed.grpc_port, make_libero_observation())
         print(f"keyed Infer while 600 unfinished calls were opened: {', '.join(f'{t * 1e3:.0f}' for t in took)} ms")
         assert len(bare_calls) == 300 and len(partial_calls) == 300
-        assert bare.live_streams() == 0, "a call without the key is ended at its headers"
+        deadline = time.monotonic() + 10  # refused at its headers, answered a second later (see REFUSAL_DELAY_S)
+        while bare.live_streams() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert bare.live_streams() == 0, "every call without the key is refused"
+        assert len(bare.reset_streams | bare.ended_streams) == 300
         assert partial.live_streams() <= PER_PEER, "an address holds at most its share of unfinished calls"
         assert not bare.closed.is_set() and not partial.closed.is_set()  # calls refused, connections kept
     finally:

@@ -65,6 +65,12 @@ def _peer_address(peer: str) -> str:
     return peer.rsplit(":", 1)[0] if peer.count(":") > 1 else peer
 
 
+# A call refused before its first message (no key, beyond its address's share) is answered this much later, as
+# gRPC core delays its own refusals ("tarpit"): the call keeps its stream meanwhile, so a connection that opens
+# such calls as fast as they are refused gets at most STREAMS_PER_CONNECTION refusals a second, not thousands.
+REFUSAL_DELAY_S = 1.0
+
+
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):
     """Every method is served from the call's headers (gRPC would otherwise count a call from its headers but run
     the handler only once its message is complete): a call without the key is refused at once; until its first
@@ -95,6 +101,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         try:
             self.service.check_access(context.invocation_metadata() or (), "grpc")
         except RequestError as exc:
+            await asyncio.sleep(REFUSAL_DELAY_S)
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
 
     async def _refuse(self, context: grpc.aio.ServicerContext, message: str) -> None:
@@ -110,6 +117,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         evicted = asyncio.Event()
         token = self.pending.admit(peer, evicted.set)
         if token is None:
+            await asyncio.sleep(REFUSAL_DELAY_S)
             await self._refuse(context, self.pending.refusal(peer))
         wait_s = self.service.connections.handshake_timeout_s
         reading = asyncio.ensure_future(anext(requests, None))
