@@ -93,8 +93,8 @@ def scale_line(args) -> str | None:
     opg, cfg = (cells[f"{m}@{SCALE_GAMMA:g}"] for m in ("opg", "cfg"))
     d = paired_difference(cfg, opg)
     what = f"pi0.5 fine-tune at gamma {SCALE_GAMMA:g}, opg against cfg"
-    return (f"  {what:<46} ({SCALE_CKPT:<13}) cfg {rate_of(cfg)}   opg {rate_of(opg)}: {100 * d.difference:+.1f} points "
-            f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
+    return (f"  {what:<46} ({SCALE_CKPT:<13}) cfg {rate_of(cfg)}   opg {rate_of(opg)}: "
+            f"{100 * d.difference:+.1f} points [{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
 
 
 def reach_comparison(args) -> int:
