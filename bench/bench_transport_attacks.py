@@ -29,6 +29,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -241,12 +242,17 @@ def main() -> None:
     print(f"server code: {Path(cofact_server.__file__).resolve().parents[2]}")
     rows = []
     for name in ["none", *args.attack]:  # a fresh server for each, so no attack leaves anything to the next
-        server = start_server("--threads", "1", "--device", "cpu", "--api-key", KEY,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
-        try:
-            rows += under_attack(server, name, args.seconds)
-        finally:
-            server.stop()
+        with tempfile.TemporaryFile("w+") as log:
+            server = start_server("--threads", "1", "--device", "cpu", "--api-key", KEY, stdout=log,
+                                  stderr=subprocess.STDOUT)
+            try:
+                server.wait_ready(300)
+                rows += under_attack(server, name, args.seconds)
+            except RuntimeError:
+                log.seek(0)
+                sys.exit(f"cofact-serve failed ({name}):\n{log.read()[-3000:]}")
+            finally:
+                server.stop()
     print(f"\n{'attack':<18} {'client':<5} {'conn':<4} {'answered':>8} {'failed':>6} {'median s':>8} {'max s':>6}"
           "  first error")
     for name, transport, conn, r in rows:
