@@ -238,10 +238,12 @@ def run_client(*args, timeout=240):
 
 def test_fake_arm_and_fake_cameras_dry_run_the_whole_loop_from_the_cli(server, tmp_path):
     done = run_client("--task", "IV", "--port", str(server.port), "--fake-arm", "--fake-cameras", "--max-steps", "80",
-                      "--record", str(tmp_path))
+                      "--record", str(tmp_path), "--mode", "none")
     assert done.returncode == 0, done.stderr
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["steps"] == 80 and report["chunks"] >= 1 and report["commands_sent"] > 0
+    plain = {"mode": "none", "gamma": 0.0, "beta": 0.0}  # sent and applied, whatever the server's defaults
+    assert report["cofact"] == plain and report["applied"] == plain
     assert report["waiting_for_first_chunk"] >= 1  # the first tick has no chunk yet: start-up, not staleness
     executed = (tmp_path / "steps.jsonl").read_text().splitlines()  # one line per executed action
     assert (report["waiting_for_first_chunk"] + report["held_for_stale_actions"] + report["held_for_stale_feedback"]

@@ -241,7 +241,9 @@ def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
             policy.close()
     if stops.estopped.is_set():
         report.stopped_by = "emergency stop"
-    summary = {**vars(report), "instruction": instruction, "dry_run": args.dry_run}
+    applied = (loop.broker.last_reply or {}).get("cofact") or {}
+    summary = {**vars(report), "instruction": instruction, "dry_run": args.dry_run, "cofact": loop.cfg.cofact,
+               "applied": {k: applied[k] for k in ("mode", "gamma", "beta") if k in applied} or None}
     print(json.dumps(summary, indent=2))
     if record_dir:
         (record_dir / "report.json").write_text(json.dumps(summary, indent=2))
