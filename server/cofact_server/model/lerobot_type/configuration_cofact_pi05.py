@@ -102,6 +102,9 @@ class CofactPI05Config(PI05Config):
             raise ValueError(f"cofact_mode: {exc}") from None
         except ValueError as exc:
             raise ValueError(str(exc).replace("cofact.", "cofact_")) from None
+        # names a bad CCR field when the config is made (the layers are checked against the depth later)
+        CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
+                    self.ccr_placement, self.ccr_solver)
 
     def cofact_params(self) -> CofactParams:
         """What lerobot's loops apply: the named intervention at the configured strengths (None: the name's own)."""
@@ -111,9 +114,6 @@ class CofactPI05Config(PI05Config):
     def ccr_strength(self) -> float:
         """The training forward's CCR strength (train_ccr): cofact_beta, or the paper's 0.15."""
         return DEFAULT_BETA if self.cofact_beta is None else float(self.cofact_beta)
-        # names a bad CCR field when the config is made (the layers are checked against the depth later)
-        CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
-                    self.ccr_placement, self.ccr_solver)
 
     def dimensions(self) -> ModelDimensions | None:
         return None if self.model_dimensions is None else ModelDimensions(**self.model_dimensions)
