@@ -61,9 +61,9 @@ def wide_head_checkpoint(out: Path) -> Path:
 
     from cofact_server.model.checkpoints.loading import save_checkpoint
     from cofact_server.model.checkpoints.make_tiny import TINY_DIMENSIONS, identity_quantile_stats, tiny_config
-    from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
     from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
     from cofact_server.model.lerobot_type.processor_cofact_pi05 import make_processors
+    from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
 
     torch.manual_seed(0)
     config = tiny_config()

@@ -45,11 +45,12 @@ from cofact_client.vocabulary import PRESETS
 from cofact_server.model.checkpoints.key_maps import EMPTY_CAMERA_PREFIX
 from cofact_server.model.checkpoints.loading import default_device, load_policy
 from cofact_server.model.engine.cofact_pi05 import CofactPI05
-from cofact_server.model.engine.counterfactual import PAPER_HEAD_DIM, PAPER_LAYERS, backbone_head_dim, stacked_kv
+from cofact_server.model.engine.counterfactual import backbone_head_dim, stacked_kv
 from cofact_server.model.engine.options import EngineOptions
 from cofact_server.model.engine.reference import reference_prepare, reference_sample_actions
 from cofact_server.model.engine.vision_dtype import set_vision_dtype, vision_modules
 from cofact_server.model.method import ccr
+from cofact_server.model.method.ccr import PAPER_HEAD_DIM, PAPER_LAYERS
 from cofact_server.model.params import CofactParams
 
 MODES = {name: CofactParams(**PRESETS[name]) for name in ("none", "opg", "ccr", "opg+ccr")}

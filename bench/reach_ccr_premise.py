@@ -13,7 +13,7 @@ assuming that space carries the visual prior: the confounder. Measured in proces
 - the action change per unit beta with CCR at that layer alone (mode none): the mean over the chunk of
   ||a(beta) - a(0)|| / beta at beta 0.15 and 1, and the share of samples whose chosen object changes at beta 1.
 
-Each at the scaled footprint (top_k from counterfactual.default_ccr_top_k) and with every positive direction kept
+Each at the scaled footprint (top_k from ccr.default_ccr_top_k) and with every positive direction kept
 (top_k = head_dim). Writes OUT/premise_NAME.json and prints a table.
 
     python bench/reach_ccr_premise.py --ckpt reach-plain --name plain --ckpt reach --name cofact --out docs/reach/sweep
@@ -81,8 +81,9 @@ def measure(ckpt: str, per_split: int, seed: int, threads: int = 1) -> dict:
     from cofact_lab.reach_probe import chosen_object, observation
     from cofact_server.model.checkpoints.loading import load_policy, resolve_checkpoint, training_record
     from cofact_server.model.engine.cofact_pi05 import CofactPI05
-    from cofact_server.model.engine.counterfactual import CCRSettings, prefix_with_counterfactual
+    from cofact_server.model.engine.counterfactual import prefix_with_counterfactual
     from cofact_server.model.method import ccr
+    from cofact_server.model.method.ccr import CCRSettings
     from cofact_server.model.params import CofactParams
     from cofact_sim import reach_world as rw
     from cofact_sim.reach_env import request_seed

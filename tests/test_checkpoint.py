@@ -8,11 +8,11 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from cofact_server.model.checkpoints.loaded import CheckpointError
 from cofact_server.model.checkpoints.loading import BUNDLED_TINY, build_policy, load_policy
 from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint
 from cofact_server.model.engine.cofact_pi05 import CofactPI05
-from cofact_server.model.engine.counterfactual import default_ccr_layers, default_ccr_top_k
+from cofact_server.model.lerobot_type.locate import CheckpointError
+from cofact_server.model.method.ccr import default_ccr_layers, default_ccr_top_k
 from cofact_server.model.params import CofactParams
 
 

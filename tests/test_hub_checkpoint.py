@@ -16,11 +16,11 @@ import threading
 
 import pytest
 
-from cofact_server.model.checkpoints import hub
-from cofact_server.model.checkpoints.loaded import CheckpointError
 from cofact_server.model.checkpoints.loading import BUNDLED_TINY, resolve_checkpoint
 from cofact_server.model.checkpoints.make_random_pi05 import full_size_config
 from cofact_server.model.checkpoints.make_tiny import make_tiny_checkpoint
+from cofact_server.model.lerobot_type import hub
+from cofact_server.model.lerobot_type.locate import CheckpointError
 
 pytestmark = pytest.mark.slow
 

@@ -96,6 +96,27 @@ def test_each_room_imports_only_what_its_side_may():
         assert not _third_party(package) & {"torch", "lerobot", "transformers"}, package
 
 
+# The model's rooms, lowest first: each imports only the rooms before it (lazily included), so the math never
+# depends on the engine, the engine never on lerobot's policy type, and the type never on the loader.
+MODEL_LAYERS = ("method", "engine", "lerobot_type", "checkpoints")
+
+
+def _model_layer(module: str) -> int | None:
+    for rank, room in enumerate(MODEL_LAYERS):
+        package = f"cofact_server.model.{room}"
+        if module == package or module.startswith(package + "."):
+            return rank
+    return None
+
+
+def test_the_models_rooms_import_only_the_layers_below_them():
+    graph = _module_imports()
+    assert {_model_layer(m) for m in graph} >= set(range(len(MODEL_LAYERS)))  # every room is found
+    upward = sorted(f"{m} -> {d}" for m, deps in graph.items() if _model_layer(m) is not None
+                    for d in deps if _model_layer(d) is not None and _model_layer(d) > _model_layer(m))
+    assert not upward, "imports running up the layers " + " <- ".join(MODEL_LAYERS) + ":\n" + "\n".join(upward)
+
+
 @pytest.mark.ray
 def test_both_backends_implement_the_backend_contract():
     import inspect

@@ -194,7 +194,7 @@ def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(
 
 
 @pytest.mark.parametrize("flag, value", [("--ccr-placement", "sideways"), ("--ccr-eps-mode", "percent"),
-                                         ("--ccr-top-k", "0"), ("--ccr-eps", "-1"), ("--ccr-solver", "subspace"),
+                                         ("--ccr-top-k", "0"), ("--ccr-eps", "-1"), ("--ccr-solver", "lanczos"),
                                          ("--ccr-layers", "2,x")])
 def test_bad_ccr_flags_exit_2_naming_the_flag(flag, value, capsys):
     from cofact_server.serving.cli import parser

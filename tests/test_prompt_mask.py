@@ -10,7 +10,7 @@ from lerobot.processor import TokenizerProcessorStep
 from lerobot.utils.constants import OBS_LANGUAGE_TOKENS
 from transformers import GemmaTokenizerFast
 
-from cofact_server.model.checkpoints.word_tokenizer import build_gemma_style_tokenizer, build_tokenizer, save_tokenizer
+from cofact_server.model.lerobot_type.word_tokenizer import build_gemma_style_tokenizer, build_tokenizer, save_tokenizer
 from cofact_server.model.method.prompt_mask import TASK_PREFIX, task_token_mask
 
 

@@ -130,7 +130,7 @@ def test_ccr_placement_in_the_training_forward(small_policy):
 
 
 @pytest.mark.parametrize("field, value", [("ccr_placement", "sideways"), ("ccr_eps_mode", "percent"),
-                                          ("ccr_top_k", 0), ("ccr_eps", -1.0), ("ccr_solver", "subspace")])
+                                          ("ccr_top_k", 0), ("ccr_eps", -1.0), ("ccr_solver", "lanczos")])
 def test_a_bad_ccr_field_is_named_when_the_config_is_made(field, value):
     from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 

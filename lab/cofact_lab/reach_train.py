@@ -163,7 +163,7 @@ def prepare_init(ckpt: str, dest: Path, world: WorldConfig) -> Path:
         shutil.rmtree(dest)
     shutil.copytree(src, dest, ignore=shutil.ignore_patterns("train_config.json"))
     if not (dest / TOKENIZER_DIR).is_dir():  # a save of lerobot-train's own (checkpoints/N/pretrained_model)
-        from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer, save_tokenizer
+        from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer, save_tokenizer
 
         save_tokenizer(build_tokenizer(REACH_DIMENSIONS["vocab_size"]), dest / TOKENIZER_DIR)
     pre = json.loads((dest / PREPROCESSOR_FILE).read_text())
@@ -249,7 +249,7 @@ def assemble_checkpoint(train_dir: Path, dest: Path, world: WorldConfig, info: d
     """DEST: lerobot's pretrained_model of the final save (or of `step`) plus the tokenizer and the world."""
     from cofact_lab.reach_probe import saved_checkpoints
     from cofact_server.model.checkpoints.loading import TRAINING_RECORD
-    from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer, save_tokenizer
+    from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer, save_tokenizer
 
     src = dict(saved_checkpoints(train_dir))[step] if step is not None else \
         train_dir / "checkpoints" / "last" / "pretrained_model"

@@ -26,8 +26,8 @@ CONDITIONS = rw.EVAL_SPLITS  # in the order cofact_sim.reach_env seeds scenes by
 
 def training_world(world: str) -> rw.WorldConfig:
     """The world of a checkpoint (a bundled name or a directory holding cofact_world.json)."""
-    from cofact_server.model.checkpoints.loaded import CheckpointError
     from cofact_server.model.checkpoints.loading import resolve_checkpoint, training_record
+    from cofact_server.model.lerobot_type.locate import CheckpointError
 
     try:
         record = training_record(resolve_checkpoint(world))

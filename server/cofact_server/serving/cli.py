@@ -82,7 +82,7 @@ def _check_and_exit(cfg: ServeConfig) -> None:
     """--check: the report on stdout; exit 0 when the checkpoint is usable as configured, else 2."""
     from cofact_server.model.checkpoints.check import inspect_checkpoint
     from cofact_server.model.checkpoints.key_maps import KeyMapError
-    from cofact_server.model.checkpoints.loaded import CheckpointError
+    from cofact_server.model.lerobot_type.locate import CheckpointError
 
     try:
         report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, stats=cfg.stats)
@@ -97,7 +97,7 @@ def _preflight(cfg: ServeConfig) -> tuple[str, dict]:
     starts: -> (its local directory, the key map to serve with), or one line and exit 2."""
     from cofact_server.model.checkpoints.check import inspect_checkpoint
     from cofact_server.model.checkpoints.key_maps import KeyMapError
-    from cofact_server.model.checkpoints.loaded import CheckpointError
+    from cofact_server.model.lerobot_type.locate import CheckpointError
 
     try:  # in the dtype it is served in: the model built here on the meta device is the one the load fills
         report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, device=cfg.device, dtype=cfg.dtype,

@@ -16,9 +16,9 @@ import json
 import sys
 from pathlib import Path
 
-from cofact_server.model.checkpoints.loaded import CheckpointError
 from cofact_server.model.checkpoints.loading import resolve_checkpoint
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.locate import CheckpointError
 
 
 def as_cofact(source: str, dest: Path, mode: str = "opg+ccr", gamma: float | None = None,

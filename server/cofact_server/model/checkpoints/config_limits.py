@@ -8,7 +8,7 @@ from pathlib import Path
 
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from cofact_server.model.checkpoints.loaded import CheckpointError
+from cofact_server.model.lerobot_type.locate import CheckpointError
 
 MAX_CHUNK_SIZE = 1024  # actions per chunk (pi0.5's published checkpoints: 50)
 MAX_INFERENCE_STEPS = 1000  # Euler steps (published: 10)

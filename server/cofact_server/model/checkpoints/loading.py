@@ -28,8 +28,6 @@ from lerobot.processor.converters import policy_action_to_transition, transition
 from safetensors import SafetensorError, safe_open
 
 from cofact_server.model.checkpoints.config_limits import check_config_sizes
-from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
-from cofact_server.model.checkpoints.locate import BUNDLED, BUNDLED_TINY, resolve_checkpoint  # noqa: F401  (re-exported: callers import them from here)
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
     TOKENIZER_DIR,
@@ -39,10 +37,17 @@ from cofact_server.model.checkpoints.prompt_tokenizer import (
 )
 from cofact_server.model.checkpoints.rotary import keep_rotary_float32
 from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
-from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
+from cofact_server.model.engine.loaded_policy import LoadedPolicy
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.locate import (  # noqa: F401  (BUNDLED, resolve_checkpoint re-exported: callers import them from here)
+    BUNDLED,
+    BUNDLED_TINY,
+    CheckpointError,
+    resolve_checkpoint,
+)
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import WORD_TOKENIZER_STEP, word_vocab_size
+from cofact_server.model.lerobot_type.word_tokenizer import save_tokenizer
 
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
@@ -280,4 +285,5 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     postprocessor = PolicyProcessorPipeline.from_pretrained(
         path, config_filename=POSTPROCESSOR_FILE, overrides=post_stats, to_transition=policy_action_to_transition,
         to_output=transition_to_policy_action)
-    return LoadedPolicy(policy, preprocessor, postprocessor, path, tokenizer_source)
+    ccr = policy.ccr_settings() if isinstance(policy, CofactPI05Policy) else None  # plain pi0.5: the engine's default
+    return LoadedPolicy(policy, preprocessor, postprocessor, path, tokenizer_source, ccr)

@@ -32,8 +32,8 @@ from cofact_server.model.checkpoints.loading import (
     build_empty_policy,
 )
 from cofact_server.model.checkpoints.make_tiny import identity_quantile_stats
-from cofact_server.model.checkpoints.word_tokenizer import build_gemma_style_tokenizer, save_tokenizer
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import PALIGEMMA_TOKENIZER, make_processors
+from cofact_server.model.lerobot_type.word_tokenizer import build_gemma_style_tokenizer, save_tokenizer
 
 # lerobot/pi05_base's cameras; LIBERO's state and action sizes.
 CAMERAS = ("observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb",

@@ -13,10 +13,10 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from cofact_server.model.checkpoints.loading import save_checkpoint
-from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import make_processors
+from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
 
 TINY_DIMENSIONS = {
     "vlm": {"width": 64, "depth": 4, "mlp_dim": 128, "num_heads": 8, "num_kv_heads": 1, "head_dim": 16},

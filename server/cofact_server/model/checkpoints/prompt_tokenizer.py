@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from cofact_server.model.checkpoints import hub
+from cofact_server.model.lerobot_type import hub
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import (
     PALIGEMMA_TOKENIZER,

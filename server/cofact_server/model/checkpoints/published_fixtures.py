@@ -25,10 +25,10 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 from cofact_server.model.checkpoints.loading import POSTPROCESSOR_FILE, save_checkpoint
 from cofact_server.model.checkpoints.make_tiny import TINY_DIMENSIONS
 from cofact_server.model.checkpoints.prompt_tokenizer import PREPROCESSOR_FILE, TOKENIZER_STEPS
-from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import PALIGEMMA_TOKENIZER, make_processors
+from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
 
 TOKENIZER_LENGTH, CHUNK = 200, 50
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from cofact_server.model.checkpoints import hub
+from cofact_server.model.lerobot_type import hub
 
 STATS_FILE = "meta/stats.json"  # lerobot.datasets.utils.STATS_PATH
 # The statistics each normalisation mode needs (lerobot's NormalizerProcessorStep).

@@ -29,23 +29,21 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
 from transformers import DynamicCache
 
-from cofact_server.model.checkpoints.loaded import LoadedPolicy
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
-    CCRSettings,
     backbone_depth,
-    backbone_head_dim,
     default_ccr_settings,
     prefix_with_counterfactual,
 )
 from cofact_server.model.engine.euler_loop import EulerRunner, RowPlan, bucket_sized_parts, plan_rows
 from cofact_server.model.engine.expert_step import ExpertStep
+from cofact_server.model.engine.loaded_policy import LoadedPolicy
 from cofact_server.model.engine.options import EngineOptions
 from cofact_server.model.engine.prefix_layout import prompt_buckets
 from cofact_server.model.engine.preparation import BatchPreparer, Handoff, ModelInputs
 from cofact_server.model.engine.rtc import RTCGuide, RTCPlanner
 from cofact_server.model.engine.vision_dtype import set_vision_dtype
-from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.method.ccr import CCRSettings
 from cofact_server.model.params import CofactParams
 
 log = logging.getLogger(__name__)
@@ -89,12 +87,8 @@ class CofactPI05:
         self.device = next(self.policy.parameters()).device
         self.options = options.check_device(self.device)
         self.depth = backbone_depth(self.model)
-        if ccr_settings is None:
-            c = self.config
-            if isinstance(c, CofactPI05Config):
-                ccr_settings = c.ccr_settings(self.depth, backbone_head_dim(self.model))
-            else:
-                ccr_settings = default_ccr_settings(self.model)
+        # given here, else the checkpoint's own (the loader resolved them), else the paper's footprint for this size
+        ccr_settings = ccr_settings or loaded.ccr_settings or default_ccr_settings(self.model)
         self.ccr = ccr_settings.check_depth(self.depth)
         self.action_dim = self.config.output_features[ACTION].shape[0]
         backbone = self.model.paligemma_with_expert.paligemma.model.language_model

@@ -5,7 +5,6 @@ rows' K/V at the chosen layers, either inside that pass or on its KV cache after
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
@@ -15,52 +14,7 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attenti
 from transformers import DynamicCache
 
 from cofact_server.model.method import ccr
-
-# The paper's CCR footprint on pi0.5 (appendix table 5): layers 15 and 16 of an 18-layer backbone, and at most
-# 16 bias directions of head_dim 256. Smaller models get the same relative footprint (see the defaults below).
-PAPER_LAYERS, PAPER_DEPTH = (15, 16), 18
-PAPER_TOP_K, PAPER_HEAD_DIM = 16, 256
-
-CCR_PLACEMENTS = ccr.PLACEMENTS
-
-
-@dataclass(frozen=True)
-class CCRSettings:
-    layers: tuple[int, ...]
-    top_k: int = PAPER_TOP_K
-    eps: float = 1e-3
-    # relative: lambda > eps * max|lambda| of the same delta, which does not depend on the K/V scale (that differs
-    # between layers, between K and V, and between checkpoints); the paper gives no value for its absolute epsilon.
-    eps_mode: str = "relative"
-    placement: str = "forward"
-    solver: str = "eigh"
-
-    def __post_init__(self) -> None:
-        if self.placement not in CCR_PLACEMENTS:
-            raise ValueError(f"unknown CCR placement {self.placement!r}; expected one of {CCR_PLACEMENTS}")
-        if self.eps_mode not in ccr.EPS_MODES:
-            raise ValueError(f"unknown CCR eps mode {self.eps_mode!r}; expected one of {ccr.EPS_MODES}")
-        if self.solver not in ccr.SOLVERS:
-            raise ValueError(f"unknown CCR solver {self.solver!r}; expected one of {tuple(ccr.SOLVERS)}")
-        if self.top_k < 1:
-            raise ValueError(f"CCR top_k must be >= 1, got {self.top_k}")
-        if not self.eps >= 0:
-            raise ValueError(f"CCR eps must be >= 0, got {self.eps}")
-
-    def check_depth(self, depth: int) -> CCRSettings:
-        bad = [layer for layer in self.layers if not 0 <= layer < depth]
-        if bad:
-            raise ValueError(f"CCR layers {bad} do not exist in a {depth}-layer backbone")
-        return self
-
-    def overridden(self, **values) -> CCRSettings:
-        """These settings with the given fields replaced; None leaves a field as it is (an unset server flag)."""
-        return dataclasses.replace(self, **{k: v for k, v in values.items() if v is not None})
-
-    def describe(self) -> dict:
-        """The applied settings, as the server's metadata reports them."""
-        return {"layers": list(self.layers), "placement": self.placement, "top_k": self.top_k, "eps": self.eps,
-                "eps_mode": self.eps_mode, "solver": self.solver}
+from cofact_server.model.method.ccr import CCRSettings, default_ccr_layers, default_ccr_top_k
 
 
 @dataclass
@@ -74,20 +28,6 @@ class CCRRequest:
     settings: CCRSettings
     # Wraps each eigen-solve (the engine's profiler); inside the pass for the forward placement.
     timed: Callable[[], AbstractContextManager] = nullcontext
-
-
-def default_ccr_layers(depth: int) -> tuple[int, ...]:
-    """The paper's layers 15 and 16 of 18, mapped linearly onto `depth` layers (l -> round(l (depth-1) / 17)).
-
-    The same relative place in the network and about the same share of it: (15, 16) for pi0.5, only the
-    last layer (3) of a 4-layer backbone, where "the last two" would be half the network.
-    """
-    return tuple(sorted({round(layer * (depth - 1) / (PAPER_DEPTH - 1)) for layer in PAPER_LAYERS}))
-
-
-def default_ccr_top_k(head_dim: int) -> int:
-    """The paper's 16 of 256 directions as a share of head_dim (1 at head_dim 16, where 16 would be all of them)."""
-    return max(1, round(PAPER_TOP_K * head_dim / PAPER_HEAD_DIM))
 
 
 def _language_model(model):

@@ -3,8 +3,8 @@ model dimensions, a local tokenizer and CofactVLA's training options (CCR in the
 
 lerobot's layout of a policy type, which its factories look up by name: this module registers the type
 (`PreTrainedConfig.register_subclass`); the policy is `CofactPI05Policy` in the sibling `modeling_cofact_pi05`, the
-processors `make_cofact_pi05_pre_post_processors` in `processor_cofact_pi05`. The engine takes the config from here,
-so this module imports neither of them.
+processors `make_cofact_pi05_pre_post_processors` in `processor_cofact_pi05`; this module imports neither of them.
+The CCR settings it declares are `method.ccr.CCRSettings`; the loader hands them to the engine.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from cofact_client.vocabulary import DEFAULT_BETA, INTERVENTIONS, UnknownIntervention, intervention_params
-from cofact_server.model.engine.counterfactual import CCRSettings, default_ccr_layers, default_ccr_top_k
+from cofact_server.model.method.ccr import CCRSettings, default_ccr_layers, default_ccr_top_k
 from cofact_server.model.params import CofactParams
 
 GEMMA_FIELDS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
@@ -67,7 +67,7 @@ class CofactPI05Config(PI05Config):
     cofact_gamma: float | None = None
     cofact_beta: float | None = None
     # Backbone layers whose K/V CCR cleans; None = the paper's 15 and 16 of 18 at the same relative depth
-    # (counterfactual.default_ccr_layers: only the last layer of a 4-layer backbone).
+    # (ccr.default_ccr_layers: only the last layer of a 4-layer backbone).
     ccr_layers: list[int] | None = None
     # Most bias directions CCR removes per K/V head; None = the paper's 16 of 256 as a share of head_dim.
     ccr_top_k: int | None = None
@@ -77,7 +77,7 @@ class CofactPI05Config(PI05Config):
     ccr_eps: float = 1e-3
     ccr_eps_mode: str = "relative"
     # "forward" (the paper's text): cleaned inside the backbone pass, before each chosen layer's attention;
-    # "cache": cleaned on the KV cache after the pass (counterfactual.CCR_PLACEMENTS).
+    # "cache": cleaned on the KV cache after the pass (ccr.PLACEMENTS).
     ccr_placement: str = "forward"
     ccr_solver: str = "eigh"
     # Observation keys of the openpi wire format -> this checkpoint's input features.
@@ -102,6 +102,9 @@ class CofactPI05Config(PI05Config):
             raise ValueError(f"cofact_mode: {exc}") from None
         except ValueError as exc:
             raise ValueError(str(exc).replace("cofact.", "cofact_")) from None
+        # names a bad CCR field when the config is made (the layers are checked against the depth later)
+        CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
+                    self.ccr_placement, self.ccr_solver)
 
     def cofact_params(self) -> CofactParams:
         """What lerobot's loops apply: the named intervention at the configured strengths (None: the name's own)."""
@@ -111,9 +114,6 @@ class CofactPI05Config(PI05Config):
     def ccr_strength(self) -> float:
         """The training forward's CCR strength (train_ccr): cofact_beta, or the paper's 0.15."""
         return DEFAULT_BETA if self.cofact_beta is None else float(self.cofact_beta)
-        # names a bad CCR field when the config is made (the layers are checked against the depth later)
-        CCRSettings((), 1 if self.ccr_top_k is None else self.ccr_top_k, self.ccr_eps, self.ccr_eps_mode,
-                    self.ccr_placement, self.ccr_solver)
 
     def dimensions(self) -> ModelDimensions | None:
         return None if self.model_dimensions is None else ModelDimensions(**self.model_dimensions)

@@ -24,8 +24,6 @@ from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
-from cofact_server.model.checkpoints.locate import resolve_checkpoint
 from cofact_server.model.engine.cofact_pi05 import CofactPI05, PreparedBatch
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
@@ -34,9 +32,12 @@ from cofact_server.model.engine.counterfactual import (
     prefix_with_counterfactual,
     select_rows,
 )
+from cofact_server.model.engine.loaded_policy import LoadedPolicy
 from cofact_server.model.engine.prefix_layout import compact_prefix_inputs
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config, ModelDimensions
+from cofact_server.model.lerobot_type.locate import CheckpointError, resolve_checkpoint
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import load_tokenizer, make_processors
+from cofact_server.model.method.ccr import CCRSettings
 from cofact_server.model.method.prompt_mask import task_token_mask
 
 _construction_lock = threading.Lock()
@@ -142,12 +143,17 @@ class CofactPI05Policy(PI05Policy):
             actions = self.engine.sample_actions(prepared, params, noise=noise)
         return actions[:, :, : c.output_features[ACTION].shape[0]]
 
+    def ccr_settings(self) -> CCRSettings:
+        """The CCR settings this policy's config declares, the unset ones scaled to its backbone."""
+        return self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model))
+
     @property
     def engine(self):
         """CofactVLA's batched engine over this policy's model (made on first use)."""
         if getattr(self, "_engine", None) is None:
             pre, post = make_processors(self.config, None, self.tokenizer)
-            self._engine = CofactPI05(LoadedPolicy(self, pre, post, Path(self.config.pretrained_path or ".")))
+            self._engine = CofactPI05(LoadedPolicy(self, pre, post, Path(self.config.pretrained_path or "."),
+                                                   ccr_settings=self.ccr_settings()))
         return self._engine
 
     @property
@@ -199,7 +205,7 @@ class CofactPI05Policy(PI05Policy):
         rows = list(range(b))
         request = CCRRequest(torch.arange(b, device=dev), torch.arange(b, 2 * b, device=dev),
                              torch.full((b,), self.config.ccr_strength, device=dev),
-                             self.config.ccr_settings(backbone_depth(self.model), backbone_head_dim(self.model)))
+                             self.ccr_settings())
         pad_masks, cache = prefix_with_counterfactual(self.model, images, img_masks, tokens, masks, task_masks, rows,
                                                       ccr_request=request)
         t = time[:, None, None]

@@ -16,8 +16,8 @@ from lerobot.policies.pi05 import processor_pi05
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry, TokenizerProcessorStep
 
-from cofact_server.model.checkpoints.word_tokenizer import build_tokenizer
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
 
 # The prompt tokenizer make_pi05_pre_post_processors names.
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"

@@ -1,14 +1,20 @@
 """Where a checkpoint is: a directory, a bundled name, or a hub repo id (found in, or downloaded into, the user's hub
-cache). No model code here, so lerobot's policy type can check a checkpoint is there before it builds a model."""
+cache), and the error a checkpoint that cannot be loaded as it is raises (`CheckpointError`). No model code here, so
+lerobot's policy type can check a checkpoint is there before it builds a model; the loader above imports it."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from cofact_server.model.checkpoints import hub
-from cofact_server.model.checkpoints.loaded import CheckpointError
+from cofact_server.model.lerobot_type import hub
 
-BUNDLED_TINY = Path(__file__).parent / "tiny"
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory cannot be loaded as it is; the message says what is wrong."""
+
+
+# the bundled checkpoints are data in the checkpoints package
+BUNDLED_TINY = Path(__file__).parents[1] / "checkpoints" / "tiny"
 # Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
 # "reach" (CofactVLA fine-tuned on the confounded reaching world), "reach-plain" (plain pi0.5 fine-tuned the same
 # way from the same save) and "reach-control" (plain pi0.5 trained without the confounder: the benchmark's calibration).

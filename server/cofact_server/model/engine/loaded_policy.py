@@ -1,6 +1,6 @@
-"""What loading a checkpoint gives (`LoadedPolicy`: the policy, its processors, where it came from) and the error a
-checkpoint that cannot be loaded as it is raises (`CheckpointError`). Beneath loading.py, which builds the policy
-type: the policy type and the engine take a LoadedPolicy without importing the loader.
+"""What the engine runs: a policy, its processors, where it came from and the CCR settings its checkpoint declares.
+
+The loader (checkpoints/loading.py) and the lerobot policy type both build one; the engine imports neither of them.
 """
 
 from __future__ import annotations
@@ -11,9 +11,7 @@ from pathlib import Path
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.processor import PolicyProcessorPipeline, TokenizerProcessorStep
 
-
-class CheckpointError(RuntimeError):
-    """A checkpoint directory cannot be loaded as it is; the message says what is wrong."""
+from cofact_server.model.method.ccr import CCRSettings
 
 
 @dataclass
@@ -23,10 +21,12 @@ class LoadedPolicy:
     postprocessor: PolicyProcessorPipeline
     path: Path
     tokenizer_source: str = ""  # where the prompt tokenizer came from, in words
+    # the CCR settings the checkpoint's config declares; None: the paper's footprint scaled to the model
+    ccr_settings: CCRSettings | None = None
 
     @property
     def tokenizer(self):
         for step in self.preprocessor.steps:
             if isinstance(step, TokenizerProcessorStep):
                 return step.input_tokenizer
-        raise CheckpointError(f"{self.path}: the preprocessor has no tokenizer step")
+        raise ValueError(f"{self.path}: the preprocessor has no tokenizer step")
