@@ -62,7 +62,7 @@ demo: $(STAMP)
 
 # In-process inference of the bundled checkpoint: one action chunk per intervention mode.
 demo-model: $(STAMP)
-	HF_HUB_OFFLINE=1 $(BIN)/cofact-demo
+	HF_HUB_OFFLINE=1 $(BIN)/cofact-in-process-demo
 
 # One worker per core, at most 4 (each holds lerobot and starts servers: about 3 GB); a test file's tests stay on
 # one worker, so its module fixtures (a LIBERO scene, a server, a training run) are built once; files go out in

@@ -19,7 +19,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).parent))
 
-from bench_serve import Server  # noqa: E402  (same directory)
+from bench_serve import start_bench_server  # noqa: E402  (same directory)
 from cofact_sim.evaluation import run_jobs  # noqa: E402
 from cofact_sim.libero_environment import LiberoEnvironment  # noqa: E402
 from cofact_sim.simulator import EpisodeSpec  # noqa: E402
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ray", action="store_true", help="run the episodes as Ray tasks (a local Ray instance)")
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     args = p.parse_args(argv)
-    server = Server(16, args)
+    server = start_bench_server(16, args)
     rows = []
     try:
         for workers in (1, 2):

@@ -28,7 +28,7 @@ import numpy as np
 
 from cofact_client.grpc_policy import GrpcPolicy
 from cofact_client.websocket_policy import WebsocketPolicy
-from cofact_server.serving.launch import start_server
+from cofact_server.serving.launch import LocalServer, start_server
 
 
 def observation(seed: int) -> dict:
@@ -39,7 +39,7 @@ def observation(seed: int) -> dict:
             "prompt": "put the red cube on the plate"}
 
 
-def Server(max_batch: int, args, replicas: int | None = None):  # noqa: N802  (reads like the class it returns)
+def start_bench_server(max_batch: int, args, replicas: int | None = None) -> LocalServer:
     """A cofact-serve child process for this benchmark, ready."""
     extra = ["--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms), "--device", args.device,
              "--threads", str(args.threads), "--max-queue", "1024"]
@@ -126,7 +126,7 @@ def server_fraction(args, server=None) -> dict:
     """The batched server's throughput at --fraction-clients over the in-process batch of that size, one run."""
     n = args.fraction_clients
     own = server is None
-    server = Server(16, args) if own else server
+    server = start_bench_server(16, args) if own else server
     try:
         served = load(server.port, n, args.seconds)
     finally:
@@ -140,7 +140,7 @@ def server_fraction(args, server=None) -> dict:
     return {"clients": n, "server": served, "in_process": local, "fraction": fraction}
 
 
-def transport_overhead(server: Server, args, repeats: int) -> dict:
+def transport_overhead(server: LocalServer, args, repeats: int) -> dict:
     """Round trip at batch 1 minus the model call made in this process on the same checkpoint."""
     from cofact_server.model.params import CofactParams
 
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> None:
     results: dict[str, list[dict]] = {}
     overhead = fraction = None
     for max_batch in (16, 1):
-        server = Server(max_batch, args)
+        server = start_bench_server(max_batch, args)
         try:
             results[str(max_batch)] = []
             for n in counts:
@@ -252,7 +252,7 @@ def compare_replicas(args) -> None:
     print(f"Ray Serve replicas: device {args.device}, {args.threads} torch thread(s) per replica, clients {counts}")
     rows = {}
     for replicas in (1, 2):
-        server = Server(16, args, replicas=replicas)
+        server = start_bench_server(16, args, replicas=replicas)
         try:
             rows[replicas] = [load(server.port, n, args.seconds) for n in counts]
         finally:

@@ -184,7 +184,7 @@ def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(
     worker = build_worker(cfg)
     assert worker.metadata().ccr == {"layers": [1, 2], "placement": "cache", "top_k": 2, "eps": 0.5,
                                         "eps_mode": "absolute", "solver": "eigh"}
-    from cofact_server.serving.listeners import StartupError
+    from cofact_server.serving.errors import StartupError
 
     with pytest.raises(StartupError, match=r"--ccr-layers: CCR layers \[7\] do not exist in a 4-layer backbone"):
         build_worker(ServeConfig(ccr=CCROverrides(layers=(3, 7))))

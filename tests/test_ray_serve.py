@@ -41,7 +41,11 @@ def replica_batches(server):
 def test_replicas_answer_like_the_single_process_server_and_spread_unary_requests(
         ray_server, tiny_engine, make_libero_observation, to_engine_observation):
     status, body = ray_server.get("/readyz")
-    assert status == 200 and len(json.loads(body)["replicas"]) == 2
+    ready = json.loads(body)
+    assert status == 200 and len(ready["replicas"]) == 2
+    # each replica's own queue, as it posted it; the front's figure is their sum
+    assert ready["queued"] == sum(r["queued"] for r in ready["replicas"].values() if r["ready"])
+    assert all(isinstance(r["queued"], int) for r in ready["replicas"].values())
     with GrpcPolicy("127.0.0.1", ray_server.grpc_port) as client:
         assert client.metadata["replicas"] == 2
         for i in range(12):

@@ -64,6 +64,21 @@ def test_request_seeds_pair_episodes_across_interventions():
     assert request_seed(8, "conflict", 3, 10) != request_seed(7, "conflict", 3, 10)
 
 
+def test_a_splits_scene_and_request_seeds_hold_one_number():
+    """One table numbers the evaluation splits: an episode's scene and its requests' noise hold the same number."""
+    from cofact_sim.reach_env import ReachEnvironment, request_seed
+    from cofact_sim.simulator import EpisodeSpec
+
+    world = rw.WorldConfig()
+    for number, split in enumerate(rw.EVAL_SPLITS):
+        assert rw.eval_split_number(split) == number
+        env = ReachEnvironment(world, EpisodeSpec(split, 0, 3), None, seed=7)
+        assert repr(env.scene) == repr(rw.sample_scene(world, split, np.random.default_rng([7, number, 3])))
+        assert request_seed(7, split, 3, 5) == int(np.random.SeedSequence([7, number, 3, 5]).generate_state(1)[0])
+    with pytest.raises(ValueError, match="unknown evaluation split 'train'"):
+        rw.eval_split_number("train")
+
+
 def test_bundled_control_follows_the_words_and_the_bundled_fine_tunes_are_confounded():
     """The calibration anyone can rerun: reach-control binds colour words, reach and reach-plain (confounded) mostly
     do not; both fine-tunes start from the same save of the control's run, in the same world and schedule."""

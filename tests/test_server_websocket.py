@@ -10,7 +10,7 @@ import websockets.sync.client
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from cofact_client import InvalidRequestError, OverloadedError, ServerUnavailableError, TimeoutError_
+from cofact_client import DeadlineExceededError, InvalidRequestError, OverloadedError, ServerUnavailableError
 from cofact_client.websocket_policy import WebsocketPolicy
 from cofact_server.model.params import CofactParams
 
@@ -145,7 +145,7 @@ def test_receive_timeout_closes_the_session_so_a_late_reply_is_never_taken(serve
                                                                            make_libero_observation,
                                                                            to_engine_observation):
     client = WebsocketPolicy("127.0.0.1", server.port, recv_timeout_s=0.001)
-    with pytest.raises(TimeoutError_):
+    with pytest.raises(DeadlineExceededError):
         client.infer(make_libero_observation(seed=1), seed=1)
     client._recv_timeout_s = 30.0
     obs = make_libero_observation(seed=2)

@@ -1,17 +1,17 @@
 """CofactVLA thin client: one Policy interface over websocket (openpi protocol) or gRPC. Imports no torch."""
 
 from cofact_client.errors import (
+    DeadlineExceededError,
     InvalidRequestError,
     OverloadedError,
     PolicyError,
     ServerUnavailableError,
-    TimeoutError_,
     UnauthenticatedError,
 )
 from cofact_client.policy import Policy
 
 __all__ = ["Policy", "PolicyError", "InvalidRequestError", "OverloadedError", "ServerUnavailableError",
-           "TimeoutError_", "UnauthenticatedError", "connect"]
+           "DeadlineExceededError", "UnauthenticatedError", "connect"]
 
 
 def connect(host: str = "127.0.0.1", port: int | None = None, transport: str = "ws", **kwargs) -> Policy:

@@ -17,7 +17,7 @@ class UnauthenticatedError(PolicyError):
     """The server requires an api key and this one is missing or wrong."""
 
 
-class TimeoutError_(PolicyError):  # noqa: N801  (the builtin TimeoutError is an OSError)
+class DeadlineExceededError(PolicyError):  # the wire code DEADLINE_EXCEEDED (the builtin TimeoutError is an OSError)
     """No answer within the deadline; the session was closed so a late reply cannot be mistaken for the next."""
 
 
@@ -30,7 +30,7 @@ CODES = {
     "INVALID_ARGUMENT": InvalidRequestError,
     "RESOURCE_EXHAUSTED": OverloadedError,
     "UNAUTHENTICATED": UnauthenticatedError,
-    "DEADLINE_EXCEEDED": TimeoutError_,
+    "DEADLINE_EXCEEDED": DeadlineExceededError,
     "UNAVAILABLE": ServerUnavailableError,
     "INTERNAL": PolicyError,
 }

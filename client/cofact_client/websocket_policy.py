@@ -12,9 +12,9 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 
 from cofact_client import codec
 from cofact_client.errors import (
+    DeadlineExceededError,
     OverloadedError,
     ServerUnavailableError,
-    TimeoutError_,
     UnauthenticatedError,
     error_from_text,
 )
@@ -106,7 +106,7 @@ class WebsocketPolicy:
             except TimeoutError:
                 # a late reply must never be read as the answer to the next request
                 self._drop()
-                raise TimeoutError_(f"no reply from {self._uri} within {self._recv_timeout_s:g} s; "
+                raise DeadlineExceededError(f"no reply from {self._uri} within {self._recv_timeout_s:g} s; "
                                     "session closed") from None
             except ConnectionClosed as exc:
                 self._drop()

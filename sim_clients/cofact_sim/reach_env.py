@@ -32,7 +32,7 @@ def world_for(meta: dict[str, Any], args: argparse.Namespace) -> rw.WorldConfig:
 def request_seed(seed: int, split: str, episode: int, step: int) -> int:
     """The noise seed of one request, from the episode and step alone: every intervention evaluated on an
     episode meets the same scene and the same noise at the same step, so their differences are paired."""
-    return int(np.random.SeedSequence([seed, rw.SPLITS.index(split), episode, step]).generate_state(1)[0])
+    return int(np.random.SeedSequence([seed, rw.eval_split_number(split), episode, step]).generate_state(1)[0])
 
 
 class ReachEnvironment(SimulatorEnvironment):
@@ -80,8 +80,7 @@ class ReachEnvironment(SimulatorEnvironment):
 
     def reset(self) -> None:
         self.executed: list[list[float]] = []  # the 2-D actions applied, for the out-of-distribution figures
-        rng = np.random.default_rng([self.seed, rw.EVAL_SPLITS.index(self.spec.condition),
-                                     self.spec.episode])
+        rng = np.random.default_rng([self.seed, rw.eval_split_number(self.spec.condition), self.spec.episode])
         self.scene = rw.sample_scene(self.world, self.spec.condition, rng)
 
     @property

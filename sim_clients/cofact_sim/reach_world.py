@@ -22,7 +22,7 @@ COLOURS = {"red": (220, 40, 40), "green": (40, 170, 60), "blue": (40, 80, 220), 
            "purple": (150, 60, 190), "orange": (240, 130, 30)}
 SHAPES = ("square", "circle", "triangle")
 SPLITS = ("train", "aligned", "conflict", "ood", "paraphrase")
-# the splits an evaluation runs, in the order every evaluator seeds its scenes by (a scene's seed holds its index)
+# the splits an evaluation runs; a split's place here is the number its scenes' and requests' seeds hold
 EVAL_SPLITS = SPLITS[1:]
 CONFOUNDERS = ("size", "brightness", "place")
 # "position": an action is where the gripper should go (it moves there at most max_step per step);
@@ -107,6 +107,14 @@ class Scene:
 def _instruction(obj: WorldObject, templates: tuple[str, ...], colour_only: bool, rng: np.random.Generator) -> str:
     usable = [t for t in templates if colour_only == ("{shape}" not in t)] or list(templates)
     return usable[int(rng.integers(len(usable)))].format(colour=obj.colour, shape=obj.shape)
+
+
+def eval_split_number(split: str) -> int:
+    """The number an evaluation split's seeds hold, its place in EVAL_SPLITS: every evaluator draws episode e's scene
+    from (seed, number, e) and the noise of its request at step t from (seed, number, e, t)."""
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"unknown evaluation split {split!r}; expected one of {EVAL_SPLITS}")
+    return EVAL_SPLITS.index(split)
 
 
 def sample_scene(cfg: WorldConfig, split: str, rng: np.random.Generator) -> Scene:

@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     _check_combinations(cfg)
     if cfg.check:
         _check_and_exit(cfg)
-    from cofact_server.serving.listeners import StartupError, bind_tcp
+    from cofact_server.serving.errors import StartupError
+    from cofact_server.serving.listeners import bind_tcp
 
     try:  # before anything heavy, so a busy port or a bad certificate is reported at once
         if (tls := cfg.tls_files) is not None:

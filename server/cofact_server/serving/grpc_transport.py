@@ -17,7 +17,8 @@ from cofact.v1 import policy_pb2, policy_pb2_grpc
 from cofact_client.tensors import TensorError, from_proto, to_proto
 from cofact_client.vocabulary import COFACT_FIELDS
 from cofact_server.serving.connection_guard import PendingPeers
-from cofact_server.serving.listeners import StartupError, TLSFiles, bind_tcp
+from cofact_server.serving.errors import StartupError
+from cofact_server.serving.listeners import TLSFiles, bind_tcp
 from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, RequestError
 from cofact_server.serving.service import CofactService
 

@@ -12,11 +12,9 @@ import ssl
 from dataclasses import dataclass
 from pathlib import Path
 
+from cofact_server.serving.errors import StartupError
+
 log = logging.getLogger("cofact_server")
-
-
-class StartupError(RuntimeError):
-    """The server cannot start as configured (a busy port, unreadable TLS files)."""
 
 
 def bind_tcp(host: str, port: int, what: str) -> socket.socket:

@@ -42,13 +42,13 @@ log = logging.getLogger(__name__)
 
 @ray.remote(num_cpus=0)
 class MetricsBoard:
-    """What each replica last said about itself: readiness and its Prometheus text."""
+    """What each replica last said about itself: readiness, its queue and its Prometheus text."""
 
     def __init__(self) -> None:
         self.replicas: dict[str, dict[str, Any]] = {}
 
-    def post(self, replica: str, ready: bool, text: bytes) -> None:
-        self.replicas[replica] = {"ready": ready, "text": text, "time": time.time()}
+    def post(self, replica: str, ready: bool, text: bytes, queued: int = 0) -> None:
+        self.replicas[replica] = {"ready": ready, "text": text, "queued": queued, "time": time.time()}
 
     def snapshot(self) -> dict[str, dict[str, Any]]:
         return self.replicas
@@ -70,7 +70,7 @@ class PolicyReplica:
 
     async def _report(self) -> None:
         while True:
-            self.board.post.remote(self.replica_id, True, self.metrics.render())
+            self.board.post.remote(self.replica_id, True, self.metrics.render(), self.batcher.queued)
             await asyncio.sleep(1.0)
 
     def describe(self) -> tuple[InputSpec, ServerMetadata]:
@@ -100,10 +100,6 @@ class RayServeBackend:
         self._inflight = 0
         self._accepting = True
         self._sessions: dict[str, str] = {}
-
-    @property
-    def queued(self) -> int:
-        return 0  # queues live in the replicas (see cofact_queued_requests per replica)
 
     @property
     def inflight(self) -> int:
@@ -158,9 +154,10 @@ class RayServeBackend:
     async def readiness(self) -> dict[str, Any]:
         snap = await self.board.snapshot.remote()
         now = time.time()
-        replicas = {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2)}
-                    for rid, s in snap.items()}
-        return {"queued": self.queued, "replicas": replicas}
+        replicas = {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2),
+                          "queued": s["queued"]} for rid, s in snap.items()}
+        # the queues live in the replicas; each posts its length every second, so this is up to a second old
+        return {"queued": sum(r["queued"] for r in replicas.values() if r["ready"]), "replicas": replicas}
 
     async def replica_metrics(self) -> dict[str, bytes]:
         snap = await self.board.snapshot.remote()

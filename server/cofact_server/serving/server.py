@@ -13,9 +13,10 @@ import uvicorn
 from cofact_server.serving.backend_start import start_backend
 from cofact_server.serving.config import ServeConfig
 from cofact_server.serving.connection_guard import guarded_protocols
+from cofact_server.serving.errors import StartupError
 from cofact_server.serving.grpc_transport import create_grpc_server
 from cofact_server.serving.http_app import create_app
-from cofact_server.serving.listeners import StartupError, bind_tcp
+from cofact_server.serving.listeners import bind_tcp
 from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.service import CofactService
 

@@ -19,7 +19,7 @@ from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI0
 from cofact_server.model.params import MODE_CODES, CofactParams
 from cofact_server.serving.batcher import StagedBatchWorker
 from cofact_server.serving.config import ServeConfig
-from cofact_server.serving.listeners import StartupError
+from cofact_server.serving.errors import StartupError
 from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
 
 log = logging.getLogger(__name__)

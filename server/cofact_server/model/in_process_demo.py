@@ -1,4 +1,4 @@
-"""`cofact-demo`: in-process inference of a checkpoint (default: the bundled tiny one),
+"""`cofact-in-process-demo` (`make demo-model`): in-process inference of a checkpoint (default: the bundled tiny one),
 printing one action chunk per intervention mode for the same observation and noise."""
 
 from __future__ import annotations
