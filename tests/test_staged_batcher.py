@@ -85,7 +85,10 @@ def test_policy_worker_stages_give_run_batch_results_and_isolate_a_bad_request(t
     broken = [obs[0], {k: v for k, v in obs[1].items() if k != "observation.state"}, obs[2]]
     prepared = worker.prepare_batch(broken, params)
     assert isinstance(prepared, Exception)
-    results = worker.run_prepared(prepared, broken, params)
-    assert isinstance(results[1], Exception)
-    np.testing.assert_array_equal(results[0], staged[0])
-    np.testing.assert_array_equal(results[2], staged[2])
+    # both paths isolate the same way: the bad request alone gets an error, the others their answer
+    for results in (worker.run_prepared(prepared, broken, params), worker.run_batch(broken, params)):
+        assert isinstance(results[1], Exception)
+        np.testing.assert_array_equal(results[0], staged[0])
+        np.testing.assert_array_equal(results[2], staged[2])
+    lone = worker.run_prepared(worker.prepare_batch(broken[1:2], params[1:2]), broken[1:2], params[1:2])
+    assert len(lone) == 1 and isinstance(lone[0], Exception)

@@ -59,12 +59,8 @@ class PolicyWorker(StagedBatchWorker):
         """One result per request: its action chunk, or the exception that request alone caused."""
         try:
             return list(self.engine.predict(observations, params))
-        except Exception as exc:  # find the culprit: the others still get their answer
-            if len(observations) == 1:
-                log.exception("inference failed")
-                return [exc]
-            log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), exc)
-            return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
+        except Exception as exc:  # noqa: BLE001  (isolated: the others still get their answer)
+            return self._isolate(exc, observations, params)
 
     def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> Any:
         """The batch's host work (the batcher runs it on its preparation thread while the model computes the
@@ -77,15 +73,21 @@ class PolicyWorker(StagedBatchWorker):
     def run_prepared(self, prepared: Any, observations: Sequence[dict[str, Any]],
                      params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
         """run_batch for a batch prepare_batch made: one result per request, a failure isolated as run_batch does."""
-        if not isinstance(prepared, Exception):
-            try:
-                return self.engine.run_prepared(prepared)
-            except Exception as exc:  # noqa: BLE001
-                prepared = exc
+        if isinstance(prepared, Exception):
+            return self._isolate(prepared, observations, params)
+        try:
+            return self.engine.run_prepared(prepared)
+        except Exception as exc:  # noqa: BLE001  (isolated: the others still get their answer)
+            return self._isolate(exc, observations, params)
+
+    def _isolate(self, failure: Exception, observations: Sequence[dict[str, Any]],
+                 params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
+        """After a batch failed with `failure`: a lone request gets that error; a larger batch is run one request at
+        a time, so only the requests that fail alone get an error and the others their answer."""
         if len(observations) == 1:
-            log.error("inference failed: %s", prepared)
-            return [prepared]
-        log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), prepared)
+            log.error("inference failed: %s", failure, exc_info=failure)
+            return [failure]
+        log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), failure)
         return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
 
     def warmup(self, every_bucket: bool | None = None) -> float:
