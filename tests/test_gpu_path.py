@@ -86,6 +86,23 @@ def test_rtc_hands_lerobot_a_prefix_as_wide_as_x_t(tiny_engine, make_libero_obse
     assert shapes and all(x == prefix for x, prefix in shapes), shapes
 
 
+# ------------------------------------------------------------------ rotary frequencies in a bfloat16 model
+def test_a_bfloat16_load_keeps_every_rotary_table_in_float32(bf16_engine):
+    """lerobot's bfloat16 cast casts the rotary inv_freq buffers too (an angle 0.75 rad off at position 544 at
+    head_dim 256); the load recomputes them in float32, equal to the float32 model's."""
+    from cofact_server.model.checkpoints.rotary import rotary_modules
+
+    fp32 = dict(rotary_modules(load_policy(device="cpu", dtype="float32").policy))
+    bf16 = rotary_modules(bf16_engine.policy)
+    backbone = bf16_engine.model.paligemma_with_expert.paligemma.model.language_model.layers[0]
+    assert backbone.self_attn.q_proj.weight.dtype == torch.bfloat16  # the model is bfloat16
+    assert len(bf16) == 2  # the backbone's and the expert's
+    for name, module in bf16:
+        for table in ("inv_freq", "original_inv_freq"):
+            assert getattr(module, table).dtype == torch.float32, (name, table)
+            assert torch.equal(getattr(module, table), getattr(fp32[name], table))
+
+
 # ------------------------------------------------------------------ row buckets and the warm-up
 def test_buckets_come_from_max_batch_and_hold_its_largest_batch():
     from cofact_server.model.engine.options import EngineOptionError, EngineOptions, RowsAboveBuckets
@@ -115,6 +132,8 @@ def test_a_batch_above_the_largest_bucket_runs_in_parts_that_fit(tiny_engine, ma
 
 
 def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypatch, caplog):
+    """Every row bucket at every prompt bucket a batch can be cut to (the tiny checkpoint's 48-token budget: 32 and
+    48; 16 is below any prompt with the state written into it), its time in the log."""
     from cofact_server.model.engine.options import EngineOptions
     from cofact_server.serving.schema import InputSpec
     from cofact_server.serving.worker import PolicyWorker
@@ -123,14 +142,92 @@ def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypat
     spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
     padded, run = [], eng.euler.run
     monkeypatch.setattr(eng.euler, "run", lambda cache, pad, noise, plan, rtc=None: (
-        padded.append(plan.padded_rows), run(cache, pad, noise, plan, rtc))[1])
+        padded.append((plan.padded_rows, pad.shape[1])), run(cache, pad, noise, plan, rtc))[1])
     worker = PolicyWorker(eng, spec, CofactParams(), max_batch=2)
     with caplog.at_level("INFO", logger="cofact_server.serving.worker"):
         seconds = worker.warmup(every_bucket=True)
-    assert sorted(padded) == [1, 2, 4] and seconds > 0
+    n_image = padded[0][1] - 32
+    assert sorted(padded) == [(rows, n_image + prompt) for rows in (1, 2, 4) for prompt in (32, 48)]
+    assert seconds > 0 and eng.euler.serving and eng.euler.shapes == sorted(padded)
     assert [r.getMessage().split(":")[0] for r in caplog.records if r.getMessage().startswith("warm-up ")] == [
-        "warm-up 1/3", "warm-up 2/3", "warm-up 3/3"]
-    assert any(r.getMessage().startswith("warmed up in ") for r in caplog.records)
+        f"warm-up {i}/6" for i in range(1, 7)]
+    assert any(r.getMessage().startswith("warmed up in ") and "6 shapes" in r.getMessage() for r in caplog.records)
+
+
+LONG_TASK = " ".join(["pick up the black bowl next to the cookie box and place it on the plate"] * 6)
+
+
+def test_no_shape_is_first_met_after_ready_for_a_mix_of_prompts_and_batch_sizes(tiny_engine, make_observations):
+    """After the full warm-up, batches of 1 and 2 requests, plain and guided, with empty, short and over-budget
+    prompts, meet no shape the warm-up did not: cofact_after_ready_total stays 0 for every kind. The same mix after
+    a one-batch warm-up is counted (the counter sees what a narrower warm-up misses)."""
+    import asyncio
+
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.serving.batcher import DynamicBatcher
+    from cofact_server.serving.metrics import ServerMetrics
+    from cofact_server.serving.schema import InputSpec
+    from cofact_server.serving.worker import PolicyWorker
+
+    obs = make_observations(tiny_engine, 8, seed=12)
+    tasks = ["", "go", "put the red cube on the plate", LONG_TASK]
+    mix = [({**o, "task": tasks[i % 4]}, CofactParams(("none", "opg", "opg")[i % 3], 2.0, 0.15 * (i % 3 == 2),
+                                                      seed=i)) for i, o in enumerate(obs)]
+
+    def served(every_bucket: bool) -> tuple[PolicyWorker, ServerMetrics]:
+        eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
+        spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+        worker, metrics = PolicyWorker(eng, spec, CofactParams(), max_batch=2), ServerMetrics()
+        worker.warmup(every_bucket=every_bucket)
+        worker.count_after_ready(metrics)
+
+        async def serve():
+            batcher = DynamicBatcher(worker, max_batch=2, max_wait_s=0.005, metrics=metrics)
+            batcher.start()
+            try:
+                for size in (1, 2, 2, 1, 2):  # batches of 1 and of 2, one wave at a time
+                    wave, mix[:] = mix[:size], mix[size:] + mix[:size]
+                    await asyncio.gather(*(batcher.submit(o, p) for o, p in wave))
+            finally:
+                await batcher.close()
+
+        asyncio.run(serve())
+        return worker, metrics
+
+    worker, metrics = served(every_bucket=True)
+    text = metrics.render().decode()
+    for kind in ("shape", "compile", "capture"):
+        assert f'cofact_after_ready_total{{kind="{kind}"}} 0.0' in text
+    assert sum(worker.engine.euler.after_ready.values()) == 0
+    narrow, narrow_metrics = served(every_bucket=False)
+    assert narrow.engine.euler.after_ready["shape"] > 0
+    assert f'cofact_after_ready_total{{kind="shape"}} {float(narrow.engine.euler.after_ready["shape"])}' in \
+        narrow_metrics.render().decode()
+
+
+def test_what_a_shape_met_after_ready_makes_is_counted_once(tiny_engine, caplog):
+    """With --compile and --cuda-graphs a new shape while serving is a compile and a capture (an RTC batch runs the
+    eager loop: no capture); each said once, as a warning."""
+    from cofact_server.model.engine.euler_loop import EulerRunner
+    from cofact_server.model.engine.expert_step import ExpertStep
+    from cofact_server.model.engine.options import EngineOptions
+
+    runner = EulerRunner(ExpertStep(tiny_engine.model, "sdpa"), tiny_engine.action_dim,
+                         EngineOptions(compile=True, cuda_graphs=True))
+    runner._first_meeting((2, 100), rtc=False)  # noqa: SLF001  (before ready: the warm-up's own)
+    runner.serving = True
+    seen = []
+    runner.on_after_ready = seen.append
+    with caplog.at_level("WARNING", logger="cofact_server.model.engine.euler_loop"):
+        for key, rtc in [((2, 100), False), ((4, 100), False), ((4, 100), False), ((8, 100), True)]:
+            runner._first_meeting(key, rtc=rtc)  # noqa: SLF001
+    assert seen == ["shape", "compile", "capture", "shape", "compile"]
+    assert dict(runner.after_ready) == {"shape": 2, "compile": 2, "capture": 1}
+    assert [r.getMessage() for r in caplog.records] == [
+        "first batch of 4 rows x 100 prefix tokens after ready: compile and capture while serving (the warm-up did "
+        "not cover this shape)",
+        "first batch of 8 rows x 100 prefix tokens after ready: compile while serving (the warm-up did not cover "
+        "this shape)"]
 
 
 # ------------------------------------------------------------------ the hand-off of a prepared batch
@@ -170,7 +267,7 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
     eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
     attempts = []
 
-    def failing_capture(runner, static, x0, plan):
+    def failing_capture(runner, static, x0, plan, pool=None):
         attempts.append((plan.padded_rows, eng._preparing.locked()))  # noqa: SLF001
         raise RuntimeError("operation not permitted when stream is capturing")
 
@@ -194,7 +291,9 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
         np.testing.assert_allclose(r.actions, tiny_engine.predict([obs[i]], [params[i]])[0], atol=1e-5, rtol=1e-5)
     assert attempts and all(locked for _, locked in attempts)
     assert len({rows for rows, _ in attempts}) == len(attempts)  # one attempt per bucket, then eager
-    assert sum("CUDA graph capture failed" in r.getMessage() for r in caplog.records) == 1
+    failed = [r.getMessage() for r in caplog.records if "CUDA graph capture failed" in r.getMessage()]
+    assert len(failed) == len(attempts)  # each shape said once, and graphs stay off for it
+    assert all("CUDA graphs are off for that shape for the rest of the process" in m for m in failed)
 
 
 # ------------------------------------------------------------------ the benchmarks' GPU parts
@@ -225,34 +324,68 @@ def test_bench_models_vision_comparison_runs_float32_against_bfloat16_on_one_mod
     assert all(after[k].dtype == torch.bfloat16 and torch.equal(after[k], v) for k, v in before.items())
 
 
-@pytest.mark.slow
-def test_gpu_checks_dry_run_does_everything_up_to_the_first_cuda_call(tmp_path):
-    import json
+def _gpu_check(tmp_path, *args: str, **env: str):
+    import os
     import subprocess
     import sys
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "bench" / "gpu_check.sh"
-    done = subprocess.run([str(script), "--dry-run", "--out", str(tmp_path)], capture_output=True, text=True,
-                          env={**__import__("os").environ, "PYTHON": sys.executable}, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    report = json.loads((tmp_path / "gpu_check.json").read_text())
-    rows = report["rows"]
-    measured = {(r["checkpoint"], r["measure"], r["mode"]) for r in rows if r["value"] is not None}
-    assert {("tiny", "latency", m) for m in ("none", "opg", "opg+ccr")} <= measured
-    assert {("tiny", "ccr_share", "opg+ccr")} <= measured
-    assert {r["variant"] for r in rows if r["measure"] == "ccr_share"} == {"solver eigh", "solver eigh-cpu"}
-    assert any(r["checkpoint"] == "full-size random" and r["value"] is None for r in rows)
-    table = (tmp_path / "gpu_check.md").read_text()
-    assert "| tiny | latency | eager | 1 | opg+ccr |" in table and "dry run on the CPU" in table
-    assert "cofact_server.model.checkpoints.make_random_pi05 --out" in done.stdout
+    return subprocess.run([str(script), "--dry-run", "--out", str(tmp_path / "out"), "--ckpt", str(tmp_path / "ckpt"),
+                           *args], capture_output=True, text=True, env={**os.environ, "PYTHON": sys.executable, **env},
+                          timeout=900)
 
 
-def test_gpu_check_without_cuda_says_so_in_one_line():
+@pytest.mark.slow
+@pytest.mark.timeout(900)  # seven steps, each its own process importing torch and lerobot; minutes on a loaded machine
+def test_gpu_checks_dry_run_runs_every_step_on_a_libero_layout_checkpoint(tmp_path):
+    """Every step of bench/gpu_check.sh on the CPU (tiny dimensions, B = 1 and 2, no graphs): each writes its rows,
+    the server's log is kept, nothing is recorded as failed, and the report holds it all."""
+    import json
+
+    done = _gpu_check(tmp_path)
+    out = tmp_path / "out"
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert (out / "failures.txt").read_text() == "", (out / "failures.txt").read_text()
+    config = json.loads((tmp_path / "ckpt" / "config.json").read_text())  # pi05_libero_finetuned's layout
+    shapes = {k: v["shape"] for k, v in config["input_features"].items() if v["type"] == "VISUAL"}
+    assert sorted(shapes.values()) == [[3, 224, 224], [3, 256, 256], [3, 256, 256]]
+    assert config["tokenizer_max_length"] == 200
+    rows = json.loads((out / "gpu_check.json").read_text())["rows"]
+    have = {(r["measure"], r["variant"], r["batch"], r["mode"]) for r in rows if r["value"] is not None}
+    assert {("latency", "eager", b, m) for b in (1, 2) for m in ("none", "opg", "opg+ccr")} <= have
+    assert {("ccr_share", "solver eigh", b, "opg+ccr") for b in (1, 2)} <= have
+    from cofact_server.model.method.ccr import SOLVERS
+
+    assert {r["variant"] for r in rows if r["measure"] == "solve"} == set(SOLVERS)
+    assert {("bf16_gap", t, 0, m) for t in ("float32 rotary", "bfloat16 rotary") for m in ("none", "opg", "opg+ccr")
+            } <= have
+    assert {("throughput", "server", c, "mixed") for c in (1, 2)} <= have
+    assert {r["mode"] for r in rows if r["measure"] == "after_ready"} == {'{kind="shape"}', '{kind="compile"}',
+                                                                          '{kind="capture"}'}
+    assert "cofact-serve ready" in (out / "server.log").read_text()
+    table = (out / "gpu_check.md").read_text()
+    assert "dry run on the CPU" in table and "| latency | eager | 2 | opg+ccr |" in table
+    assert "Attention kernels: " in table and "Failures: none" in table
+
+
+def test_gpu_check_records_what_it_could_not_run_and_still_reports(tmp_path):
+    """With its time spent (TOTAL_S=0), every step is recorded as "FAILED: <step>: ..." and the report is still
+    written, listing them."""
+    done = _gpu_check(tmp_path, TOTAL_S="0")
+    assert done.returncode == 0, done.stdout[-2000:]
+    failures = (tmp_path / "out" / "failures.txt").read_text().splitlines()
+    assert failures == ["FAILED: driver: not run, the check's 0 s are spent"]
+    assert "- FAILED: driver: not run" in (tmp_path / "out" / "gpu_check.md").read_text()
+
+
+def test_gpu_checks_driver_step_without_cuda_says_why_in_one_line(tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present")
     gpu_check = _bench_module("gpu_check")
-    assert gpu_check.main(["--skip-fullsize"]) == 2
+    assert gpu_check.main(["driver", "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "NVIDIA driver not found" in err and f"built for CUDA {torch.version.cuda}" in err
 
 
 # ------------------------------------------------------------------ on CUDA (skipped without it)
@@ -356,3 +489,88 @@ def test_row_buckets_below_max_batch_are_refused_at_the_command_line(capsys):
     err = capsys.readouterr().err.strip()
     assert exited.value.code == 2 and "\n" not in err
     assert err.startswith("cofact-serve: --row-buckets: the largest, 8 rows, is below the 32 rows")
+
+
+def test_compile_is_allowed_a_compile_per_shape(tiny_engine):
+    """TorchDynamo stops compiling a function after 8 shapes and runs it eagerly without a word; a compiled engine
+    raises that limit to its shapes (row buckets x prompt buckets)."""
+    import torch._dynamo.config as dynamo
+
+    from cofact_server.model.engine.options import EngineOptions
+    from cofact_server.model.engine.prefix_layout import prompt_buckets
+
+    before = dynamo.recompile_limit
+    try:
+        eng = CofactPI05(tiny_engine.loaded, EngineOptions(compile=True).for_max_batch(16),
+                         ccr_settings=tiny_engine.ccr)
+        shapes = len(eng.options.buckets) * len(prompt_buckets(eng.config.tokenizer_max_length))
+        assert shapes == 18 and dynamo.recompile_limit >= shapes > before
+    finally:
+        dynamo.recompile_limit = before
+
+
+# ------------------------------------------------------------------ what crosses to the device, and when
+def test_images_of_another_size_go_to_the_device_as_uint8_and_are_resized_there(tiny_engine):
+    """pi05_libero_finetuned's 256 px cameras for a 224 px model: the host stacks uint8 (a quarter of float32's
+    bytes, no float conversion or resize on the host), the device converts and resizes, with lerobot's own resize
+    giving the same pixels as on the host before."""
+    from lerobot.policies.common.vla_utils import resize_with_pad_torch
+
+    from cofact_server.model.engine.preparation import DeviceTransfer, model_pixels
+
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for _ in range(3)]
+    images.append(rng.integers(0, 256, (3, 240, 320), dtype=np.uint8))  # another size, channels first
+    uploaded = []
+
+    class Recording(DeviceTransfer):
+        def __call__(self, host):
+            uploaded.append((host.dtype, tuple(host.shape)))
+            return super().__call__(host)
+
+    pixels = model_pixels(images, (224, 224), torch.device("cpu"), Recording(torch.device("cpu")))
+    assert uploaded == [(torch.uint8, (3, 256, 256, 3)), (torch.uint8, (1, 3, 240, 320))]
+    host_way = [resize_with_pad_torch(torch.from_numpy(a).permute(2, 0, 1)[None].float() / 255.0, 224, 224)
+                for a in images[:3]]
+    host_way.append(resize_with_pad_torch(torch.from_numpy(images[3])[None].float() / 255.0, 224, 224))
+    torch.testing.assert_close(pixels, torch.cat(host_way) * 2.0 - 1.0, atol=1e-6, rtol=0)
+    assert pixels.shape == (4, 3, 224, 224)
+
+
+def test_the_prefix_pass_makes_no_tensor_from_python_data_of_its_own(tiny_engine, make_observations):
+    """The counterfactual rows' index, CCR's rows and betas and the loop's plan are made while the batch is prepared
+    (pinned, non-blocking copies on CUDA), none inside the prefix pass (a host-to-device copy, a sync on CUDA).
+    lerobot's embed_prefix builds its own attention-mask list there; only the project's own frames are counted."""
+    import traceback
+
+    from torch.overrides import TorchFunctionMode
+
+    class Factories(TorchFunctionMode):
+        def __init__(self):
+            super().__init__()
+            self.ours = []
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func in (torch.tensor, torch.as_tensor, torch.asarray, torch.from_numpy):
+                caller = traceback.extract_stack()[-2]
+                if "cofact_server" in caller.filename:
+                    self.ours.append(f"{caller.filename.rsplit('/', 1)[-1]}:{caller.lineno}")
+            return func(*args, **(kwargs or {}))
+
+    obs = make_observations(tiny_engine, 3, seed=4)
+    params = [GUIDED, PLAIN, CofactParams("none", 0.0, 0.2, seed=2)]  # a guided row, a CCR-only row
+    batch = tiny_engine.prepare(obs, params)
+    assert batch.cf_index is not None and batch.cf_index.tolist() == batch.plan.cf_of == [0, 2]
+    recorder, prefix = Factories(), tiny_engine._prefix  # noqa: SLF001
+
+    def recorded(*args, **kwargs):
+        with recorder:
+            return prefix(*args, **kwargs)
+
+    tiny_engine._prefix = recorded  # noqa: SLF001
+    try:
+        actions = tiny_engine.sample_actions(batch)
+    finally:
+        del tiny_engine._prefix  # noqa: SLF001
+    assert recorder.ours == []
+    torch.testing.assert_close(actions, tiny_engine.sample_actions(tiny_engine.prepare(obs, params)))

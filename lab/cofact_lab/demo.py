@@ -65,6 +65,17 @@ def rate(outcomes: dict[int, bool]) -> str:
     return f"{100 * k / n:5.1f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def comparison_header(reach_episodes: int, control_episodes: int) -> str:
+    """What the comparison runs: each fine-tune's cells on the same conflict episodes, the control's on its own."""
+    return (f"the vision-override benchmark: {reach_episodes} paired conflict episodes per fine-tune cell, "
+            f"{control_episodes} for the control (the instruction names the object that is not visually dominant; "
+            f"evaluation seed {BENCHMARK_SEED})")
+
+
+def rate_of(outcomes: dict[int, bool]) -> str:
+    return f"{rate(outcomes)} ({sum(outcomes.values())}/{len(outcomes)})"
+
+
 def scale_line(args) -> str | None:
     """The plain fine-tune at gamma 5: OPG against CFG on the same conflict episodes (None: a cell failed)."""
     from cofact_client.paired_stats import paired_difference
@@ -82,16 +93,15 @@ def scale_line(args) -> str | None:
     opg, cfg = (cells[f"{m}@{SCALE_GAMMA:g}"] for m in ("opg", "cfg"))
     d = paired_difference(cfg, opg)
     what = f"pi0.5 fine-tune at gamma {SCALE_GAMMA:g}, opg against cfg"
-    return (f"  {what:<46} ({SCALE_CKPT:<13}) cfg {rate(cfg)}   opg {rate(opg)}: {100 * d.difference:+.1f} points "
-            f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
+    return (f"  {what:<46} ({SCALE_CKPT:<13}) cfg {rate_of(cfg)}   opg {rate_of(opg)}: "
+            f"{100 * d.difference:+.1f} points [{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
 
 
 def reach_comparison(args) -> int:
     from cofact_client.paired_stats import paired_difference
 
     rows = [row for row in REACH_ROWS if BUNDLED.get(row[0], Path("/nonexistent")).is_dir()]
-    print(f"\nthe vision-override benchmark, {args.reach_episodes} paired conflict episodes (the instruction names the "
-          f"object that is not visually dominant; evaluation seed {BENCHMARK_SEED})", flush=True)
+    print(f"\n{comparison_header(args.reach_episodes, args.control_episodes)}", flush=True)
     lines = []
     for ckpt, what, interventions in rows:
         server = start_server("--ckpt", ckpt, "--threads", "2", "--device", "cpu", "--max-batch", "32", grpc=False,
@@ -106,10 +116,10 @@ def reach_comparison(args) -> int:
                     return 1
         finally:
             server.stop()
-        line = f"  {what:<46} ({ckpt:<13}) none {rate(cells['none'])}"
+        line = f"  {what:<46} ({ckpt:<13}) none {rate_of(cells['none'])}"
         for name in interventions[1:]:
             d = paired_difference(cells["none"], cells[name])
-            line += (f"   {name} {rate(cells[name])}: {100 * d.difference:+.1f} points "
+            line += (f"   {name} {rate_of(cells[name])}: {100 * d.difference:+.1f} points "
                      f"[{100 * d.ci95[0]:+.1f}, {100 * d.ci95[1]:+.1f}], p={d.p_value:.2g}")
         lines.append(line)
         print(line, flush=True)

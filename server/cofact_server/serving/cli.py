@@ -8,6 +8,7 @@ import logging
 import os
 import sys
 
+from cofact_server.cuda_build import cuda_unusable_reason
 from cofact_server.model.engine.options import EngineOptionError
 from cofact_server.model.params import InvalidParams
 from cofact_server.serving.config import API_KEY_ENV, CKPT_ENV, ServeConfig, add_flags, from_args
@@ -47,8 +48,8 @@ def _check_combinations(cfg: ServeConfig) -> None:
         import torch
 
         device = torch.device(cfg.device)
-        if device.type == "cuda" and not torch.cuda.is_available():
-            _fail(f"--device {cfg.device}: no CUDA GPU is available here (use --device cpu)")
+        if device.type == "cuda" and (reason := cuda_unusable_reason()):
+            _fail(f"--device {cfg.device}: {reason}")
         engine = cfg.engine.check_device(device)
     except (EngineOptionError, RuntimeError) as exc:
         _fail(f"--device {cfg.device}: {_one_line(exc)}")
@@ -56,6 +57,9 @@ def _check_combinations(cfg: ServeConfig) -> None:
         engine.for_max_batch(cfg.max_batch)
     except EngineOptionError as exc:
         _fail(_one_line(exc))
+    if cfg.api_key == "" or (cfg.api_key is None and os.environ.get(API_KEY_ENV) == ""):
+        _fail(f"the api key (--api-key or ${API_KEY_ENV}) is empty, which would serve without authentication; "
+              f"give a key, or set neither to serve without one")
     if cfg.api_key is not None and (cfg.api_key != cfg.api_key.strip() or not cfg.api_key.isprintable()
                                     or not cfg.api_key.isascii()):
         _fail(f"the api key (--api-key or ${API_KEY_ENV}) holds whitespace at its ends or non-printable or "
@@ -78,7 +82,7 @@ def _check_and_exit(cfg: ServeConfig) -> None:
     """--check: the report on stdout; exit 0 when the checkpoint is usable as configured, else 2."""
     from cofact_server.model.checkpoints.check import inspect_checkpoint
     from cofact_server.model.checkpoints.key_maps import KeyMapError
-    from cofact_server.model.checkpoints.loaded import CheckpointError
+    from cofact_server.model.lerobot_type.locate import CheckpointError
 
     try:
         report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, stats=cfg.stats)
@@ -93,7 +97,7 @@ def _preflight(cfg: ServeConfig) -> tuple[str, dict]:
     starts: -> (its local directory, the key map to serve with), or one line and exit 2."""
     from cofact_server.model.checkpoints.check import inspect_checkpoint
     from cofact_server.model.checkpoints.key_maps import KeyMapError
-    from cofact_server.model.checkpoints.loaded import CheckpointError
+    from cofact_server.model.lerobot_type.locate import CheckpointError
 
     try:  # in the dtype it is served in: the model built here on the meta device is the one the load fills
         report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, device=cfg.device, dtype=cfg.dtype,
@@ -117,7 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     _check_combinations(cfg)
     if cfg.check:
         _check_and_exit(cfg)
-    from cofact_server.serving.listeners import StartupError, bind_tcp
+    from cofact_server.serving.errors import StartupError
+    from cofact_server.serving.listeners import bind_tcp
 
     try:  # before anything heavy, so a busy port or a bad certificate is reported at once
         if (tls := cfg.tls_files) is not None:

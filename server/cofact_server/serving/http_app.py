@@ -16,16 +16,18 @@ from cofact_server.serving.schema import RequestError
 from cofact_server.serving.service import CofactService
 
 log = logging.getLogger(__name__)
+LARGE_FRAME_BYTES = 1 << 20  # frames above this are decoded on a thread, off the event loop
 
 
 def create_app(service: CofactService) -> FastAPI:
     app = FastAPI(title="cofact-serve", docs_url=None, redoc_url=None, openapi_url=None)  # no open schema route
 
-    @app.get("/healthz")
+    # HEAD too: load balancers probe with it (Starlette sends a HEAD reply's headers without its body)
+    @app.api_route("/healthz", methods=["GET", "HEAD"])
     async def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz")
+    @app.api_route("/readyz", methods=["GET", "HEAD"])
     async def readyz():
         body = await service.readiness()
         if body is None:
@@ -33,7 +35,7 @@ def create_app(service: CofactService) -> FastAPI:
         return body if body["status"] == "ready" else JSONResponse(body, status_code=503)
 
     def check_access(request: Request) -> None:
-        service.check_access(request.headers.get("authorization") or request.headers.get("x-api-key"), "http")
+        service.check_access(request.headers.raw, "http")
 
     @app.get("/metrics")
     async def metrics(request: Request):
@@ -64,9 +66,12 @@ async def serve_websocket(service: CofactService, ws: WebSocket) -> None:
     is a text frame to this client only, and the session stays open. A session that sends nothing
     (or only part of a frame) for idle_timeout_s is closed with code 1001."""
     try:
-        service.check_access(ws.headers.get("authorization"), "ws")
+        service.check_access(ws.headers.raw, "ws")
     except RequestError as exc:
         await _deny(ws, 401, f"{exc.code}: {exc}")
+        return
+    if service.draining:
+        await _deny(ws, 503, "UNAVAILABLE: the server is shutting down")
         return
     if not service.ready:
         await _deny(ws, 503, "UNAVAILABLE: the model is not ready yet")
@@ -112,7 +117,10 @@ async def _answer(service: CofactService, message: dict, session: str) -> bytes 
                 raise RequestError("expected a binary msgpack frame, got a text frame")
             service.check_size(len(data))
             try:
-                observation = unpackb(data)
+                if len(data) > LARGE_FRAME_BYTES:  # copying megabytes out of a frame would hold the event loop
+                    observation = await asyncio.to_thread(unpackb, data, service.max_frame_items)
+                else:
+                    observation = unpackb(data, service.max_frame_items)
             except DecodeError as exc:
                 raise RequestError(str(exc)) from exc
         return packb(await service.infer(observation, "ws", session))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import logging
 import time
 import uuid
 from typing import Any
@@ -36,17 +37,18 @@ from cofact_server.serving.worker import build_worker
 BOARD_NAME, NAMESPACE = "cofact-metrics-board", "cofact"
 APP_NAME = "cofact"
 RETRIES_ON_REPLICA_FAILURE = 3
+log = logging.getLogger(__name__)
 
 
 @ray.remote(num_cpus=0)
 class MetricsBoard:
-    """What each replica last said about itself: readiness and its Prometheus text."""
+    """What each replica last said about itself: readiness, its queue and its Prometheus text."""
 
     def __init__(self) -> None:
         self.replicas: dict[str, dict[str, Any]] = {}
 
-    def post(self, replica: str, ready: bool, text: bytes) -> None:
-        self.replicas[replica] = {"ready": ready, "text": text, "time": time.time()}
+    def post(self, replica: str, ready: bool, text: bytes, queued: int = 0) -> None:
+        self.replicas[replica] = {"ready": ready, "text": text, "queued": queued, "time": time.time()}
 
     def snapshot(self) -> dict[str, dict[str, Any]]:
         return self.replicas
@@ -68,7 +70,7 @@ class PolicyReplica:
 
     async def _report(self) -> None:
         while True:
-            self.board.post.remote(self.replica_id, True, self.metrics.render())
+            self.board.post.remote(self.replica_id, True, self.metrics.render(), self.batcher.queued)
             await asyncio.sleep(1.0)
 
     def describe(self) -> tuple[InputSpec, ServerMetadata]:
@@ -98,10 +100,6 @@ class RayServeBackend:
         self._inflight = 0
         self._accepting = True
         self._sessions: dict[str, str] = {}
-
-    @property
-    def queued(self) -> int:
-        return 0  # queues live in the replicas (see cofact_queued_requests per replica)
 
     @property
     def inflight(self) -> int:
@@ -138,7 +136,8 @@ class RayServeBackend:
                     cause = exc.as_instanceof_cause()
                     if isinstance(cause, RequestError):
                         raise RequestError(str(cause), code=cause.code) from None
-                    raise RequestError(f"inference failed: {cause}", code="INTERNAL") from exc
+                    log.error("inference failed on a replica: %s", cause)  # its text is not the client's business
+                    raise RequestError("inference failed (logged by the server)", code="INTERNAL") from exc
         finally:
             self._inflight -= 1
         raise AssertionError("unreachable")
@@ -155,9 +154,10 @@ class RayServeBackend:
     async def readiness(self) -> dict[str, Any]:
         snap = await self.board.snapshot.remote()
         now = time.time()
-        replicas = {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2)}
-                    for rid, s in snap.items()}
-        return {"queued": self.queued, "replicas": replicas}
+        replicas = {rid: {"ready": s["ready"] and now - s["time"] < 5.0, "age_s": round(now - s["time"], 2),
+                          "queued": s["queued"]} for rid, s in snap.items()}
+        # the queues live in the replicas; each posts its length every second, so this is up to a second old
+        return {"queued": sum(r["queued"] for r in replicas.values() if r["ready"]), "replicas": replicas}
 
     async def replica_metrics(self) -> dict[str, bytes]:
         snap = await self.board.snapshot.remote()

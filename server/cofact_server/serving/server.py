@@ -13,9 +13,10 @@ import uvicorn
 from cofact_server.serving.backend_start import start_backend
 from cofact_server.serving.config import ServeConfig
 from cofact_server.serving.connection_guard import guarded_protocols
+from cofact_server.serving.errors import StartupError
 from cofact_server.serving.grpc_transport import create_grpc_server
 from cofact_server.serving.http_app import create_app
-from cofact_server.serving.listeners import StartupError, bind_tcp
+from cofact_server.serving.listeners import bind_tcp
 from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.service import CofactService
 
@@ -53,7 +54,7 @@ class _Uvicorn(uvicorn.Server):
 
 
 def web_config(cfg: ServeConfig, service: CofactService) -> uvicorn.Config:
-    http, ws = guarded_protocols(cfg.connections, cfg.limits.max_inflight_bytes)
+    http, ws = guarded_protocols(cfg.connections, cfg.limits.max_inflight_bytes, service.accepts)
     # websockets' own frame limit (max_size) refuses a frame on its declared length, before its payload is
     # read (close 1009). The graceful timeout only covers replies already computed: the batcher has drained by then.
     return uvicorn.Config(create_app(service), host=cfg.host, port=cfg.port, log_level="warning", http=http, ws=ws,

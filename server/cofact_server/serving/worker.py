@@ -19,10 +19,25 @@ from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI0
 from cofact_server.model.params import MODE_CODES, CofactParams
 from cofact_server.serving.batcher import StagedBatchWorker
 from cofact_server.serving.config import ServeConfig
-from cofact_server.serving.listeners import StartupError
+from cofact_server.serving.errors import StartupError
 from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
 
 log = logging.getLogger(__name__)
+
+
+def prompts_per_bucket(engine: CofactPI05, observation: dict[str, Any]) -> dict[int, str]:
+    """{prompt length: a task whose batch gets it}: one task per prompt bucket the engine can cut a batch to, found
+    by lengthening a task word by word (its tokens depend on the tokenizer and on the state written into it)."""
+    budget = engine.config.tokenizer_max_length
+    found: dict[int, str] = {}
+    words: list[str] = []
+    for _ in range(4 * budget):  # a word is at least one token: the budget is reached well before this
+        task = " ".join(words)
+        found.setdefault(engine.preparer.prompt_length([{**observation, "task": task}]), task)
+        if max(found) >= budget:
+            break
+        words.append(("pick", "the", "red", "cube", "and", "place", "it", "on", "plate")[len(words) % 9])
+    return dict(sorted(found.items()))
 
 
 def warmup_params(rows: int, plain: CofactParams, guided: CofactParams) -> list[CofactParams]:
@@ -44,12 +59,8 @@ class PolicyWorker(StagedBatchWorker):
         """One result per request: its action chunk, or the exception that request alone caused."""
         try:
             return list(self.engine.predict(observations, params))
-        except Exception as exc:  # find the culprit: the others still get their answer
-            if len(observations) == 1:
-                log.exception("inference failed")
-                return [exc]
-            log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), exc)
-            return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
+        except Exception as exc:  # noqa: BLE001  (isolated: the others still get their answer)
+            return self._isolate(exc, observations, params)
 
     def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> Any:
         """The batch's host work (the batcher runs it on its preparation thread while the model computes the
@@ -62,21 +73,28 @@ class PolicyWorker(StagedBatchWorker):
     def run_prepared(self, prepared: Any, observations: Sequence[dict[str, Any]],
                      params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
         """run_batch for a batch prepare_batch made: one result per request, a failure isolated as run_batch does."""
-        if not isinstance(prepared, Exception):
-            try:
-                return self.engine.run_prepared(prepared)
-            except Exception as exc:  # noqa: BLE001
-                prepared = exc
+        if isinstance(prepared, Exception):
+            return self._isolate(prepared, observations, params)
+        try:
+            return self.engine.run_prepared(prepared)
+        except Exception as exc:  # noqa: BLE001  (isolated: the others still get their answer)
+            return self._isolate(exc, observations, params)
+
+    def _isolate(self, failure: Exception, observations: Sequence[dict[str, Any]],
+                 params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
+        """After a batch failed with `failure`: a lone request gets that error; a larger batch is run one request at
+        a time, so only the requests that fail alone get an error and the others their answer."""
         if len(observations) == 1:
-            log.error("inference failed: %s", prepared)
-            return [prepared]
-        log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), prepared)
+            log.error("inference failed: %s", failure, exc_info=failure)
+            return [failure]
+        log.warning("batch of %d failed (%s); retrying its requests one by one", len(observations), failure)
         return [self.run_batch([o], [p])[0] for o, p in zip(observations, params)]
 
     def warmup(self, every_bucket: bool | None = None) -> float:
-        """Run plain and counterfactual + CCR requests so the first client pays nothing: a batch filling each row
-        bucket a batch of up to max_batch requests can reach when something is made per bucket (a compiled step, a
-        CUDA graph, CUDA's kernel choices; every_bucket None), else one batch. Returns the seconds it took."""
+        """Run plain and counterfactual + CCR requests so the first client pays nothing: a batch for every (row
+        bucket, prompt bucket) a batch of up to max_batch requests can reach when something is made per shape (a
+        compiled step, a CUDA graph, CUDA's kernel choices; every_bucket None), else one batch. From then on the
+        engine counts any shape it meets for the first time (EulerRunner.after_ready). Returns the seconds it took."""
         from cofact_server.model.engine.synthetic import synthetic_observation
 
         plain = CofactParams(**PRESETS["none"], seed=0)
@@ -90,17 +108,27 @@ class PolicyWorker(StagedBatchWorker):
         obs = synthetic_observation(self.engine, "warm up", 0)
         for feature in self.spec.empty_images:  # served empty: warm the path requests will take
             obs.pop(feature, None)
-        log.info("warming up: %d batch(es), plain and counterfactual + CCR requests, row buckets %s ...",
-                 len(rows), ", ".join(map(str, buckets)) if every_bucket else "(eager: one batch)")
+        prompts = prompts_per_bucket(self.engine, obs) if every_bucket else {0: "warm up"}
+        shapes = [(n, task) for task in prompts.values() for n in rows]
+        log.info("warming up: %d batch(es), plain and counterfactual + CCR requests, %s ...", len(shapes),
+                 f"row buckets {', '.join(map(str, buckets))} x prompt buckets {', '.join(map(str, prompts))}"
+                 if every_bucket else "one batch (eager on the CPU: nothing is made per shape)")
         t0 = time.perf_counter()
-        for i, n in enumerate(rows, 1):
+        for i, (n, task) in enumerate(shapes, 1):
             t, params = time.perf_counter(), warmup_params(n, plain, guided)
-            self.engine.predict([obs] * len(params), params)
-            log.info("warm-up %d/%d: %d rows (%d requests) in %.1f s", i, len(rows), n, len(params),
-                     time.perf_counter() - t)
+            self.engine.predict([{**obs, "task": task}] * len(params), params)
+            log.info("warm-up %d/%d: %d rows (%d requests) in %.1f s", i, len(shapes), n, len(params),
+                      time.perf_counter() - t)
         seconds = time.perf_counter() - t0
-        log.info("warmed up in %.1f s", seconds)
+        self.engine.euler.serving = True
+        log.info("warmed up in %.1f s: %d shapes (row bucket x prefix length) ready", seconds,
+                 len(self.engine.euler.shapes))
         return seconds
+
+    def count_after_ready(self, metrics) -> None:
+        """Shapes the engine meets for the first time after the warm-up, and what they compile or capture while
+        serving, counted in the server's metrics (cofact_after_ready_total{kind})."""
+        self.engine.euler.on_after_ready = lambda kind: metrics.after_ready.labels(kind).inc()
 
     def metadata(self) -> ServerMetadata:
         cfg = self.engine.config
@@ -148,5 +176,5 @@ def build_worker(cfg: ServeConfig) -> PolicyWorker:
     pc = loaded.policy.config
     wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
     spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys, engine.action_dim,
-                                    engine.config.chunk_size)
+                                    engine.config.chunk_size, tuple(engine.config.image_resolution))
     return PolicyWorker(engine, spec, cfg.defaults, cfg.max_batch)

@@ -27,8 +27,7 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from safetensors import SafetensorError, safe_open
 
-from cofact_server.model.checkpoints import hub
-from cofact_server.model.checkpoints.loaded import CheckpointError, LoadedPolicy
+from cofact_server.model.checkpoints.config_limits import check_config_sizes
 from cofact_server.model.checkpoints.prompt_tokenizer import (
     PREPROCESSOR_FILE,
     TOKENIZER_DIR,
@@ -36,54 +35,24 @@ from cofact_server.model.checkpoints.prompt_tokenizer import (
     resolve_tokenizer,
     tokenizer_step_name,
 )
+from cofact_server.model.checkpoints.rotary import keep_rotary_float32
 from cofact_server.model.checkpoints.stats_source import StatsError, checked_stats, load_stats, stats_overrides
-from cofact_server.model.checkpoints.word_tokenizer import save_tokenizer
+from cofact_server.model.engine.loaded_policy import LoadedPolicy
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.lerobot_type.locate import (  # noqa: F401  (BUNDLED, resolve_checkpoint re-exported: callers import them from here)
+    BUNDLED,
+    BUNDLED_TINY,
+    CheckpointError,
+    resolve_checkpoint,
+)
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import WORD_TOKENIZER_STEP, word_vocab_size
+from cofact_server.model.lerobot_type.word_tokenizer import save_tokenizer
 
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 # What a training run recorded about its environment (cofact-train-reach: the world), for clients.
 TRAINING_RECORD = "cofact_world.json"
 log = logging.getLogger(__name__)
-BUNDLED_TINY = Path(__file__).parent / "tiny"
-# Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
-# "reach" (CofactVLA fine-tuned on the confounded reaching world), "reach-plain" (plain pi0.5 fine-tuned the same
-# way from the same save) and "reach-control" (plain pi0.5 trained without the confounder: the benchmark's calibration).
-BUNDLED = {"tiny": BUNDLED_TINY, "reach": BUNDLED_TINY.parent / "reach",
-           "reach-plain": BUNDLED_TINY.parent / "reach-plain", "reach-control": BUNDLED_TINY.parent / "reach-control"}
-
-
-# lerobot's published pi0.5 checkpoints (lerobot 0.6.1's docs and the hub), and the ids it renamed.
-PUBLISHED = ("lerobot/pi05_base", "lerobot/pi05_libero_base", "lerobot/pi05_libero_finetuned")
-RENAMED = {"lerobot/pi05_libero": "lerobot/pi05_libero_base"}
-PUBLISHED_NOTE = ("lerobot publishes pi0.5 as lerobot/pi05_base (to fine-tune from; no normalisation statistics), "
-                  "lerobot/pi05_libero_base and lerobot/pi05_libero_finetuned (the one its LIBERO results use)")
-
-
-def resolve_checkpoint(path: str | Path | None) -> Path:
-    """The local directory of a checkpoint given as a directory, a bundled name (default: tiny), or a hub
-    repo id "org/name[@revision]" (downloaded into, or found in, the user's hub cache)."""
-    if path is None:
-        return BUNDLED_TINY
-    spec = str(path)
-    if Path(spec).exists():
-        if not Path(spec).is_dir():
-            raise CheckpointError(f"{spec}: not a directory (a checkpoint is a directory with config.json)")
-        return Path(spec)
-    if spec in BUNDLED:
-        return BUNDLED[spec]
-    repo = hub.parse_repo_id(spec)
-    if repo is None:
-        raise CheckpointError(f"{spec}: no such directory, not a bundled checkpoint ({', '.join(BUNDLED)}) "
-                              "and not a hub repo id (org/name[@revision])")
-    if repo[0] in RENAMED:
-        raise CheckpointError(f"{repo[0]} was renamed {RENAMED[repo[0]]} (lerobot v0.6.1); {PUBLISHED_NOTE}")
-    try:
-        return hub.snapshot(*repo, allow_patterns=hub.CHECKPOINT_FILES, what="checkpoint")
-    except hub.HubError as exc:
-        note = f"; {PUBLISHED_NOTE}" if repo[0].startswith("lerobot/pi05") and repo[0] not in PUBLISHED else ""
-        raise CheckpointError(f"{exc}{note}") from exc
 
 
 def training_record(path: str | Path) -> dict[str, Any] | None:
@@ -145,16 +114,22 @@ def _read_config(path: Path) -> PI05Config:
     if not config_file.is_file():
         raise CheckpointError(f"{path}: no config.json; is this a lerobot checkpoint directory?")
     try:
-        kind = json.loads(config_file.read_text()).get("type")
+        raw = json.loads(config_file.read_text())
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{config_file}: not valid JSON ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{config_file}: expected a JSON object (a lerobot policy config), "
+                              f"got a JSON {type(raw).__name__}")
+    kind = raw.get("type")
     if kind not in ("pi05", "cofact_pi05"):
         raise CheckpointError(f"{config_file}: policy type {kind!r} is not pi0.5 (expected 'pi05' or 'cofact_pi05')")
     try:
-        return PreTrainedConfig.from_pretrained(path, local_files_only=True)
+        config = PreTrainedConfig.from_pretrained(path, local_files_only=True)
     except DraccusException as exc:  # the config's own check (chunk_size: 0, ...), wrapped by draccus
         reason = exc.__cause__ or exc
         raise CheckpointError(f"{config_file}: {type(reason).__name__}: {' '.join(str(reason).split())}") from exc
+    check_config_sizes(config, config_file)
+    return config
 
 
 def build_policy(config: PI05Config) -> PI05Policy:
@@ -301,6 +276,7 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     log.info("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
              device)
     load_weights(policy, weights)
+    keep_rotary_float32(policy)  # lerobot's bfloat16 cast also cast the rotary frequency tables
     policy.to(device).eval()
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device},
                                      tokenizer_step_name(path): {"tokenizer": prompt_tokenizer}, **pre_stats}
@@ -309,4 +285,5 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
     postprocessor = PolicyProcessorPipeline.from_pretrained(
         path, config_filename=POSTPROCESSOR_FILE, overrides=post_stats, to_transition=policy_action_to_transition,
         to_output=transition_to_policy_action)
-    return LoadedPolicy(policy, preprocessor, postprocessor, path, tokenizer_source)
+    ccr = policy.ccr_settings() if isinstance(policy, CofactPI05Policy) else None  # plain pi0.5: the engine's default
+    return LoadedPolicy(policy, preprocessor, postprocessor, path, tokenizer_source, ccr)

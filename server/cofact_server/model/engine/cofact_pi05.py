@@ -29,22 +29,21 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
 from transformers import DynamicCache
 
-from cofact_server.model.checkpoints.loaded import LoadedPolicy
 from cofact_server.model.engine.counterfactual import (
     CCRRequest,
-    CCRSettings,
     backbone_depth,
-    backbone_head_dim,
     default_ccr_settings,
     prefix_with_counterfactual,
 )
 from cofact_server.model.engine.euler_loop import EulerRunner, RowPlan, bucket_sized_parts, plan_rows
 from cofact_server.model.engine.expert_step import ExpertStep
+from cofact_server.model.engine.loaded_policy import LoadedPolicy
 from cofact_server.model.engine.options import EngineOptions
+from cofact_server.model.engine.prefix_layout import prompt_buckets
 from cofact_server.model.engine.preparation import BatchPreparer, Handoff, ModelInputs
 from cofact_server.model.engine.rtc import RTCGuide, RTCPlanner
 from cofact_server.model.engine.vision_dtype import set_vision_dtype
-from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
+from cofact_server.model.method.ccr import CCRSettings
 from cofact_server.model.params import CofactParams
 
 log = logging.getLogger(__name__)
@@ -60,6 +59,7 @@ class PreparedBatch(ModelInputs):
     noise: torch.Tensor | None = None
     plan: RowPlan | None = None
     ccr_request: CCRRequest | None = None
+    cf_index: torch.Tensor | None = None  # plan.cf_of on the device: the rows the counterfactual prefix repeats
     rtc: RTCGuide | None = None  # real-time chunking for the requests that asked for it
     ready: Handoff | None = None  # what the model thread waits on before it reads the batch
 
@@ -87,12 +87,8 @@ class CofactPI05:
         self.device = next(self.policy.parameters()).device
         self.options = options.check_device(self.device)
         self.depth = backbone_depth(self.model)
-        if ccr_settings is None:
-            c = self.config
-            if isinstance(c, CofactPI05Config):
-                ccr_settings = c.ccr_settings(self.depth, backbone_head_dim(self.model))
-            else:
-                ccr_settings = default_ccr_settings(self.model)
+        # given here, else the checkpoint's own (the loader resolved them), else the paper's footprint for this size
+        ccr_settings = ccr_settings or loaded.ccr_settings or default_ccr_settings(self.model)
         self.ccr = ccr_settings.check_depth(self.depth)
         self.action_dim = self.config.output_features[ACTION].shape[0]
         backbone = self.model.paligemma_with_expert.paligemma.model.language_model
@@ -105,6 +101,8 @@ class CofactPI05:
                               max_action_dim=self.config.max_action_dim)
         self.euler = EulerRunner(ExpertStep(self.model, options.attention), self.action_dim, options,
                                  device_lock=self._preparing)
+        if options.compile:  # one compile per shape the warm-up makes; past Dynamo's limit it would run eagerly
+            allow_compiles_for(len(self.options.buckets) * len(prompt_buckets(self.config.tokenizer_max_length)))
         self.profile = False
         self.timings = StepTimings()
         self._fresh_noise = torch.Generator(device="cpu").manual_seed(int(time.time_ns()) & 0xFFFF_FFFF)
@@ -133,10 +131,12 @@ class CofactPI05:
             inputs = self.preparer(observations)
             if params is None:
                 return PreparedBatch(**vars(inputs), ready=ready)
+            to_device = self.preparer.transfer  # every index and mask tensor of the batch made here, not in the pass
             noise = self.noise_for(params)
-            plan = plan_rows(params, self.options, self.device)
+            plan = plan_rows(params, self.options, self.device, to_device)
+            cf_index = to_device(torch.tensor(plan.cf_of, dtype=torch.long)) if plan.cf_of else None
             return PreparedBatch(**vars(inputs), params=list(params), noise=noise, plan=plan,
-                                 ccr_request=self._ccr_request(len(params), plan.cf_of, params),
+                                 ccr_request=self._ccr_request(len(params), plan.cf_of, params), cf_index=cf_index,
                                  rtc=self.rtc.plan([p.rtc for p in params]), ready=ready)
 
     def noise_for(self, params: Sequence[CofactParams]) -> torch.Tensor:
@@ -146,7 +146,7 @@ class CofactPI05:
         for p in params:
             gen = torch.Generator(device="cpu").manual_seed(p.seed) if p.seed is not None else self._fresh_noise
             rows.append(torch.randn(shape, generator=gen, dtype=torch.float32))
-        return torch.stack(rows).to(self.device)
+        return self.preparer.transfer(torch.stack(rows))
 
     # ---------------------------------------------------------------- the model
     @torch.no_grad()
@@ -163,8 +163,9 @@ class CofactPI05:
         self.timings = StepTimings()
         if batch.ready is not None:
             batch.ready.wait(batch)
+        cf_index = None
         if prepared and batch.plan is not None:
-            plan, ccr_request, rtc = batch.plan, batch.ccr_request, batch.rtc
+            plan, ccr_request, rtc, cf_index = batch.plan, batch.ccr_request, batch.rtc, batch.cf_index
             noise = batch.noise if noise is None else noise
         else:
             plan = plan_rows(params, self.options, self.device)
@@ -172,25 +173,25 @@ class CofactPI05:
             rtc = self.rtc.plan([p.rtc for p in params])
         noise = self.noise_for(params) if noise is None else noise
         with self._timed("prefix"):  # includes "ccr"
-            pad_masks, cache = self._prefix(batch, plan.cf_of, ccr_request)
+            pad_masks, cache = self._prefix(batch, plan.cf_of, ccr_request, cf_index)
         with self._timed("denoise"):
             return self.euler.run(cache, pad_masks, noise, plan, rtc)
 
-    def _prefix(self, batch: ModelInputs, cf_of: list[int],
-                ccr_request: CCRRequest | None = None) -> tuple[torch.Tensor, DynamicCache]:
+    def _prefix(self, batch: ModelInputs, cf_of: list[int], ccr_request: CCRRequest | None = None,
+                cf_index: torch.Tensor | None = None) -> tuple[torch.Tensor, DynamicCache]:
         return prefix_with_counterfactual(self.model, batch.images, batch.image_masks, batch.tokens,
                                           batch.token_masks, batch.task_masks, cf_of, self.options.attention,
-                                          ccr_request)
+                                          ccr_request, cf_index)
 
     def _ccr_request(self, b: int, cf_of: list[int], params: Sequence[CofactParams]) -> CCRRequest | None:
         """CCR for the requests with beta > 0: row i against its counterfactual row b + cf_of.index(i)."""
         cleaned = [i for i in cf_of if params[i].beta > 0]
         if not cleaned:
             return None
-        dev = self.device
-        return CCRRequest(torch.tensor(cleaned, dtype=torch.long, device=dev),
-                          torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long, device=dev),
-                          torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32, device=dev),
+        to_device = self.preparer.transfer
+        return CCRRequest(to_device(torch.tensor(cleaned, dtype=torch.long)),
+                          to_device(torch.tensor([b + cf_of.index(i) for i in cleaned], dtype=torch.long)),
+                          to_device(torch.tensor([params[i].beta for i in cleaned], dtype=torch.float32)),
                           self.ccr, timed=lambda: self._timed("ccr"))
 
     # ---------------------------------------------------------------- end to end
@@ -230,6 +231,15 @@ class _Timer:
         if self.engine.profile:
             _sync(self.engine.device)
             self.engine.timings.add(self.name, time.perf_counter() - self.start)
+
+
+def allow_compiles_for(shapes: int) -> None:
+    """Raise TorchDynamo's per-function recompile limit (8 by default, after which a function silently runs eagerly)
+    to the number of shapes the compiled step will meet, with room for one camera set more."""
+    import torch._dynamo.config as dynamo
+
+    dynamo.recompile_limit = max(dynamo.recompile_limit, 2 * shapes)
+    dynamo.accumulated_recompile_limit = max(dynamo.accumulated_recompile_limit, 4 * shapes)
 
 
 def _sync(device: torch.device) -> None:
