@@ -1,0 +1,242 @@
+"""The scripted expert's LIBERO-object demonstrations as a LeRobotDataset v3 (lerobot's own writer, local
+disk, no hub), in LIBERO's conventions as `cofact-client libero` sends them: the agent and wrist views
+rendered at 256, rotated 180 degrees and padded to 224 as openpi does, then resized to the model's
+resolution with the server's own resize (lerobot's resize_with_pad_torch), the 8-dim state, the 7-dim
+action; the benchmark's instruction as the task. Only successful episodes are kept.
+
+    cofact-make-libero-dataset --out runs/libero/dataset --tasks 0,1 --init-states 20-49 --size 96
+
+Every episode attempted, kept or not, is appended to OUT/attempts.jsonl; a rerun of the same command
+appends the episodes not yet attempted (a stop loses at most the episode being recorded), and the
+dataset on disk is finalised after every kept episode. Episode e of task t starts from the benchmark's
+initial state e, with NumPy's global generator and the environment seeded from (seed, t, e), and the
+expert's executed action perturbed by seeded Gaussian noise (--noise; the recorded action is the
+expert's own), so a recording is reproducible episode by episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cofact_sim import libero_conventions as le
+
+FPS = 20  # LIBERO's control frequency
+REPO_ID = "local/cofact_libero_object"
+FORMAT = 1
+IMAGE_KEY, WRIST_KEY = "observation.images.image", "observation.images.wrist_image"
+STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
+ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+
+
+def features(size: int, videos: bool) -> dict:
+    image = {"dtype": "video" if videos else "image", "shape": (size, size, 3),
+             "names": ["height", "width", "channels"]}
+    return {IMAGE_KEY: image, WRIST_KEY: dict(image),
+            "observation.state": {"dtype": "float32", "shape": (8,), "names": STATE_NAMES},
+            "action": {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES}}
+
+
+def model_view(image_224: np.ndarray, size: int) -> np.ndarray:
+    """A 224 image as the client sends it -> the model's `size`, resized as the server resizes it."""
+    import torch
+    from lerobot.policies.common.vla_utils import resize_with_pad_torch
+
+    if size == image_224.shape[0]:
+        return image_224
+    t = torch.from_numpy(np.ascontiguousarray(image_224)).permute(2, 0, 1)[None].float() / 255.0
+    out = resize_with_pad_torch(t, size, size)[0].permute(1, 2, 0).clamp(0, 1)
+    return (out * 255.0).round().to(torch.uint8).numpy()
+
+
+def frame(obs: dict, action: np.ndarray, size: int, task: str) -> dict:
+    agent, wrist = le.camera_images(obs)
+    return {IMAGE_KEY: model_view(agent, size), WRIST_KEY: model_view(wrist, size),
+            "observation.state": le.robot_state(obs), "action": np.asarray(action, dtype=np.float32), "task": task}
+
+
+def parse_range(text: str) -> list[int]:
+    """"20-49" or "0,3,5" -> ids."""
+    ids: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        ids += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    return ids
+
+
+def episode_seed(seed: int, task_id: int, episode: int) -> int:
+    return seed * 1_000_003 + task_id * 1_009 + episode
+
+
+class NoisyExecution:
+    """The expert's action with seeded Gaussian noise on its position delta (DART-style: the states visited
+    stray from the expert's path and the recorded labels show the way back)."""
+
+    def __init__(self, std: float, seed: int):
+        self.std, self.rng = std, np.random.default_rng(seed)
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        out = np.array(action, dtype=float)
+        if self.std > 0:
+            out[:3] = np.clip(out[:3] + self.rng.normal(0.0, self.std, 3), -1.0, 1.0)
+        return out
+
+
+def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: float, seed: int):
+    """One expert episode; (result, frames). The frames are the observations after the wait steps, each
+    with the expert's action from it."""
+    from cofact_lab.libero_expert import run_episode
+
+    s = episode_seed(seed, task.task_id, episode)
+    np.random.seed(s % 2**32)
+    env.seed(s % 2**31)
+    frames: list[dict] = []
+    execute = NoisyExecution(noise, s)
+    result = run_episode(env, task, episode, on_step=lambda obs, a: frames.append(frame(obs, a, size,
+                                                                                        task.instruction)),
+                         execute=execute)
+    return result, frames
+
+
+def load_attempts(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+
+
+def settings(args: argparse.Namespace) -> dict:
+    return {"format": FORMAT, "suite": "object", "size": args.size, "noise": args.noise, "seed": args.seed,
+            "videos": args.videos, "fps": FPS}
+
+
+def open_dataset(root: Path, args: argparse.Namespace):
+    """The dataset at ROOT/lerobot to append to (its settings must be this command's), or None when there is
+    none yet."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    meta = root / "cofact_libero.json"
+    if meta.is_file():
+        saved = json.loads(meta.read_text())
+        differ = {k: saved.get(k) for k, v in settings(args).items() if saved.get(k) != v}
+        if differ:
+            raise ValueError(f"{root} was recorded with other settings ({', '.join(differ)} differ: {differ}); "
+                             "use another --out or the same flags")
+        if (root / "lerobot" / "meta" / "info.json").is_file():
+            return LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
+    elif root.exists() and any(root.iterdir()):
+        raise ValueError(f"{root} exists and is not a recording of this command; use another --out")
+    return None
+
+
+def write_global_stats(dataset_root: Path) -> None:
+    """State and action statistics over all frames (lerobot's are averages of per-episode quantiles, see
+    reach_dataset._write_global_stats)."""
+    import pyarrow.parquet as pq
+
+    from cofact_lab.reach_dataset import _write_global_stats
+
+    files = sorted((dataset_root / "data").rglob("*.parquet"))
+    cols = ["observation.state", "action"]
+    tables = [pq.read_table(f, columns=cols) for f in files]
+    _write_global_stats(dataset_root, {c: np.concatenate([np.stack(t.column(c).to_numpy(zero_copy_only=False))
+                                                          for t in tables]) for c in cols})
+
+
+def record(root: Path, args: argparse.Namespace, task_ids: list[int], init_states: list[int]) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    dataset = open_dataset(root, args)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "cofact_libero.json").write_text(json.dumps(settings(args), indent=2) + "\n")
+    attempts_log = root / "attempts.jsonl"
+    attempts = load_attempts(attempts_log)
+    kept = sum(a["success"] for a in attempts)
+    if dataset is not None and dataset.meta.total_episodes != kept:
+        raise ValueError(f"{root}: the dataset holds {dataset.meta.total_episodes} episodes but "
+                         f"{attempts_log.name} lists {kept} kept; the two disagree")
+    done = {(a["task_id"], a["episode"]) for a in attempts}
+    # initial state by initial state, the tasks in turn: a recording stopped early holds every task
+    todo = [(t, e) for e in init_states for t in task_ids if (t, e) not in done]
+    tasks = le.load_suite("object")
+    bar = tqdm(total=len(task_ids) * len(init_states), initial=len(task_ids) * len(init_states) - len(todo),
+               desc="episodes", unit="ep")
+    envs: dict[int, object] = {}  # one scene per task, kept (building one takes seconds)
+    for t, e in todo:
+        if t not in envs:
+            envs[t] = le.make_env(tasks[t], args.seed)
+        result, frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed)
+        if result.success:
+            if dataset is None:
+                dataset = LeRobotDataset.create(repo_id=REPO_ID, root=root / "lerobot", fps=FPS,
+                                                features=features(args.size, args.videos),
+                                                use_videos=args.videos)
+            elif dataset.writer is None:
+                dataset = LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
+            for f in frames:
+                dataset.add_frame(f)
+            dataset.save_episode()
+            dataset.finalize()  # what is on disk is a whole dataset after every episode
+            dataset = LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
+        with attempts_log.open("a") as f:
+            f.write(json.dumps({**vars(result), "frames": len(frames)}) + "\n")
+        kept += result.success
+        bar.update(1)
+        bar.set_postfix(task=t, kept=kept)
+    bar.close()
+    for env in envs.values():
+        env.close()
+    if dataset is not None:
+        write_global_stats(root / "lerobot")
+    return summary(root)
+
+
+def summary(root: Path) -> dict:
+    from cofact_client.paired_stats import wilson
+
+    attempts = load_attempts(root / "attempts.jsonl")
+    per_task: dict[int, list[int]] = {}
+    for a in attempts:
+        per_task.setdefault(a["task_id"], []).append(bool(a["success"]))
+    out = {"episodes": sum(sum(v) for v in per_task.values()),
+           "frames": sum(a["frames"] for a in attempts if a["success"]), "per_task": {}}
+    for t, v in sorted(per_task.items()):
+        lo, hi = wilson(sum(v), len(v))
+        out["per_task"][t] = {"success": sum(v), "n": len(v), "wilson95": [round(lo, 3), round(hi, 3)]}
+    size = sum(p.stat().st_size for p in (root / "lerobot").rglob("*") if p.is_file()) if (root / "lerobot").is_dir() \
+        else 0
+    out["bytes"] = size
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    from cofact_sim.libero_cli import parse_tasks
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, type=Path, help="run directory: lerobot/ (the dataset), attempts.jsonl")
+    p.add_argument("--tasks", default="0,1", help="LIBERO-object task ids: 0,3,5 or 0-4 or all")
+    p.add_argument("--init-states", default="20-49",
+                   help="the benchmark's initial states to record from (evaluation uses 0.. --episodes-1)")
+    p.add_argument("--size", type=int, default=96, help="image side the model sees (the checkpoint declares it)")
+    p.add_argument("--noise", type=float, default=0.1, help="std of the noise on the executed position delta")
+    p.add_argument("--seed", type=int, default=le.DEFAULT_SEED)
+    p.add_argument("--videos", action="store_true", help="store the cameras as AV1 videos instead of PNG images")
+    args = p.parse_args(argv)
+    try:
+        task_ids = parse_tasks(args.tasks, 10)
+        init_states = parse_range(args.init_states)
+        if any(not 0 <= e < 50 for e in init_states):
+            raise ValueError(f"--init-states {args.init_states!r}: the benchmark has initial states 0-49")
+        t0 = time.perf_counter()
+        out = record(args.out, args, task_ids, init_states)
+    except ValueError as exc:
+        sys.exit(f"cofact-make-libero-dataset: {exc}")
+    out["minutes"] = round((time.perf_counter() - t0) / 60, 1)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
