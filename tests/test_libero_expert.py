@@ -20,8 +20,12 @@ def object_tasks():
 
 @pytest.fixture(scope="module")
 def soup_scene(object_tasks):
-    """Task 0 (the alphabet soup), from the benchmark's initial state 0, after the wait steps."""
-    env = le.make_env(object_tasks[0])
+    """Task 0 (the alphabet soup), from the benchmark's initial state 0, after the wait steps; its cameras at 64 px
+    (the expert reads no image, and rendering is most of a step's cost here)."""
+    from libero.libero.envs import OffScreenRenderEnv
+
+    env = OffScreenRenderEnv(bddl_file_name=str(object_tasks[0].bddl_file), camera_heights=64, camera_widths=64)
+    env.seed(le.DEFAULT_SEED)
     obs = ex.reset_episode(env, object_tasks[0], 0)
     yield env, obs
     env.close()
@@ -55,6 +59,7 @@ class _MissFirst(ex.PickPlaceExpert):
             ex.GRASP_DEPTH = saved
 
 
+@pytest.mark.timeout(1200)  # one expert episode: about a minute unloaded, many on a loaded machine
 def test_a_missed_grasp_is_noticed_and_retried_and_the_can_lands_in_the_basket(soup_scene, object_tasks,
                                                                                 monkeypatch):
     env, _ = soup_scene
@@ -87,6 +92,7 @@ def test_noisy_execution_is_seeded_and_keeps_the_gripper():
     np.testing.assert_array_equal(ld.NoisyExecution(0.0, 5)(a), a)
 
 
+@pytest.mark.timeout(1800)  # two expert episodes with both cameras at 256 px, as the client renders them
 def test_recording_keeps_successes_in_openpi_conventions_and_resumes(tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

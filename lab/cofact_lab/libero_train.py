@@ -65,7 +65,8 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
 
 def resume_args(last: Path, train_dir: Path, args: argparse.Namespace) -> list[str]:
     return [f"--config_path={last / 'pretrained_model' / 'train_config.json'}", "--resume=true",
-            f"--output_dir={train_dir}", f"--log_freq={args.log_freq}", f"--save_freq={args.save_every}"]
+            f"--output_dir={train_dir}", f"--log_freq={args.log_freq}", f"--save_freq={args.save_every}",
+            f"--steps={args.steps}"]  # a longer --steps extends the run (the schedule stays the saved one)
 
 
 def last_save(train_dir: Path) -> tuple[Path, int] | None:

@@ -1,0 +1,64 @@
+"""cofact-train-libero: lerobot-train through the plugin on a dataset in the LIBERO recording's format; every save
+servable, and the same command again goes on from the last save."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cofact_lab import libero_dataset as ld
+
+pytestmark = pytest.mark.train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Two short episodes written by lerobot's own writer with the recording's features (frames made up: the
+    recording itself needs LIBERO scenes and minutes, tests/test_libero_expert.py runs it)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path_factory.mktemp("libero_ds") / "lerobot"
+    ds = LeRobotDataset.create(repo_id=ld.REPO_ID, root=root, fps=ld.FPS, features=ld.features(32, False),
+                               use_videos=False)
+    rng = np.random.default_rng(0)
+    for _episode in range(2):
+        for _ in range(12):
+            ds.add_frame({ld.IMAGE_KEY: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                          ld.WRIST_KEY: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                          "observation.state": rng.normal(size=8).astype(np.float32),
+                          "action": rng.uniform(-1, 1, 7).astype(np.float32),
+                          "task": "pick up the butter and place it in the basket"})
+        ds.save_episode()
+    ds.finalize()
+    ld.write_global_stats(root)
+    return root
+
+
+def _train(dataset, out, steps):
+    cmd = [sys.executable, "-m", "cofact_lab.libero_train", "--dataset", str(dataset), "--out", str(out),
+           "--steps", str(steps), "--save-every", "2", "--log-freq", "1", "--batch-size", "4", "--patch", "8"]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, tmp_path):
+    out = tmp_path / "run"
+    first = _train(dataset, out, 2)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
+    save = out / "train" / "checkpoints" / "000002" / "pretrained_model"
+    check = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", "--ckpt", str(save), "--check",
+                            "--threads", "1"], capture_output=True, text=True, timeout=600)
+    assert check.returncode == 0, check.stdout[-2000:] + check.stderr[-2000:]
+    assert "resized with padding to 32x32" in check.stdout and "[10, 7]" in check.stdout
+    config = json.loads((save / "config.json").read_text())
+    assert config["wire_keys"]["observation/wrist_image"] == ld.WRIST_KEY and not config["train_ccr"]
+
+    second = _train(dataset, out, 4)
+    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
+    assert "resuming" in second.stdout and "from step 2" in second.stdout
+    assert (out / "train" / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
+    record = json.loads((out / "loss.json").read_text())
+    assert [s for s, _ in record["curve"]] == [1, 2, 3, 4]
+    assert [p["from_step"] for p in record["parts"]] == [0, 2]
+    assert (out / "loss.png").is_file()
