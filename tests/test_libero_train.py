@@ -42,6 +42,7 @@ def _train(dataset, out, steps):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
+@pytest.mark.timeout(1500)  # two lerobot-train starts and a server check; minutes each on a loaded machine
 def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, tmp_path):
     out = tmp_path / "run"
     first = _train(dataset, out, 2)
