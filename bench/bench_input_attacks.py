@@ -27,19 +27,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import websockets.sync.client
 
+from bench_serve import observation  # the same directory: the script's own, first on sys.path
 from cofact_client import codec
 from cofact_client.websocket_policy import WebsocketPolicy
 from cofact_server.serving.launch import start_server
 
 KEY = "bench-key"
-
-
-def observation(seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    return {"observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-            "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-            "observation/state": rng.uniform(-1, 1, 8).astype(np.float32),
-            "prompt": "put the red cube on the plate"}
 
 
 def list_frame() -> bytes:

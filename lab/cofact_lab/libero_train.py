@@ -21,17 +21,11 @@ import time
 from pathlib import Path
 
 from cofact_lab.libero_dataset import IMAGE_KEY, REPO_ID, WRIST_KEY
-from cofact_lab.reach_train import LOSS_LINE, plot_curve
+from cofact_lab.reach_train import LOSS_LINE, REACH_DIMENSIONS, plot_curve
 
 # The reach model's widths (VLM 128 x 4, expert 64 x 4, SigLIP 64 x 3); 12 px patches on 96 px images give
 # 64 tokens per camera.
-LIBERO_DIMENSIONS = {
-    "vlm": {"width": 128, "depth": 4, "mlp_dim": 256, "num_heads": 8, "num_kv_heads": 1, "head_dim": 16},
-    "expert": {"width": 64, "depth": 4, "mlp_dim": 128, "num_heads": 8, "num_kv_heads": 1, "head_dim": 16},
-    "vision": {"hidden_size": 64, "num_hidden_layers": 3, "num_attention_heads": 4, "intermediate_size": 128,
-               "patch_size": 12},
-    "vocab_size": 512,
-}
+LIBERO_DIMENSIONS = {**REACH_DIMENSIONS, "vision": {**REACH_DIMENSIONS["vision"], "patch_size": 12}}
 LIBERO_WIRE_KEYS = {"observation/image": IMAGE_KEY, "observation/wrist_image": WRIST_KEY,
                     "observation/state": "observation.state"}
 CHUNK = 10
