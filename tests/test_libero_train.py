@@ -63,3 +63,29 @@ def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, 
     assert [s for s, _ in record["curve"]] == [1, 2, 3, 4]
     assert [p["from_step"] for p in record["parts"]] == [0, 2]
     assert (out / "loss.png").is_file()
+
+
+@pytest.mark.timeout(1500)
+def test_a_run_started_from_a_save_starts_from_its_weights(dataset, tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    first = _train(dataset, tmp_path / "a", 2)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
+    save = tmp_path / "a" / "train" / "checkpoints" / "000002" / "pretrained_model"
+    # a learning rate of 1e-12 (lerobot's schedule divides by it): the first save holds the starting weights
+    cmd = [sys.executable, "-m", "cofact_lab.libero_train", "--dataset", str(dataset), "--out", str(tmp_path / "b"),
+           "--steps", "1", "--save-every", "1", "--log-freq", "1", "--batch-size", "4", "--lr", "1e-12",
+           "--init-from", str(save)]
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
+    start, after = (load_file(p / "model.safetensors") for p in
+                    (save, tmp_path / "b" / "train" / "checkpoints" / "000001" / "pretrained_model"))
+    assert start.keys() == after.keys() and all(torch.allclose(start[k], after[k], atol=1e-6) for k in start)
+
+    config = json.loads((save / "config.json").read_text())
+    config["image_resolution"] = [64, 64]
+    (save / "config.json").write_text(json.dumps(config))
+    wrong = subprocess.run([*cmd[:6], str(tmp_path / "c"), *cmd[7:]], capture_output=True, text=True, timeout=300)
+    assert wrong.returncode != 0 and "sees 64 px images, the dataset holds 32 px" in wrong.stderr
+    assert "Traceback" not in wrong.stderr

@@ -9,9 +9,11 @@ action; the benchmark's instruction as the task. Only successful episodes are ke
 Every episode attempted, kept or not, is appended to OUT/attempts.jsonl; a rerun of the same command
 appends the episodes not yet attempted (a stop loses at most the episode being recorded), and the
 dataset on disk is finalised after every kept episode. Episode e of task t starts from the benchmark's
-initial state e, with NumPy's global generator and the environment seeded from (seed, t, e), and the
-expert's executed action perturbed by seeded Gaussian noise (--noise; the recorded action is the
-expert's own), so a recording is reproducible episode by episode.
+initial state e (e < 50), or with --sampled N from N placements the scene's own initializer samples
+(episodes 50, 51, ...; never a benchmark state, so evaluation on states 0-19 stays unseen), with NumPy's
+global generator and the environment seeded from (seed, t, e), and the expert's executed action perturbed
+by seeded Gaussian noise (--noise; the recorded action is the expert's own), so a recording is
+reproducible episode by episode.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import numpy as np
 from cofact_sim import libero_conventions as le
 
 FPS = 20  # LIBERO's control frequency
+BENCHMARK_STATES = 50  # LIBERO's fixed initial states per task; episode ids from here are sampled placements
 REPO_ID = "local/cofact_libero_object"
 FORMAT = 1
 IMAGE_KEY, WRIST_KEY = "observation.images.image", "observation.images.wrist_image"
@@ -220,6 +223,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--tasks", default="0,1", help="LIBERO-object task ids: 0,3,5 or 0-4 or all")
     p.add_argument("--init-states", default="20-49",
                    help="the benchmark's initial states to record from (evaluation uses 0.. --episodes-1)")
+    p.add_argument("--sampled", type=int, default=0, metavar="N",
+                   help="N more episodes per task from placements the scene samples (episodes 50..49+N)")
     p.add_argument("--size", type=int, default=96, help="image side the model sees (the checkpoint declares it)")
     p.add_argument("--noise", type=float, default=0.1, help="std of the noise on the executed position delta")
     p.add_argument("--seed", type=int, default=le.DEFAULT_SEED)
@@ -230,6 +235,9 @@ def main(argv: list[str] | None = None) -> None:
         init_states = parse_range(args.init_states)
         if any(not 0 <= e < 50 for e in init_states):
             raise ValueError(f"--init-states {args.init_states!r}: the benchmark has initial states 0-49")
+        if args.sampled < 0:
+            raise ValueError(f"--sampled {args.sampled}: a number of episodes, 0 or more")
+        init_states += list(range(BENCHMARK_STATES, BENCHMARK_STATES + args.sampled))
         t0 = time.perf_counter()
         out = record(args.out, args, task_ids, init_states)
     except ValueError as exc:

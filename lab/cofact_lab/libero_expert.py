@@ -166,9 +166,12 @@ class EpisodeResult:
 
 
 def reset_episode(env, task: le.LiberoTask, episode: int) -> dict:
-    """The benchmark's initial state `episode`, then openpi's wait steps; the first observation."""
-    env.reset()
-    obs = env.set_init_state(task.init_states[episode % len(task.init_states)])
+    """The benchmark's initial state `episode` (0-49), or for `episode` >= 50 a placement the scene's own
+    initializer samples (from the global NumPy generator, which the caller seeds), never a benchmark state;
+    then openpi's wait steps; the first observation."""
+    obs = env.reset()
+    if episode < len(task.init_states):
+        obs = env.set_init_state(task.init_states[episode])
     for _ in range(le.NUM_WAIT_STEPS):
         obs, _, _, _ = env.step(le.WAIT_ACTION)
     return obs

@@ -37,14 +37,19 @@ def dataset_size(dataset: Path) -> int:
 
 def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list[str]:
     s = dataset_size(dataset)
-    dims = dict(LIBERO_DIMENSIONS, vision=dict(LIBERO_DIMENSIONS["vision"], patch_size=args.patch))
+    if args.init_from is not None:  # the save's own model (dimensions, resolution, keys); statistics from DATASET
+        model = [f"--policy.path={args.init_from.resolve()}"]
+    else:
+        dims = dict(LIBERO_DIMENSIONS, vision=dict(LIBERO_DIMENSIONS["vision"], patch_size=args.patch))
+        model = [
+            "--policy.type=cofact_pi05", f"--policy.model_dimensions={json.dumps(dims)}",
+            f"--policy.image_resolution=[{s},{s}]", f"--policy.chunk_size={CHUNK}", f"--policy.n_action_steps={CHUNK}",
+            # the loss ignores padded action dims, and the state is written into the prompt: no padding
+            "--policy.max_action_dim=7", "--policy.max_state_dim=8", "--policy.tokenizer_max_length=40",
+            f"--policy.wire_keys={json.dumps(LIBERO_WIRE_KEYS)}",
+        ]
     return [
-        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}",
-        "--policy.type=cofact_pi05", f"--policy.model_dimensions={json.dumps(dims)}",
-        f"--policy.image_resolution=[{s},{s}]", f"--policy.chunk_size={CHUNK}", f"--policy.n_action_steps={CHUNK}",
-        # the loss ignores padded action dims, and the state is written into the prompt: no padding
-        "--policy.max_action_dim=7", "--policy.max_state_dim=8", "--policy.tokenizer_max_length=40",
-        f"--policy.wire_keys={json.dumps(LIBERO_WIRE_KEYS)}",
+        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}", *model,
         f"--policy.train_ccr={str(args.cofact).lower()}",
         f"--policy.language_dropout={args.language_dropout if args.cofact else 0.0}",
         f"--policy.cofact_beta={args.beta}",
@@ -130,6 +135,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", type=Path, required=True, help="the LeRobotDataset (RECORDING/lerobot)")
     p.add_argument("--out", type=Path, required=True, help="run directory; an existing one is resumed")
+    p.add_argument("--init-from", type=Path, default=None, metavar="SAVE",
+                   help="start from this save's weights (a pretrained_model directory) instead of from scratch")
     p.add_argument("--steps", type=int, default=6000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to lr/20)")
@@ -145,6 +152,14 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     if not (args.dataset / "meta" / "info.json").is_file():
         sys.exit(f"cofact-train-libero: {args.dataset} is not a LeRobotDataset (no meta/info.json)")
+    if args.init_from is not None:
+        config = args.init_from / "config.json"
+        if not config.is_file():
+            sys.exit(f"cofact-train-libero: --init-from {args.init_from} is not a save (no config.json)")
+        side = json.loads(config.read_text()).get("image_resolution", [None])[0]
+        if side != dataset_size(args.dataset):
+            sys.exit(f"cofact-train-libero: --init-from {args.init_from} sees {side} px images, the dataset holds "
+                     f"{dataset_size(args.dataset)} px")
     train(args)
 
 
