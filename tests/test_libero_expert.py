@@ -46,6 +46,23 @@ def test_object_extent_comes_from_the_geoms_not_the_reported_position(soup_scene
     assert ex.object_extent(env, "basket_1").size[0] > 0.1
 
 
+def test_episodes_past_the_benchmark_are_seeded_placements_none_of_its_states(soup_scene, object_tasks):
+    env, _ = soup_scene
+    task = object_tasks[0]
+
+    def placement(episode, seed):
+        np.random.seed(seed)
+        obs = ex.reset_episode(env, task, episode)
+        return np.concatenate([obs["alphabet_soup_1_pos"], obs["basket_1_pos"]])
+
+    first, again, other = placement(50, 1), placement(50, 1), placement(51, 2)
+    np.testing.assert_allclose(first, again, atol=1e-6)  # the caller's seed decides the placement
+    assert np.abs(first - other).max() > 0.01
+    benchmark = [placement(e, 0) for e in range(3)]
+    assert min(np.abs(first - b).max() for b in benchmark) > 0.01
+    np.testing.assert_allclose(benchmark[0], placement(0, 7), atol=1e-6)  # a benchmark state ignores the seed
+
+
 class _MissFirst(ex.PickPlaceExpert):
     """Closes its first grasp 8 cm above the object (an empty grasp), as a real miss would."""
 
