@@ -14,11 +14,14 @@ import uuid
 import numpy as np
 import pytest
 
+from cofact_client.metadata import ServerMetadata
+from cofact_client.runtime.robot_loop import LoopConfig
+from cofact_client.runtime.safe_robot import WireLayout
 from cofact_piper import piper_cli
 from cofact_piper.arm import JOINT_LIMITS
 from cofact_piper.cameras import RecordedCamera
-from cofact_piper.control_loop import LoopConfig, piper_loop
 from cofact_piper.fake_piper import FakePiper
+from cofact_piper.piper_robot import CAMERAS, piper_loop
 from cofact_piper.safety import SafetyFilter, SafetyLimits
 
 pytestmark = pytest.mark.slow
@@ -168,8 +171,9 @@ def make_loop(server_port, connect_timeout_s=2.0, **cfg):
     arm = ClockedArm(time_)
     policy = WebsocketPolicy("127.0.0.1", server_port, connect_timeout_s=connect_timeout_s, recv_timeout_s=5.0)
     frames = np.random.default_rng(1).integers(0, 256, (2, 240, 320, 3), dtype=np.uint8)
+    wire = WireLayout.from_metadata(ServerMetadata.from_wire(policy.get_server_metadata()), CAMERAS)
     loop = piper_loop(arm, RecordedCamera(frames), RecordedCamera(frames), policy,
-                      LoopConfig(instruction="pick the red cube into the yellow plate", state_dim=8, **cfg),
+                      LoopConfig(instruction="pick the red cube into the yellow plate", wire=wire, **cfg),
                       SafetyFilter(), clock=time_, sleep=time_.sleep)
     time_.loop = loop
     return loop, arm, time_, policy
@@ -213,7 +217,7 @@ def test_stale_feedback_stops_commands_until_fresh_again(server):
 
 
 def test_piper_client_imports_no_torch_and_no_lerobot():
-    code = ("import sys, cofact_piper.piper_cli, cofact_piper.control_loop, cofact_piper.piper_arm, "
+    code = ("import sys, cofact_piper.piper_cli, cofact_piper.piper_robot, cofact_piper.piper_arm, "
             "cofact_piper.cameras, cofact_piper.safety, cofact_piper.fake_piper; "
             "bad = [m for m in ('torch', 'lerobot', 'transformers') if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)

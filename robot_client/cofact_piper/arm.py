@@ -7,6 +7,8 @@ from typing import Protocol
 
 import numpy as np
 
+from cofact_client.runtime.robot import RobotError
+
 N_JOINTS = 6
 # PiPer joint limits (rad), from AgileX's documentation.
 JOINT_LIMITS = np.array([[-2.618, 2.618], [0.0, 3.14], [-2.967, 0.0], [-1.745, 1.745], [-1.22, 1.22],
@@ -14,7 +16,7 @@ JOINT_LIMITS = np.array([[-2.618, 2.618], [0.0, 3.14], [-2.967, 0.0], [-1.745, 1
 GRIPPER_RANGE = (0.0, 0.07)  # stroke, m
 
 
-class ArmError(RuntimeError):
+class ArmError(RobotError):
     """The arm cannot be used as asked (no feedback, enable timed out, error status)."""
 
 

@@ -9,8 +9,6 @@ import sys
 import threading
 from pathlib import Path
 
-import numpy as np
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from cofact_client import cli_args
@@ -126,14 +124,14 @@ def policy_or_report(args: argparse.Namespace, prog: str, arm):
 
 
 def loop_config(args: argparse.Namespace, meta, instruction: str, cofact: dict):
-    from cofact_piper.control_loop import LoopConfig
+    from cofact_client.runtime.robot_loop import LoopConfig
+    from cofact_client.runtime.safe_robot import WireLayout
+    from cofact_piper.piper_robot import CAMERAS
 
-    top_key, wrist_key = meta.image_keys
     return LoopConfig(
-        instruction=instruction, hz=args.hz, replan_steps=args.replan_steps, max_steps=args.max_steps,
-        dry_run=args.dry_run, image_size=int(meta.image_resolution[0]), state_dim=meta.state_dim,
-        wire_keys={"top": top_key, "wrist": wrist_key, "state": meta.state_key, "prompt": meta.prompt_key},
-        cofact=cofact, rtc=args.rtc, rtc_horizon=args.rtc_horizon, action_deadline_s=args.action_deadline_s)
+        instruction=instruction, wire=WireLayout.from_metadata(meta, CAMERAS), hz=args.hz,
+        replan_steps=args.replan_steps, max_steps=args.max_steps, dry_run=args.dry_run, cofact=cofact, rtc=args.rtc,
+        rtc_horizon=args.rtc_horizon, action_deadline_s=args.action_deadline_s)
 
 
 def safety_filter(args: argparse.Namespace):
@@ -146,11 +144,11 @@ def start_arm(args: argparse.Namespace, arm, loop) -> bool:
     """Bring the arm up (fresh feedback, no error status, enabled unless a dry run) and home it slowly.
     True once it is enabled: from then on every exit must hold it."""
     from cofact_piper.bring_up import bring_up
-    from cofact_piper.tasks import HOME_POSE
+    from cofact_piper.piper_robot import HOME_TOLERANCE, home_target
 
     bring_up(arm, args.can, args.enable_timeout_s, loop.cfg.feedback_deadline_s, enable=not args.dry_run)
     if not args.no_home:
-        loop.move_to(np.array(HOME_POSE[0]), HOME_POSE[1])
+        loop.move_to(home_target(), tolerance=HOME_TOLERANCE)
     return not args.dry_run
 
 
@@ -199,9 +197,9 @@ def hold_unless_estopped(arm, moving: bool, estopped: bool) -> None:
 
 def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
     from cofact_client.cli_args import cofact_overrides
-    from cofact_piper.arm import ArmError
+    from cofact_client.runtime.robot import RobotError
     from cofact_piper.cameras import CameraError
-    from cofact_piper.control_loop import piper_loop
+    from cofact_piper.piper_robot import piper_loop
 
     prog = "cofact-client piper"
     opened = policy_or_report(args, prog, arm)
@@ -230,7 +228,7 @@ def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
             print(f"running {instruction!r} at {args.hz:g} Hz for up to {args.max_steps} steps"
                   f"{' (dry run: no motion commands)' if args.dry_run else ''}; Ctrl-C holds and stops", flush=True)
             report = loop.run()
-        except ArmError as exc:
+        except RobotError as exc:
             print(f"{prog}: {exc}", file=sys.stderr)
             return 3
         finally:

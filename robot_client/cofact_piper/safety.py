@@ -1,4 +1,5 @@
-"""The safety layer between the policy and the arm. Pure numpy: every command goes through it.
+"""The PiPer's safety limits, as the robot loop's SafetyFilter (cofact_client.runtime.robot). Pure numpy: every
+command goes through it.
 
 - targets are clamped into the joint limits (with a margin) and the gripper range;
 - each step moves at most max_joint_speed * dt per joint and max_gripper_speed * dt for the gripper,
@@ -13,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cofact_piper.arm import GRIPPER_RANGE, JOINT_LIMITS
+from cofact_client.runtime.robot import SafeTarget
+from cofact_piper.arm import GRIPPER_RANGE, JOINT_LIMITS, N_JOINTS
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,13 @@ class SafetyFilter:
     def reanchor(self) -> None:
         """Forget the previous command: the next one is measured from the arm's position (after a hold)."""
         self._last = None
+
+    def limit(self, target: np.ndarray, measured: np.ndarray, dt: float) -> SafeTarget:
+        """The robot loop's view: an action and a position are six joints (rad) then the gripper (m)."""
+        target = np.asarray(target, dtype=np.float64)
+        gripper = float(target[N_JOINTS]) if target.shape == (N_JOINTS + 1,) else float("nan")
+        cmd = self.joint_command(target[:N_JOINTS], gripper, measured[:N_JOINTS], float(measured[N_JOINTS]), dt)
+        return SafeTarget(np.append(cmd.joints, cmd.gripper), cmd.limited)
 
     def joint_command(self, target_joints: np.ndarray, target_gripper: float, measured_joints: np.ndarray,
                       measured_gripper: float, dt: float) -> SafeCommand:

@@ -22,8 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 PROG = "cofact-client piper trials"
 
 
@@ -194,7 +192,7 @@ class TrialRunner:
             raise KeyboardInterrupt
 
     def run(self, plan, todo) -> int:
-        from cofact_piper.arm import ArmError
+        from cofact_client.runtime.robot import RobotError
         from cofact_piper.bring_up import bring_up
         from cofact_piper.piper_cli import hold_unless_estopped
 
@@ -209,7 +207,7 @@ class TrialRunner:
                 if code is not None:
                     return code
             return 0
-        except ArmError as exc:
+        except RobotError as exc:  # the arm's (ArmError) or a home pose not reached
             return _fail(str(exc), 3)
         except KeyboardInterrupt:
             return _fail("stopped between trials (Ctrl-C); the arm holds; rerun the same command to resume")
@@ -219,18 +217,17 @@ class TrialRunner:
                 signal.signal(s, handler)
 
     def _one(self, trial: dict, number: int, total: int) -> int | None:
-        from cofact_piper.bring_up import hold_on_exit, move_slowly
-        from cofact_piper.control_loop import piper_loop
+        from cofact_piper.bring_up import hold_on_exit
         from cofact_piper.piper_cli import loop_config, safety_filter
-        from cofact_piper.tasks import HOME_POSE, TASKS
+        from cofact_piper.piper_robot import home, piper_loop
+        from cofact_piper.tasks import TASKS
         from cofact_piper.trial_video import RecordingCamera
         from cofact_piper.trials import CONDITIONS, mode_params
 
         args, op = self.args, self.operator
         instruction = args.instruction or TASKS[trial["task"]]
         if not args.no_home:
-            safety = safety_filter(args)
-            move_slowly(self.arm, safety, np.array(HOME_POSE[0]), HOME_POSE[1], args.hz, self.arm.command)
+            home(self.arm, safety_filter(args), args.hz)
         setup = CONDITIONS.get(trial["condition"], f"the {trial['condition']} set-up")
         line = op.line(f"\ntrial {number}/{total} (#{trial['index']}): task {trial['task']} ({instruction!r}) in "
                        f"{setup}. Reset the scene, then press Enter (q + Enter ends the session here; s + Enter "

@@ -15,12 +15,13 @@ from lerobot.cameras import make_cameras_from_configs
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceNotConnectedError
 
+from cofact_client.runtime.robot import feedback_fresh
 from cofact_piper import tool_errors
 from cofact_piper.arm import N_JOINTS
-from cofact_piper.bring_up import bring_up, feedback_fresh, hold_on_exit, move_slowly
+from cofact_piper.bring_up import bring_up, hold_on_exit
 from cofact_piper.cameras import CameraError
+from cofact_piper.piper_robot import home
 from cofact_piper.safety import SafetyFilter, SafetyLimits
-from cofact_piper.tasks import HOME_POSE
 from lerobot_robot_cofact_piper.config_cofact_piper import CofactPiperConfig
 
 log = logging.getLogger(__name__)
@@ -40,6 +41,16 @@ def to_dict(joints: np.ndarray, gripper: float) -> dict[str, float]:
     return {**{k: float(v) for k, v in zip(JOINT_KEYS, joints, strict=True)}, GRIPPER_KEY: float(gripper)}
 
 
+def safety_limits(config: CofactPiperConfig) -> SafetyLimits:
+    limits = config.joint_limits
+    missing = [k.removesuffix(".pos") for k in MOTOR_KEYS if k.removesuffix(".pos") not in limits]
+    if missing:
+        raise ValueError(f"--robot.joint_limits lacks {', '.join(missing)}")
+    return SafetyLimits(joint_limits=np.array([limits[k.removesuffix(".pos")] for k in JOINT_KEYS], dtype=np.float64),
+                        gripper_range=tuple(map(float, limits["gripper"])), max_joint_speed=config.max_joint_speed,
+                        max_gripper_speed=config.max_gripper_speed)
+
+
 class CofactPiper(Robot):
     config_class = CofactPiperConfig
     name = "cofact_piper"
@@ -54,8 +65,7 @@ class CofactPiper(Robot):
             self.cameras = make_cameras_from_configs(config.cameras)
         except ValueError as exc:  # a RealSense named by a name that no connected camera has
             raise CameraError(f"cameras: {exc}") from exc
-        self.safety = SafetyFilter(SafetyLimits(max_joint_speed=config.max_joint_speed,
-                                                max_gripper_speed=config.max_gripper_speed))
+        self.safety = SafetyFilter(safety_limits(config))
         self.arm = None
         self._fake = None
         self._last_send: float | None = None
@@ -102,8 +112,7 @@ class CofactPiper(Robot):
                 except (ConnectionError, ValueError, RuntimeError) as exc:  # lerobot's camera classes' refusals
                     raise CameraError(f"camera {name!r} ({cam}): {exc}") from exc
             if cfg.home:
-                move_slowly(arm, self.safety, np.array(HOME_POSE[0]), HOME_POSE[1], cfg.home_hz, arm.command,
-                            cfg.feedback_deadline_s)
+                home(arm, self.safety, cfg.home_hz, cfg.feedback_deadline_s)
         except BaseException:
             self._release(arm)
             raise

@@ -5,6 +5,14 @@ from dataclasses import dataclass, field
 from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
+from cofact_piper.arm import GRIPPER_RANGE, JOINT_LIMITS
+
+
+def piper_joint_limits() -> dict[str, tuple[float, float]]:
+    """AgileX's joint limits (rad) and the gripper's stroke (m), keyed by motor as lerobot's own arms key theirs."""
+    return {**{f"joint_{i}": (float(lo), float(hi)) for i, (lo, hi) in enumerate(JOINT_LIMITS, 1)},
+            "gripper": (float(GRIPPER_RANGE[0]), float(GRIPPER_RANGE[1]))}
+
 
 @RobotConfig.register_subclass("cofact_piper")
 @dataclass
@@ -16,6 +24,8 @@ class CofactPiperConfig(RobotConfig):
     virtual: bool = False  # python-can's virtual bus instead of SocketCAN (something else must play the arm)
     fake_arm: bool = False  # play a simulated PiPer on a virtual bus in this process (implies virtual)
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    # every action is clamped into these (less the safety layer's margin); narrower ones may be passed
+    joint_limits: dict[str, tuple[float, float]] = field(default_factory=piper_joint_limits)
     max_joint_speed: float = 0.5  # rad/s, the safety layer's rate limit
     max_gripper_speed: float = 0.05  # m/s
     feedback_deadline_s: float = 0.25  # older joint feedback: nothing is sent, the arm holds
