@@ -30,6 +30,8 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The parser for this command line: the requested subcommand in full, the others by name only."""
     parser = argparse.ArgumentParser(prog="cofact-client", description=__doc__)
     parser.add_argument("--log-level", default="WARNING")
+    # a subcommand that hands another tool's flags to that tool's parser names their prefix (lerobot's "--robot.")
+    parser.set_defaults(forwarded_prefix=None)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     wanted = requested_command(argv)
     for name, ep in subcommands().items():
@@ -42,7 +44,11 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(argv).parse_args(argv)
+    parser = build_parser(argv)
+    args, rest = parser.parse_known_args(argv)
+    if rest and not (args.forwarded_prefix and rest[0].startswith(args.forwarded_prefix)):
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    args.forwarded = rest  # the subcommand checks each (its own tool's parser does)
     logging.basicConfig(level=args.log_level.upper())
     sys.exit(args.run(args))
 

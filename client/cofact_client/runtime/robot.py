@@ -86,9 +86,8 @@ def move_slowly(robot: RobotEnvironment, safety: SafetyFilter, target: np.ndarra
     deadline = clock() + timeout_s
     safety.reanchor()
     while clock() < deadline and not stopped():
-        now = clock()
         reading = robot.read()
-        if not feedback_fresh(reading, now, feedback_deadline_s):
+        if not feedback_fresh(reading, clock(), feedback_deadline_s):
             raise RobotError("feedback went stale while moving to the home pose")
         if (np.abs(reading.position - target) < tolerance).all():
             return

@@ -71,8 +71,8 @@ class SafeRobot(Environment):
 
     def observation(self) -> dict[str, Any] | None:
         self.tick += 1
-        self._now = self.clock()
         reading = self._reading = self.robot.read()
+        self._now = self.clock()  # after the read: a read slower than the deadline is stale feedback
         if not (feedback_fresh(reading, self._now, self.cfg.feedback_deadline_s)
                 and np.isfinite(reading.position).all()):
             self.report.held_for_stale_feedback += 1  # send nothing: the robot keeps its last target
