@@ -29,7 +29,7 @@ def test_the_method_imports_without_fastapi_uvicorn_grpc_or_ray():
 
 ROOT = SERVER.parents[1]
 PACKAGES = {"cofact_server": "server", "cofact_client": "client", "cofact_sim": "sim_clients", "cofact_lab": "lab",
-            "cofact_piper": "robot_client"}
+            "cofact_piper": "robot_client", "cofact_robot": "robot_client"}
 
 
 def _imports(tree: ast.Module) -> set[str]:
@@ -90,7 +90,9 @@ def test_each_room_imports_only_what_its_side_may():
     # the thin client, the simulators and the robot talk to a server; they never import it (nor each other)
     assert not reaches("cofact_client", ("cofact_server", "cofact_sim", "cofact_lab", "cofact_piper"))
     assert not reaches("cofact_sim", ("cofact_server", "cofact_lab", "cofact_piper"))
-    assert not reaches("cofact_piper", ("cofact_server", "cofact_sim", "cofact_lab"))
+    assert not reaches("cofact_piper", ("cofact_server", "cofact_sim", "cofact_lab", "cofact_robot"))
+    # any lerobot Robot runs on the client's robot loop without one robot's code: nothing of the PiPer's in it
+    assert not reaches("cofact_robot", ("cofact_server", "cofact_sim", "cofact_lab", "cofact_piper"))
     # the thin client and the robot client import no torch and no lerobot
     for package in ("cofact_client", "cofact_piper"):
         assert not _third_party(package) & {"torch", "lerobot", "transformers"}, package

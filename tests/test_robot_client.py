@@ -114,6 +114,68 @@ def test_a_robot_flag_mistake_is_one_line_before_any_connection(flags, expected,
     assert code == 2 and err.startswith(f"cofact-client robot: {expected}") and len(err.strip().splitlines()) == 1, err
 
 
+class SteppedClock:
+    """Each reading of the clock moves it on by `step` seconds (a get_observation takes one step)."""
+
+    def __init__(self, step=0.01):
+        self.t, self.step = 1000.0, step
+
+    def __call__(self):
+        self.t += self.step
+        return self.t
+
+
+@pytest.mark.slow
+def test_a_lerobot_robots_observation_that_fails_or_is_slow_is_stale_feedback_and_sends_nothing():
+    import time
+
+    from lerobot.robots.utils import make_robot_from_config
+
+    from cofact_client.runtime.robot_loop import LoopConfig, LoopReport
+    from cofact_client.runtime.safe_robot import SafeRobot, WireLayout
+    from cofact_piper.fake_piper import FakePiper
+    from cofact_piper.tasks import HOME_POSE
+    from cofact_robot.lerobot_robot import LerobotRobot, declared_limits
+    from lerobot_camera_cofact_fake import CofactFakeCameraConfig
+    from lerobot_robot_cofact_piper import CofactPiperConfig
+
+    channel = f"vcan-{uuid.uuid4().hex[:8]}"
+    cams = {"top": CofactFakeCameraConfig(width=64, height=48), "wrist": CofactFakeCameraConfig(width=64, height=48)}
+    with FakePiper(channel, initial_joints=HOME_POSE[0]) as fake:
+        robot = make_robot_from_config(CofactPiperConfig(can_name=channel, virtual=True, cameras=cams))
+        robot.connect()
+        try:
+            clock = SteppedClock()
+            environment = LerobotRobot(robot, clock=clock)
+            assert environment.cameras == ("top", "wrist") and environment.action_dims == 7
+            limits = declared_limits(robot, max_speed=0.5)  # the plugin's joint_limits, as lerobot's arms declare
+            assert limits.low[1] == 0.0 and limits.high[1] == 3.14 and limits.high[6] == 0.07
+            wire = WireLayout({"top": "observation/image", "wrist": "observation/wrist_image"}, "observation/state",
+                              "prompt", 8, 32)
+            report = LoopReport()
+            safe = SafeRobot(environment, LimitFilter(limits), LoopConfig("pick", wire), report, clock=clock)
+            obs = safe.observation()
+            assert obs["observation/image"].shape == (32, 32, 3) and obs["observation/state"].shape == (8,)
+            np.testing.assert_allclose(obs["observation/state"][:6], HOME_POSE[0], atol=0.02)
+            before = len(fake.joint_targets)
+            safe.apply_action(np.append(HOME_POSE[0], 0.0) + 1.0)  # far: one step of 0.5 rad/s x 0.1 s
+            time.sleep(0.05)
+            assert len(fake.joint_targets) == before + 1
+            assert np.abs(fake.joint_targets[-1][1] - HOME_POSE[0]).max() <= 0.05 + 2e-3
+            clock.step = 0.3  # an observation that takes longer than the feedback deadline (0.25 s)
+            assert safe.observation() is None and report.held_for_stale_feedback == 1
+            clock.step = 0.01
+            assert safe.observation() is not None  # fresh again
+        finally:
+            robot.disconnect()  # which holds: its target reaches the bus soon after
+        time.sleep(0.05)
+        held = len(fake.joint_targets)
+        assert safe.observation() is None and report.held_for_stale_feedback == 2  # a failing get_observation
+        time.sleep(0.05)
+        assert len(fake.joint_targets) == held  # nothing was sent on either stale tick
+    assert report.commands_sent == 1
+
+
 DT = 0.1
 wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e6, 1e6))
 

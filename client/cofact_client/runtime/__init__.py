@@ -3,7 +3,8 @@ done/success) runs on one episode loop (Runtime) with an agent that answers one 
 agent is a chunk broker wrapping the server's Policy: ChunkBroker (replan every k, an optional
 simulated inference delay) or RealTimeChunkBroker (the next request in the background, for robots).
 Subscribers hear the episode's start, steps and end; SmoothnessMeter measures the chunk seams
-and the jerk of what ran. Imports no simulator and no torch."""
+and the jerk of what ran. A robot runs on the robot loop (robot_loop.RobotLoop): a RobotEnvironment behind a
+SafetyFilter (robot.py) at a fixed rate, with the action watchdog and the report. Imports no simulator and no torch."""
 
 from cofact_client.rtc_inputs import RtcInputs
 from cofact_client.runtime.broker import Chunk, ChunkBroker, ChunkExhaustedError
