@@ -41,11 +41,14 @@ def test_a_lerobot_robot_runs_at_the_rate_through_the_safety_filter_to_the_can_b
     from cofact_piper.tasks import HOME_POSE
 
     channel = f"vcan-{uuid.uuid4().hex[:8]}"  # the SDK keeps one instance per CAN name
-    steps, hz, max_speed = 30, 10.0, 0.1  # at most 0.01 per entry per step: far below the PiPer's own 0.05
+    # 5 Hz: the tiny checkpoint's 10-action chunk lasts 2 s, longer than a loaded 2-core machine's round trip (at
+    # 10 Hz a 1.1 s reply is all in the past when it comes); at most 0.02 per entry per step, the PiPer's own 0.1
+    steps, hz, max_speed = 30, 5.0, 0.1
     with FakePiper(channel, initial_joints=HOME_POSE[0]) as fake:
         code = run_in_process("--robot.type=cofact_piper", f"--robot.can_name={channel}", "--robot.virtual=true",
                               CAMERAS, "--task", TASK, "--port", str(server.port), "--max-steps", str(steps),
-                              "--hz", str(hz), "--max-speed", str(max_speed), "--record", str(tmp_path))
+                              "--hz", str(hz), "--max-speed", str(max_speed), "--record", str(tmp_path),
+                              "--action-deadline-s", "5")
         bus = np.array([joints for _, joints in fake.joint_targets])
         assert fake.enabled and fake.disable_count == 0  # disconnect held the arm, never de-powered it
     assert code == 0, capsys.readouterr().err
@@ -85,7 +88,8 @@ def run_client(*args, timeout=300):
 @pytest.mark.slow
 def test_the_fake_piper_plugin_runs_from_the_command_line_and_a_bad_type_is_one_line(server, tmp_path):
     done = run_client("--robot.type=cofact_piper", "--robot.fake_arm=true", f"--robot.can_name=vcan-{uuid.uuid4().hex[:8]}",
-                      CAMERAS, "--task", TASK, "--port", str(server.port), "--max-steps", "20", "--mode", "none")
+                      CAMERAS, "--task", TASK, "--port", str(server.port), "--max-steps", "20", "--mode", "none",
+                      "--hz", "5", "--action-deadline-s", "5")
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout[done.stdout.index("{"):])
     assert report["steps"] == 20 and report["commands_sent"] == report["policy_commands"] > 0
