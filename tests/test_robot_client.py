@@ -118,6 +118,20 @@ def test_a_robot_flag_mistake_is_one_line_before_any_connection(flags, expected,
     assert code == 2 and err.startswith(f"cofact-client robot: {expected}") and len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("cameras, expected", [
+    ("top", "cofact_piper: the server wants 2 camera images (observation/image, observation/wrist_image); the robot "
+            "has 1 (top)"),
+    ("top,side", "cofact_piper: cofact_piper has no camera side; its cameras: top, wrist"),
+])
+def test_a_robot_that_does_not_fit_the_servers_checkpoint_is_one_line_before_it_connects(server, cameras, expected,
+                                                                                         capsys):
+    code = run_in_process("--robot.type=cofact_piper", "--robot.can_name=nocan9", CAMERAS, "--cameras", cameras,
+                          "--task", TASK, "--port", str(server.port))
+    err = capsys.readouterr().err
+    assert code == 2 and err == f"cofact-client robot: {expected}\n"  # not "no CAN interface": it never connected
+
+
 class SteppedClock:
     """Each reading of the clock moves it on by `step` seconds (a get_observation takes one step)."""
 
