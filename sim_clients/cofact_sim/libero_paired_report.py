@@ -1,0 +1,148 @@
+"""LIBERO runs side by side: per condition (the suite itself, a LIBERO-Pro family such as `pro:task`, a --perturb
+category) and task, each intervention's success rate with its 95% Wilson interval, and each intervention but none
+paired against none on the episodes both ran (the same task, initial state and seed: bootstrap interval,
+McNemar's exact p). The rows are the parameters the server applied (as in libero_plus_report). Reads any number
+of `cofact-client libero` output folders, writes paired.json and paired.png, and prints a markdown table:
+
+    python -m cofact_sim.libero_paired_report out/none out/opg out/cfg --out out/report
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from cofact_client.paired_stats import paired_difference, wilson
+from cofact_client.vocabulary import PARAMETERS
+from cofact_sim.libero_plus_report import row_of, with_rows
+
+ALL_TASKS = "all"
+
+
+def load_records(runs: list[Path]) -> list[dict[str, Any]]:
+    """The episodes of the runs (LIBERO-Plus's excepted: libero_plus_report reads those), each with its `row`; the
+    last record of each (row, condition, task, episode) across the runs is kept."""
+    latest: dict[tuple, dict] = {}
+    for run in runs:
+        log = run / "episodes.jsonl"
+        if not log.is_file():
+            raise ValueError(f"{run}: no episodes.jsonl (not a cofact-client libero output folder)")
+        records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        for r in with_rows([r for r in records if not r.get("plus") and "task_id" in r], run):
+            latest[(r["row"], r["condition"], r["task_id"], r["episode"])] = r
+    if not latest:
+        raise ValueError(f"no LIBERO episodes in {', '.join(map(str, runs))}")
+    return list(latest.values())
+
+
+def _rate(outcomes: list[bool]) -> dict[str, Any]:
+    k, n = sum(outcomes), len(outcomes)
+    return {"rate": k / n, "successes": k, "episodes": n, "ci95": list(wilson(k, n))}
+
+
+def table(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """{condition: {row: {task or "all": rate, "paired_to_none": {task or "all": difference}}}}."""
+    outcomes: dict[str, dict[str, dict[tuple[int, int], bool]]] = {}
+    params: dict[str, dict[str, Any]] = {}
+    for r in records:
+        name = row_of(r)
+        outcomes.setdefault(r["condition"], {}).setdefault(name, {})[(r["task_id"], r["episode"])] = bool(r["success"])
+        params[name] = {k: r.get(k) for k in PARAMETERS}
+    conditions: dict[str, Any] = {}
+    for condition, rows in sorted(outcomes.items()):
+        tasks = sorted({t for by_episode in rows.values() for t, _ in by_episode})
+        out: dict[str, Any] = {}
+        for name, by_episode in sorted(rows.items(), key=lambda kv: (kv[0] != "none", kv[0])):
+            row: dict[str, Any] = {"parameters": params[name], "tasks": {}}
+            for task in [*tasks, ALL_TASKS]:
+                seen = [s for (t, _), s in by_episode.items() if task in (ALL_TASKS, t)]
+                if seen:
+                    row["tasks"][str(task)] = _rate(seen)
+            if name != "none" and "none" in rows:
+                row["paired_to_none"] = {}
+                for task in [*tasks, ALL_TASKS]:
+                    both = sorted(k for k in set(rows["none"]) & set(by_episode) if task in (ALL_TASKS, k[0]))
+                    if both:
+                        d = paired_difference({i: rows["none"][k] for i, k in enumerate(both)},
+                                              {i: by_episode[k] for i, k in enumerate(both)})
+                        row["paired_to_none"][str(task)] = {"difference": d.difference, "ci95": list(d.ci95),
+                                                            "episodes": d.episodes, "mcnemar_p": d.p_value}
+            out[name] = row
+        conditions[condition] = {"tasks": [str(t) for t in tasks], "rows": out}
+    return {"conditions": conditions}
+
+
+def _cell(rate: dict[str, Any]) -> str:
+    return (f"{rate['successes']}/{rate['episodes']} ({100 * rate['rate']:.0f}%, "
+            f"[{100 * rate['ci95'][0]:.0f}, {100 * rate['ci95'][1]:.0f}])")
+
+
+def format_table(t: dict[str, Any]) -> str:
+    lines = []
+    for condition, c in t["conditions"].items():
+        cols = [*c["tasks"], ALL_TASKS]
+        lines += [f"condition {condition}: success (95% Wilson); paired to none: points [bootstrap 95%], McNemar p",
+                  "| intervention | " + " | ".join(f"task {x}" if x != ALL_TASKS else "all" for x in cols)
+                  + " | paired to none (all) |", "|---" * (len(cols) + 2) + "|"]
+        for name, row in c["rows"].items():
+            cells = [_cell(row["tasks"][x]) if x in row["tasks"] else "" for x in cols]
+            d = row.get("paired_to_none", {}).get(ALL_TASKS)
+            paired = (f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], "
+                      f"p={d['mcnemar_p']:.3g} ({d['episodes']} pairs)") if d else ""
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {paired} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(t: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    conditions = list(t["conditions"])
+    names = sorted({n for c in t["conditions"].values() for n in c["rows"]}, key=lambda n: (n != "none", n))
+    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(conditions), 3.6))
+    width = 0.8 / max(1, len(names))
+    for i, name in enumerate(names):
+        cells = [t["conditions"][c]["rows"].get(name, {}).get("tasks", {}).get(ALL_TASKS) for c in conditions]
+        rate = [100 * x["rate"] if x else np.nan for x in cells]
+        lo = [100 * (x["rate"] - x["ci95"][0]) if x else 0 for x in cells]
+        hi = [100 * (x["ci95"][1] - x["rate"]) if x else 0 for x in cells]
+        ax.bar(np.arange(len(conditions)) + i * width, rate, width, yerr=[lo, hi], capsize=2, label=name)
+    ax.set_xticks(np.arange(len(conditions)) + 0.4 - width / 2, conditions, fontsize=8)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.set_title("LIBERO success by condition (95% Wilson intervals)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="cofact-client libero output folders")
+    p.add_argument("--out", type=Path, default=None,
+                   help="where paired.json and paired.png go (default: the first run)")
+    args = p.parse_args(argv)
+    try:
+        t = table(load_records(args.runs))
+    except ValueError as exc:
+        print(f"libero_paired_report: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or args.runs[0]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "paired.json").write_text(json.dumps(t, indent=2) + "\n")
+    plot(t, out / "paired.png")
+    print(format_table(t))
+    print(f"wrote {out / 'paired.json'} and {out / 'paired.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,44 @@
+"""libero_paired_report: success per condition, task and intervention, and each intervention paired against none."""
+
+import json
+
+import pytest
+
+from cofact_client.paired_stats import mcnemar_exact
+from cofact_sim import libero_paired_report as rep
+
+
+def _run(path, mode, gamma, beta, outcomes, condition="none"):
+    path.mkdir(parents=True)
+    with (path / "episodes.jsonl").open("w") as f:
+        for (task, episode), success in outcomes.items():
+            f.write(json.dumps({"suite": "object", "condition": condition, "task_id": task, "episode": episode,
+                                "success": success, "mode": mode, "gamma": gamma, "beta": beta}) + "\n")
+    return path
+
+
+def test_rates_per_task_and_the_pairing_against_none(tmp_path, capsys):
+    none = {(t, e): e < 2 + t for t in (0, 1) for e in range(5)}  # task 0: 2/5, task 1: 3/5
+    opg = {(t, e): e < 4 for t in (0, 1) for e in range(5)}  # 4/5 each: 3 episodes gained, none lost
+    runs = [_run(tmp_path / "none", "none", 0.0, 0.0, none), _run(tmp_path / "opg", "opg", 2.0, 0.0, opg),
+            _run(tmp_path / "override", "none", 0.0, 0.0, {(0, 0): True}, condition="pro:task")]
+    assert rep.main([str(r) for r in runs] + ["--out", str(tmp_path / "report")]) == 0
+    t = json.loads((tmp_path / "report" / "paired.json").read_text())
+    base = t["conditions"]["none"]
+    assert base["tasks"] == ["0", "1"] and list(base["rows"]) == ["none", "opg"]
+    assert base["rows"]["none"]["tasks"]["0"]["successes"] == 2 and base["rows"]["none"]["tasks"]["1"]["successes"] == 3
+    assert base["rows"]["none"]["tasks"]["all"]["episodes"] == 10
+    paired = base["rows"]["opg"]["paired_to_none"]["all"]
+    assert paired["difference"] == pytest.approx(0.3) and paired["episodes"] == 10
+    assert paired["mcnemar_p"] == pytest.approx(mcnemar_exact(0, 3))
+    assert base["rows"]["opg"]["paired_to_none"]["1"]["difference"] == pytest.approx(0.2)
+    assert "paired_to_none" not in t["conditions"]["pro:task"]["rows"]["none"]  # nothing to pair it with
+    out = capsys.readouterr().out
+    assert "| opg | 4/5 (80%" in out and "+30.0" in out and (tmp_path / "report" / "paired.png").is_file()
+
+
+def test_a_folder_without_episodes_is_one_line(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert rep.main([str(tmp_path / "empty")]) == 2
+    err = capsys.readouterr().err
+    assert "no episodes.jsonl" in err and err.count("\n") == 1
