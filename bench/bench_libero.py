@@ -12,14 +12,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).parent))
 
-from bench_serve import start_bench_server  # noqa: E402  (same directory)
+from cofact_lab.serve_load import start_bench_server  # noqa: E402
 from cofact_sim.evaluation import run_jobs  # noqa: E402
 from cofact_sim.libero_environment import LiberoEnvironment  # noqa: E402
 from cofact_sim.simulator import EpisodeSpec  # noqa: E402

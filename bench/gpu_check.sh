@@ -32,8 +32,8 @@ left() { echo $(( TOTAL_S - ($(date +%s) - START) )); }
 # ---- the environment
 VENV=${GPU_CHECK_VENV:-.venv-gpu-check}
 if [ -n "${PYTHON:-}" ]; then PY=$PYTHON
-elif [ -x .venv/bin/python ] && .venv/bin/python -c "import cofact_server, torch" 2>/dev/null; then PY=.venv/bin/python
-elif [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c "import cofact_server, torch" 2>/dev/null; then PY=$VENV/bin/python
+elif [ -x .venv/bin/python ] && .venv/bin/python -c "import cofact_server, cofact_lab, torch" 2>/dev/null; then PY=.venv/bin/python
+elif [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c "import cofact_server, cofact_lab, torch" 2>/dev/null; then PY=$VENV/bin/python
 else
   BASE=$(command -v python3.12 || command -v python3)
   FROM=(); [ -n "$WHEELS" ] && FROM=(--no-index --find-links "$WHEELS")

@@ -84,8 +84,7 @@ def test_confounder_driver_continues_an_unbound_control_then_adopts_every_finish
 def test_the_diagnosis_batches_more_rows_than_a_servers_default_buckets():
     """bench/reach_diagnosis.py runs 6 variants of each episode in one engine batch (2 rows each when guided):
     3 episodes are 36 rows, above the 32 of the engine's default row buckets."""
-    sys.path.insert(0, str(BENCH.parent))
-    from reach_diagnosis import diagnose, summarise
+    from cofact_lab.reach_diagnosis import diagnose, summarise
 
     d = summarise(diagnose("reach", episodes=3, seed=7))
     groups = [d[k] for k in ("fail", "succeed") if d[k]["episodes"]]

@@ -297,24 +297,12 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
 
 
 # ------------------------------------------------------------------ the benchmarks' GPU parts
-def _bench_module(name: str):
-    import importlib
-    import sys
-    from pathlib import Path
-
-    bench = str(Path(__file__).resolve().parents[1] / "bench")
-    if bench not in sys.path:
-        sys.path.insert(0, bench)
-    return importlib.import_module(name)
-
-
 def test_bench_models_vision_comparison_runs_float32_against_bfloat16_on_one_model(make_observations):
     """On CUDA the vision tower follows the model's dtype, so two engines on one model compared bfloat16 with
     bfloat16 (a gap of 0); here the tower follows a bfloat16 model the same way, as on CUDA."""
+    from cofact_lab import model_bench as bench_model
     from cofact_server.model.engine.options import EngineOptions
     from cofact_server.model.engine.vision_dtype import vision_modules
-
-    bench_model = _bench_module("bench_model")
     eng = CofactPI05(load_policy(device="cpu", dtype="bfloat16"), EngineOptions(vision_dtype="bfloat16"))
     tower = vision_modules(eng.model)[0]
     before = {k: v.clone() for k, v in tower.state_dict().items()}
@@ -382,7 +370,7 @@ def test_gpu_check_records_what_it_could_not_run_and_still_reports(tmp_path):
 def test_gpu_checks_driver_step_without_cuda_says_why_in_one_line(tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present")
-    gpu_check = _bench_module("gpu_check")
+    from cofact_lab import gpu_check
     assert gpu_check.main(["driver", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "NVIDIA driver not found" in err and f"built for CUDA {torch.version.cuda}" in err

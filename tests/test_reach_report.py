@@ -1,13 +1,10 @@
-"""bench/reach_report.py's pooled comparison across confounder cells: what it pools, against which arm, and its test."""
+"""cofact_lab.reach_report's pooled comparison across confounder cells: what it pools, against which arm, and its test."""
 
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import reach_report  # noqa: E402
-from cofact_client.paired_stats import mcnemar_exact  # noqa: E402
+from cofact_client.paired_stats import mcnemar_exact
+from cofact_lab import reach_report
 
 
 def cell(**outcomes: list[int]) -> tuple[dict, dict]:

@@ -1,15 +1,11 @@
 """The guidance sweep's pieces: what a reach episode records for the out-of-distribution figures, the sweep's plan,
 a cell's summary, and the report's figures across gamma."""
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cofact_sim import reach_world as rw
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 
 def reach_env(episode=3):
@@ -43,7 +39,7 @@ def test_a_reach_record_carries_the_executed_actions_and_how_far_the_gripper_end
 
 
 def test_the_plan_runs_none_first_then_matched_opg_and_cfg_pairs_and_always_names_gamma_and_beta():
-    from reach_sweep import GAMMAS, plan
+    from cofact_lab.reach_sweep import GAMMAS, plan
 
     cells = plan(["reach-plain", "reach"], [7, 8], ["conflict", "aligned"], ["core", "ccr"])
     first = [c for c in cells if c.seed == 7 and c.split == "conflict" and c.model == "reach-plain"]
@@ -62,7 +58,7 @@ def test_the_plan_runs_none_first_then_matched_opg_and_cfg_pairs_and_always_name
 
 
 def test_a_cell_summary_counts_actions_outside_the_training_range_and_episodes_ending_on_no_object():
-    from reach_sweep import cell_summary
+    from cofact_lab.reach_sweep import cell_summary
 
     inside = [[0.5, 0.5]] * 4
     records = [
@@ -83,7 +79,7 @@ def test_a_cell_summary_counts_actions_outside_the_training_range_and_episodes_e
 
 
 def test_the_bundled_models_training_action_range_is_read_from_their_statistics():
-    from reach_sweep import training_action_range
+    from cofact_lab.reach_sweep import training_action_range
 
     lo, hi = training_action_range("reach-plain")
     # the expert's targets are object positions on the four slots (centres 0.25 / 0.75, jitter 0.03, noise 0.005)
@@ -111,7 +107,7 @@ def sweep_cell(label, gamma, successes, seed=7, split="conflict", beta=0.0, n=20
 
 
 def test_a_modes_best_gamma_and_the_range_above_none_leave_out_what_is_not_guidance():
-    from reach_sweep_report import Sweep, best_and_range
+    from cofact_lab.reach_sweep_report import Sweep, best_and_range
 
     cells = [sweep_cell("none", 0.0, 10)]
     cells += [sweep_cell("opg", g, k) for g, k in ((0.0, 10), (1.0, 12), (2.0, 15), (5.0, 15), (7.0, 9), (10.0, 16))]
@@ -129,7 +125,7 @@ def test_a_modes_best_gamma_and_the_range_above_none_leave_out_what_is_not_guida
 
 
 def test_pooled_over_seeds_is_stratified_and_needs_every_seed():
-    from reach_sweep_report import POOLED, Sweep
+    from cofact_lab.reach_sweep_report import POOLED, Sweep
 
     cells = [sweep_cell("none", 0.0, 10, seed=s) for s in (7, 8)] + [sweep_cell("opg", 5.0, 14, seed=7)]
     sw = Sweep(cells)
@@ -141,7 +137,7 @@ def test_pooled_over_seeds_is_stratified_and_needs_every_seed():
 
 
 def test_the_premise_probe_finds_a_planted_direction_and_measures_its_share_in_a_basis():
-    from reach_ccr_premise import probe_accuracy, probe_direction, share_in_basis
+    from cofact_lab.reach_ccr_premise import probe_accuracy, probe_direction, share_in_basis
 
     rng = np.random.default_rng(0)
     y = rng.random(400) < 0.5
@@ -158,8 +154,8 @@ def test_the_premise_probe_finds_a_planted_direction_and_measures_its_share_in_a
 
 
 def test_the_report_lists_every_planned_cell_without_a_record_as_not_run():
-    from reach_sweep import plan
-    from reach_sweep_report import Sweep, not_run
+    from cofact_lab.reach_sweep import plan
+    from cofact_lab.reach_sweep_report import Sweep, not_run
 
     expected = plan(["reach-plain"], [7], ["conflict"], ["addsub"])  # none, then add and sub at 0.5, 1, 2
     ran = [sweep_cell("none", 0.0, 10), sweep_cell("add", 0.5, 3), sweep_cell("sub", 2.0, 1)]

@@ -1,11 +1,9 @@
 """Peers without the api key cannot lock a client with it out, on either port: calls opened as headers only,
-probes held open, full pending bounds and HTTP/2 rapid resets (raw HTTP/2 peers from bench/h2_attacks.py)."""
+probes held open, full pending bounds and HTTP/2 rapid resets (raw HTTP/2 peers from cofact_lab.h2_attacks)."""
 
 import socket
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import websockets.sync.client
@@ -13,9 +11,7 @@ from openpi_client import msgpack_numpy
 
 from cofact_client import PolicyError
 from cofact_client.grpc_policy import GrpcPolicy
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from h2_attacks import H2Peer, rapid_reset  # noqa: E402
+from cofact_lab.h2_attacks import H2Peer, rapid_reset
 
 pytestmark = pytest.mark.slow
 

@@ -10,7 +10,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-SWEEP = Path(__file__).resolve().parents[1] / "docs" / "reach" / "sweep"
+SWEEP = Path(__file__).resolve().parents[2] / "docs" / "reach" / "sweep"
 MODEL_LABELS = {"reach-plain": "pi0.5 fine-tune (plain loss; bundled `reach-plain`)",
                 "reach": "CofactVLA fine-tune (CCR + language dropout; bundled `reach`)"}
 PREMISE_MODELS = {"plain": "reach-plain", "cofact": "reach"}
@@ -377,7 +377,7 @@ def not_run(sw: Sweep, expected: list) -> list:
 
 def not_run_md(sw: Sweep) -> str:
     """The cells bench/reach_sweep.py plans (every tier, seed 7 and every seed collected) that have no record."""
-    from reach_sweep import MODELS, TIERS, plan
+    from cofact_lab.reach_sweep import MODELS, TIERS, plan
 
     missing = not_run(sw, plan(list(MODELS), sorted({7, *sw.seeds}), list(SPLITS), list(TIERS)))
     seeds = sorted({7, *sw.seeds})
