@@ -371,6 +371,7 @@ def test_gpu_checks_driver_step_without_cuda_says_why_in_one_line(tmp_path, caps
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present")
     from cofact_lab import gpu_check
+
     assert gpu_check.main(["driver", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "NVIDIA driver not found" in err and f"built for CUDA {torch.version.cuda}" in err

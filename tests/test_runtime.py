@@ -340,34 +340,43 @@ class CrashingRoom(GreyRoom):
             type(self).server.proc.wait()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("transport", ["ws", "grpc"])
-def test_a_run_where_episodes_errored_exits_1_says_how_many_and_waits_only_wait_s(transport, tmp_path, launch_server,
-                                                                                  capsys):
-    """The server dies after episode 0 of 3: the run exits 1 naming 2 of 3 errored episodes, and each of those
-    waited about --wait-s (1 s) for the lost server, over gRPC too (not its 30 s receive timeout)."""
+@pytest.fixture
+def crashing_run(tmp_path, launch_server, capsys):
+    """Runs CrashingRoom with FLAGS against a fresh server that dies after episode 0: (exit code, seconds taken,
+    stderr, the episode records in episode order)."""
     import argparse
     import json
     import time
 
     from cofact_sim.evaluation import add_subcommand
 
-    CrashingRoom.server = server = launch_server(tmp_path)
-    parser = argparse.ArgumentParser()
-    add_subcommand(parser.add_subparsers(), CrashingRoom)
-    out = tmp_path / "crashing"
-    args = parser.parse_args(["crashing", "--port", str(server.port if transport == "ws" else server.grpc_port),
-                              "--transport", transport, "--wait-s", "1", "--episodes", "3", "--workers", "1",
-                              "--mode", "none", "--out", str(out)])
-    t0 = time.monotonic()
-    try:
-        code = args.run(args)
-    finally:
-        server.stop()
-    elapsed = time.monotonic() - t0
-    err = capsys.readouterr().err
-    records = sorted((json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()),
-                     key=lambda r: r["episode"])
+    def run(*flags: str, transport: str = "ws"):
+        CrashingRoom.server = server = launch_server(tmp_path)
+        parser = argparse.ArgumentParser()
+        add_subcommand(parser.add_subparsers(), CrashingRoom)
+        out = tmp_path / "crashing"
+        args = parser.parse_args(["crashing", "--port", str(server.port if transport == "ws" else server.grpc_port),
+                                  "--transport", transport, "--mode", "none", "--out", str(out), *flags])
+        t0 = time.monotonic()
+        try:
+            code = args.run(args)
+        finally:
+            server.stop()
+        elapsed = time.monotonic() - t0
+        records = sorted((json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()),
+                         key=lambda r: r["episode"])
+        return code, elapsed, capsys.readouterr().err, records
+
+    return run
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["ws", "grpc"])
+def test_a_run_where_episodes_errored_exits_1_says_how_many_and_waits_only_wait_s(transport, crashing_run):
+    """The server dies after episode 0 of 3: the run exits 1 naming 2 of 3 errored episodes, and each of those
+    waited about --wait-s (1 s) for the lost server, over gRPC too (not its 30 s receive timeout)."""
+    code, elapsed, err, records = crashing_run("--wait-s", "1", "--episodes", "3", "--workers", "1",
+                                               transport=transport)
     assert [r["status"] for r in records][1:] == ["error", "error"] and records[0]["status"] != "error", records
     errors = [r["error"] for r in records[1:]]
     assert elapsed < 20, f"{elapsed:.0f} s for 3 episodes with --wait-s 1; the errors: {errors}"
@@ -377,30 +386,11 @@ def test_a_run_where_episodes_errored_exits_1_says_how_many_and_waits_only_wait_
 
 @pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
-def test_a_server_found_gone_is_waited_for_once_and_the_rest_are_errors(workers, tmp_path, launch_server, capsys):
+def test_a_server_found_gone_is_waited_for_once_and_the_rest_are_errors(workers, crashing_run):
     """The server dies after episode 0 of 10 (--wait-s 3): the run waits for it once, records the 9 episodes left as
     errors (those after the first without trying the server) and exits 1; before, each episode waited --wait-s
     again (9 x 3 s)."""
-    import argparse
-    import json
-    import time
-
-    from cofact_sim.evaluation import add_subcommand
-
-    CrashingRoom.server = server = launch_server(tmp_path)
-    parser = argparse.ArgumentParser()
-    add_subcommand(parser.add_subparsers(), CrashingRoom)
-    out = tmp_path / "gone"
-    args = parser.parse_args(["crashing", "--port", str(server.port), "--wait-s", "3", "--episodes", "10",
-                              "--workers", str(workers), "--mode", "none", "--out", str(out)])
-    t0 = time.monotonic()
-    try:
-        code = args.run(args)
-    finally:
-        server.stop()
-    elapsed = time.monotonic() - t0
-    err = capsys.readouterr().err
-    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    code, elapsed, err, records = crashing_run("--wait-s", "3", "--episodes", "10", "--workers", str(workers))
     errors = [r["error"] for r in records if r["status"] == "error"]
     assert len(records) == 10 and len(errors) >= 9 - workers, records
     assert elapsed < 3 * 4, f"{elapsed:.0f} s for 10 episodes with --wait-s 3 after the server died: {errors}"

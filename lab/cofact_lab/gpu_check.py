@@ -26,7 +26,6 @@ import json
 import statistics
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from dataclasses import asdict, dataclass
@@ -285,43 +284,20 @@ def scrape(port: int, name: str) -> dict[str, float]:
     return out
 
 
-def mixed_load(port: int, metadata: dict, image_shape: tuple[int, int], clients: int, seconds: float) -> dict:
-    """Closed-loop websocket clients, each with its own prompt length and mode, for `seconds`."""
-    from cofact_client.websocket_policy import WebsocketPolicy
-
-    latencies, batches, errors, lock = [], [], [], threading.Lock()
-    stop_at = time.monotonic() + seconds
-
-    def client(i: int) -> None:
+def mixed_requests(metadata: dict, image_shape: tuple[int, int]):
+    """Client i's request: random images and state of its own, one of TASKS' prompt lengths and one of MODES."""
+    def request(i: int) -> tuple[dict, dict]:
         rng = np.random.default_rng(i)
         obs = {k: rng.integers(0, 256, (*image_shape, 3), dtype=np.uint8) for k in metadata["image_keys"]}
         obs[metadata["state_key"]] = rng.uniform(-1, 1, metadata["state_dim"]).astype(np.float32)
         obs[metadata["prompt_key"]] = TASKS[i % len(TASKS)]
         mode = list(MODES.values())[i % len(MODES)]
-        try:
-            with WebsocketPolicy("127.0.0.1", port, recv_timeout_s=120) as policy:
-                while time.monotonic() < stop_at:
-                    t0 = time.monotonic()
-                    reply = policy.infer(obs, mode=mode.mode, gamma=mode.gamma, beta=mode.beta, seed=i)
-                    with lock:
-                        latencies.append(time.monotonic() - t0)
-                        batches.append(reply["server_timing"]["batch_size"])
-        except Exception as exc:  # noqa: BLE001
-            errors.append(exc)
-
-    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if errors:
-        raise RuntimeError(f"{len(errors)} client(s) failed: {errors[0]}")
-    lat = np.array(latencies)
-    return {"requests": len(lat), "throughput_rps": len(lat) / seconds, "p50_ms": float(np.percentile(lat, 50) * 1e3),
-            "p99_ms": float(np.percentile(lat, 99) * 1e3), "mean_batch": float(np.mean(batches))}
+        return obs, {"mode": mode.mode, "gamma": mode.gamma, "beta": mode.beta, "seed": i}
+    return request
 
 
 def step_serve(args) -> int:
+    from cofact_lab.serve_load import closed_loop
     from cofact_server.serving.launch import start_server
 
     log_path = args.out / "server.log"
@@ -344,7 +320,8 @@ def step_serve(args) -> int:
                                                          timeout=10).read())
             rows = [Row("libero-layout random", "ready", "server", 0, "", ready_s, "s", "start to /readyz")]
             for clients in (DRY_BATCHES if args.dry_run else (1, 8, 16)):
-                r = mixed_load(server.port, metadata, image_shape, clients, args.serve_seconds)
+                r = closed_loop(server.port, clients, args.serve_seconds, mixed_requests(metadata, image_shape),
+                                warmup_s=0.0, recv_timeout_s=120)
                 rows.append(Row("libero-layout random", "throughput", "server", clients, "mixed", r["throughput_rps"],
                                 "requests/s", f"p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, mean batch "
                                               f"{r['mean_batch']:.1f}, {len(TASKS)} prompt lengths, 3 modes"))

@@ -20,6 +20,7 @@ import statistics
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -48,8 +49,16 @@ def start_bench_server(max_batch: int, args, replicas: int | None = None) -> Loc
     return start_server(*extra, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).wait_ready(300)
 
 
-def load(port: int, clients: int, seconds: float, warmup_s: float = 1.0) -> dict:
-    """Closed loop: each client sends, waits for its reply, sends again, for `seconds`."""
+def default_request(i: int) -> tuple[dict, dict]:
+    """Client i's request in this benchmark: a LIBERO-shaped observation of its own and its own noise seed."""
+    return observation(i), {"seed": i}
+
+
+def closed_loop(port: int, clients: int, seconds: float, request: Callable[[int], tuple[dict, dict]] = default_request,
+                warmup_s: float = 1.0, recv_timeout_s: float = 30.0) -> dict:
+    """Closed loop: each client sends, waits for its reply, sends again, for `seconds` after `warmup_s` (replies
+    before that are not counted). Client i sends request(i): its observation and its `infer` keyword arguments
+    (mode, gamma, beta, seed). Throughput, p50/p99 latency and the mean batch size the server reported."""
     latencies: list[float] = []
     batch_sizes: list[int] = []
     lock = threading.Lock()
@@ -59,13 +68,13 @@ def load(port: int, clients: int, seconds: float, warmup_s: float = 1.0) -> dict
 
     def client(i: int) -> None:
         try:
-            with WebsocketPolicy("127.0.0.1", port) as policy:
-                obs = observation(i)
+            obs, params = request(i)
+            with WebsocketPolicy("127.0.0.1", port, recv_timeout_s=recv_timeout_s) as policy:
                 while True:
                     t0 = time.monotonic()
                     if t0 >= stop_at:
                         return
-                    reply = policy.infer(obs, seed=i)
+                    reply = policy.infer(obs, **params)
                     t1 = time.monotonic()
                     if t0 >= start_at:
                         with lock:
@@ -126,7 +135,7 @@ def server_fraction(args, server=None) -> dict:
     own = server is None
     server = start_bench_server(16, args) if own else server
     try:
-        served = load(server.port, n, args.seconds)
+        served = closed_loop(server.port, n, args.seconds)
     finally:
         if own:
             server.stop()
@@ -214,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
         try:
             results[str(max_batch)] = []
             for n in counts:
-                row = load(server.port, n, args.seconds)
+                row = closed_loop(server.port, n, args.seconds)
                 results[str(max_batch)].append(row)
                 print(f"  max-batch {max_batch:>2} | {n:>2} clients | {row['throughput_rps']:6.2f} req/s | "
                       f"p50 {row['p50_ms']:7.1f} ms | p99 {row['p99_ms']:7.1f} ms | mean batch {row['mean_batch']:.2f}",
@@ -252,7 +261,7 @@ def compare_replicas(args) -> None:
     for replicas in (1, 2):
         server = start_bench_server(16, args, replicas=replicas)
         try:
-            rows[replicas] = [load(server.port, n, args.seconds) for n in counts]
+            rows[replicas] = [closed_loop(server.port, n, args.seconds) for n in counts]
         finally:
             server.stop()
         for row in rows[replicas]:
