@@ -36,7 +36,8 @@ COPY sim_clients ./sim_clients
 COPY robot_client ./robot_client
 COPY lab ./lab
 COPY protos ./protos
-RUN pip install ".[server]"
+# the thin client and the simulators are distributions of their own; the project finds them here by name
+RUN pip install ./client ./sim_clients ".[server]"
 
 VOLUME ["/ckpt"]
 EXPOSE 8000 50051

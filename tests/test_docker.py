@@ -21,7 +21,10 @@ def instructions(path):
 
 
 def console_scripts():
-    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    """The commands of the project's distributions (the root, the thin client, the simulators)."""
+    return {name: target for folder in (".", "client", "sim_clients")
+            for name, target in tomllib.loads((ROOT / folder / "pyproject.toml").read_text())["project"]
+            .get("scripts", {}).items()}
 
 
 @pytest.mark.parametrize("path", DOCKERFILES)
@@ -101,7 +104,7 @@ def test_server_image_can_compile_and_installs_the_torch_its_driver_runs():
     (arg,) = [a for op, a in ops if op == "ARG" and a.startswith("CUDA_DRIVER=")]
     runs = [a for op, a in ops if op == "RUN"]
     torch_step = next(i for i, a in enumerate(runs) if 'cuda_build.py --driver "$CUDA_DRIVER"' in a)
-    project_step = next(i for i, a in enumerate(runs) if a.startswith("pip install \".[server"))
+    project_step = next(i for i, a in enumerate(runs) if a.startswith("pip install ") and '".[server' in a)
     assert torch_step < project_step
     default = cuda_build.build_for_driver(arg.split("=", 1)[1])
     assert default.index is not None and default.cuda.startswith("12")  # CUDA 12: the drivers labs run

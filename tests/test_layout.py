@@ -1,9 +1,10 @@
 """The package's seams: the method imports without the serving stack, no project module imports in a circle
-(lazily or for types included), each room imports only its side, both backends keep one contract, and the
-server's flags come from its config."""
+(lazily or for types included), each room imports only its side, both backends keep one contract, the
+server's flags come from its config, and docs/layout.md and docs/serve_flags.md say what the tree and the config are."""
 
 import ast
 import dataclasses
+import re
 import subprocess
 import sys
 import typing
@@ -181,3 +182,54 @@ def test_a_registered_guidance_mode_reaches_the_flags_and_the_request_checks():
             "print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.stdout.strip() == "ok", out.stderr
+
+
+# ------------------------------------------------------------------ the docs that describe the tree and the flags
+LAYOUT_LINE = re.compile(r"^- `([^`]+)`: (\S.*)$")  # - `path`: one sentence.
+
+
+def _package_roots() -> list[Path]:
+    roots = [ROOT / folder / package for package, folder in PACKAGES.items()] + [ROOT / "client" / "cofact"]
+    return roots + sorted(init.parent for init in ROOT.glob("plugins/*/*/__init__.py"))
+
+
+def _modules_and_packages() -> set[str]:
+    """Every module file and every package (as its folder, for its __init__.py) under the project's packages."""
+    found = set()
+    for root in _package_roots():
+        for path in root.rglob("*.py"):
+            if "__pycache__" in path.parts:
+                continue
+            rel = path.relative_to(ROOT).as_posix()
+            found.add(rel.removesuffix("__init__.py") if path.name == "__init__.py" else rel)
+    return found
+
+
+def test_docs_layout_has_one_line_per_module_and_lists_only_what_exists():
+    lines = [m.groups() for line in (ROOT / "docs" / "layout.md").read_text().splitlines()
+             if (m := LAYOUT_LINE.match(line))]
+    paths = [path for path, _ in lines]
+    assert len(paths) > 100, "docs/layout.md lists its modules as lines `- `path`: one sentence.`"
+    assert not sorted({p for p in paths if paths.count(p) > 1}), "listed twice"
+    missing = sorted(_modules_and_packages() - set(paths))
+    assert not missing, "docs/layout.md has no line `- `path`: one sentence.` for:\n" + "\n".join(missing)
+    gone = sorted(p for p in paths if not (ROOT / p).exists() or p.endswith("/") != (ROOT / p).is_dir())
+    assert not gone, "docs/layout.md lists paths that are not in the tree:\n" + "\n".join(gone)
+    long = sorted(f"{p} ({len(text)} characters)" for p, text in lines if len(text) > 160)
+    assert not long, "one sentence a module (160 characters at most):\n" + "\n".join(long)
+
+
+def test_the_flags_reference_is_what_serve_config_generates():
+    from cofact_server.serving import flags_reference
+    from cofact_server.serving.cli import parser
+
+    committed = (ROOT / "docs" / "serve_flags.md").read_text()
+    assert committed == flags_reference.markdown(), \
+        "docs/serve_flags.md is stale: python -m cofact_server.serving.flags_reference docs/serve_flags.md"
+    documented = set(re.findall(r"^\| `(--[a-z0-9-]+)` \|", committed, re.M))
+    flags = {s for a in parser()._actions for s in a.option_strings if s.startswith("--") and s != "--help"}
+    assert documented == flags
+    readme = (ROOT / "README.md").read_text()
+    assert "docs/serve_flags.md" in readme
+    # the README links to the reference instead of listing the flags again
+    assert len(set(re.findall(r"`(--[a-z0-9-]+)", readme)) & flags) <= 12
