@@ -28,16 +28,18 @@ from cofact_sim.simulator import EpisodeSpec  # noqa: E402
 def measure(port: int, workers: int, episodes: int, max_steps: int, suite: str, on_ray: bool = False) -> dict:
     from cofact_client import connect
     from cofact_client.metadata import ServerMetadata
+    from cofact_sim import evaluation_settings
     from cofact_sim.libero_environment import add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    args = p.parse_args(["--suite", suite, "--port", str(port), "--max-steps", str(max_steps), "--workers",
-                         str(workers), *(["--ray"] if on_ray else [])])
+    evaluation = evaluation_settings.from_args(p.parse_args(
+        ["--suite", suite, "--port", str(port), "--max-steps", str(max_steps), "--workers", str(workers),
+         *(["--ray"] if on_ray else [])]), LiberoEnvironment.Options)
     policy = connect("127.0.0.1", port, "ws")
     meta = ServerMetadata.from_wire(policy.metadata)
     policy.close()
-    setup = LiberoEnvironment.prepare(args, meta)
+    setup = LiberoEnvironment.prepare(evaluation, meta)
     jobs = sorted((EpisodeSpec("none", i % 2, i // 2) for i in range(episodes)), key=lambda j: j.task_id)
     records: list[dict] = []
     t0 = time.perf_counter()
@@ -45,7 +47,7 @@ def measure(port: int, workers: int, episodes: int, max_steps: int, suite: str, 
         records.append(r)
         print(f"    episode {len(records)}/{episodes} ({r['status']}, {r.get('wall_s', 0):.1f} s)", flush=True)
 
-    run_jobs(LiberoEnvironment, setup, jobs, args, meta, on_record)
+    run_jobs(LiberoEnvironment, setup, jobs, evaluation, meta, on_record)
     wall = time.perf_counter() - t0
     errors = [r for r in records if r["status"] == "error"]
     if errors:

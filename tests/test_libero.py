@@ -298,31 +298,33 @@ def test_openpi_suite_names_are_aliases_and_an_unknown_suite_is_one_line(tmp_pat
 
 
 def libero_run(server, *argv):
-    """The parsed flags, the server's metadata and the run's setup, as the driver makes them."""
+    """The evaluation the flags describe, the server's metadata and the run's setup, as the driver makes them."""
     import argparse
 
     from cofact_client import connect
     from cofact_client.metadata import ServerMetadata
+    from cofact_sim import evaluation_settings
     from cofact_sim.libero_environment import LiberoEnvironment, add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    args = p.parse_args(["--port", str(server.port), "--wait-s", "5", *argv])
+    evaluation = evaluation_settings.from_args(p.parse_args(["--port", str(server.port), "--wait-s", "5", *argv]),
+                                               LiberoEnvironment.Options)
     policy = connect("127.0.0.1", server.port, "ws")
     try:
         meta = ServerMetadata.from_wire(policy.metadata)
     finally:
         policy.close()
-    return args, meta, LiberoEnvironment.prepare(args, meta)
+    return evaluation, meta, LiberoEnvironment.prepare(evaluation, meta)
 
 
 def test_each_worker_seeds_numpy_globally_as_openpi_does(server):
     from cofact_sim.evaluation import EpisodeWorker
     from cofact_sim.libero_environment import LiberoEnvironment
 
-    args, meta, setup = libero_run(server, "--seed", "7")
+    evaluation, meta, setup = libero_run(server, "--seed", "7")
     np.random.seed(12345)
-    worker = EpisodeWorker(LiberoEnvironment, setup, args, meta)
+    worker = EpisodeWorker(LiberoEnvironment, setup, evaluation, meta)
     try:
         after = np.random.random(4)
     finally:
@@ -334,17 +336,19 @@ def test_each_worker_seeds_numpy_globally_as_openpi_does(server):
 def test_a_server_gone_before_the_worker_processes_connect_makes_error_records(server):
     """Two spawned workers, the server gone after the start-up check: each episode is an error record that
     names the cause; no traceback, no broken pool."""
+    import dataclasses
     import socket
 
     from cofact_sim.evaluation import run_jobs
     from cofact_sim.libero_environment import LiberoEnvironment
 
-    args, meta, setup = libero_run(server, "--tasks", "0", "--episodes", "2", "--workers", "2", "--wait-s", "0.5")
+    evaluation, meta, setup = libero_run(server, "--tasks", "0", "--episodes", "2", "--workers", "2", "--wait-s", "0.5")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        args.port = s.getsockname()[1]  # nothing listens there any more
+        gone = dataclasses.replace(evaluation.connection, port=s.getsockname()[1])  # nothing listens there any more
+    evaluation = dataclasses.replace(evaluation, connection=gone)
     records: list[dict] = []
-    run_jobs(LiberoEnvironment, setup, LiberoEnvironment.episodes(args, setup), args, meta, records.append)
+    run_jobs(LiberoEnvironment, setup, LiberoEnvironment.episodes(evaluation, setup), evaluation, meta, records.append)
     assert sorted(r["episode"] for r in records) == [0, 1]
     assert all(r["status"] == "error" and "ServerUnavailable" in r["error"] for r in records)
     assert all(r["task"] == "open the middle drawer of the cabinet" and r["suite"] == "goal" for r in records)

@@ -66,17 +66,19 @@ def test_the_rule_on_each_name_pattern():
         ["light", "background", "background", "layout", "layout"]
 
 
-def plus_args(*argv):
-    from cofact_sim.libero_environment import add_arguments
+def planned_plus(*argv, suite=None):
+    """plus_conditions for this command line, as the driver calls it (on its typed options and seed)."""
+    from cofact_sim import evaluation_settings
+    from cofact_sim.libero_cli import plus_conditions
+    from cofact_sim.libero_environment import LiberoEnvironment, add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    return p.parse_args(list(argv))
+    evaluation = evaluation_settings.from_args(p.parse_args(list(argv)), LiberoEnvironment.Options)
+    return plus_conditions(evaluation.options, suite or evaluation.options.suite, evaluation.seed)
 
 
 def test_plus_flags_refuse_bad_input_in_one_line(tmp_path, monkeypatch):
-    from cofact_sim.libero_cli import plus_conditions
-
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # nothing fetched
     cases = {("--plus", "wind"): "unknown dimension; expected camera, robot",
              ("--suite", "90", "--plus", "camera"): "LIBERO-Plus has no 90 suite",
@@ -87,13 +89,13 @@ def test_plus_flags_refuse_bad_input_in_one_line(tmp_path, monkeypatch):
                                 "background, layout"}
     for argv, message in cases.items():
         with pytest.raises(ValueError, match=message.replace("(", r"\(")) as err:
-            plus_conditions(plus_args(*argv), plus_args(*argv).suite)
+            planned_plus(*argv)
         assert "\n" not in str(err.value)
-    picked = plus_conditions(plus_args("--plus", "camera,noise", "--plus-sample", "3"), "goal")
+    picked = planned_plus("--plus", "camera,noise", "--plus-sample", "3", suite="goal")
     assert list(picked) == ["camera", "noise"] and all(len(v) == 3 for v in picked.values())
     assert all(lp.dimension(n) == d for d, names in picked.items() for n in names)
-    assert picked == plus_conditions(plus_args("--plus", "camera,noise", "--plus-sample", "3"), "goal")  # seeded
-    assert picked != plus_conditions(plus_args("--plus", "camera,noise", "--plus-sample", "3", "--seed", "8"), "goal")
+    assert picked == planned_plus("--plus", "camera,noise", "--plus-sample", "3", suite="goal")  # seeded
+    assert picked != planned_plus("--plus", "camera,noise", "--plus-sample", "3", "--seed", "8", suite="goal")
 
 
 # ------------------------------------------------------------------ the assets fetch, from a loopback hub
@@ -179,11 +181,9 @@ def test_the_fetch_downloads_into_the_user_cache_resumes_a_dropped_connection_an
         assert os.readlink(linked / "new_objects") == str(fetched / "new_objects")
         assert os.readlink(linked / "scenes") == str(fetched / "scenes")
         # the refusal is gone once the assets are there
-        from cofact_sim.libero_cli import plus_conditions
-
         os.environ["XDG_CACHE_HOME"], before = str(tmp_path / "cache"), os.environ.get("XDG_CACHE_HOME")
         try:
-            assert set(plus_conditions(plus_args("--plus", "all", "--plus-sample", "1"), "goal")) == set(lp.DIMENSIONS)
+            assert set(planned_plus("--plus", "all", "--plus-sample", "1", suite="goal")) == set(lp.DIMENSIONS)
         finally:
             os.environ.pop("XDG_CACHE_HOME") if before is None else os.environ.update(XDG_CACHE_HOME=before)
         again = subprocess.run([sys.executable, "-m", "cofact_sim.libero_plus_assets", "--filename", "nope.zip"],

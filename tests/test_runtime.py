@@ -271,29 +271,36 @@ def add_line_subcommand(subparsers):
 
 
 # ------------------------------------------------------------------ a new simulator: its environment class alone
+from dataclasses import dataclass  # noqa: E402
+
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment  # noqa: E402
+
+
+@dataclass(frozen=True)
+class GreyOptions:
+    bar: float = 0.0
 
 
 class GreyRoom(SimulatorEnvironment):
     """A simulator in a dozen lines: grey images, succeeds when the actions' first dims sum past a bar."""
 
-    name, help, default_out = "grey", "a grey room", "out/grey"
+    name, help, default_out, Options = "grey", "a grey room", "out/grey", GreyOptions
 
     @classmethod
     def add_arguments(cls, p):
         p.add_argument("--bar", type=float, default=0.0)
 
     @classmethod
-    def prepare(cls, args, meta):
-        return {"bar": args.bar}
+    def prepare(cls, evaluation, meta):
+        return {"bar": evaluation.options.bar}
 
     @classmethod
     def settings(cls, setup):
         return setup
 
     @classmethod
-    def episodes(cls, args, setup):
-        return [EpisodeSpec("grey", 0, e) for e in range(args.episodes)]
+    def episodes(cls, evaluation, setup):
+        return [EpisodeSpec("grey", 0, e) for e in range(evaluation.episodes)]
 
     max_steps, prompt = 7, "pick the red cube"
 
@@ -453,6 +460,7 @@ def test_a_server_gone_before_a_workers_first_connection_makes_error_records_not
 
     from cofact_client import connect
     from cofact_client.metadata import ServerMetadata
+    from cofact_sim import evaluation_settings
     from cofact_sim.evaluation import add_subcommand, run_jobs
 
     with connect("127.0.0.1", server.port, "ws") as policy:
@@ -460,9 +468,10 @@ def test_a_server_gone_before_a_workers_first_connection_makes_error_records_not
     parser = argparse.ArgumentParser()
     add_subcommand(parser.add_subparsers(), GreyRoom)
     args = parser.parse_args(["grey", "--port", str(free_port()), "--wait-s", "0.5", "--workers", "2"])
+    evaluation = evaluation_settings.from_args(args, GreyOptions)
     records: list[dict] = []
-    specs = GreyRoom.episodes(args, GreyRoom.prepare(args, meta))[:3]
-    run_jobs(GreyRoom, GreyRoom.prepare(args, meta), specs, args, meta, records.append)
+    specs = GreyRoom.episodes(evaluation, GreyRoom.prepare(evaluation, meta))[:3]
+    run_jobs(GreyRoom, GreyRoom.prepare(evaluation, meta), specs, evaluation, meta, records.append)
     assert sorted(r["episode"] for r in records) == [0, 1, 2]
     assert all(r["status"] == "error" and "ServerUnavailable" in r["error"] and r["suite"] == "grey"
                for r in records)
@@ -488,3 +497,40 @@ def test_the_rtc_inputs_reach_a_real_server_and_it_answers(server, make_libero_o
         actions = [broker.infer(make_libero_observation(t))["actions"] for t in range(14)]
     assert broker.requests == 3 and all(a.shape == (7,) for a in actions)
     assert broker.last_rtc.prefix_actions.shape == (4, 7) and broker.last_rtc.delay == 2
+
+
+def test_the_flags_are_parsed_once_into_a_frozen_evaluation_that_nothing_below_the_command_sees_as_flags():
+    """The command (`evaluation.run`) and the parser of its flags (`evaluation_settings`) are the only functions
+    of the simulators' evaluation path that take the parsed flags; the rest takes the typed, frozen Evaluation."""
+    import argparse
+    import ast
+    import dataclasses
+    import pickle
+    import re
+    from pathlib import Path
+
+    from cofact_sim import evaluation_settings
+    from cofact_sim.evaluation import add_subcommand
+
+    sim = Path(__file__).resolve().parents[1] / "sim_clients" / "cofact_sim"
+    allowed = {("evaluation.py", "run"), ("evaluation_settings.py", "from_args"),
+               ("evaluation_settings.py", "options_from_args")}
+    seen = set()
+    for path in sim.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)):
+            annotations = " ".join(ast.unparse(a.annotation) for a in fn.args.args if a.annotation)
+            if "Namespace" in annotations:
+                seen.add((path.name, fn.name))
+        assert not re.search(r"getattr\(args, [^,()]+, ", path.read_text()), path.name  # no probing for a flag
+    assert seen == allowed, seen - allowed
+
+    parser = argparse.ArgumentParser()
+    add_subcommand(parser.add_subparsers(), GreyRoom)
+    args = parser.parse_args(["grey", "--bar", "0.5", "--mode", "opg", "--rtc", "--simulated-delay-steps", "2"])
+    evaluation = evaluation_settings.from_args(args, GreyRoom.Options)
+    assert evaluation.options == GreyOptions(bar=0.5) and evaluation.params == {"mode": "opg", "gamma": 2.0, "beta": 0.0}
+    assert (evaluation.chunking.delay_steps, evaluation.chunking.rtc, evaluation.connection.port) == (2, True, None)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        evaluation.seed = 8
+    assert pickle.loads(pickle.dumps(evaluation)) == evaluation  # what spawned workers and Ray tasks receive

@@ -1,11 +1,13 @@
 """A simulator's evaluation through the server, for any SimulatorEnvironment: check the flags and the
 server, open the resumable log and write run.json, run the episodes left on threads, spawned processes
 or Ray tasks (each worker its own connection), show progress within episodes, and write the summary.
-Only this process writes the log."""
+Only this process writes the log. The command line is parsed once, here in `run`, into an
+`evaluation_settings.Evaluation`; everything it calls reads that."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import multiprocessing as mp
@@ -17,11 +19,11 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from pathlib import Path
 from typing import Any
 
 from cofact_client.metadata import ServerMetadata
 from cofact_client.vocabulary import PARAMETERS
+from cofact_sim.evaluation_settings import Evaluation
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
 
 Progress = Callable[[EpisodeSpec, int, int], None]  # (episode, steps taken, step limit)
@@ -39,42 +41,39 @@ def add_evaluation_arguments(p: argparse.ArgumentParser, cls: type[SimulatorEnvi
     cli_args.add_output_arguments(p, cls.default_out)
 
 
-def run_settings(args: argparse.Namespace, meta: ServerMetadata, cofact: dict[str, Any],
-                 extra: dict[str, Any]) -> dict[str, Any]:
+def run_settings(evaluation: Evaluation, meta: ServerMetadata, extra: dict[str, Any]) -> dict[str, Any]:
     """What decides a run's results; a resume must match them. The simulated delay and --rtc only when set,
     so logs written before they existed still resume."""
     from cofact_client.cli_args import applied_defaults
 
-    out = {"checkpoint": meta.checkpoint, **applied_defaults(cofact, meta), **extra,
-           "replan_steps": args.replan_steps, "seed": args.seed}
-    if getattr(args, "simulated_delay_steps", 0):
-        out["simulated_delay_steps"] = args.simulated_delay_steps
-    if getattr(args, "rtc", False):
+    chunking = evaluation.chunking
+    out = {"checkpoint": meta.checkpoint, **applied_defaults(evaluation.params, meta), **extra,
+           "replan_steps": chunking.replan_steps, "seed": evaluation.seed}
+    if chunking.delay_steps:
+        out["simulated_delay_steps"] = chunking.delay_steps
+    if chunking.rtc:
         out["rtc"] = True
-    if getattr(args, "rtc_horizon", None) is not None:
-        out["rtc_horizon"] = args.rtc_horizon
+    if chunking.rtc_horizon is not None:
+        out["rtc_horizon"] = chunking.rtc_horizon
     return out
 
 
 # ------------------------------------------------------------------ one episode, one worker
-def run_episode(env: SimulatorEnvironment, spec: EpisodeSpec, args: argparse.Namespace, policy,
+def run_episode(env: SimulatorEnvironment, spec: EpisodeSpec, evaluation: Evaluation, policy,
                 progress: Progress | None = None, on_error: Callable[[Exception], None] | None = None
                 ) -> dict[str, Any]:
     """One episode on the client runtime; returns its log record: which episode, what was asked
     (`requested`) and what the server applied (mode/gamma/beta from its replies), the outcome, and the
     time spent waiting on the policy (`policy_s`)."""
-    from cofact_client.cli_args import cofact_overrides
     from cofact_client.runtime import ChunkBroker, Runtime
     from cofact_sim.episodes import run_recorded
 
-    cofact = cofact_overrides(args)
-    limit = env.max_steps
-    broker = ChunkBroker(policy, args.replan_steps, cofact=cofact, request_kwargs=env.request_kwargs,
-                         delay_steps=getattr(args, "simulated_delay_steps", 0), send_rtc=getattr(args, "rtc", False),
-                         rtc_horizon=getattr(args, "rtc_horizon", None),
+    cofact, chunking, limit = evaluation.params, evaluation.chunking, env.max_steps
+    broker = ChunkBroker(policy, chunking.replan_steps, cofact=cofact, request_kwargs=env.request_kwargs,
+                         delay_steps=chunking.delay_steps, send_rtc=chunking.rtc, rtc_horizon=chunking.rtc_horizon,
                          on_request=(lambda step: progress(spec, step, limit)) if progress else None)
     record = {**type(env).describe(env.setup, spec), "task_id": spec.task_id, "episode": spec.episode,
-              "condition": spec.condition, "prompt": env.prompt, "seed": args.seed, "requested": dict(cofact),
+              "condition": spec.condition, "prompt": env.prompt, "seed": evaluation.seed, "requested": dict(cofact),
               **{k: cofact.get(k) for k in PARAMETERS}}
     run_recorded(Runtime(env, broker, limit), broker, record, on_error)
     record["policy_s"] = broker.infer_s
@@ -111,16 +110,15 @@ class EpisodeWorker:
     server or of a scene, becomes an error record; the worker goes on to the next (once the run's server is
     found gone, without trying it)."""
 
-    def __init__(self, cls: type[SimulatorEnvironment], setup: Any, args: argparse.Namespace, meta: ServerMetadata,
+    def __init__(self, cls: type[SimulatorEnvironment], setup: Any, evaluation: Evaluation, meta: ServerMetadata,
                  progress: Progress | None = None, watch: ServerWatch | None = None):
-        self.cls, self.setup, self.args, self.meta, self.progress = cls, setup, args, meta, progress
+        self.cls, self.setup, self.evaluation, self.meta, self.progress = cls, setup, evaluation, meta, progress
         self.watch = watch or ServerWatch()
-        self.state = cls.open_worker(setup, args)
+        self.state = cls.open_worker(setup, evaluation)
         self.policy = None
 
     def run(self, spec: EpisodeSpec) -> dict[str, Any]:
         from cofact_client import PolicyError
-        from cofact_client.cli_args import connect_from_args
         from cofact_sim.episodes import error_record, error_text
 
         if self.watch.gone:
@@ -128,9 +126,9 @@ class EpisodeWorker:
                                 **self.cls.describe(self.setup, spec))
         try:
             if self.policy is None:
-                self.policy = connect_from_args(self.args)
-            env = self.cls.create(self.setup, spec, self.meta, self.args, self.state)
-            return run_episode(env, spec, self.args, self.policy, self.progress, self.watch.noticed)
+                self.policy = self.evaluation.connection.connect()
+            env = self.cls.create(self.setup, spec, self.meta, self.evaluation, self.state)
+            return run_episode(env, spec, self.evaluation, self.policy, self.progress, self.watch.noticed)
         except PolicyError as exc:  # the server went away after the start-up check
             self.watch.noticed(exc)
             error = error_text(exc)
@@ -151,12 +149,12 @@ def _failed(cls, setup, spec: EpisodeSpec, error: str) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ the pools
-def _run_on_threads(cls, setup, jobs, args, meta, on_record, progress) -> None:
+def _run_on_threads(cls, setup, jobs, evaluation: Evaluation, meta, on_record, progress) -> None:
     local, lock, workers, watch = threading.local(), threading.Lock(), [], ServerWatch()
 
     def one(spec: EpisodeSpec) -> None:
         if not hasattr(local, "worker"):
-            local.worker = EpisodeWorker(cls, setup, args, meta, progress, watch)
+            local.worker = EpisodeWorker(cls, setup, evaluation, meta, progress, watch)
             with lock:
                 workers.append(local.worker)
         record = local.worker.run(spec)
@@ -164,7 +162,7 @@ def _run_on_threads(cls, setup, jobs, args, meta, on_record, progress) -> None:
             on_record(record)
 
     try:
-        with ThreadPoolExecutor(max(1, args.workers)) as pool:
+        with ThreadPoolExecutor(max(1, evaluation.workers)) as pool:
             list(pool.map(one, jobs))
     finally:
         for worker in workers:
@@ -174,24 +172,24 @@ def _run_on_threads(cls, setup, jobs, args, meta, on_record, progress) -> None:
 _process_worker: EpisodeWorker | None = None
 
 
-def _init_process(cls, setup, args, meta, steps_queue, gone) -> None:
+def _init_process(cls, setup, evaluation: Evaluation, meta, steps_queue, gone) -> None:
     global _process_worker
 
     def report(spec: EpisodeSpec, steps: int, limit: int) -> None:
         steps_queue.put((spec, steps, limit))
 
-    _process_worker = EpisodeWorker(cls, setup, args, meta, report, ServerWatch(gone))
+    _process_worker = EpisodeWorker(cls, setup, evaluation, meta, report, ServerWatch(gone))
 
 
 def _run_in_process(spec: EpisodeSpec) -> dict[str, Any]:
     return _process_worker.run(spec)
 
 
-def _run_on_processes(cls, setup, jobs, args, meta, on_record, progress) -> None:
+def _run_on_processes(cls, setup, jobs, evaluation: Evaluation, meta, on_record, progress) -> None:
     context = mp.get_context("spawn")  # spawn: MuJoCo's GL contexts do not survive fork
     steps_queue, gone = context.Queue(), context.Event()
-    with ProcessPoolExecutor(args.workers, mp_context=context, initializer=_init_process,
-                             initargs=(cls, setup, args, meta, steps_queue, gone)) as pool:
+    with ProcessPoolExecutor(evaluation.workers, mp_context=context, initializer=_init_process,
+                             initargs=(cls, setup, evaluation, meta, steps_queue, gone)) as pool:
         # jobs come sorted by task, so consecutive jobs on a worker mostly reuse what it keeps
         pending = {pool.submit(_run_in_process, spec): spec for spec in jobs}
         try:
@@ -222,42 +220,44 @@ def _drain(steps_queue, progress: Progress | None) -> None:
             progress(*update)
 
 
-def _episode_as_ray_task(cls, setup, spec: EpisodeSpec, args, meta) -> dict[str, Any]:
+def _episode_as_ray_task(cls, setup, spec: EpisodeSpec, evaluation: Evaluation, meta) -> dict[str, Any]:
     """One Ray task: its own environment and its own connection to the server."""
-    worker = EpisodeWorker(cls, setup, args, meta)
+    worker = EpisodeWorker(cls, setup, evaluation, meta)
     try:
         return worker.run(spec)
     finally:
         worker.close()
 
 
-def _run_on_ray(cls, setup, jobs, args, meta, on_record, progress) -> None:
+def _run_on_ray(cls, setup, jobs, evaluation: Evaluation, meta, on_record, progress) -> None:
     from cofact_sim.ray_tasks import run_on_ray
 
-    run_on_ray(_episode_as_ray_task, [(cls, setup, spec, args, meta) for spec in jobs],
-               args.workers if args.workers > 1 else None, on_record,
-               lambda job_args, error: _failed(cls, setup, job_args[2], error), args.ray_address)
+    run_on_ray(_episode_as_ray_task, [(cls, setup, spec, evaluation, meta) for spec in jobs],
+               evaluation.workers if evaluation.workers > 1 else None, on_record,
+               lambda job_args, error: _failed(cls, setup, job_args[2], error), evaluation.ray_address)
 
 
-def run_jobs(cls: type[SimulatorEnvironment], setup: Any, jobs: list[EpisodeSpec], args: argparse.Namespace,
+def run_jobs(cls: type[SimulatorEnvironment], setup: Any, jobs: list[EpisodeSpec], evaluation: Evaluation,
              meta: ServerMetadata, on_record: Callable[[dict], None], progress: Progress | None = None) -> None:
     """Run the episodes: as Ray tasks with --ray; else on --workers threads, or spawned processes for a
     simulator whose `pool` says so (one worker: this process). on_record is called here, in completion
     order; progress(spec, steps, limit) as episodes advance."""
-    if args.ray:
+    if evaluation.ray:
         runner = _run_on_ray
-    elif cls.pool == "processes" and args.workers > 1:
+    elif cls.pool == "processes" and evaluation.workers > 1:
         runner = _run_on_processes
     else:
         runner = _run_on_threads
-    runner(cls, setup, jobs, args, meta, on_record, progress)
+    runner(cls, setup, jobs, evaluation, meta, on_record, progress)
 
 
 # ------------------------------------------------------------------ the command
 def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
+    """The subcommand: the parsed flags become one Evaluation here, and only that goes further."""
     from tqdm import tqdm
 
     from cofact_client import cli_args
+    from cofact_sim import evaluation_settings
     from cofact_sim.episode_log import (
         EpisodeLog,
         SettingsMismatch,
@@ -269,7 +269,8 @@ def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
 
     prog = f"cofact-client {cls.name}"
     try:
-        cls.check(args)  # the flags that need no server: judged before it is reached
+        evaluation = evaluation_settings.from_args(args, cls.Options)
+        cls.check(evaluation)  # the flags that need no server: judged before it is reached
     except ValueError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -287,19 +288,22 @@ def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
         if problem := cli_args.chunking_problem(args, meta):
             raise ValueError(problem)
         cli_args.resolve_rtc_horizon(args, meta, cofact)
-        setup = cls.prepare(args, meta)
-        log = EpisodeLog(Path(args.out), run_settings(args, meta, cofact, cls.settings(setup)))
-        specs = cls.episodes(args, setup)
+        evaluation = dataclasses.replace(evaluation, chunking=dataclasses.replace(
+            evaluation.chunking, rtc_horizon=args.rtc_horizon))
+        setup = cls.prepare(evaluation, meta)
+        log = EpisodeLog(evaluation.out, run_settings(evaluation, meta, cls.settings(setup)))
+        specs = cls.episodes(evaluation, setup)
     except (ValueError, SettingsMismatch) as exc:  # a flag that does not fit, or another run's --out
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    (Path(args.out) / "run.json").write_text(json.dumps({**cli_args.recordable_run(args, sys.argv[1:]),
-                                                         "server": meta.to_wire()}, indent=2, default=str))
-    done = log.done(retry_errors=args.retry_errors)
+    out = evaluation.out
+    (out / "run.json").write_text(json.dumps({**cli_args.recordable_run(args, sys.argv[1:]),
+                                              "server": meta.to_wire()}, indent=2, default=str))
+    done = log.done(retry_errors=evaluation.retry_errors)
     jobs = [s for s in specs if (s.condition, s.task_id, s.episode) not in done]
     wanted = [(s.condition, s.task_id, s.episode) for s in specs]
     conditions = list(dict.fromkeys(s.condition for s in specs))
-    where = "Ray" if args.ray else f"{args.workers} connection(s)"
+    where = "Ray" if evaluation.ray else f"{evaluation.workers} connection(s)"
     print(f"{cls.name}: {len(specs)} episodes ({', '.join(conditions)}), {len(specs) - len(jobs)} already in "
           f"{log.path}, {len(jobs)} to run on {where}", flush=True)
     finished = len(specs) - len(jobs)
@@ -322,7 +326,7 @@ def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
 
     t0 = time.perf_counter()
     try:
-        run_jobs(cls, setup, jobs, args, meta, on_record, progress)
+        run_jobs(cls, setup, jobs, evaluation, meta, on_record, progress)
     except KeyboardInterrupt:
         print(f"\ninterrupted: {finished} of {len(specs)} episodes are in {log.path}; rerun the same command to "
               "resume", file=sys.stderr)
@@ -330,12 +334,12 @@ def run(args: argparse.Namespace, cls: type[SimulatorEnvironment]) -> int:
     finally:
         bar.close()
     records = log.latest(wanted)  # after --retry-errors: the last
-    summary = write_summary(Path(args.out), records, cls.title(setup), meta.checkpoint)
+    summary = write_summary(out, records, cls.title(setup), meta.checkpoint)
     print(summary_table(summary))
-    if (extra := cls.report(setup, Path(args.out), records, summary)) is not None:
-        (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if (extra := cls.report(setup, out, records, summary)) is not None:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         print(extra)
-    print(f"wrote {log.path}, {Path(args.out) / 'summary.json'} and {Path(args.out) / 'run.json'} "
+    print(f"wrote {log.path}, {out / 'summary.json'} and {out / 'run.json'} "
           f"({time.perf_counter() - t0:.0f} s)")
     if all_errors(records):
         print(f"{prog}: every episode failed to run (first: {records[0].get('error')}); rerun with --retry-errors "

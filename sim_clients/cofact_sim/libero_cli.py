@@ -7,6 +7,20 @@ import argparse
 from dataclasses import dataclass
 
 
+@dataclass(frozen=True)
+class LiberoOptions:
+    """`cofact-client libero`'s own flags, as typed values."""
+
+    suite: str = "goal"
+    pro: str | None = None
+    tasks: str = "all"
+    max_steps: int | None = None
+    perturb: tuple[str, ...] = ()
+    plus: str | None = None
+    plus_sample: int | None = None
+    video_dir: str | None = None
+
+
 def add_libero_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", default="goal", help="spatial, object, goal, 10 or 90; openpi's names (libero_goal, "
                    "...) and LIBERO-Pro's (libero_goal_swap, ...) too")
@@ -81,45 +95,46 @@ class Plan:
     plus: dict  # LIBERO-Plus dimension -> its tasks' names (the sample)
 
 
-def plus_conditions(args: argparse.Namespace, suite: str) -> dict[str, list[str]]:
+def plus_conditions(options: LiberoOptions, suite: str, seed: int) -> dict[str, list[str]]:
     """--plus's dimensions and their tasks (--plus-sample's seeded sample); a one-line ValueError for a suite
     LIBERO-Plus lacks, a sample larger than a dimension, or dimensions whose assets are not installed."""
     from cofact_sim import libero_plus as lp
 
-    if args.plus is None:
-        if args.plus_sample is not None:
+    if options.plus is None:
+        if options.plus_sample is not None:
             raise ValueError("--plus-sample needs --plus")
         return {}
-    dims = lp.parse_dimensions(args.plus)
+    dims = lp.parse_dimensions(options.plus)
     if problem := lp.installation_problem():
         raise ValueError(f"--plus: {problem}")
     if suite not in lp.SUITES:
         raise ValueError(f"--plus: LIBERO-Plus has no {suite} suite (it has {', '.join(lp.SUITES)})")
-    if args.pro or args.perturb:
+    if options.pro or options.perturb:
         raise ValueError("--plus runs alone: LIBERO-Plus's package cannot share a process with LIBERO's; run --pro "
                          "and --perturb with another --out")
-    if args.plus_sample is not None and args.plus_sample < 1:
-        raise ValueError(f"--plus-sample {args.plus_sample} must be >= 1")
+    if options.plus_sample is not None and options.plus_sample < 1:
+        raise ValueError(f"--plus-sample {options.plus_sample} must be >= 1")
     names = lp.task_names(suite)
     if missing := lp.missing_assets(dims, names):
         what = "; ".join(f"{d} needs {files}" for d, files in missing.items())
         raise ValueError(f"--plus: LIBERO-plus's own assets are not installed ({what}); fetch them with "
                          f"`{lp.FETCH_COMMAND}`, or leave out {', '.join(missing)}")
-    return {d: lp.sample(names, d, args.plus_sample, args.seed) for d in dims}
+    return {d: lp.sample(names, d, options.plus_sample, seed) for d in dims}
 
 
-def plan_conditions(args: argparse.Namespace) -> Plan:
-    """What the command line asks to run; a ValueError that names the problem otherwise."""
+def plan_conditions(options: LiberoOptions, seed: int) -> Plan:
+    """What the command line asks to run (`seed`: LIBERO-Plus's sample); a ValueError that names the problem
+    otherwise."""
     from cofact_sim import libero_conventions as le
     from cofact_sim.perturbations import PerturbationSpec
 
-    suite, suite_family = le.resolve_suite(args.suite)
-    plus = plus_conditions(args, suite)
+    suite, suite_family = le.resolve_suite(options.suite)
+    plus = plus_conditions(options, suite, seed)
     if plus:  # LIBERO itself is not loaded: its tasks are not run
         return Plan(suite, [], [], {}, [], plus)
-    families = pro_conditions(suite, args.pro)
+    families = pro_conditions(suite, options.pro)
     if suite_family and suite_family not in families:
         families.insert(0, suite_family)
-    specs = [s for text in args.perturb for s in PerturbationSpec.parse(text)]
+    specs = [s for text in options.perturb for s in PerturbationSpec.parse(text)]
     tasks = {None: le.load_suite(suite)} | {f: le.load_suite(suite, f) for f in families}
-    return Plan(suite, families, specs, tasks, parse_tasks(args.tasks, min(len(t) for t in tasks.values())), {})
+    return Plan(suite, families, specs, tasks, parse_tasks(options.tasks, min(len(t) for t in tasks.values())), {})

@@ -19,6 +19,8 @@ import numpy as np
 from cofact_client.metadata import ServerMetadata
 from cofact_sim import evaluation
 from cofact_sim import libero_conventions as le
+from cofact_sim.evaluation_settings import Evaluation
+from cofact_sim.libero_cli import LiberoOptions
 from cofact_sim.perturbations import PerturbationSpec, apply_to_image, apply_to_prompt, apply_to_scene, episode_rng
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
 
@@ -128,6 +130,7 @@ class LiberoEnvironment(SimulatorEnvironment):
     seed_help = "environment, global NumPy and perturbation seed (openpi: 7)"
     smoothness_dims = 7  # the end-effector delta (6) and the gripper: LIBERO's action, velocity-like
     jerk_order = 2
+    Options = LiberoOptions
 
     # ---------------------------------------------------------------- the run
     @classmethod
@@ -137,7 +140,7 @@ class LiberoEnvironment(SimulatorEnvironment):
         add_libero_arguments(p)
 
     @classmethod
-    def check(cls, args: argparse.Namespace) -> None:
+    def check(cls, evaluation: Evaluation) -> None:
         from cofact_sim.libero_cli import plan_conditions
         from cofact_sim.libero_setup import RenderBackendError, check_render_backend
 
@@ -145,14 +148,14 @@ class LiberoEnvironment(SimulatorEnvironment):
             check_render_backend()
         except RenderBackendError as exc:
             raise ValueError(str(exc)) from None
-        plan_conditions(args)
+        plan_conditions(evaluation.options, evaluation.seed)
 
     @classmethod
-    def prepare(cls, args: argparse.Namespace, meta: ServerMetadata) -> LiberoSetup:
+    def prepare(cls, evaluation: Evaluation, meta: ServerMetadata) -> LiberoSetup:
         from cofact_sim.libero_cli import plan_conditions, wire_keys
 
-        keys = wire_keys(meta)
-        plan = plan_conditions(args)
+        keys, options = wire_keys(meta), evaluation.options
+        plan = plan_conditions(options, evaluation.seed)
         conditions = tuple(Condition(pro=f) for f in plan.families) + tuple(
             Condition(perturbation=s) for s in plan.specs) + tuple(
             Condition(plus=d, plus_tasks=tuple(names)) for d, names in plan.plus.items()) or (Condition(),)
@@ -163,8 +166,8 @@ class LiberoEnvironment(SimulatorEnvironment):
             instructions |= {(f"{PLUS_CONDITION_PREFIX}{d}", i): libero_plus.instruction(plan.suite, name)
                              for d, names in plan.plus.items() for i, name in enumerate(names)}
         return LiberoSetup(plan.suite, conditions, tuple(plan.task_ids), instructions,
-                           args.max_steps if args.max_steps is not None else le.MAX_STEPS[plan.suite],
-                           keys["image_keys"], keys["state_key"], keys["prompt_key"], args.video_dir)
+                           options.max_steps if options.max_steps is not None else le.MAX_STEPS[plan.suite],
+                           keys["image_keys"], keys["state_key"], keys["prompt_key"], options.video_dir)
 
     @classmethod
     def settings(cls, setup: LiberoSetup) -> dict[str, Any]:
@@ -175,11 +178,11 @@ class LiberoEnvironment(SimulatorEnvironment):
         return out
 
     @classmethod
-    def episodes(cls, args: argparse.Namespace, setup: LiberoSetup) -> list[EpisodeSpec]:
+    def episodes(cls, evaluation: Evaluation, setup: LiberoSetup) -> list[EpisodeSpec]:
         """Each task's episodes; a LIBERO-Plus task runs once, as the benchmark's protocol does."""
         return [EpisodeSpec(c.label, t, e) for c in setup.conditions
                 for t in (range(len(c.plus_tasks)) if c.plus else setup.task_ids)
-                for e in range(1 if c.plus else args.episodes)]
+                for e in range(1 if c.plus else evaluation.episodes)]
 
     @classmethod
     def title(cls, setup: LiberoSetup) -> str:
@@ -209,19 +212,19 @@ class LiberoEnvironment(SimulatorEnvironment):
         return out
 
     @classmethod
-    def open_worker(cls, setup: LiberoSetup, args: argparse.Namespace) -> SceneKeeper:
-        return SceneKeeper(setup.suite, args.seed)
+    def open_worker(cls, setup: LiberoSetup, evaluation: Evaluation) -> SceneKeeper:
+        return SceneKeeper(setup.suite, evaluation.seed)
 
     @classmethod
     def close_worker(cls, state: SceneKeeper) -> None:
         state.close()
 
     @classmethod
-    def create(cls, setup: LiberoSetup, spec: EpisodeSpec, meta: ServerMetadata, args: argparse.Namespace,
+    def create(cls, setup: LiberoSetup, spec: EpisodeSpec, meta: ServerMetadata, evaluation: Evaluation,
                state: SceneKeeper) -> LiberoEnvironment:
         condition = setup.condition(spec.condition)
         task = state.task(condition, spec.task_id)
-        return cls(setup, spec, meta, args.seed, state.env_for(task), task, condition.perturbation)
+        return cls(setup, spec, meta, evaluation.seed, state.env_for(task), task, condition.perturbation)
 
     # ---------------------------------------------------------------- one episode
     def __init__(self, setup: LiberoSetup, spec: EpisodeSpec, meta: ServerMetadata, seed: int, env, task,

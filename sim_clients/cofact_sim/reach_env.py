@@ -7,7 +7,7 @@ Splits are the summary's conditions."""
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -15,16 +15,32 @@ import numpy as np
 from cofact_client.metadata import ServerMetadata
 from cofact_sim import evaluation
 from cofact_sim import reach_world as rw
+from cofact_sim.evaluation_settings import Evaluation
 from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
 
 
-def world_for(meta: dict[str, Any], args: argparse.Namespace) -> rw.WorldConfig:
+@dataclass(frozen=True)
+class ReachOptions:
+    """`cofact-client reach`'s own flags; each world setting left None is the checkpoint's training world's."""
+
+    split: tuple[str, ...] | None = None
+    n_objects: int | None = None
+    confounder: str | None = None
+    salience: float | None = None
+    image_size: int | None = None
+    action_space: str | None = None
+    n_colours: int | None = None
+    layout: str | None = None
+    colour_and_shape: bool | None = None
+
+
+def world_for(meta: dict[str, Any], options: ReachOptions) -> rw.WorldConfig:
     """The checkpoint's training world (from the server's metadata) with the command line's overrides."""
     settings = rw.world_settings((meta.get("trained_on") or {}).get("world"))
-    flags = {"n_objects": args.n_objects, "confounder": args.confounder, "salience": args.salience,
-             "image_size": args.image_size, "action_space": args.action_space, "n_colours": args.n_colours,
-             "layout": args.layout,
-             "colour_only": None if args.colour_and_shape is None else not args.colour_and_shape}
+    flags = {"n_objects": options.n_objects, "confounder": options.confounder, "salience": options.salience,
+             "image_size": options.image_size, "action_space": options.action_space, "n_colours": options.n_colours,
+             "layout": options.layout,
+             "colour_only": None if options.colour_and_shape is None else not options.colour_and_shape}
     settings.update({k: v for k, v in flags.items() if v is not None})
     return rw.WorldConfig(**settings)
 
@@ -43,6 +59,7 @@ class ReachEnvironment(SimulatorEnvironment):
     help = "evaluate in the confounded 2-D reaching world"
     default_out = "out/reach"
     smoothness_dims = 2  # the gripper's move per step (a velocity); the rest is padding
+    Options = ReachOptions
 
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:
@@ -61,16 +78,17 @@ class ReachEnvironment(SimulatorEnvironment):
                        help='instructions like "move to the red square"')
 
     @classmethod
-    def prepare(cls, args: argparse.Namespace, meta: ServerMetadata) -> rw.WorldConfig:
-        return world_for({"trained_on": meta.trained_on}, args)
+    def prepare(cls, evaluation: Evaluation, meta: ServerMetadata) -> rw.WorldConfig:
+        return world_for({"trained_on": meta.trained_on}, evaluation.options)
 
     @classmethod
     def settings(cls, world: rw.WorldConfig) -> dict[str, Any]:
         return {"world": asdict(world)}
 
     @classmethod
-    def episodes(cls, args: argparse.Namespace, world: rw.WorldConfig) -> list[EpisodeSpec]:
-        return [EpisodeSpec(split, 0, e) for split in args.split or ["conflict"] for e in range(args.episodes)]
+    def episodes(cls, evaluation: Evaluation, world: rw.WorldConfig) -> list[EpisodeSpec]:
+        return [EpisodeSpec(split, 0, e) for split in evaluation.options.split or ["conflict"]
+                for e in range(evaluation.episodes)]
 
     @classmethod
     def title(cls, world: rw.WorldConfig) -> str:

@@ -1,7 +1,8 @@
 """What a simulator client is: an Environment class that also says, as class methods, which flags it
-takes and which episodes an evaluation runs. With that, `cofact_sim.evaluation.add_subcommand(subparsers,
-TheEnvironment)` is its whole `cofact-client` subcommand (connection, parameters, resumable log, run.json,
-threads, processes or Ray, progress, summary), named by one entry point:
+takes (and, in its `Options` dataclass, their typed values) and which episodes an evaluation runs. With
+that, `cofact_sim.evaluation.add_subcommand(subparsers, TheEnvironment)` is its whole `cofact-client`
+subcommand (connection, parameters, resumable log, run.json, threads, processes or Ray, progress,
+summary), named by one entry point:
 
     [project.entry-points."cofact_client.subcommands"]
     reach = "cofact_sim.reach_env:add_subcommand"
@@ -15,6 +16,7 @@ from typing import Any, ClassVar
 
 from cofact_client.metadata import ServerMetadata
 from cofact_client.runtime import Environment
+from cofact_sim.evaluation_settings import Evaluation
 
 
 @dataclass(frozen=True)
@@ -24,8 +26,15 @@ class EpisodeSpec:
     episode: int
 
 
+@dataclass(frozen=True)
+class NoOptions:
+    """A simulator without flags of its own."""
+
+
 class SimulatorEnvironment(Environment):
     name: ClassVar[str]  # the subcommand, and the records' "suite"
+    # the simulator's own flags as typed values: each field is read from the flag of the same name (add_arguments)
+    Options: ClassVar[type] = NoOptions
     help: ClassVar[str] = ""
     default_out: ClassVar[str] = "out/sim"
     smoothness_dims: ClassVar[int | None] = None  # the leading action dims the seams and jerk are measured on
@@ -47,11 +56,11 @@ class SimulatorEnvironment(Environment):
         """Flags of this simulator beyond the shared ones (connection, parameters, chunking, output, pool)."""
 
     @classmethod
-    def check(cls, args: argparse.Namespace) -> None:
+    def check(cls, evaluation: Evaluation) -> None:
         """Flags judged before the server is reached; a ValueError names the one that does not fit (exit 2)."""
 
     @classmethod
-    def prepare(cls, args: argparse.Namespace, meta: ServerMetadata) -> Any:
+    def prepare(cls, evaluation: Evaluation, meta: ServerMetadata) -> Any:
         """What every episode shares (a world, a suite); a ValueError names a flag that does not fit (exit 2)."""
         return None
 
@@ -61,7 +70,7 @@ class SimulatorEnvironment(Environment):
         return {}
 
     @classmethod
-    def episodes(cls, args: argparse.Namespace, setup: Any) -> list[EpisodeSpec]:
+    def episodes(cls, evaluation: Evaluation, setup: Any) -> list[EpisodeSpec]:
         raise NotImplementedError
 
     @classmethod
@@ -81,7 +90,7 @@ class SimulatorEnvironment(Environment):
         return {"suite": cls.name, "task": cls.title(setup)}
 
     @classmethod
-    def open_worker(cls, setup: Any, args: argparse.Namespace) -> Any:
+    def open_worker(cls, setup: Any, evaluation: Evaluation) -> Any:
         """What one worker (a thread, a process, a Ray task) keeps across its episodes, such as a scene to
         reuse; made in that worker before its first episode."""
         return None
@@ -91,10 +100,10 @@ class SimulatorEnvironment(Environment):
         """Release what open_worker made."""
 
     @classmethod
-    def create(cls, setup: Any, spec: EpisodeSpec, meta: ServerMetadata, args: argparse.Namespace,
+    def create(cls, setup: Any, spec: EpisodeSpec, meta: ServerMetadata, evaluation: Evaluation,
                state: Any) -> SimulatorEnvironment:
         """One episode's environment, in the worker that runs it (`state`: what open_worker made there)."""
-        return cls(setup, spec, meta, args.seed)
+        return cls(setup, spec, meta, evaluation.seed)
 
     # ---------------------------------------------------------------- one episode
     @property
