@@ -19,6 +19,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cofact_server.model.checkpoints.key_maps import default_key_map  # noqa: E402
 from cofact_server.model.checkpoints.loading import load_policy  # noqa: E402
 from cofact_server.model.engine.cofact_pi05 import CofactPI05  # noqa: E402
 from cofact_server.model.engine.options import EngineOptions  # noqa: E402
@@ -46,8 +47,8 @@ def main(argv: list[str] | None = None) -> dict:
                                              **LIBERO_FINETUNED_SHAPE))
     engine = CofactPI05(load_policy(args.ckpt, device=args.device, dtype=args.dtype),
                         EngineOptions().for_max_batch(args.max_batch))
-    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, None, engine.action_dim,
-                                    engine.config.chunk_size)
+    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, default_key_map(engine.image_keys),
+                                    engine.action_dim, engine.config.chunk_size)
     worker = PolicyWorker(engine, spec, CofactParams(), args.max_batch)
     seconds = worker.warmup(every_bucket=True)
     shapes = engine.euler.shapes

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cofact_server.model.params import CofactParams
-from cofact_server.serving.batcher import DynamicBatcher
+from cofact_server.serving.batcher import DynamicBatcher, FunctionWorker
 from cofact_server.serving.schema import RequestError
 
 
@@ -18,7 +18,7 @@ def echo_run(delay=0.0, calls=None):
             calls.append(len(observations))
         time.sleep(delay)
         return [np.full((2, 2), o["x"], np.float32) for o in observations]
-    return run
+    return FunctionWorker(run)
 
 
 def test_concurrent_requests_share_batches_and_get_their_own_results():
@@ -66,7 +66,7 @@ def test_full_queue_answers_overloaded_at_once():
         return [np.zeros(1)] * len(observations)
 
     async def main():
-        b = DynamicBatcher(blocked, max_batch=1, max_wait_s=0.0, max_queue=2)
+        b = DynamicBatcher(FunctionWorker(blocked), max_batch=1, max_wait_s=0.0, max_queue=2)
         b.start()
         first = asyncio.ensure_future(b.submit({"x": 0}, CofactParams()))
         await until(computing.is_set)
@@ -106,10 +106,13 @@ def test_one_bad_request_fails_alone():
     from cofact_server.serving.worker import PolicyWorker
 
     class Engine:
-        def predict(self, observations, params):
+        def prepare(self, observations, params):
             if any(o["x"] < 0 for o in observations):
                 raise ValueError("negative x")
-            return np.stack([np.full((2, 2), o["x"], np.float32) for o in observations])
+            return [o["x"] for o in observations]
+
+        def run_prepared(self, prepared):
+            return [np.full((2, 2), x, np.float32) for x in prepared]
 
     worker = PolicyWorker(Engine(), spec=None, defaults=CofactParams())
     out = worker.run_batch([{"x": 1}, {"x": -1}, {"x": 2}], [CofactParams()] * 3)

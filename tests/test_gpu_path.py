@@ -14,6 +14,15 @@ from cofact_server.model.params import CofactParams
 PLAIN, GUIDED = CofactParams("none", 0.0, 0.0, seed=0), CofactParams("opg", 2.0, 0.15, seed=1)
 
 
+
+def served_spec(eng):
+    """The request schema a server gives the engine's checkpoint under its default key map."""
+    from cofact_server.model.checkpoints.key_maps import default_key_map
+    from cofact_server.serving.schema import InputSpec
+
+    return InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, default_key_map(eng.image_keys), eng.action_dim,
+                                    eng.config.chunk_size)
+
 @contextmanager
 def sdpa_calls():
     """Every F.scaled_dot_product_attention call's (query dtype, mask): transformers' backbone and the expert."""
@@ -135,11 +144,10 @@ def test_the_warm_up_fills_every_bucket_a_batch_can_reach(tiny_engine, monkeypat
     """Every row bucket at every prompt bucket a batch can be cut to (the tiny checkpoint's 48-token budget: 32 and
     48; 16 is below any prompt with the state written into it), its time in the log."""
     from cofact_server.model.engine.options import EngineOptions
-    from cofact_server.serving.schema import InputSpec
     from cofact_server.serving.worker import PolicyWorker
 
     eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
-    spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+    spec = served_spec(eng)
     padded, run = [], eng.euler.run
     monkeypatch.setattr(eng.euler, "run", lambda cache, pad, noise, plan, rtc=None: (
         padded.append((plan.padded_rows, pad.shape[1])), run(cache, pad, noise, plan, rtc))[1])
@@ -166,7 +174,6 @@ def test_no_shape_is_first_met_after_ready_for_a_mix_of_prompts_and_batch_sizes(
     from cofact_server.model.engine.options import EngineOptions
     from cofact_server.serving.batcher import DynamicBatcher
     from cofact_server.serving.metrics import ServerMetrics
-    from cofact_server.serving.schema import InputSpec
     from cofact_server.serving.worker import PolicyWorker
 
     obs = make_observations(tiny_engine, 8, seed=12)
@@ -176,7 +183,7 @@ def test_no_shape_is_first_met_after_ready_for_a_mix_of_prompts_and_batch_sizes(
 
     def served(every_bucket: bool) -> tuple[PolicyWorker, ServerMetrics]:
         eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
-        spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+        spec = served_spec(eng)
         worker, metrics = PolicyWorker(eng, spec, CofactParams(), max_batch=2), ServerMetrics()
         worker.warmup(every_bucket=every_bucket)
         worker.count_after_ready(metrics)
@@ -261,7 +268,6 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
     from cofact_server.model.engine.expert_step import ExpertStep
     from cofact_server.model.engine.options import EngineOptions
     from cofact_server.serving.batcher import DynamicBatcher
-    from cofact_server.serving.schema import InputSpec
     from cofact_server.serving.worker import PolicyWorker
 
     eng = CofactPI05(tiny_engine.loaded, EngineOptions().for_max_batch(2), ccr_settings=tiny_engine.ccr)
@@ -273,7 +279,7 @@ def test_a_bucket_whose_capture_fails_runs_eagerly_while_preparation_runs_alongs
 
     eng.euler = EulerRunner(ExpertStep(eng.model, "sdpa"), eng.action_dim, EngineOptions(cuda_graphs=True),
                             device_lock=eng._preparing, capture=failing_capture)  # noqa: SLF001
-    spec = InputSpec.for_checkpoint(eng.image_keys, eng.state_dim, None, eng.action_dim, eng.config.chunk_size)
+    spec = served_spec(eng)
     obs = make_observations(eng, 6, seed=11)
     params = [CofactParams("opg" if i % 2 else "none", 2.0, 0.15 * (i % 3 == 0), seed=i) for i in range(6)]
 

@@ -167,14 +167,14 @@ def test_clients_sending_such_images_cost_the_others_no_batch_and_log_no_traceba
 
 
 def test_an_internal_error_tells_the_client_nothing_of_the_exception():
-    from cofact_server.serving.batcher import DynamicBatcher
+    from cofact_server.serving.batcher import DynamicBatcher, FunctionWorker
     from cofact_server.serving.schema import RequestError
 
     def run_batch(observations, params):
         return [RuntimeError("secret path /srv/model.bin: shape mismatch") for _ in observations]
 
     async def main():
-        batcher = DynamicBatcher(run_batch, max_batch=2, max_wait_s=0.001)
+        batcher = DynamicBatcher(FunctionWorker(run_batch), max_batch=2, max_wait_s=0.001)
         batcher.start()
         try:
             with pytest.raises(RequestError) as err:
@@ -226,7 +226,7 @@ def test_numpy_scalar_parameters_are_served_as_the_same_numbers(keyed_server, tr
 def test_the_queued_gauge_follows_the_queue():
     """11 requests batched together: while their batch computes the gauge reads what is queued, and once they are
     answered it reads 0 (it used to keep the batch's 11)."""
-    from cofact_server.serving.batcher import DynamicBatcher
+    from cofact_server.serving.batcher import DynamicBatcher, FunctionWorker
     from cofact_server.serving.metrics import ServerMetrics
 
     metrics, computing, release = ServerMetrics(), threading.Event(), threading.Event()
@@ -240,7 +240,7 @@ def test_the_queued_gauge_follows_the_queue():
         return metrics.registry.get_sample_value("cofact_queued_requests")
 
     async def main():
-        batcher = DynamicBatcher(run_batch, max_batch=16, max_wait_s=0.05, metrics=metrics)
+        batcher = DynamicBatcher(FunctionWorker(run_batch), max_batch=16, max_wait_s=0.05, metrics=metrics)
         batcher.start()
         try:
             first = [asyncio.ensure_future(batcher.submit({"x": i}, None, timeout_s=60)) for i in range(11)]

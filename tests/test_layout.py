@@ -122,10 +122,10 @@ def test_both_backends_implement_the_backend_contract():
     import inspect
 
     from cofact_server.serving.backend import Backend
-    from cofact_server.serving.batcher import DynamicBatcher
+    from cofact_server.serving.batcher import DynamicBatcher, FunctionWorker
 
     members = [name for name in vars(Backend) if not name.startswith("_")]
-    assert isinstance(DynamicBatcher(lambda obs, params: []), Backend)
+    assert isinstance(DynamicBatcher(FunctionWorker(lambda obs, params: [])), Backend)
     pytest.importorskip("ray")
     from cofact_server.serving.ray_serve import RayServeBackend
 

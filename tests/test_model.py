@@ -177,19 +177,18 @@ def test_invalid_params_name_the_field(bad, field):
 def test_server_ccr_flags_override_the_checkpoint_and_the_metadata_reports_them(tiny_engine):
     from cofact_server.serving.cli import parser
     from cofact_server.serving.config import CCROverrides, ServeConfig, from_args
+    from cofact_server.serving.plan import PlanError, resolve_plan
     from cofact_server.serving.worker import build_worker
 
     cfg = from_args(parser().parse_args(["--ccr-placement", "cache", "--ccr-eps-mode", "absolute", "--ccr-eps", "0.5",
                                          "--ccr-top-k", "2", "--ccr-layers", "2,1"]))
-    worker = build_worker(cfg)
+    worker = build_worker(*resolve_plan(cfg))
     assert worker.metadata().ccr == {"layers": [1, 2], "placement": "cache", "top_k": 2, "eps": 0.5,
                                         "eps_mode": "absolute", "solver": "eigh"}
-    from cofact_server.serving.errors import StartupError
-
-    with pytest.raises(StartupError, match=r"--ccr-layers: CCR layers \[7\] do not exist in a 4-layer backbone"):
-        build_worker(ServeConfig(ccr=CCROverrides(layers=(3, 7))))
+    with pytest.raises(PlanError, match=r"--ccr-layers: CCR layers \[7\] do not exist in a 4-layer backbone"):
+        resolve_plan(ServeConfig(ccr=CCROverrides(layers=(3, 7))))  # before anything is loaded
     # unset flags keep the checkpoint's settings: the paper's placement and the relative threshold
-    assert build_worker(ServeConfig()).metadata().ccr == tiny_engine.ccr.describe()
+    assert build_worker(*resolve_plan(ServeConfig())).metadata().ccr == tiny_engine.ccr.describe()
     assert (tiny_engine.ccr.placement, tiny_engine.ccr.eps_mode) == ("forward", "relative")
 
 

@@ -7,16 +7,13 @@ import time
 import numpy as np
 
 from cofact_server.model.params import CofactParams
-from cofact_server.serving.batcher import DynamicBatcher, StagedBatchWorker
+from cofact_server.serving.batcher import BatchWorker, DynamicBatcher
 
 
-class StagedWorker(StagedBatchWorker):
+class StagedWorker(BatchWorker):
     def __init__(self, compute_s=0.3):
         self.compute_s = compute_s
         self.spans: list[tuple[str, str, float, float]] = []  # (stage, thread, start, end)
-
-    def run_batch(self, observations, params):
-        return self.run_prepared(self.prepare_batch(observations, params), observations, params)
 
     def prepare_batch(self, observations, params):
         start = time.perf_counter()

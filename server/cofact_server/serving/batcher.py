@@ -3,9 +3,9 @@
 A batch closes when it holds max_batch requests or when its oldest request has waited
 max_wait (Triton's max_queue_delay); while the model computes, the next batch keeps filling
 until the model is free or the batch is full. The model runs in a single worker thread, so the
-event loop keeps serving connections while a batch computes. A worker that is a StagedBatchWorker
-(PolicyWorker) has its batches' host work run on a preparation thread of its own, overlapping the
-previous batch's compute.
+event loop keeps serving connections while a batch computes. Every worker runs a batch in two stages:
+its host work on a preparation thread of its own, overlapping the previous batch's compute, then the
+model's on the model thread (a FunctionWorker prepares nothing).
 """
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from abc import abstractmethod
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 from cofact_server.model.params import CofactParams
 from cofact_server.serving.backend import InferResult
@@ -25,21 +25,13 @@ from cofact_server.serving.metrics import ServerMetrics
 from cofact_server.serving.schema import RequestError
 
 log = logging.getLogger(__name__)
+INTERNAL_FAILURE = "inference failed (logged by the server)"  # what a client hears; the reason is logged here
 RunBatch = Callable[[Sequence[dict[str, Any]], Sequence[CofactParams]], list]
 
 
-@runtime_checkable
-class BatchWorker(Protocol):
-    """What the batcher runs batches on, one at a time from its model thread."""
-
-    def run_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> list:
-        """One result per request: its action chunk, or the exception that request alone caused."""
-
-
-class StagedBatchWorker(BatchWorker):
-    """A worker whose batches run in two stages, declared by subclassing this (not by having the methods): the host
-    work (prepare_batch, on the batcher's preparation thread while the previous batch computes) and the model's
-    (run_prepared, on its thread)."""
+class BatchWorker(ABC):
+    """What the batcher runs batches on, in two stages: the host work (prepare_batch, on the batcher's preparation
+    thread while the previous batch computes) and the model's (run_prepared, on its model thread)."""
 
     @abstractmethod
     def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> Any:
@@ -48,12 +40,27 @@ class StagedBatchWorker(BatchWorker):
     @abstractmethod
     def run_prepared(self, prepared: Any, observations: Sequence[dict[str, Any]],
                      params: Sequence[CofactParams]) -> list:
-        """run_batch for a batch prepare_batch made."""
+        """One result per request of a batch prepare_batch made: its action chunk, or the exception that request
+        alone caused."""
+
+    def run_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> list:
+        """Both stages in turn on the calling thread (a batch outside the batcher)."""
+        return self.run_prepared(self.prepare_batch(observations, params), observations, params)
 
 
-@dataclass
-class _CallableWorker:
-    run_batch: RunBatch
+class FunctionWorker(BatchWorker):
+    """A function (observations, params) -> results as a worker with nothing to prepare: all of it runs on the
+    model thread."""
+
+    def __init__(self, run: RunBatch):
+        self.run = run
+
+    def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> None:
+        return None
+
+    def run_prepared(self, prepared: None, observations: Sequence[dict[str, Any]],
+                     params: Sequence[CofactParams]) -> list:
+        return self.run(observations, params)
 
 
 @dataclass
@@ -67,19 +74,20 @@ class _Pending:
 class DynamicBatcher:
     """The in-process Backend (backend.py)."""
 
-    def __init__(self, worker: BatchWorker | RunBatch, max_batch: int = 16, max_wait_s: float = 0.005,
+    def __init__(self, worker: BatchWorker, max_batch: int = 16, max_wait_s: float = 0.005,
                  max_queue: int = 256, metrics: ServerMetrics | None = None):
         if max_batch < 1:
             raise ValueError("max_batch must be >= 1")
-        self.worker = worker if isinstance(worker, BatchWorker) else _CallableWorker(worker)
-        self.run_batch = self.worker.run_batch
+        if not isinstance(worker, BatchWorker):
+            raise TypeError(f"the worker must be a BatchWorker (a function: FunctionWorker(it)), "
+                            f"got {type(worker).__name__}")
+        self.worker = worker
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
         self.metrics = metrics or ServerMetrics()
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
-        self._staged = worker if isinstance(worker, StagedBatchWorker) else None
         self._prepare_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-preparation")
         self._held = 0  # requests of the batch prepared ahead, out of the queue but not yet computing
         self._task: asyncio.Task | None = None
@@ -163,8 +171,6 @@ class DynamicBatcher:
         computing: asyncio.Task | None = None
         try:
             while True:
-                if self._staged is None and computing is not None:  # nothing to do ahead: let the batch fill
-                    await computing
                 batch = await self._next_batch(computing)
                 self._held = len(batch)
                 live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
@@ -172,13 +178,21 @@ class DynamicBatcher:
                     self._held = 0
                     continue
                 observations, params = [p.observation for p in live], [p.params for p in live]
-                prepared = None
-                if self._staged is not None:  # host work while the previous batch still computes
-                    prepared = await loop.run_in_executor(self._prepare_executor, self._staged.prepare_batch,
+                try:  # host work while the previous batch still computes
+                    prepared = await loop.run_in_executor(self._prepare_executor, self.worker.prepare_batch,
                                                           observations, params)
+                except Exception:  # noqa: BLE001  (workers return a failure as the prepared batch: a worker bug)
+                    log.exception("the batch worker failed preparing a batch")
+                    self._held = 0
+                    for p in live:
+                        if not p.future.done():
+                            p.future.set_exception(RequestError(INTERNAL_FAILURE, code="INTERNAL"))
+                    continue
                 if computing is not None:
                     await computing
                 self._held = 0
+                if all(p.future.done() for p in live):  # all timed out while prepared ahead: none reaches the model
+                    continue
                 computing = loop.create_task(self._compute(live, observations, params, prepared))
         finally:
             if computing is not None and not computing.done():
@@ -188,11 +202,8 @@ class DynamicBatcher:
         loop = asyncio.get_running_loop()
         start = time.perf_counter()
         try:
-            if self._staged is not None:
-                results = await loop.run_in_executor(self._executor, self._staged.run_prepared, prepared,
-                                                     observations, params)
-            else:
-                results = await loop.run_in_executor(self._executor, self.run_batch, observations, params)
+            results = await loop.run_in_executor(self._executor, self.worker.run_prepared, prepared, observations,
+                                                 params)
         except Exception as exc:  # noqa: BLE001  (the worker isolates per-request failures; this is a worker bug)
             log.exception("the batch worker failed")
             results = [exc] * len(live)
@@ -205,7 +216,7 @@ class DynamicBatcher:
                 continue
             if isinstance(result, BaseException):
                 # the exception's text is the server's business (logged by the worker), not the client's
-                p.future.set_exception(RequestError("inference failed (logged by the server)", code="INTERNAL"))
+                p.future.set_exception(RequestError(INTERNAL_FAILURE, code="INTERNAL"))
             else:
                 p.future.set_result(InferResult(result, start - p.enqueued, compute, len(live)))
 

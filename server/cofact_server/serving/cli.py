@@ -92,21 +92,17 @@ def _check_and_exit(cfg: ServeConfig) -> None:
     raise SystemExit(2 if report.problems else 0)
 
 
-def _preflight(cfg: ServeConfig) -> tuple[str, dict]:
-    """Resolve the checkpoint (downloading it if need be) and check it as --check does, before any server
-    starts: -> (its local directory, the key map to serve with), or one line and exit 2."""
-    from cofact_server.model.checkpoints.check import inspect_checkpoint
+def _preflight(cfg: ServeConfig):
+    """Resolve the checkpoint (downloading it if need be), check it as --check does and resolve the serving plan,
+    before any server starts: -> (the plan, the model the check built), or one line and exit 2."""
     from cofact_server.model.checkpoints.key_maps import KeyMapError
     from cofact_server.model.lerobot_type.locate import CheckpointError
+    from cofact_server.serving.plan import PlanError, resolve_plan
 
-    try:  # in the dtype it is served in: the model built here on the meta device is the one the load fills
-        report = inspect_checkpoint(cfg.ckpt, cfg.key_map, cfg.tokenizer, device=cfg.device, dtype=cfg.dtype,
-                                    stats=cfg.stats)
-    except (CheckpointError, KeyMapError) as exc:
+    try:
+        return resolve_plan(cfg)
+    except (CheckpointError, KeyMapError, PlanError, EngineOptionError) as exc:
         _fail(_one_line(exc))
-    if report.problems:
-        _fail(f"{report.path}: {'; '.join(report.problems)} (see --check)")
-    return str(report.path), report.key_map
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -132,11 +128,11 @@ def main(argv: list[str] | None = None) -> None:
             bind_tcp(cfg.host, cfg.grpc_port, "gRPC").close()
     except StartupError as exc:
         _fail(str(exc))
-    cfg.ckpt, cfg.wire_keys = _preflight(cfg)
+    plan, verified = _preflight(cfg)
     from cofact_server.serving.server import serve
 
     try:
-        asyncio.run(serve(cfg, web_socket))
+        asyncio.run(serve(cfg, plan, web_socket, verified))
     except StartupError as exc:
         print(f"cofact-serve: {_one_line(exc)}", file=sys.stderr, flush=True)
         os._exit(2)  # the transports' threads may still be up: exit without waiting for them

@@ -36,11 +36,6 @@ def group(cls: type, prefix: str = "") -> Any:
     return field(default_factory=cls, metadata={"group_prefix": prefix})
 
 
-def internal(default: Any = None) -> Any:
-    """A config field that is not a flag (filled in by the CLI after checking the checkpoint)."""
-    return field(default=default, metadata={"internal": True})
-
-
 def integer(lo: int, hi: int) -> Callable[[str], int]:
     """A parser for a whole number in [lo, hi] (argparse prints its error in one line)."""
     def parse(text: str) -> int:
@@ -226,7 +221,6 @@ class ServeConfig:
     engine: EngineOptions = group(EngineOptions)
     ray: RayOptions = group(RayOptions)
     tls: TLSOptions = group(TLSOptions, "tls-")
-    wire_keys: dict[str, str | None] | None = internal()  # the key map, resolved and checked against the checkpoint
 
     @property
     def defaults(self) -> CofactParams:
@@ -245,8 +239,6 @@ def add_flags(parser: argparse.ArgumentParser, cls: type = ServeConfig, prefix: 
     hints = typing.get_type_hints(cls)
     target = parser if not prefix and cls is ServeConfig else parser.add_argument_group(cls.__name__)
     for f in dataclasses.fields(cls):
-        if f.metadata.get("internal"):
-            continue
         if "group_prefix" in f.metadata:
             add_flags(parser, hints[f.name], f.metadata["group_prefix"])
             continue
@@ -266,8 +258,6 @@ def from_args(args: argparse.Namespace, cls: type = ServeConfig, prefix: str = "
     hints = typing.get_type_hints(cls)
     values = {}
     for f in dataclasses.fields(cls):
-        if f.metadata.get("internal"):
-            continue
         if "group_prefix" in f.metadata:
             values[f.name] = from_args(args, hints[f.name], f.metadata["group_prefix"])
         else:

@@ -25,14 +25,13 @@ import ray
 from ray import serve
 
 from cofact_client.metadata import ServerMetadata
-from cofact_client.rtc_inputs import RtcInputs
 from cofact_server.model.params import CofactParams
 from cofact_server.serving.backend import InferResult
-from cofact_server.serving.batcher import DynamicBatcher
 from cofact_server.serving.config import ServeConfig
 from cofact_server.serving.metrics import ServerMetrics
-from cofact_server.serving.schema import InputSpec, RequestError
-from cofact_server.serving.worker import build_worker
+from cofact_server.serving.plan import ServingPlan
+from cofact_server.serving.schema import RequestError
+from cofact_server.serving.warm_start import start_warm_batcher
 
 BOARD_NAME, NAMESPACE = "cofact-metrics-board", "cofact"
 APP_NAME = "cofact"
@@ -56,14 +55,10 @@ class MetricsBoard:
 
 @serve.deployment(name="PolicyReplica")
 class PolicyReplica:
-    async def __init__(self, cfg: ServeConfig) -> None:  # Serve runs it on the replica's event loop
-        self.worker = build_worker(cfg)
+    async def __init__(self, plan: ServingPlan) -> None:  # Serve runs it on the replica's event loop
         self.metrics = ServerMetrics()
         self.replica_id = serve.get_replica_context().replica_id.unique_id
-        self.batcher = DynamicBatcher(self.worker, cfg.max_batch, cfg.max_wait_ms / 1e3,
-                                      cfg.limits.max_queue, self.metrics)
-        await self.batcher.run_in_worker(self.worker.warmup)
-        self.batcher.start()
+        self.worker, self.batcher = await start_warm_batcher(plan, self.metrics)
         self.metrics.ready.set(1)
         self.board = ray.get_actor(BOARD_NAME, namespace=NAMESPACE)
         self._reporter = asyncio.get_running_loop().create_task(self._report())
@@ -73,20 +68,18 @@ class PolicyReplica:
             self.board.post.remote(self.replica_id, True, self.metrics.render(), self.batcher.queued)
             await asyncio.sleep(1.0)
 
-    def describe(self) -> tuple[InputSpec, ServerMetadata]:
-        return self.worker.spec, self.worker.metadata()
+    def describe(self) -> ServerMetadata:
+        return self.worker.metadata()
 
     @serve.multiplexed(max_num_models_per_replica=4096)
     async def pin(self, session: str) -> str:
         return session  # nothing to load: the pin only steers the router
 
-    async def infer(self, features: dict[str, Any], params: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+    async def infer(self, features: dict[str, Any], params: CofactParams, timeout_s: float) -> dict[str, Any]:
         session = serve.get_multiplexed_model_id()
         if session:
             await self.pin(session)
-        rtc = params.pop("rtc", None)  # dataclasses.asdict made it a dict
-        result = await self.batcher.submit(features, CofactParams(**params, rtc=RtcInputs(**rtc) if rtc else None),
-                                           timeout_s)
+        result = await self.batcher.submit(features, params, timeout_s)
         return {"actions": result.actions, "queue_s": result.queue_s, "compute_s": result.compute_s,
                 "batch_size": result.batch_size, "replica": self.replica_id}
 
@@ -117,7 +110,7 @@ class RayServeBackend:
                     pin = self._sessions.setdefault(session, uuid.uuid4().hex)
                     handle = handle.options(multiplexed_model_id=pin)
                 try:
-                    out = await asyncio.wait_for(handle.infer.remote(features, dataclasses.asdict(params), timeout_s),
+                    out = await asyncio.wait_for(handle.infer.remote(features, params, timeout_s),
                                                  timeout_s)
                     return InferResult(out["actions"], out["queue_s"], out["compute_s"], out["batch_size"])
                 except TimeoutError:
@@ -171,23 +164,24 @@ class RayServeBackend:
             ray.shutdown()
 
 
-def deploy(cfg: ServeConfig) -> tuple[RayServeBackend, InputSpec, ServerMetadata]:
-    """Join (or start) Ray, deploy the replicas, wait until each has loaded and warmed its model."""
+def deploy(cfg: ServeConfig, plan: ServingPlan) -> tuple[RayServeBackend, ServerMetadata]:
+    """Join (or start) Ray, deploy the replicas (each given the plan as it is), wait until each has loaded and
+    warmed its model."""
     r = cfg.ray
     ray.init(address=r.address, namespace=NAMESPACE, include_dashboard=False, log_to_driver=False,
              ignore_reinit_error=True)
     board = MetricsBoard.options(name=BOARD_NAME, namespace=NAMESPACE, get_if_exists=True).remote()
-    gpus = r.num_gpus_per_replica if r.num_gpus_per_replica is not None else float(str(cfg.device).startswith("cuda"))
+    gpus = r.num_gpus_per_replica if r.num_gpus_per_replica is not None else float(plan.device.startswith("cuda"))
     options: dict[str, Any] = {"ray_actor_options": {"num_gpus": gpus, "num_cpus": r.num_cpus_per_replica},
-                               "max_ongoing_requests": max(2 * cfg.max_batch, 8), "health_check_period_s": 2.0}
+                               "max_ongoing_requests": max(2 * plan.max_batch, 8), "health_check_period_s": 2.0}
     if r.autoscale:
         # Scale on requests waiting or running per replica: one full batch each is the target.
         options["autoscaling_config"] = {"min_replicas": 1, "max_replicas": r.replicas,
-                                         "target_ongoing_requests": cfg.max_batch, "upscale_delay_s": 5,
+                                         "target_ongoing_requests": plan.max_batch, "upscale_delay_s": 5,
                                          "downscale_delay_s": 60}
     else:
         options["num_replicas"] = r.replicas
-    handle = serve.run(PolicyReplica.options(**options).bind(cfg), name=APP_NAME, route_prefix=None)  # waits for all
-    spec, metadata = handle.describe.remote().result(timeout_s=60)
+    handle = serve.run(PolicyReplica.options(**options).bind(plan), name=APP_NAME, route_prefix=None)  # waits for all
+    metadata = handle.describe.remote().result(timeout_s=60)
     metadata = dataclasses.replace(metadata, extra={**metadata.extra, "replicas": r.replicas, "backend": "ray-serve"})
-    return RayServeBackend(handle, board, r.replicas, owns_cluster=r.address is None), spec, metadata
+    return RayServeBackend(handle, board, r.replicas, owns_cluster=r.address is None), metadata

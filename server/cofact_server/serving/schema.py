@@ -54,13 +54,12 @@ class InputSpec:
         return {**self.image_keys, self.state_key[0]: self.state_key[1]}
 
     @classmethod
-    def for_checkpoint(cls, image_features: list[str], state_dim: int,
-                       wire_keys: Mapping[str, str | None] | None = None, action_dim: int = 0,
-                       chunk_size: int = 0, image_resolution: tuple[int, int] = (0, 0)) -> InputSpec:
-        """From a key map (key_maps.py; None: a preset matching the checkpoint's cameras, else openpi's LIBERO
-        keys onto its first cameras). Raises KeyMapError naming what does not fit."""
-        mapping = wire_keys or key_maps.default_key_map(list(image_features))
-        images, empty, state = key_maps.split_key_map(mapping, list(image_features))
+    def for_checkpoint(cls, image_features: list[str], state_dim: int, key_map: Mapping[str, str | None],
+                       action_dim: int = 0, chunk_size: int = 0, image_resolution: tuple[int, int] = (0, 0)
+                       ) -> InputSpec:
+        """From a key map (key_maps.py), resolved by the caller (a server: its ServingPlan). Raises KeyMapError
+        naming what does not fit."""
+        images, empty, state = key_maps.split_key_map(key_map, list(image_features))
         return cls(images, state, state_dim, empty, action_dim, chunk_size, tuple(image_resolution))
 
 

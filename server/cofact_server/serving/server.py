@@ -10,6 +10,7 @@ import socket
 
 import uvicorn
 
+from cofact_server.model.checkpoints.loading import VerifiedModel
 from cofact_server.serving.backend_start import start_backend
 from cofact_server.serving.config import ServeConfig
 from cofact_server.serving.connection_guard import guarded_protocols
@@ -18,6 +19,7 @@ from cofact_server.serving.grpc_transport import create_grpc_server
 from cofact_server.serving.http_app import create_app
 from cofact_server.serving.listeners import bind_tcp
 from cofact_server.serving.metrics import ServerMetrics
+from cofact_server.serving.plan import ServingPlan
 from cofact_server.serving.service import CofactService
 
 log = logging.getLogger("cofact_server")
@@ -63,10 +65,12 @@ def web_config(cfg: ServeConfig, service: CofactService) -> uvicorn.Config:
                           **(tls.uvicorn_options() if (tls := cfg.tls_files) else {}))
 
 
-async def serve(cfg: ServeConfig, web_socket: socket.socket | None = None) -> None:
+async def serve(cfg: ServeConfig, plan: ServingPlan, web_socket: socket.socket | None = None,
+                verified: VerifiedModel | None = None) -> None:
     """Run until SIGTERM/SIGINT. Raises StartupError (before loading anything) for a busy port or bad TLS files.
 
-    `web_socket`: the websocket/HTTP port already bound by the caller (else bound here).
+    `plan`: what to serve (plan.py); `web_socket`: the websocket/HTTP port already bound by the caller (else bound
+    here); `verified`: the model the pre-serve check built, for the load.
     """
     tls = cfg.tls_files
     if tls is not None:
@@ -107,12 +111,12 @@ async def serve(cfg: ServeConfig, web_socket: socket.socket | None = None) -> No
 
     t0 = loop.time()
     try:
-        started = await start_backend(cfg, metrics)
+        started = await start_backend(cfg, plan, metrics, verified)
     except StartupError:
         raise
     except Exception as exc:  # a checkpoint that --check could not see is broken (a torn file, a bad config)
         log.debug("loading the checkpoint failed", exc_info=True)
-        raise StartupError(f"cannot load the checkpoint {cfg.ckpt}: {type(exc).__name__}: {exc}") from exc
+        raise StartupError(f"cannot load the checkpoint {plan.checkpoint}: {type(exc).__name__}: {exc}") from exc
     meta = started.metadata
     metrics.model_info.info({"checkpoint": meta.checkpoint, "policy_type": meta.policy_type, "device": meta.device,
                              "backend": started.where})

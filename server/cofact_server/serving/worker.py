@@ -12,14 +12,13 @@ import numpy as np
 
 from cofact_client.metadata import AppliedDefaults, ServerMetadata
 from cofact_client.vocabulary import PARAMETER_RANGES, PRESETS
-from cofact_server.model.checkpoints.loading import load_policy, training_record
+from cofact_server.model.checkpoints.loading import VerifiedModel, load_policy, training_record
 from cofact_server.model.engine.cofact_pi05 import CofactPI05
 from cofact_server.model.engine.options import DEFAULT_MAX_REQUESTS, EngineOptionError
-from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.params import MODE_CODES, CofactParams
-from cofact_server.serving.batcher import StagedBatchWorker
-from cofact_server.serving.config import ServeConfig
+from cofact_server.serving.batcher import BatchWorker
 from cofact_server.serving.errors import StartupError
+from cofact_server.serving.plan import ServingPlan
 from cofact_server.serving.schema import COFACT_KEY, PROMPT_KEY, InputSpec
 
 log = logging.getLogger(__name__)
@@ -46,21 +45,13 @@ def warmup_params(rows: int, plain: CofactParams, guided: CofactParams) -> list[
     return [guided] * (rows // 2) + [plain] * (rows % 2)
 
 
-class PolicyWorker(StagedBatchWorker):
+class PolicyWorker(BatchWorker):
     def __init__(self, engine: CofactPI05, spec: InputSpec, defaults: CofactParams,
                  max_batch: int = DEFAULT_MAX_REQUESTS):
         self.engine = engine
         self.spec = spec
         self.defaults = defaults
         self.max_batch = max_batch  # the batcher's: which row buckets a batch can reach
-
-    def run_batch(self, observations: Sequence[dict[str, Any]],
-                  params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
-        """One result per request: its action chunk, or the exception that request alone caused."""
-        try:
-            return list(self.engine.predict(observations, params))
-        except Exception as exc:  # noqa: BLE001  (isolated: the others still get their answer)
-            return self._isolate(exc, observations, params)
 
     def prepare_batch(self, observations: Sequence[dict[str, Any]], params: Sequence[CofactParams]) -> Any:
         """The batch's host work (the batcher runs it on its preparation thread while the model computes the
@@ -72,7 +63,8 @@ class PolicyWorker(StagedBatchWorker):
 
     def run_prepared(self, prepared: Any, observations: Sequence[dict[str, Any]],
                      params: Sequence[CofactParams]) -> list[np.ndarray | Exception]:
-        """run_batch for a batch prepare_batch made: one result per request, a failure isolated as run_batch does."""
+        """One result per request of a batch prepare_batch made: its action chunk, or, when the batch fails, what
+        _isolate finds."""
         if isinstance(prepared, Exception):
             return self._isolate(prepared, observations, params)
         try:
@@ -156,25 +148,17 @@ class PolicyWorker(StagedBatchWorker):
         )
 
 
-def build_worker(cfg: ServeConfig) -> PolicyWorker:
-    """Load the checkpoint as the config says (torch threads, device, dtype, CCR overrides, key map)."""
+def build_worker(plan: ServingPlan, verified: VerifiedModel | None = None) -> PolicyWorker:
+    """Load the plan's checkpoint (torch threads, device, dtype, tokenizer, statistics) and put the engine it
+    describes on it. `verified`: the model the pre-serve check built, filled instead of building another."""
     import torch
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    loaded = load_policy(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, tokenizer=cfg.tokenizer, stats=cfg.stats)
+    if plan.threads:
+        torch.set_num_threads(plan.threads)
+    loaded = load_policy(plan.checkpoint, device=plan.device, dtype=plan.dtype, tokenizer=plan.tokenizer,
+                         stats=plan.stats, verified=verified)
     try:
-        engine = CofactPI05(loaded, cfg.engine.for_max_batch(cfg.max_batch))
+        engine = CofactPI05(loaded, plan.engine, ccr_settings=plan.ccr)
     except EngineOptionError as exc:
         raise StartupError(str(exc)) from exc
-    o = cfg.ccr
-    try:
-        engine.ccr = engine.ccr.overridden(placement=o.placement, eps_mode=o.eps_mode, eps=o.eps, top_k=o.top_k,
-                                           solver=o.solver, layers=o.layers).check_depth(engine.depth)
-    except ValueError as exc:
-        raise StartupError(f"--ccr-layers: {exc}") from exc
-    pc = loaded.policy.config
-    wire_keys = cfg.wire_keys or (pc.wire_keys if isinstance(pc, CofactPI05Config) else None)
-    spec = InputSpec.for_checkpoint(engine.image_keys, engine.state_dim, wire_keys, engine.action_dim,
-                                    engine.config.chunk_size, tuple(engine.config.image_resolution))
-    return PolicyWorker(engine, spec, cfg.defaults, cfg.max_batch)
+    return PolicyWorker(engine, plan.spec, plan.defaults, plan.max_batch)

@@ -18,12 +18,11 @@ from cofact_server.model.checkpoints import key_maps
 from cofact_server.model.checkpoints.loading import (
     PREPROCESSOR_FILE,
     CheckpointError,
+    VerifiedModel,
     _read_config,
-    build_empty_policy,
-    checked_empty_policy,
     default_dtype,
     resolve_checkpoint,
-    verify_weights,
+    verified_empty_model,
 )
 from cofact_server.model.checkpoints.prompt_tokenizer import TokenizerNotFound, resolve_tokenizer, tokenizer_step_name
 from cofact_server.model.checkpoints.stats_source import (
@@ -41,8 +40,10 @@ from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI0
 class CheckpointReport:
     path: Path
     key_map: dict[str, str | None]
+    key_map_source: str = ""  # where the key map comes from, in words
     lines: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    model: VerifiedModel | None = None  # the model built for the check, for the load that follows it
 
     def text(self) -> str:
         verdict = "ok" if not self.problems else "\n".join(f"problem: {p}" for p in self.problems)
@@ -67,7 +68,8 @@ def inspect_checkpoint(ckpt: str | None, key_map: str | None = None, tokenizer: 
                        device: str | None = None, dtype: str | None = None, stats: str | None = None
                        ) -> CheckpointReport:
     """Raises CheckpointError / KeyMapError for what makes the checkpoint unusable; other findings are problems.
-    Given the device and dtype it will be served in, the model built for the check is the one the load fills."""
+    Given the device and dtype it will be served in, report.model is the model the load fills (load_policy's
+    `verified`)."""
     path = resolve_checkpoint(ckpt)
     config = _read_config(path)
     if device is not None:
@@ -75,7 +77,7 @@ def inspect_checkpoint(ckpt: str | None, key_map: str | None = None, tokenizer: 
     image_features = list(config.image_features)
     mapping, source = effective_key_map(key_maps.parse_key_map(key_map), config, image_features)
     images, empty, (state_wire, _) = key_maps.split_key_map(mapping, image_features)
-    report = CheckpointReport(path, mapping)
+    report = CheckpointReport(path, mapping, source)
     add = report.lines.append
     add(f"checkpoint: {path}" + (f" (from {ckpt})" if ckpt and str(path) != ckpt else ""))
     try:  # before the weights, as load_policy does
@@ -90,8 +92,8 @@ def inspect_checkpoint(ckpt: str | None, key_map: str | None = None, tokenizer: 
             raise CheckpointError(str(exc)) from exc
     tokenizer_line = (f"tokenizer: {type(tok).__name__} from {tok_source} "
                       f"(prompts up to {config.tokenizer_max_length} tokens)")
-    policy = checked_empty_policy(path, config) if device is not None else build_empty_policy(config)
-    n_tensors = len(verify_weights(policy, path / "model.safetensors"))
+    report.model = verified_empty_model(path, config)
+    policy, n_tensors = report.model.policy, len(report.model.file_names)
     used = sum(p.numel() for n, p in policy.named_parameters() if "lm_head" not in n)
     size = f"{used / 1e9:.2f} B" if used >= 1e8 else f"{used / 1e6:.2f} M"
     add(f"policy type: {config.type} ({size} parameters used at inference; model.safetensors: "

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -149,21 +150,22 @@ def build_empty_policy(config: PI05Config) -> PI05Policy:
         return build_policy(empty_config)
 
 
-# The meta-device policy the last pre-serve check built, for the load that follows it in the same process: the
-# server builds a checkpoint's model once. Keyed by (checkpoint directory, dtype); taken, not copied, by the load.
-_checked: dict[tuple[str, str], PI05Policy] = {}
+@dataclass(frozen=True)
+class VerifiedModel:
+    """A policy built on the meta device whose weights file was checked against it (names and shapes): what the
+    pre-serve check hands the load, so the model is built once and the file verified once."""
+
+    policy: PI05Policy = field(repr=False)
+    weights_file: Path
+    dtype: str
+    file_names: dict[str, str] = field(repr=False)  # {canonical name in the model: name in the file}
 
 
-def checked_empty_policy(path: Path, config: PI05Config) -> PI05Policy:
-    """A meta-device policy for the check of `path` (kept for the load that follows)."""
+def verified_empty_model(path: Path, config: PI05Config) -> VerifiedModel:
+    """The meta-device policy for `config`, its weights file verified against it."""
     policy = build_empty_policy(config)
-    _checked.clear()
-    _checked[(str(Path(path).resolve()), str(config.dtype))] = policy
-    return policy
-
-
-def _empty_policy_to_load(path: Path, config: PI05Config) -> PI05Policy:
-    return _checked.pop((str(Path(path).resolve()), str(config.dtype)), None) or build_empty_policy(config)
+    weights = path / "model.safetensors"
+    return VerifiedModel(policy, weights, str(config.dtype), verify_weights(policy, weights))
 
 
 def _weights_header(weights_file: Path) -> dict[str, tuple[int, ...]]:
@@ -221,10 +223,10 @@ def _tied_aliases(policy: PI05Policy) -> dict[str, list[str]]:
     return {n: [m for m in g if m != n] for g in groups.values() if len(g) > 1 for n in g}
 
 
-def load_weights(policy: PI05Policy, weights_file: Path) -> None:
+def load_weights(policy: PI05Policy, weights_file: Path, file_name: dict[str, str]) -> None:
     """Assign the file's tensors into the empty model, one tensor at a time, each cast to the dtype lerobot
-    gave that parameter (bfloat16 models keep the vision tower and norms in float32)."""
-    file_name = verify_weights(policy, weights_file)
+    gave that parameter (bfloat16 models keep the vision tower and norms in float32). `file_name`: what
+    verify_weights returned for this model and file."""
     expected = policy.state_dict()
     state: dict[str, torch.Tensor] = {}
     try:
@@ -247,10 +249,12 @@ def load_weights(policy: PI05Policy, weights_file: Path) -> None:
 
 
 def load_policy(path: str | Path | None = None, device: str | None = None, dtype: str | None = None,
-                tokenizer: str | Path | None = None, stats: str | None = None) -> LoadedPolicy:
+                tokenizer: str | Path | None = None, stats: str | None = None,
+                verified: VerifiedModel | None = None) -> LoadedPolicy:
     """Load and verify a pi0.5 checkpoint (a directory, a bundled name or a hub repo id; default: the bundled
     tiny checkpoint). `tokenizer`: a tokenizer directory that overrides the checkpoint's; `stats`: a LeRobotDataset
-    (directory or hub id) whose statistics the normaliser steps use (stats_source.py)."""
+    (directory or hub id) whose statistics the normaliser steps use (stats_source.py); `verified`: the pre-serve
+    check's model of this checkpoint in this dtype, filled instead of building and verifying another."""
     path = resolve_checkpoint(path)
     device = device or default_device()
     config = _read_config(path)
@@ -268,14 +272,18 @@ def load_policy(path: str | Path | None = None, device: str | None = None, dtype
         prompt_tokenizer, tokenizer_source = resolve_tokenizer(path, config, tokenizer)
     except TokenizerNotFound as exc:
         raise CheckpointError(str(exc)) from exc
-    policy = _empty_policy_to_load(path, config)
     weights = path / "model.safetensors"
-    verify_weights(policy, weights)
+    if verified is None:
+        verified = verified_empty_model(path, config)
+    elif (verified.weights_file.resolve(), verified.dtype) != (weights.resolve(), str(config.dtype)):
+        raise ValueError(f"the checked model is of {verified.weights_file} in {verified.dtype}, "
+                         f"not of {weights} in {config.dtype}")
+    policy = verified.policy
     n = sum(p.numel() for p in policy.parameters())
     size = f"{n / 1e9:.2f} B" if n >= 1e8 else f"{n / 1e6:.1f} M"  # the reach model is 1.2 M, pi0.5 4.14 B
     log.info("loading checkpoint %s (%s, %s parameters, %s on %s) ...", path, config.type, size, config.dtype,
              device)
-    load_weights(policy, weights)
+    load_weights(policy, weights, verified.file_names)
     keep_rotary_float32(policy)  # lerobot's bfloat16 cast also cast the rotary frequency tables
     policy.to(device).eval()
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device},
