@@ -142,6 +142,26 @@ def test_both_backends_implement_the_backend_contract():
                 f"{impl.__name__}.{name}{inspect.signature(got)} differs from the protocol's {inspect.signature(want)}"
 
 
+def _callers(names: set[str]) -> set[str]:
+    """The serving modules that call any of `names` (as a function or a method)."""
+    found = set()
+    for path in (SERVER / "serving").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call):
+                f = node.func
+                if (f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else None) in names:
+                    found.add(path.stem)
+    return found
+
+
+def test_both_backends_build_and_warm_their_model_in_one_place_and_resolve_settings_in_one():
+    # the in-process backend and each Ray replica start through warm_start.py; the plan is made once, by the CLI
+    assert _callers({"build_worker", "warmup", "count_after_ready"}) == {"warm_start"}
+    assert _callers({"start_warm_batcher"}) == {"backend_start", "ray_serve"}
+    assert _callers({"resolve_plan", "plan_from_check"}) == {"cli", "plan"}
+    assert _callers({"overridden", "for_max_batch", "effective_key_map", "default_key_map"}) <= {"plan", "cli"}
+
+
 def test_every_setting_is_a_flag_and_every_flag_a_setting():
     from cofact_server.serving.cli import parser
     from cofact_server.serving.config import ServeConfig, from_args

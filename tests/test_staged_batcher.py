@@ -89,3 +89,52 @@ def test_policy_worker_stages_give_run_batch_results_and_isolate_a_bad_request(t
         np.testing.assert_array_equal(results[2], staged[2])
     lone = worker.run_prepared(worker.prepare_batch(broken[1:2], params[1:2]), broken[1:2], params[1:2])
     assert len(lone) == 1 and isinstance(lone[0], Exception)
+
+
+def test_every_worker_takes_the_one_two_stage_path_a_function_through_function_worker():
+    import pytest
+
+    from cofact_server.serving.batcher import FunctionWorker
+
+    with pytest.raises(TypeError, match="FunctionWorker"):
+        DynamicBatcher(lambda observations, params: [])
+    threads = []
+
+    def run(observations, params):
+        threads.append(threading.current_thread().name)
+        return [np.zeros((2, 2), np.float32) for _ in observations]
+
+    async def main():
+        b = DynamicBatcher(FunctionWorker(run), max_batch=2, max_wait_s=0.0)
+        b.start()
+        await asyncio.gather(*(b.submit({"x": i}, CofactParams()) for i in range(3)))
+        await b.close()
+
+    asyncio.run(main())
+    assert threads and all(t.startswith("policy-worker") for t in threads)  # the model's stage, on the model thread
+
+
+def test_a_request_that_times_out_while_prepared_ahead_never_reaches_the_model():
+    import pytest
+
+    from cofact_server.serving.schema import RequestError
+
+    worker = StagedWorker(compute_s=0.5)
+
+    async def main():
+        b = DynamicBatcher(worker, max_batch=1, max_wait_s=0.0)
+        b.start()
+        first = asyncio.ensure_future(b.submit({"x": 0}, CofactParams()))
+        while not any(s[0] == "prepare" for s in worker.spans):
+            await asyncio.sleep(0.01)
+        with pytest.raises(RequestError) as err:  # prepared while the first computes, then out of time
+            await b.submit({"x": 1}, CofactParams(), timeout_s=0.2)
+        assert err.value.code == "DEADLINE_EXCEEDED"
+        await first
+        last = await b.submit({"x": 2}, CofactParams())
+        await b.close()
+        return last
+
+    last = asyncio.run(main())
+    assert float(last.actions[0, 0]) == 2
+    assert len([s for s in worker.spans if s[0] == "compute"]) == 2  # the first and the last, not the timed-out one

@@ -89,7 +89,7 @@ class DynamicBatcher:
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
         self._prepare_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-preparation")
-        self._held = 0  # requests of the batch prepared ahead, out of the queue but not yet computing
+        self._held = 0  # requests of the next batch (filling or prepared), out of the queue but not yet computing
         self._task: asyncio.Task | None = None
         self._accepting = True
         self._inflight = 0
@@ -141,11 +141,17 @@ class DynamicBatcher:
                 self._idle.set()
 
     async def _next_batch(self, computing: asyncio.Task | None = None) -> list[_Pending]:
-        batch = [await self._queue.get()]
+        batch: list[_Pending] = []
+
+        def take(pending: _Pending) -> None:
+            batch.append(pending)
+            self._held += 1  # out of the queue, still waiting: counted as queued
+
+        take(await self._queue.get())
         deadline = batch[0].enqueued + self.max_wait_s
         while len(batch) < self.max_batch:
             try:
-                batch.append(self._queue.get_nowait())
+                take(self._queue.get_nowait())
                 continue
             except asyncio.QueueEmpty:
                 pass
@@ -153,7 +159,7 @@ class DynamicBatcher:
                 getter = asyncio.ensure_future(self._queue.get())
                 await asyncio.wait({getter, computing}, return_when=asyncio.FIRST_COMPLETED)
                 if getter.done() or not getter.cancel():
-                    batch.append(getter.result())
+                    take(getter.result())
                 if computing.done():  # the finished batch's clients get max_wait to come back and join this one
                     deadline = max(deadline, time.perf_counter() + self.max_wait_s)
                 continue
@@ -161,7 +167,7 @@ class DynamicBatcher:
             if remaining <= 0:
                 break
             try:
-                batch.append(await asyncio.wait_for(self._queue.get(), remaining))
+                take(await asyncio.wait_for(self._queue.get(), remaining))
             except TimeoutError:
                 break
         return batch
@@ -172,7 +178,6 @@ class DynamicBatcher:
         try:
             while True:
                 batch = await self._next_batch(computing)
-                self._held = len(batch)
                 live = [p for p in batch if not p.future.done()]  # timed-out or abandoned requests are skipped
                 if not live:
                     self._held = 0
