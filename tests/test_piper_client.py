@@ -295,3 +295,65 @@ def test_an_early_exit_for_the_action_space_closes_the_can_port(server, channel,
     assert code == 2 and "only the joint action space" in capsys.readouterr().err
     sdk = C_PiperInterface_V2(channel, judge_flag=False, can_auto_init=False)  # the SDK's singleton for that name
     assert sdk.GetCanBus().recv_bus is None  # the port the arm opened is shut, though it was never connected
+
+
+def test_the_piper_flags_are_parsed_once_into_frozen_settings_that_nothing_below_the_commands_sees_as_flags():
+    """The two commands (`piper_cli.run`, `trials_cli.run_trials`) and the parser of their flags (`piper_settings`)
+    are the only functions of cofact_piper that take the parsed flags; the loop's config, the safety filter, the arm's
+    bring-up and the trial runner take the typed, frozen PiperRun / TrialSeries. In cofact_client only the flag layer
+    (cli_args, and the builders named *from_args) takes them."""
+    import ast
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def flag_takers(folder: Path, flag_layer: str = "") -> set[tuple[str, str]]:
+        seen = set()
+        for path in folder.rglob("*.py"):
+            text = path.read_text()
+            if path.name != flag_layer:  # the shared flags' own layer is built for parsers with or without some
+                assert not re.search(r"getattr\(args, ", text), path.name  # no probing for a flag
+            assert "self.args" not in text, path.name  # nothing keeps the parsed flags
+            for fn in (n for n in ast.walk(ast.parse(text)) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)):
+                params = fn.args.args + fn.args.kwonlyargs
+                if any(a.arg == "args" or (a.annotation is not None and "Namespace" in ast.unparse(a.annotation))
+                       for a in params):
+                    seen.add((path.name, fn.name))
+        return seen
+
+    assert flag_takers(root / "robot_client" / "cofact_piper") == {
+        ("piper_cli.py", "run"), ("trials_cli.py", "run_trials"), ("piper_settings.py", "from_args"),
+        ("piper_settings.py", "trials_from_args")}
+    assert {f for f, name in flag_takers(root / "client" / "cofact_client", "cli_args.py")
+            if not name.endswith("from_args")} <= {"cli_args.py"}
+
+    from cofact_client.connection_settings import Connection
+    from cofact_piper import piper_settings
+    from cofact_piper.trials_cli import add_trials_parser
+
+    p = argparse.ArgumentParser()
+    piper_cli.add_arguments(p)
+    run = piper_settings.from_args(p.parse_args(["--port", "9", "--fake-arm", "--fake-cameras", "--hz", "20",
+                                                 "--mode", "opg", "--rtc", "--no-home", "--record", "out/r"]))
+    assert run.connection == Connection(port=9, wait_s=30.0) and run.arm.virtual and run.arm.fake
+    assert not run.arm.home and run.cameras.fake and run.record == Path("out/r")
+    assert (run.control.hz, run.control.rtc, run.params) == (20.0, True, {"mode": "opg", "gamma": 2.0, "beta": 0.0})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        run.control.hz = 5.0
+    from cofact_client.metadata import AppliedDefaults
+
+    meta = ServerMetadata("pi05", "tiny", ("top", "wrist"), "state", "prompt", "cofact", 7, 50, 7, (224, 224),
+                          AppliedDefaults("none", 0.0, 0.0), ("none", "opg"))
+    cfg = piper_cli.loop_config(run.control, meta, "pick", run.params)  # what the loop gets: the typed values
+    assert (cfg.hz, cfg.max_steps, cfg.rtc, cfg.cofact) == (20.0, 600, True, run.params)
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    trials = piper_settings.trials_from_args(add_trials_parser(sub).parse_args(
+        ["--task", "I,IV", "--modes", "none,opg+ccr", "--trials", "3", "--out", "session"]))
+    assert (trials.tasks, trials.modes, trials.trials, trials.out) == (("I", "IV"), ("none", "opg+ccr"), 3,
+                                                                        Path("session"))
+    assert trials.run.control.max_steps == 300  # the trials' own default
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        trials.seed = 1

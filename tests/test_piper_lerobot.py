@@ -173,9 +173,7 @@ def test_lerobot_record_without_can_names_every_missing_interface_and_leaves_no_
 def test_the_fake_top_and_wrist_cameras_are_two_views_of_one_scene():
     """They were the same picture with other noise (mean difference 0.002), so a policy trained on fake data could
     not tell the views apart: the wrist camera now sees the cube from close by, the gripper's fingers in view."""
-    import argparse
-
-    from cofact_piper.piper_cli import _cameras
+    from cofact_piper.piper_settings import CameraSettings
     from lerobot_camera_cofact_fake import CofactFakeCamera, CofactFakeCameraConfig
 
     def red(frame):
@@ -189,5 +187,5 @@ def test_the_fake_top_and_wrist_cameras_are_two_views_of_one_scene():
     assert red(wrist * 255) > 4 * red(top * 255) > 0  # the same red cube, magnified
     with pytest.raises(ValueError, match="view 'side', expected one of top, wrist"):
         CofactFakeCameraConfig(view="side")
-    client_top, client_wrist = _cameras(argparse.Namespace(fake_cameras=True))  # cofact-client piper --fake-cameras
+    client_top, client_wrist = CameraSettings(fake=True).open()  # cofact-client piper --fake-cameras
     assert abs(client_top.read().astype(float) - client_wrist.read().astype(float)).mean() / 255 > 0.03

@@ -111,24 +111,21 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
 # ------------------------------------------------------------------ connecting and the server's metadata
 def connect_from_args(args: argparse.Namespace, **kwargs: Any):
     """A connected policy as the command line asks (raises PolicyError, or ValueError for a bad TLS flag)."""
-    from cofact_client import connect
-    from cofact_client.tls import tls_from_args
+    from cofact_client.connection_settings import connection_from_args
 
-    return connect(args.host, args.port, args.transport, api_key=args.api_key, connect_timeout_s=args.wait_s,
-                   tls=tls_from_args(args), **kwargs)
+    return connection_from_args(args).connect(**kwargs)
 
 
 def connect_or_report(args: argparse.Namespace, prog: str):
     """A connected policy, or None after printing why the server could not be reached."""
-    from cofact_client import PolicyError
+    from cofact_client.connection_settings import connection_from_args
 
     try:
-        return connect_from_args(args)
+        connection = connection_from_args(args)
     except ValueError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
-    except PolicyError as exc:
-        print(f"{prog}: cannot reach the policy server: {exc}", file=sys.stderr)
-    return None
+        return None
+    return connection.connect_or_report(prog)
 
 
 def metadata_or_report(policy, prog: str) -> ServerMetadata | None:

@@ -46,7 +46,7 @@ def add_tls_arguments(p: argparse.ArgumentParser) -> None:
 
 def tls_from_args(args: argparse.Namespace) -> ClientTLS | None:
     """The TLS settings the command line asked for (None: plaintext); ValueError names a bad flag."""
-    ca, cert, key = (getattr(args, k, None) for k in ("ca", "tls_client_cert", "tls_client_key"))
-    if not (getattr(args, "tls", False) or ca or cert):
+    ca, cert, key = args.ca, args.tls_client_cert, args.tls_client_key
+    if not (args.tls or ca or cert):
         return None
     return ClientTLS(ca, cert, key)

@@ -7,7 +7,11 @@ import json
 import signal
 import sys
 import threading
-from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from cofact_client.connection_settings import Connection
+    from cofact_piper.piper_settings import ArmSettings, Control, PiperRun
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The subcommand: the parsed flags become one PiperRun here, and only that goes further."""
+    from cofact_piper.piper_settings import from_args
     from cofact_piper.tasks import instruction_for, task_table
 
     if args.list_tasks:
@@ -58,36 +64,36 @@ def run(args: argparse.Namespace) -> int:
     if args.rtc_horizon is not None and (args.rtc_horizon < 1 or not args.rtc):
         print(f"cofact-client piper: --rtc-horizon {args.rtc_horizon} needs --rtc and must be >= 1", file=sys.stderr)
         return 2
+    try:
+        settings = from_args(args)
+    except ValueError as exc:  # a bad TLS flag
+        print(f"cofact-client piper: {exc}", file=sys.stderr)
+        return 2
+    return run_piper(settings, instruction)
+
+
+def run_piper(settings: PiperRun, instruction: str) -> int:
+    """Open the arm (a simulated one on a virtual bus with --fake-arm) and run the policy on it."""
     from cofact_piper.arm import ArmError
     from cofact_piper.piper_arm import PiperArm
 
     fake_arm = None
-    if args.fake_arm:
+    if settings.arm.fake:
         from cofact_piper.fake_piper import FakePiper
 
-        fake_arm = FakePiper(args.can).start()
+        fake_arm = FakePiper(settings.arm.can).start()
     try:  # the arm first: without one there is nothing to run the policy on
-        arm = PiperArm(args.can, virtual=args.virtual_can or args.fake_arm)
+        arm = PiperArm(settings.arm.can, virtual=settings.arm.virtual)
     except ArmError as exc:
         print(f"cofact-client piper: {exc}", file=sys.stderr)
         if fake_arm:
             fake_arm.stop()
         return 2
     try:
-        return _run_with_arm(args, instruction, arm)
+        return _run_with_arm(settings, instruction, arm)
     finally:
         if fake_arm:
             fake_arm.stop()
-
-
-def _cameras(args: argparse.Namespace):
-    from cofact_piper.cameras import RecordedCamera, SyntheticCamera, open_cameras
-
-    if args.fake_cameras:
-        return SyntheticCamera("fake-top", seed=0), SyntheticCamera("fake-wrist", seed=1, view="wrist")
-    if args.camera_playback:
-        return RecordedCamera(args.camera_playback[0], "top"), RecordedCamera(args.camera_playback[1], "wrist")
-    return open_cameras(args.top_camera, args.wrist_camera)
 
 
 def unsupported(meta, action_space: str | None) -> str | None:
@@ -103,17 +109,17 @@ def unsupported(meta, action_space: str | None) -> str | None:
     return None
 
 
-def policy_or_report(args: argparse.Namespace, prog: str, arm):
+def policy_or_report(connection: Connection, action_space: str | None, prog: str, arm):
     """(policy, metadata) of a server this client can drive; else None after one line on stderr, with the
     arm and the connection closed (the caller exits 2)."""
-    from cofact_client.cli_args import connect_or_report, metadata_or_report
+    from cofact_client.cli_args import metadata_or_report
 
-    policy = connect_or_report(args, prog)
+    policy = connection.connect_or_report(prog)
     if policy is None:
         arm.close()
         return None
     meta = metadata_or_report(policy, prog)
-    problem = None if meta is None else unsupported(meta, args.action_space)
+    problem = None if meta is None else unsupported(meta, action_space)
     if meta is None or problem:
         if problem:
             print(f"{prog}: {problem}", file=sys.stderr)
@@ -123,41 +129,42 @@ def policy_or_report(args: argparse.Namespace, prog: str, arm):
     return policy, meta
 
 
-def loop_config(args: argparse.Namespace, meta, instruction: str, cofact: dict):
+def loop_config(control: Control, meta, instruction: str, cofact: dict):
     from cofact_client.runtime.robot_loop import LoopConfig
     from cofact_client.runtime.safe_robot import WireLayout
     from cofact_piper.piper_robot import CAMERAS
 
     return LoopConfig(
-        instruction=instruction, wire=WireLayout.from_metadata(meta, CAMERAS), hz=args.hz,
-        replan_steps=args.replan_steps, max_steps=args.max_steps, dry_run=args.dry_run, cofact=cofact, rtc=args.rtc,
-        rtc_horizon=args.rtc_horizon, action_deadline_s=args.action_deadline_s)
+        instruction=instruction, wire=WireLayout.from_metadata(meta, CAMERAS), hz=control.hz,
+        replan_steps=control.replan_steps, max_steps=control.max_steps, dry_run=control.dry_run, cofact=cofact,
+        rtc=control.rtc, rtc_horizon=control.rtc_horizon, action_deadline_s=control.action_deadline_s)
 
 
-def safety_filter(args: argparse.Namespace):
+def safety_filter(control: Control):
     from cofact_piper.safety import SafetyFilter, SafetyLimits
 
-    return SafetyFilter(SafetyLimits(max_joint_speed=args.max_joint_speed, max_gripper_speed=args.max_gripper_speed))
+    return SafetyFilter(SafetyLimits(max_joint_speed=control.max_joint_speed,
+                                     max_gripper_speed=control.max_gripper_speed))
 
 
-def start_arm(args: argparse.Namespace, arm, loop) -> bool:
+def start_arm(settings: ArmSettings, dry_run: bool, arm, loop) -> bool:
     """Bring the arm up (fresh feedback, no error status, enabled unless a dry run) and home it slowly.
     True once it is enabled: from then on every exit must hold it."""
     from cofact_piper.bring_up import bring_up
     from cofact_piper.piper_robot import HOME_TOLERANCE, home_target
 
-    bring_up(arm, args.can, args.enable_timeout_s, loop.cfg.feedback_deadline_s, enable=not args.dry_run)
-    if not args.no_home:
+    bring_up(arm, settings.can, settings.enable_timeout_s, loop.cfg.feedback_deadline_s, enable=not dry_run)
+    if settings.home:
         loop.move_to(home_target(), tolerance=HOME_TOLERANCE)
-    return not args.dry_run
+    return not dry_run
 
 
 class Stops:
     """SIGINT/SIGTERM stop the loop (the arm then holds); SIGUSR1 and the --estop-key line send the SDK's
     emergency stop. Installed for the run, the previous handlers restored after."""
 
-    def __init__(self, args: argparse.Namespace, arm, loop):
-        self.args, self.arm, self.loop = args, arm, loop
+    def __init__(self, estop_key: str | None, arm, loop):
+        self.estop_key, self.arm, self.loop = estop_key, arm, loop
         self.estopped = threading.Event()
         self._previous = {}
 
@@ -172,10 +179,10 @@ class Stops:
     def __enter__(self) -> Stops:
         self._previous = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         self._previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self.estop)
-        if self.args.estop_key:
+        if self.estop_key:
             def watch_stdin():
                 for line in sys.stdin:
-                    if line.strip() == self.args.estop_key:
+                    if line.strip() == self.estop_key:
                         self.estop()
                         return
             threading.Thread(target=watch_stdin, daemon=True).start()
@@ -195,38 +202,38 @@ def hold_unless_estopped(arm, moving: bool, estopped: bool) -> None:
         hold_on_exit(arm)
 
 
-def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
-    from cofact_client.cli_args import cofact_overrides
+def _run_with_arm(settings: PiperRun, instruction: str, arm) -> int:
     from cofact_client.runtime.robot import RobotError
     from cofact_piper.cameras import CameraError
     from cofact_piper.piper_robot import piper_loop
 
     prog = "cofact-client piper"
-    opened = policy_or_report(args, prog, arm)
+    opened = policy_or_report(settings.connection, settings.action_space, prog, arm)
     if opened is None:
         return 2
     policy, meta = opened
     try:
-        top, wrist = _cameras(args)
+        top, wrist = settings.cameras.open()
     except CameraError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         arm.close()
         policy.close()
         return 2
-    record_dir = Path(args.record) if args.record else None
+    record_dir, control = settings.record, settings.control
     steps_file = None
     if record_dir:
         record_dir.mkdir(parents=True, exist_ok=True)
         steps_file = (record_dir / "steps.jsonl").open("a")
-    loop = piper_loop(arm, top, wrist, policy, loop_config(args, meta, instruction, cofact_overrides(args)),
-                      safety_filter(args),
+    loop = piper_loop(arm, top, wrist, policy, loop_config(control, meta, instruction, settings.params),
+                      safety_filter(control),
                       recorder=(lambda r: steps_file.write(json.dumps(r) + "\n")) if steps_file else None)
     moving = False
-    with Stops(args, arm, loop) as stops:
+    with Stops(settings.arm.estop_key, arm, loop) as stops:
         try:
-            moving = start_arm(args, arm, loop)
-            print(f"running {instruction!r} at {args.hz:g} Hz for up to {args.max_steps} steps"
-                  f"{' (dry run: no motion commands)' if args.dry_run else ''}; Ctrl-C holds and stops", flush=True)
+            moving = start_arm(settings.arm, control.dry_run, arm, loop)
+            print(f"running {instruction!r} at {control.hz:g} Hz for up to {control.max_steps} steps"
+                  f"{' (dry run: no motion commands)' if control.dry_run else ''}; Ctrl-C holds and stops",
+                  flush=True)
             report = loop.run()
         except RobotError as exc:
             print(f"{prog}: {exc}", file=sys.stderr)
@@ -240,7 +247,7 @@ def _run_with_arm(args: argparse.Namespace, instruction: str, arm) -> int:
     if stops.estopped.is_set():
         report.stopped_by = "emergency stop"
     applied = (loop.broker.last_reply or {}).get("cofact") or {}
-    summary = {**vars(report), "instruction": instruction, "dry_run": args.dry_run, "cofact": loop.cfg.cofact,
+    summary = {**vars(report), "instruction": instruction, "dry_run": control.dry_run, "cofact": loop.cfg.cofact,
                "applied": {k: applied[k] for k in ("mode", "gamma", "beta") if k in applied} or None}
     print(json.dumps(summary, indent=2))
     if record_dir:

@@ -21,6 +21,10 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from cofact_piper.piper_settings import TrialSeries
 
 PROG = "cofact-client piper trials"
 
@@ -44,16 +48,17 @@ def add_trials_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def settings_of(args: argparse.Namespace, tasks: list[str], conditions: list[str], modes: list[str]) -> dict:
+def settings_of(series: TrialSeries) -> dict:
     """What a resumed session must share with the one it continues (each mode's parameters among them)."""
     from cofact_piper.trials import mode_params
 
-    return {"tasks": tasks, "conditions": conditions, "modes": modes,
-            "interventions": {m: mode_params(m, args.beta, args.gamma) for m in modes},
-            "trials": args.trials, "seed": args.seed,
-            "max_steps": args.max_steps, "hz": args.hz, "action_deadline_s": args.action_deadline_s,
-            "replan_steps": args.replan_steps, "gamma": args.gamma, "beta": args.beta, "rtc": args.rtc,
-            "rtc_horizon": args.rtc_horizon, "instruction": args.instruction}
+    run, control = series.run, series.run.control
+    return {"tasks": list(series.tasks), "conditions": list(series.conditions), "modes": list(series.modes),
+            "interventions": {m: mode_params(m, run.beta, run.gamma) for m in series.modes},
+            "trials": series.trials, "seed": series.seed,
+            "max_steps": control.max_steps, "hz": control.hz, "action_deadline_s": control.action_deadline_s,
+            "replan_steps": control.replan_steps, "gamma": run.gamma, "beta": run.beta, "rtc": control.rtc,
+            "rtc_horizon": control.rtc_horizon, "instruction": series.instruction}
 
 
 def _fail(message: str, code: int = 2) -> int:
@@ -62,35 +67,39 @@ def _fail(message: str, code: int = 2) -> int:
 
 
 def run_trials(args: argparse.Namespace) -> int:
+    """The subcommand: the parsed flags become one TrialSeries here, and only that goes further."""
+    from cofact_piper.piper_settings import trials_from_args
     from cofact_piper.tasks import TASKS
     from cofact_piper.trials import Session, SessionError, mode_params, remaining, trial_plan
 
     if args.report_only:
         return _report_only(Path(args.out))
-    tasks = [t.strip() for t in (args.task or "").split(",") if t.strip()]
-    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    try:
+        series = trials_from_args(args)
+    except ValueError as exc:  # a bad TLS flag
+        return _fail(str(exc))
+    tasks, conditions, modes = list(series.tasks), list(series.conditions), list(series.modes)
     if not tasks or any(t not in TASKS for t in tasks):
         return _fail(f"--task {args.task!r}: expected task ids from {', '.join(TASKS)}, comma-separated")
-    if args.trials < 1 or not conditions or not modes or len(set(modes)) != len(modes):
+    if series.trials < 1 or not conditions or not modes or len(set(modes)) != len(modes):
         return _fail("--trials must be >= 1, --conditions and --modes non-empty and --modes without repeats")
     try:
         for m in modes:
-            mode_params(m, args.beta, args.gamma)
+            mode_params(m, series.run.beta, series.run.gamma)
     except ValueError as exc:
         return _fail(str(exc))
-    plan = trial_plan(tasks, conditions, modes, args.trials, args.seed)
-    session = Session(Path(args.out), settings_of(args, tasks, conditions, modes))
+    plan = trial_plan(tasks, conditions, modes, series.trials, series.seed)
+    session = Session(series.out, settings_of(series))
     try:
         records = session.open(plan)
     except SessionError as exc:
         return _fail(str(exc))
-    title = _title(plan, args.trials)
+    title = _title(plan, series.trials)
     todo = remaining(plan, records)
     if not todo:
-        print(f"all {len(plan)} trials of {args.out} are done")
+        print(f"all {len(plan)} trials of {series.out} are done")
         return _report(session, plan, modes, title)
-    return _run_session(args, session, plan, todo, modes, title)
+    return _run_session(series, session, plan, todo, modes, title)
 
 
 def _title(plan: list[dict], trials: int) -> str:
@@ -121,36 +130,37 @@ def _report(session, plan, modes, title) -> int:
     return 0
 
 
-def _run_session(args, session, plan, todo, modes, title) -> int:
+def _run_session(series: TrialSeries, session, plan, todo, modes, title) -> int:
     from cofact_piper.arm import ArmError
     from cofact_piper.cameras import CameraError
     from cofact_piper.piper_arm import PiperArm
-    from cofact_piper.piper_cli import _cameras, policy_or_report
+    from cofact_piper.piper_cli import policy_or_report
     from cofact_piper.trials import Operator, remaining
 
+    run = series.run
     fake_arm = None
-    if args.fake_arm:
+    if run.arm.fake:
         from cofact_piper.fake_piper import FakePiper
 
-        fake_arm = FakePiper(args.can).start()
+        fake_arm = FakePiper(run.arm.can).start()
     try:
         try:
-            arm = PiperArm(args.can, virtual=args.virtual_can or args.fake_arm)
+            arm = PiperArm(run.arm.can, virtual=run.arm.virtual)
         except ArmError as exc:
             return _fail(str(exc))
-        opened = policy_or_report(args, PROG, arm)
+        opened = policy_or_report(run.connection, run.action_space, PROG, arm)
         if opened is None:
             return 2
         policy, meta = opened
         try:
-            cameras = _cameras(args)
+            cameras = run.cameras.open()
         except CameraError as exc:
             arm.close()
             policy.close()
             return _fail(str(exc))
-        operator = Operator(sys.stdin, sys.stdout, estop_word=args.estop_key)
+        operator = Operator(sys.stdin, sys.stdout, estop_word=run.arm.estop_key)
         try:
-            code = TrialRunner(args, session, arm, policy, meta, cameras, operator).run(plan, todo)
+            code = TrialRunner(series, session, arm, policy, meta, cameras, operator).run(plan, todo)
         finally:
             arm.close()
             policy.close()
@@ -167,8 +177,8 @@ def _run_session(args, session, plan, todo, modes, title) -> int:
 
 
 class TrialRunner:
-    def __init__(self, args, session, arm, policy, meta, cameras, operator):
-        self.args, self.session, self.arm, self.policy, self.meta = args, session, arm, policy, meta
+    def __init__(self, series: TrialSeries, session, arm, policy, meta, cameras, operator):
+        self.series, self.session, self.arm, self.policy, self.meta = series, session, arm, policy, meta
         self.top, self.wrist = cameras
         self.operator = operator
         self.moving = False
@@ -199,7 +209,7 @@ class TrialRunner:
         previous = {s: signal.signal(s, self._sigint) for s in (signal.SIGINT, signal.SIGTERM)}
         previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda signum, frame: self._estop())
         try:
-            bring_up(self.arm, self.args.can, self.args.enable_timeout_s)
+            bring_up(self.arm, self.series.run.arm.can, self.series.run.arm.enable_timeout_s)
             self.moving = True
             done_before = len(plan) - len(todo)
             for n, trial in enumerate(todo):
@@ -224,10 +234,11 @@ class TrialRunner:
         from cofact_piper.trial_video import RecordingCamera
         from cofact_piper.trials import CONDITIONS, mode_params
 
-        args, op = self.args, self.operator
-        instruction = args.instruction or TASKS[trial["task"]]
-        if not args.no_home:
-            home(self.arm, safety_filter(args), args.hz)
+        run, op = self.series.run, self.operator
+        control = run.control
+        instruction = self.series.instruction or TASKS[trial["task"]]
+        if run.arm.home:
+            home(self.arm, safety_filter(control), control.hz)
         setup = CONDITIONS.get(trial["condition"], f"the {trial['condition']} set-up")
         line = op.line(f"\ntrial {number}/{total} (#{trial['index']}): task {trial['task']} ({instruction!r}) in "
                        f"{setup}. Reset the scene, then press Enter (q + Enter ends the session here; s + Enter "
@@ -236,13 +247,14 @@ class TrialRunner:
             op.say("session paused; rerun the same command to resume")
             return 0
         tdir = self.session.trial_dir(trial["index"])
-        top = RecordingCamera(self.top, tdir / "top.mp4", args.hz)
-        wrist = RecordingCamera(self.wrist, tdir / "wrist.mp4", args.hz)
-        cofact = mode_params(trial["mode"], args.beta, args.gamma)
+        top = RecordingCamera(self.top, tdir / "top.mp4", control.hz)
+        wrist = RecordingCamera(self.wrist, tdir / "wrist.mp4", control.hz)
+        cofact = mode_params(trial["mode"], run.beta, run.gamma)
         started = time.time()
         with (tdir / "steps.jsonl").open("w", buffering=1) as steps:  # line-buffered: a crash keeps the steps
             self.loop = loop = piper_loop(self.arm, top, wrist, self.policy,
-                                          loop_config(args, self.meta, instruction, cofact), safety_filter(args),
+                                          loop_config(control, self.meta, instruction, cofact),
+                                          safety_filter(control),
                                           recorder=lambda r: steps.write(json.dumps(r) + "\n"))
             self.in_trial, self.aborted = True, False
             watcher = _StopWatcher(op, loop)

@@ -11,24 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cofact_client.tls import ClientTLS
-
-
-@dataclass(frozen=True)
-class Connection:
-    host: str = "127.0.0.1"
-    port: int | None = None  # None: the transport's default port
-    transport: str = "ws"
-    api_key: str | None = None
-    wait_s: float = 60.0
-    tls: ClientTLS | None = None
-
-    def connect(self):
-        """A connected policy (raises PolicyError when the server cannot be reached within wait_s)."""
-        from cofact_client import connect
-
-        return connect(self.host, self.port, self.transport, api_key=self.api_key, connect_timeout_s=self.wait_s,
-                       tls=self.tls)
+from cofact_client.connection_settings import Connection, connection_from_args
 
 
 @dataclass(frozen=True)
@@ -67,9 +50,8 @@ def options_from_args(options_type: type, args: argparse.Namespace) -> Any:
 def from_args(args: argparse.Namespace, options_type: type) -> Evaluation:
     """The evaluation the parsed command line describes (ValueError names a bad TLS flag)."""
     from cofact_client.cli_args import cofact_overrides
-    from cofact_client.tls import tls_from_args
 
-    connection = Connection(args.host, args.port, args.transport, args.api_key, args.wait_s, tls_from_args(args))
+    connection = connection_from_args(args)
     chunking = Chunking(args.replan_steps, args.simulated_delay_steps, args.rtc, args.rtc_horizon)
     return Evaluation(options_from_args(options_type, args), connection, tuple(cofact_overrides(args).items()),
                       chunking, args.episodes, args.workers, args.seed, args.ray, args.ray_address, Path(args.out),
