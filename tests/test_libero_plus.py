@@ -98,6 +98,26 @@ def test_plus_flags_refuse_bad_input_in_one_line(tmp_path, monkeypatch):
     assert picked != planned_plus("--plus", "camera,noise", "--plus-sample", "3", "--seed", "8", suite="goal")
 
 
+def test_tasks_with_plus_keeps_only_the_perturbations_of_those_tasks():
+    everything = planned_plus("--plus", "language,camera", suite="object")
+    picked = planned_plus("--plus", "language,camera", "--tasks", "0,1", suite="object")
+    bases = lp.base_task_names("object")
+    assert bases[:2] == ["pick_up_the_alphabet_soup_and_place_it_in_the_basket",
+                         "pick_up_the_cream_cheese_and_place_it_in_the_basket"]
+    for dim, names in picked.items():
+        assert names and len(names) < len(everything[dim]) / 3
+        assert names == [n for n in everything[dim] if lp.base_task(n, bases) in bases[:2]]  # in the package's order
+        # what a policy trained on the two tasks would be asked, in every language rewrite too
+        assert all(("alphabet soup" in lp.instruction("object", n)) != ("cream cheese" in lp.instruction("object", n))
+                   or dim == "language" for n in names)
+    assert lp.base_task("pick_up_the_milk_and_place_it_in_the_basket_level2_sample1", bases) == bases[7]
+    assert lp.base_task("put_the_bowl_on_the_plate", bases) is None
+    sampled = planned_plus("--plus", "camera", "--tasks", "1", "--plus-sample", "3", suite="object")
+    assert len(sampled["camera"]) == 3 and all(lp.base_task(n, bases) == bases[1] for n in sampled["camera"])
+    with pytest.raises(ValueError, match="task ids \\[10\\] do not exist"):
+        planned_plus("--plus", "camera", "--tasks", "10", suite="object")
+
+
 # ------------------------------------------------------------------ the assets fetch, from a loopback hub
 def assets_zip() -> bytes:
     """Two files, one 12 MB: past huggingface_hub's 10 MB read chunk, so a drop after it resumes mid-file."""

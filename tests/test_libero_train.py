@@ -36,16 +36,16 @@ def dataset(tmp_path_factory):
     return root
 
 
-def _train(dataset, out, steps):
+def _train(dataset, out, steps, *extra):
     cmd = [sys.executable, "-m", "cofact_lab.libero_train", "--dataset", str(dataset), "--out", str(out),
-           "--steps", str(steps), "--save-every", "2", "--log-freq", "1", "--batch-size", "4", "--patch", "8"]
+           "--steps", str(steps), "--save-every", "2", "--log-freq", "1", "--batch-size", "4", "--patch", "8", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
 @pytest.mark.timeout(1500)  # two lerobot-train starts and a server check; minutes each on a loaded machine
 def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, tmp_path):
     out = tmp_path / "run"
-    first = _train(dataset, out, 2)
+    first = _train(dataset, out, 2, "--augment")
     assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
     save = out / "train" / "checkpoints" / "000002" / "pretrained_model"
     check = subprocess.run([sys.executable, "-m", "cofact_server.serving.cli", "--ckpt", str(save), "--check",
@@ -58,7 +58,11 @@ def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, 
     second = _train(dataset, out, 4)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
     assert "resuming" in second.stdout and "from step 2" in second.stdout
-    assert (out / "train" / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
+    resumed = out / "train" / "checkpoints" / "000004" / "pretrained_model"
+    assert (resumed / "model.safetensors").is_file()
+    # the augmentation asked for at the start is lerobot's own, and the resumed part keeps it
+    assert all(json.loads((p / "train_config.json").read_text())["dataset"]["image_transforms"]["enable"]
+               for p in (save, resumed))
     record = json.loads((out / "loss.json").read_text())
     assert [s for s, _ in record["curve"]] == [1, 2, 3, 4]
     assert [p["from_step"] for p in record["parts"]] == [0, 2]

@@ -59,6 +59,8 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
         f"--seed={args.seed}", f"--policy.optimizer_lr={args.lr}",
         f"--policy.scheduler_warmup_steps={min(200, args.steps // 10)}",
         f"--policy.scheduler_decay_steps={args.steps}", f"--policy.scheduler_decay_lr={args.lr / 20}",
+        # lerobot's own image augmentation (up to 3 of colour jitter, sharpness and a small random affine a frame)
+        f"--dataset.image_transforms.enable={str(args.augment).lower()}",
     ]
 
 
@@ -149,6 +151,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--cofact", action="store_true", help="the CofactVLA recipe: CCR and language dropout in training")
     p.add_argument("--language-dropout", type=float, default=0.1)
     p.add_argument("--beta", type=float, default=0.15, help="CCR strength in the training forward")
+    p.add_argument("--augment", action="store_true",
+                   help="lerobot's image transforms on every training frame (kept by a resumed run)")
     args = p.parse_args(argv)
     if not (args.dataset / "meta" / "info.json").is_file():
         sys.exit(f"cofact-train-libero: {args.dataset} is not a LeRobotDataset (no meta/info.json)")

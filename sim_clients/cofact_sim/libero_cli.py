@@ -27,7 +27,8 @@ def add_libero_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pro", default=None, metavar="FAMILIES",
                    help="LIBERO-Pro variants of the suite, each its own condition: comma-separated families "
                    "(lan, object, swap, task, with_mug, with_milk, with_yellow_book, ...) or all")
-    p.add_argument("--tasks", default="all", help='task ids, e.g. "0,3,5" or "0-4", or "all"')
+    p.add_argument("--tasks", default="all", help='task ids, e.g. "0,3,5" or "0-4", or "all"; with --plus, the '
+                   "LIBERO-Plus tasks that perturb these tasks")
     p.add_argument("--max-steps", type=int, default=None, help="per-episode step limit (default: the suite's)")
     p.add_argument("--perturb", action="append", default=[], metavar="CATEGORY[:SEVERITY]",
                    help="the project's own approximations of the robustness categories (not LIBERO-Plus): "
@@ -115,6 +116,8 @@ def plus_conditions(options: LiberoOptions, suite: str, seed: int) -> dict[str, 
     if options.plus_sample is not None and options.plus_sample < 1:
         raise ValueError(f"--plus-sample {options.plus_sample} must be >= 1")
     names = lp.task_names(suite)
+    if options.tasks != "all":  # only the perturbations of these LIBERO tasks (a policy trained on a few)
+        names = lp.of_base_tasks(names, suite, parse_tasks(options.tasks, len(lp.base_task_names(suite))))
     if missing := lp.missing_assets(dims, names):
         what = "; ".join(f"{d} needs {files}" for d, files in missing.items())
         raise ValueError(f"--plus: LIBERO-plus's own assets are not installed ({what}); fetch them with "

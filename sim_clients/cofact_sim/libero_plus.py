@@ -111,6 +111,33 @@ def instruction(suite: str, name: str) -> str:
     return " ".join(match.group(1).split()).lower() if match else ""  # the package's bddl parser lowercases it
 
 
+def base_task_names(suite: str) -> list[str]:
+    """The suite's LIBERO tasks in the benchmark's order (what --tasks numbers), read from LIBERO's own task map
+    without importing LIBERO (which cannot share a process with LIBERO-Plus)."""
+    spec = importlib.util.find_spec("libero")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("LIBERO is not installed; run make install")
+    path = Path(list(spec.submodule_search_locations)[0]) / "libero" / "benchmark" / "libero_suite_task_map.py"
+    loader = importlib.util.spec_from_file_location("_libero_task_map", path)
+    module = importlib.util.module_from_spec(loader)
+    loader.loader.exec_module(module)
+    return list(module.libero_task_map[SUITES[suite]])
+
+
+def base_task(name: str, bases: list[str]) -> str | None:
+    """The LIBERO task a LIBERO-Plus task perturbs: the longest base name it is or extends by "_..."."""
+    matches = [b for b in bases if name == b or name.startswith(b + "_")]
+    return max(matches, key=len) if matches else None
+
+
+def of_base_tasks(names: list[str], suite: str, task_ids: list[int]) -> list[str]:
+    """The LIBERO-Plus tasks that perturb the suite's tasks `task_ids` (LIBERO's numbering), in the package's
+    order."""
+    bases = base_task_names(suite)
+    wanted = {bases[i] for i in task_ids}
+    return [n for n in names if base_task(n, bases) in wanted]
+
+
 def sample(names: list[str], dim: str, n: int | None, seed: int) -> list[str]:
     """The dimension's tasks, or a seeded sample of n of them (in the package's order)."""
     tasks = [t for t in names if dimension(t) == dim]
