@@ -18,6 +18,7 @@ class LiberoOptions:
     perturb: tuple[str, ...] = ()
     plus: str | None = None
     plus_sample: int | None = None
+    override: bool = False
     video_dir: str | None = None
 
 
@@ -38,6 +39,9 @@ def add_libero_arguments(p: argparse.ArgumentParser) -> None:
                    "comma-separated camera, robot, language, light, background, noise, layout, or all")
     p.add_argument("--plus-sample", type=int, default=None, metavar="N",
                    help="a seeded sample of N LIBERO-Plus tasks per dimension (default: all of them)")
+    p.add_argument("--override", action="store_true",
+                   help="the vision-override split: each task's scene with the instruction and goal of the next "
+                   "--tasks task whose object is in it (success: that object placed)")
     p.add_argument("--video-dir", default=None, help="write an MP4 per episode here")
 
 
@@ -94,6 +98,7 @@ class Plan:
     tasks: dict  # family (None: the original suite) -> its LiberoTasks
     task_ids: list
     plus: dict  # LIBERO-Plus dimension -> its tasks' names (the sample)
+    override: tuple = ()  # --override's (scene task, named task) pairs, one condition
 
 
 def plus_conditions(options: LiberoOptions, suite: str, seed: int) -> dict[str, list[str]]:
@@ -140,4 +145,13 @@ def plan_conditions(options: LiberoOptions, seed: int) -> Plan:
         families.insert(0, suite_family)
     specs = [s for text in options.perturb for s in PerturbationSpec.parse(text)]
     tasks = {None: le.load_suite(suite)} | {f: le.load_suite(suite, f) for f in families}
-    return Plan(suite, families, specs, tasks, parse_tasks(options.tasks, min(len(t) for t in tasks.values())), {})
+    task_ids = parse_tasks(options.tasks, min(len(t) for t in tasks.values()))
+    override = ()
+    if options.override:
+        from cofact_sim import libero_override as lo
+
+        if families or specs:
+            raise ValueError("--override runs alone: run --pro and --perturb with another --out")
+        override = lo.pairs(tasks[None], task_ids)
+        tasks[lo.CONDITION] = [lo.override_task(tasks[None][t], tasks[None][n]) for t, n in override]
+    return Plan(suite, families, specs, tasks, task_ids, {}, override)

@@ -51,6 +51,7 @@ class LiberoTask:
     bddl_file: Path
     init_states: np.ndarray  # the benchmark's fixed initial states, one per episode
     pro: str | None = None  # the LIBERO-Pro family, None for the original suite
+    override_of: int | None = None  # the vision-override split: the task whose instruction and goal it carries
 
 
 def resolve_suite(name: str) -> tuple[str, str | None]:

@@ -27,6 +27,7 @@ from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
 UNPERTURBED = "none"
 PRO_CONDITION_PREFIX = "pro:"
 PLUS_CONDITION_PREFIX = "plus:"
+OVERRIDE_CONDITION = "override"
 
 
 @dataclass(frozen=True)
@@ -37,14 +38,19 @@ class Condition:
     perturbation: PerturbationSpec | None = None
     plus: str | None = None
     plus_tasks: tuple[str, ...] = ()
+    override: tuple[tuple[int, int], ...] = ()  # the vision-override split's (scene task, named task) pairs
 
     @property
     def source(self) -> str | None:
-        """Where its tasks come from: None (the suite), a LIBERO-Pro family, or "plus:<dimension>"."""
+        """Where its tasks come from: None (the suite), a LIBERO-Pro family, "plus:<dimension>" or "override"."""
+        if self.override:
+            return OVERRIDE_CONDITION
         return f"{PLUS_CONDITION_PREFIX}{self.plus}" if self.plus else self.pro
 
     @property
     def label(self) -> str:
+        if self.override:
+            return OVERRIDE_CONDITION
         if self.plus is not None:
             return f"{PLUS_CONDITION_PREFIX}{self.plus}"
         if self.pro is not None:
@@ -90,7 +96,7 @@ class SceneKeeper:
     def __init__(self, suite: str, seed: int):
         le.seed_globally(seed)  # once per process before any environment, as openpi's main.py does
         self.suite, self.seed = suite, seed
-        self._suites: dict[str | None, list[le.LiberoTask]] = {}
+        self._suites: dict = {}  # condition source -> its tasks
         self._env, self._env_task = None, None
 
     def task(self, condition: Condition, task_id: int):
@@ -98,12 +104,24 @@ class SceneKeeper:
             from cofact_sim import libero_plus
 
             return libero_plus.load_task(self.suite, condition.plus_tasks[task_id])
-        if condition.pro not in self._suites:
-            self._suites[condition.pro] = le.load_suite(self.suite, condition.pro)
-        return self._suites[condition.pro][task_id]
+        if condition.override:
+            from cofact_sim import libero_override
+
+            if OVERRIDE_CONDITION not in self._suites:
+                base = self._suite(None)
+                self._suites[OVERRIDE_CONDITION] = {
+                    t: libero_override.override_task(base[t], base[n]) for t, n in condition.override}
+            return self._suites[OVERRIDE_CONDITION][task_id]
+        return self._suite(condition.pro)[task_id]
+
+    def _suite(self, pro: str | None) -> list[le.LiberoTask]:
+        if pro not in self._suites:
+            self._suites[pro] = le.load_suite(self.suite, pro)
+        return self._suites[pro]
 
     def env_for(self, task):
-        if self._env_task != (task.pro, task.task_id):
+        key = (task.pro, task.task_id, getattr(task, "override_of", None))
+        if self._env_task != key:
             self.close()
             if isinstance(task, le.LiberoTask):
                 env = le.make_env(task, self.seed)
@@ -111,7 +129,7 @@ class SceneKeeper:
                 from cofact_sim import libero_plus
 
                 env = libero_plus.make_env(task, self.seed, le.RENDER_SIZE)
-            self._env, self._env_task = env, (task.pro, task.task_id)
+            self._env, self._env_task = env, key
         return self._env
 
     def close(self) -> None:
@@ -158,7 +176,8 @@ class LiberoEnvironment(SimulatorEnvironment):
         plan = plan_conditions(options, evaluation.seed)
         conditions = tuple(Condition(pro=f) for f in plan.families) + tuple(
             Condition(perturbation=s) for s in plan.specs) + tuple(
-            Condition(plus=d, plus_tasks=tuple(names)) for d, names in plan.plus.items()) or (Condition(),)
+            Condition(plus=d, plus_tasks=tuple(names)) for d, names in plan.plus.items()) + (
+            (Condition(override=plan.override),) if plan.override else ()) or (Condition(),)
         instructions = {(pro, t.task_id): t.instruction for pro, tasks in plan.tasks.items() for t in tasks}
         if plan.plus:
             from cofact_sim import libero_plus
@@ -209,6 +228,8 @@ class LiberoEnvironment(SimulatorEnvironment):
                "perturbation": p.category if p else None, "severity": p.severity if p else None}
         if condition.plus:
             out |= {"plus": condition.plus, "plus_task": condition.plus_tasks[spec.task_id]}
+        if condition.override:  # the task whose instruction and goal the scene carries
+            out["named_task"] = dict(condition.override)[spec.task_id]
         return out
 
     @classmethod
