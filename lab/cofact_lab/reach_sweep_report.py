@@ -103,6 +103,19 @@ def rate(sk) -> str:
     return f"{100 * k / n:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def sweep_commands(sw: Sweep) -> str:
+    """The driver commands that made the collected cells: seeds grouped by the tiers they ran."""
+    from cofact_lab.reach_sweep import TIERS, tier_arms
+
+    by_tiers: dict[tuple, list[int]] = defaultdict(list)
+    for seed in sw.seeds:
+        ran = tuple(t for t in TIERS if any(k[1] == seed and (k[3], k[4], k[5]) == (a.label, a.gamma, a.beta)
+                                            for a in tier_arms(t) if a.label != "none" for k in sw.cells))
+        by_tiers[ran].append(seed)
+    return " and ".join(f"`python bench/reach_sweep.py --root RUNS --seeds {' '.join(map(str, seeds))} --tiers "
+                        f"{' '.join(tiers)}`" for tiers, seeds in by_tiers.items())
+
+
 def seed_tag(seed) -> str:
     return "pooled over seeds" if seed == POOLED else f"seed {seed}"
 
@@ -323,8 +336,8 @@ def sweep_md(folder: Path = SWEEP) -> str | None:
     if sw.cells:
         per_cell = sorted({c["episodes"] for c in sw.cells.values()})
         parts.append(
-            f"`python bench/reach_sweep.py --root RUNS --seeds 7 --tiers core ccr opgccr addsub` (then `--collect`; "
-            f"records in `docs/reach/sweep/cells.jsonl`): {'/'.join(map(str, per_cell))} paired episodes a cell, "
+            f"{sweep_commands(sw)} (then `--collect`; records in `docs/reach/sweep/cells.jsonl`): "
+            f"{'/'.join(map(str, per_cell))} paired episodes a cell, "
             f"evaluation seed(s) {', '.join(map(str, sw.seeds))}, one server thread; γ and β sent explicitly in every "
             "request (`none` is mode none, γ 0, β 0). The conventions are the engine's: opg, add and sub are "
             "v_cond + γ · direction (γ 0 is none); cfg is v_uncond + γ (v_cond - v_uncond) (γ 1 is none, γ 0 the "
