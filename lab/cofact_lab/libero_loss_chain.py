@@ -1,0 +1,75 @@
+"""The loss of a chain of LIBERO training runs, each started from the last one's save (`cofact-train-libero
+--init-from`), on one step axis: a plot with each stage its own colour and the stages' curves as portable JSON.
+
+    python -m cofact_lab.libero_loss_chain runs/libero/train_plain runs/libero/train_ft60 runs/libero/train_ft88 \\
+        --names plain ft60 ft88 --out docs/libero_object
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def chain(runs: list[Path]) -> list[dict]:
+    """Each run's curve (from RUN/loss.json) shifted by the steps of the runs before it, with its settings."""
+    stages, offset = [], 0
+    for run in runs:
+        record = json.loads((run / "loss.json").read_text())
+        curve = record["curve"]
+        if not curve:
+            raise ValueError(f"{run}: its loss.json holds no logged step")
+        settings = {k: v for k, v in record.get("settings", {}).items()
+                    if k in ("steps", "batch_size", "lr", "patch", "threads", "cofact", "augment", "seed")}
+        stages.append({"run": run.name, "step_offset_in_chain": offset, "curve": curve,
+                       "parts": record.get("parts", []), "settings": settings})
+        offset += curve[-1][0]
+    return stages
+
+
+def plot(stages: list[dict], names: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    for stage, name in zip(stages, names):
+        off = stage["step_offset_in_chain"]
+        ax.plot([off + s for s, _ in stage["curve"]], [v for _, v in stage["curve"]], label=name, lw=0.9)
+    ax.set(xlabel="step, over the chain", ylabel="flow-matching loss (one batch)", yscale="log",
+           title="LIBERO-object: each stage from the last one's save")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="cofact-train-libero run directories, in chain order")
+    p.add_argument("--names", nargs="+", default=None, help="a label per run (default: the folder names)")
+    p.add_argument("--out", type=Path, required=True, help="writes loss_chain.png and loss_NAME.json here")
+    args = p.parse_args(argv)
+    names = args.names or [r.name for r in args.runs]
+    if len(names) != len(args.runs):
+        sys.exit(f"libero_loss_chain: {len(args.runs)} runs but {len(names)} --names")
+    missing = [str(r) for r in args.runs if not (r / "loss.json").is_file()]
+    if missing:
+        sys.exit(f"libero_loss_chain: no loss.json in {', '.join(missing)} (a cofact-train-libero run directory)")
+    try:
+        stages = chain(args.runs)
+    except ValueError as exc:
+        sys.exit(f"libero_loss_chain: {exc}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for stage, name in zip(stages, names):
+        (args.out / f"loss_{name}.json").write_text(json.dumps(stage, indent=1) + "\n")
+    plot(stages, names, args.out / "loss_chain.png")
+    print(f"wrote {args.out / 'loss_chain.png'} and {len(stages)} curves")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+"""python -m cofact_lab.libero_loss_chain: the stages of a training chain on one step axis."""
+
+import json
+import subprocess
+import sys
+
+from cofact_lab import libero_loss_chain as lc
+
+
+def run_dir(root, name, curve, **settings):
+    d = root / name
+    d.mkdir()
+    (d / "loss.json").write_text(json.dumps({"curve": curve, "parts": [{"from_step": 0}],
+                                             "dataset": "/abs/path/dataset", "settings": settings}))
+    return d
+
+
+def test_each_stage_starts_where_the_last_ended_and_the_files_hold_no_paths(tmp_path):
+    a = run_dir(tmp_path, "a", [[10, 1.0], [5000, 0.02]], steps=5000, lr=1e-3, dataset="/abs/path")
+    b = run_dir(tmp_path, "b", [[10, 0.04], [1500, 0.03]], steps=2000, lr=5e-4)
+    c = run_dir(tmp_path, "c", [[10, 0.03], [2500, 0.02]], steps=2500, lr=3e-4)
+    stages = lc.chain([a, b, c])
+    assert [s["step_offset_in_chain"] for s in stages] == [0, 5000, 6500]
+    assert stages[1]["settings"] == {"steps": 2000, "lr": 5e-4}
+    out = tmp_path / "docs"
+    assert lc.main([str(a), str(b), str(c), "--names", "plain", "ft60", "ft88", "--out", str(out)]) == 0
+    assert (out / "loss_chain.png").stat().st_size > 1000
+    written = (out / "loss_ft60.json").read_text()
+    assert json.loads(written)["curve"] == [[10, 0.04], [1500, 0.03]] and "/abs/" not in written
+
+
+def test_a_folder_that_is_not_a_run_is_one_line(tmp_path):
+    a = run_dir(tmp_path, "a", [[10, 1.0]])
+    r = subprocess.run([sys.executable, "-m", "cofact_lab.libero_loss_chain", str(a), str(tmp_path / "nope"),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "no loss.json in" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "cofact_lab.libero_loss_chain", str(a), "--names", "x", "y",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "1 runs but 2 --names" in r.stderr
