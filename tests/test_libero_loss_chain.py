@@ -16,17 +16,24 @@ def run_dir(root, name, curve, **settings):
 
 
 def test_each_stage_starts_where_the_last_ended_and_the_files_hold_no_paths(tmp_path):
-    a = run_dir(tmp_path, "a", [[10, 1.0], [5000, 0.02]], steps=5000, lr=1e-3, dataset="/abs/path")
-    b = run_dir(tmp_path, "b", [[10, 0.04], [1500, 0.03]], steps=2000, lr=5e-4)
-    c = run_dir(tmp_path, "c", [[10, 0.03], [2500, 0.02]], steps=2500, lr=3e-4)
+    a = run_dir(tmp_path, "a", [[10, 1.0], [5000, 0.02], [5060, 0.02]], steps=5000, lr=1e-3, patch=16,
+                dataset="/abs/path")
+    b = run_dir(tmp_path, "b", [[10, 0.04], [1500, 0.03], [1530, 0.03]], steps=2000, lr=5e-4, patch=12,
+                init_from="/abs/runs/a/train/checkpoints/005000/pretrained_model")
+    c = run_dir(tmp_path, "c", [[10, 0.03], [2500, 0.02]], steps=2500, lr=3e-4,
+                init_from="/abs/runs/b/train/checkpoints/001500/pretrained_model")
     stages = lc.chain([a, b, c])
+    # each stage starts at the save it started from: steps logged past it by the run before are left out
     assert [s["step_offset_in_chain"] for s in stages] == [0, 5000, 6500]
-    assert stages[1]["settings"] == {"steps": 2000, "lr": 5e-4}
+    assert stages[0]["curve"][-1] == [5000, 0.02] and stages[1]["curve"][-1] == [1500, 0.03]
+    assert stages[0]["settings"]["patch"] == 16
+    assert stages[1]["settings"] == {"steps": 2000, "lr": 5e-4, "init_from_step": 5000}  # its model is the save's
     out = tmp_path / "docs"
     assert lc.main([str(a), str(b), str(c), "--names", "plain", "ft60", "ft88", "--out", str(out)]) == 0
     assert (out / "loss_chain.png").stat().st_size > 1000
     written = (out / "loss_ft60.json").read_text()
     assert json.loads(written)["curve"] == [[10, 0.04], [1500, 0.03]] and "/abs/" not in written
+    assert "/abs/" not in (out / "loss_plain.json").read_text()
 
 
 def test_a_folder_that_is_not_a_run_is_one_line(tmp_path):

@@ -9,23 +9,36 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
 
+def start_step(settings: dict) -> int | None:
+    """The step of the save a run started from (`--init-from RUN/train/checkpoints/STEP/pretrained_model`)."""
+    m = re.search(r"checkpoints/(\d+)/pretrained_model", str(settings.get("init_from") or ""))
+    return int(m.group(1)) if m else None
+
+
 def chain(runs: list[Path]) -> list[dict]:
-    """Each run's curve (from RUN/loss.json) shifted by the steps of the runs before it, with its settings."""
+    """Each run's curve (from RUN/loss.json) shifted to where the save it started from stands in the chain (the
+    steps logged after that save, by a run stopped later, are left out), with its settings."""
     stages, offset = [], 0
     for run in runs:
         record = json.loads((run / "loss.json").read_text())
-        curve = record["curve"]
-        if not curve:
+        if not record["curve"]:
             raise ValueError(f"{run}: its loss.json holds no logged step")
-        settings = {k: v for k, v in record.get("settings", {}).items()
-                    if k in ("steps", "batch_size", "lr", "patch", "threads", "cofact", "augment", "seed")}
-        stages.append({"run": run.name, "step_offset_in_chain": offset, "curve": curve,
+        raw = record.get("settings", {})
+        start = start_step(raw)
+        if stages and start is not None:  # the last stage counts up to the save this one started from
+            stages[-1]["curve"] = [c for c in stages[-1]["curve"] if c[0] <= start]
+            offset = stages[-1]["step_offset_in_chain"] + start
+        elif stages:
+            offset = stages[-1]["step_offset_in_chain"] + stages[-1]["curve"][-1][0]
+        keep = ("steps", "batch_size", "lr", "threads", "cofact", "augment", "seed") + (() if start else ("patch",))
+        settings = {k: raw[k] for k in keep if k in raw} | ({"init_from_step": start} if start else {})
+        stages.append({"run": run.name, "step_offset_in_chain": offset, "curve": record["curve"],
                        "parts": record.get("parts", []), "settings": settings})
-        offset += curve[-1][0]
     return stages
 
 
