@@ -50,6 +50,11 @@ def absolute_paths(directory):
     return found
 
 
+# a prompt in each checkpoint's own words (the word-level tokenizer knows its training instructions)
+PROMPTS = {"libero-object": "Task: pick up the alphabet soup and place it in the basket, State: 1 2;\nAction: "}
+REACH_PROMPT = "Task: reach the red circle, State: 1 2;\nAction: "
+
+
 @pytest.mark.parametrize("name", sorted(BUNDLED))
 def test_bundled_checkpoint_loads_through_lerobots_factories(name):
     directory = BUNDLED[name]
@@ -59,7 +64,7 @@ def test_bundled_checkpoint_loads_through_lerobots_factories(name):
         key = next(k for k in f.keys() if k.endswith("action_out_proj.weight"))
         assert torch.equal(policy.state_dict()[key if key.startswith("model.") else f"model.{key}"], f.get_tensor(key))
     tokenizer_step = next(s for s in pre.steps if hasattr(s, "input_tokenizer"))
-    ids = tokenizer_step.input_tokenizer("Task: reach the red circle, State: 1 2;\nAction: ")["input_ids"]
+    ids = tokenizer_step.input_tokenizer(PROMPTS.get(name, REACH_PROMPT))["input_ids"]
     assert 1 not in ids  # <unk>: the rebuilt tokenizer knows every word of the prompt
     assert absolute_paths(directory) == []
 

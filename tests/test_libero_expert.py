@@ -143,6 +143,40 @@ def test_recording_keeps_successes_in_openpi_conventions_and_resumes(tmp_path, c
     capsys.readouterr()
 
 
+@pytest.mark.timeout(1800)  # two expert episodes, one in each of two processes
+def test_a_recording_in_two_processes_is_merged_into_one_dataset_and_resumes(tmp_path, capsys):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "rec"
+    argv = ["--out", str(out), "--tasks", "0,1", "--init-states", "3", "--size", "64", "--workers", "2"]
+    ld.main(argv)
+    shards = [[json.loads(x) for x in (sh / "attempts.jsonl").read_text().splitlines()] for sh in ld.shard_roots(out)]
+    # one episode dealt to each process, each into its own shard
+    assert sorted((a["task_id"], a["episode"]) for sh in shards for a in sh) == [(0, 3), (1, 3)]
+    assert [len(sh) for sh in shards] == [1, 1]
+    attempts = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
+    kept = [a for a in attempts if a["success"]]
+    assert kept, "the expert succeeds on these two placements"
+    ds = LeRobotDataset(ld.REPO_ID, root=out / "lerobot")
+    assert ds.num_episodes == len(kept) and ds.num_frames == sum(a["frames"] for a in kept)
+    names = {0: "pick up the alphabet soup and place it in the basket",
+             1: "pick up the cream cheese and place it in the basket"}
+    assert {ds[i]["task"] for i in range(ds.num_frames)} == {names[a["task_id"]] for a in kept}
+    stats = json.loads((out / "lerobot" / "meta" / "stats.json").read_text())
+    assert stats["action"]["min"][6] == -1.0 and stats["action"]["max"][6] == 1.0
+    # again: nothing recorded, the same merge
+    ld.main(argv)
+    assert sum(len((sh / "attempts.jsonl").read_text().splitlines()) for sh in ld.shard_roots(out)) == 2
+    assert LeRobotDataset(ld.REPO_ID, root=out / "lerobot").num_frames == ds.num_frames
+    # a recording made in one process is not extended by shards
+    single = tmp_path / "single"
+    (single / "lerobot").mkdir(parents=True)
+    with pytest.raises(SystemExit) as exc:
+        ld.main(["--out", str(single), "--tasks", "0", "--init-states", "3", "--workers", "2"])
+    assert "one process" in str(exc.value) and "\n" not in str(exc.value)
+    capsys.readouterr()
+
+
 def test_init_states_outside_the_benchmark_are_refused_in_one_line(tmp_path):
     with pytest.raises(SystemExit) as exc:
         ld.main(["--out", str(tmp_path / "x"), "--init-states", "48-52"])

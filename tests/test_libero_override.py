@@ -29,6 +29,7 @@ def test_the_rewritten_scene_keeps_its_objects_and_layout_and_takes_the_named_go
         oa, ob = lo.block(original, key)
         assert text[a:b] == original[oa:ob]
     assert task.init_states is scene.init_states and task.task_id == 0 and task.override_of == 1
+    assert task.scene_goal == (("in", "alphabet_soup_1", "basket_1_contain_region"),)  # the goal it replaced
     assert lo.override_task(scene, named).bddl_file == task.bddl_file  # written once, the same file
 
 
@@ -87,6 +88,25 @@ def test_the_expert_reading_the_override_scene_places_the_named_object_and_only_
         result = libero_expert.run_episode(env, task, 3)
         assert result.success  # the override's goal holds: the cream cheese is in the basket
         # and the scene's own task (the alphabet soup in the basket) does not: only the named object counts
-        assert not env.env._eval_predicate(["in", "alphabet_soup_1", "basket_1_contain_region"])
+        assert not lo.goal_holds(env, task.scene_goal)
+        assert lo.goal_holds(env, (("in", "cream_cheese_1", "basket_1_contain_region"),))
     finally:
         env.close()
+
+
+def test_an_override_episode_through_the_client_records_whether_the_scene_task_was_done(server, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "object", "--tasks", "0,1",
+                           "--override", "--episodes", "1", "--max-steps", "5", "--port", str(server.port),
+                           "--out", str(out), "--wait-s", "30"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    records = sorted((json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()),
+                     key=lambda r: r["task_id"])
+    assert [(r["condition"], r["task_id"], r["named_task"]) for r in records] == [("override", 0, 1),
+                                                                                 ("override", 1, 0)]
+    # five steps of a random-weight policy place nothing: neither the named object nor the scene's own
+    assert [(r["success"], r["scene_task_done"]) for r in records] == [(False, False), (False, False)]

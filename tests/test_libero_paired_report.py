@@ -8,12 +8,13 @@ from cofact_client.paired_stats import mcnemar_exact
 from cofact_sim import libero_paired_report as rep
 
 
-def _run(path, mode, gamma, beta, outcomes, condition="none"):
+def _run(path, mode, gamma, beta, outcomes, condition="none", scene_done=None):
     path.mkdir(parents=True)
     with (path / "episodes.jsonl").open("w") as f:
         for (task, episode), success in outcomes.items():
+            extra = {"scene_task_done": scene_done[(task, episode)]} if scene_done else {}
             f.write(json.dumps({"suite": "object", "condition": condition, "task_id": task, "episode": episode,
-                                "success": success, "mode": mode, "gamma": gamma, "beta": beta}) + "\n")
+                                "success": success, "mode": mode, "gamma": gamma, "beta": beta, **extra}) + "\n")
     return path
 
 
@@ -35,6 +36,21 @@ def test_rates_per_task_and_the_pairing_against_none(tmp_path, capsys):
     assert "paired_to_none" not in t["conditions"]["pro:task"]["rows"]["none"]  # nothing to pair it with
     out = capsys.readouterr().out
     assert "| opg | 4/5 (80%" in out and "+30.0" in out and (tmp_path / "report" / "paired.png").is_file()
+
+
+def test_the_override_split_counts_episodes_that_did_the_scenes_own_task(tmp_path, capsys):
+    outcomes = {(0, e): e == 0 for e in range(4)}
+    scene_done = {(0, e): e in (1, 2) for e in range(4)}  # two of the three failures placed the scene's object
+    run = _run(tmp_path / "override", "none", 0.0, 0.0, outcomes, condition="override", scene_done=scene_done)
+    plain = _run(tmp_path / "plain", "none", 0.0, 0.0, outcomes)
+    assert rep.main([str(run), str(plain), "--out", str(tmp_path / "report")]) == 0
+    t = json.loads((tmp_path / "report" / "paired.json").read_text())
+    done = t["conditions"]["override"]["rows"]["none"]["scene_task_done"]
+    assert (done["successes"], done["episodes"]) == (2, 4)
+    assert "scene_task_done" not in t["conditions"]["none"]["rows"]["none"]
+    out = capsys.readouterr().out
+    assert "the scene's own task done instead" in out and "| 2/4 (50%" in out
+    assert out.count("the scene's own task done instead") == 1  # only the override condition has the column
 
 
 def test_a_folder_without_episodes_is_one_line(tmp_path, capsys):

@@ -148,7 +148,14 @@ def write_global_stats(dataset_root: Path) -> None:
                                                           for t in tables]) for c in cols})
 
 
-def record(root: Path, args: argparse.Namespace, task_ids: list[int], init_states: list[int]) -> dict:
+def episode_list(task_ids: list[int], init_states: list[int]) -> list[tuple[int, int]]:
+    """(task, episode) in recording order: initial state by initial state, the tasks in turn, so a recording
+    stopped early holds every task."""
+    return [(t, e) for e in init_states for t in task_ids]
+
+
+def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]], position: int = 0,
+           write_stats: bool = True) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -162,11 +169,10 @@ def record(root: Path, args: argparse.Namespace, task_ids: list[int], init_state
         raise ValueError(f"{root}: the dataset holds {dataset.meta.total_episodes} episodes but "
                          f"{attempts_log.name} lists {kept} kept; the two disagree")
     done = {(a["task_id"], a["episode"]) for a in attempts}
-    # initial state by initial state, the tasks in turn: a recording stopped early holds every task
-    todo = [(t, e) for e in init_states for t in task_ids if (t, e) not in done]
+    todo = [ep for ep in episodes if ep not in done]
     tasks = le.load_suite("object")
-    bar = tqdm(total=len(task_ids) * len(init_states), initial=len(task_ids) * len(init_states) - len(todo),
-               desc="episodes", unit="ep")
+    bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo), desc=f"episodes ({root.name})", unit="ep",
+               position=position)
     envs: dict[int, object] = {}  # one scene per task, kept (building one takes seconds)
     for t, e in todo:
         if t not in envs:
@@ -192,7 +198,58 @@ def record(root: Path, args: argparse.Namespace, task_ids: list[int], init_state
     bar.close()
     for env in envs.values():
         env.close()
-    if dataset is not None:
+    if dataset is not None and write_stats:
+        write_global_stats(root / "lerobot")
+    return summary(root)
+
+
+def shard_roots(root: Path) -> list[Path]:
+    return sorted((p for p in (root / "shards").glob("*") if p.is_dir()), key=lambda p: int(p.name))
+
+
+def _record_shard(shard: Path, args: argparse.Namespace, episodes: list[tuple[int, int]], position: int) -> None:
+    record(shard, args, episodes, position=position, write_stats=False)
+
+
+def record_in_workers(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]], workers: int) -> dict:
+    """The episodes not yet attempted in any shard, dealt to WORKERS processes, each recording into its own
+    ROOT/shards/K (a whole recording, resumable on its own); then the shards merged into ROOT/lerobot with
+    lerobot's merge_datasets, the attempts into ROOT/attempts.jsonl and the statistics over all frames."""
+    import multiprocessing
+    import shutil
+    from concurrent.futures import ProcessPoolExecutor
+
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    meta = root / "cofact_libero.json"
+    if (root / "lerobot").is_dir() and not (root / "shards").is_dir():
+        raise ValueError(f"{root} was recorded in one process; extend it without --workers, or use another --out")
+    if meta.is_file():
+        saved = json.loads(meta.read_text())
+        differ = {k: saved.get(k) for k, v in settings(args).items() if saved.get(k) != v}
+        if differ:
+            raise ValueError(f"{root} was recorded with other settings ({', '.join(differ)} differ: {differ}); "
+                             "use another --out or the same flags")
+    elif root.exists() and any(root.iterdir()):
+        raise ValueError(f"{root} exists and is not a recording of this command; use another --out")
+    root.mkdir(parents=True, exist_ok=True)
+    meta.write_text(json.dumps(settings(args), indent=2) + "\n")
+    done = {(a["task_id"], a["episode"]) for sh in shard_roots(root) for a in load_attempts(sh / "attempts.jsonl")}
+    todo = [ep for ep in episodes if ep not in done]
+    # shard K takes every WORKERS-th episode still to do (appended to it where a shard K is already on disk)
+    jobs = [(root / "shards" / str(k), todo[k::workers]) for k in range(workers) if todo[k::workers]]
+    if jobs:
+        with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+            for f in [pool.submit(_record_shard, shard, args, eps, k) for k, (shard, eps) in enumerate(jobs)]:
+                f.result()  # a shard's error is this command's
+    shards = [sh for sh in shard_roots(root) if (sh / "lerobot" / "meta" / "info.json").is_file()]
+    attempts = [a for sh in shard_roots(root) for a in load_attempts(sh / "attempts.jsonl")]
+    (root / "attempts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in attempts))
+    if shards:
+        if (root / "lerobot").exists():
+            shutil.rmtree(root / "lerobot")  # the merge is rebuilt from the shards, which hold the recording
+        merge_datasets([LeRobotDataset(REPO_ID, root=sh / "lerobot") for sh in shards], REPO_ID, root / "lerobot")
         write_global_stats(root / "lerobot")
     return summary(root)
 
@@ -229,6 +286,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--noise", type=float, default=0.1, help="std of the noise on the executed position delta")
     p.add_argument("--seed", type=int, default=le.DEFAULT_SEED)
     p.add_argument("--videos", action="store_true", help="store the cameras as AV1 videos instead of PNG images")
+    p.add_argument("--workers", type=int, default=1,
+                   help="record in this many processes (one scene each), into OUT/shards/K, merged into OUT/lerobot")
     args = p.parse_args(argv)
     try:
         task_ids = parse_tasks(args.tasks, 10)
@@ -237,9 +296,15 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError(f"--init-states {args.init_states!r}: the benchmark has initial states 0-49")
         if args.sampled < 0:
             raise ValueError(f"--sampled {args.sampled}: a number of episodes, 0 or more")
+        if args.workers < 1:
+            raise ValueError(f"--workers {args.workers}: a number of processes, 1 or more")
         init_states += list(range(BENCHMARK_STATES, BENCHMARK_STATES + args.sampled))
+        episodes = episode_list(task_ids, init_states)
         t0 = time.perf_counter()
-        out = record(args.out, args, task_ids, init_states)
+        if args.workers > 1 or (args.out / "shards").is_dir():
+            out = record_in_workers(args.out, args, episodes, args.workers)
+        else:
+            out = record(args.out, args, episodes)
     except ValueError as exc:
         sys.exit(f"cofact-make-libero-dataset: {exc}")
     out["minutes"] = round((time.perf_counter() - t0) / 60, 1)

@@ -54,7 +54,7 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
         f"--policy.language_dropout={args.language_dropout if args.cofact else 0.0}",
         f"--policy.cofact_beta={args.beta}",
         f"--policy.device={args.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
-        "--num_workers=0", f"--batch_size={args.batch_size}", f"--steps={args.steps}",
+        f"--num_workers={args.loader_workers}", f"--batch_size={args.batch_size}", f"--steps={args.steps}",
         f"--log_freq={args.log_freq}", f"--save_freq={args.save_every}", f"--output_dir={train_dir}",
         f"--seed={args.seed}", f"--policy.optimizer_lr={args.lr}",
         f"--policy.scheduler_warmup_steps={min(200, args.steps // 10)}",
@@ -67,6 +67,7 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
 def resume_args(last: Path, train_dir: Path, args: argparse.Namespace) -> list[str]:
     return [f"--config_path={last / 'pretrained_model' / 'train_config.json'}", "--resume=true",
             f"--output_dir={train_dir}", f"--log_freq={args.log_freq}", f"--save_freq={args.save_every}",
+            f"--num_workers={args.loader_workers}",
             f"--steps={args.steps}"]  # a longer --steps extends the run (the schedule stays the saved one)
 
 
@@ -146,6 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--save-every", type=int, default=250)
     p.add_argument("--log-freq", type=int, default=25)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--loader-workers", type=int, default=0,
+                   help="data-loading processes beside the training one (lerobot-train's --num_workers; 0: in it)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cofact", action="store_true", help="the CofactVLA recipe: CCR and language dropout in training")

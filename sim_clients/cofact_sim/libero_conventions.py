@@ -52,6 +52,7 @@ class LiberoTask:
     init_states: np.ndarray  # the benchmark's fixed initial states, one per episode
     pro: str | None = None  # the LIBERO-Pro family, None for the original suite
     override_of: int | None = None  # the vision-override split: the task whose instruction and goal it carries
+    scene_goal: tuple[tuple[str, ...], ...] | None = None  # and the scene's own goal it replaced (LIBERO predicates)
 
 
 def resolve_suite(name: str) -> tuple[str, str | None]:

@@ -305,6 +305,10 @@ class LiberoEnvironment(SimulatorEnvironment):
         out = {"render_s": self.render.seconds if self.render else 0.0}
         if not isinstance(self.task, le.LiberoTask):  # LIBERO-Plus: the robot says the robot dimension's pose
             out["robot"] = self.env.env.robots[0].name
+        elif self.task.scene_goal:  # the override split: whether the policy did the scene's own task instead
+            from cofact_sim.libero_override import goal_holds
+
+            out["scene_task_done"] = goal_holds(self.env, self.task.scene_goal)
         return out
 
     def finish(self, record: dict[str, Any]) -> None:

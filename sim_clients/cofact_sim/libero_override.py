@@ -89,4 +89,16 @@ def override_task(scene: LiberoTask, named: LiberoTask) -> LiberoTask:
         tmp.write_text(text)
         os.replace(tmp, path)
     return replace(scene, name=f"{scene.name} as {named.name}", instruction=named.instruction, bddl_file=path,
-                   pro=None, override_of=named.task_id)
+                   pro=None, override_of=named.task_id, scene_goal=goal_predicates(scene.bddl_file))
+
+
+def goal_predicates(bddl_file: Path) -> tuple[tuple[str, ...], ...]:
+    """A bddl's goal as LIBERO's parser reads it: (("in", "alphabet_soup_1", "basket_1_contain_region"),)."""
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    return tuple(tuple(p) for p in robosuite_parse_problem(str(bddl_file))["goal_state"])
+
+
+def goal_holds(env, goal: tuple[tuple[str, ...], ...]) -> bool:
+    """Whether every predicate of `goal` holds in the scene now (LIBERO's own predicate check)."""
+    return all(env.env._eval_predicate(list(p)) for p in goal)

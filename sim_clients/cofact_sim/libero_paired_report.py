@@ -46,17 +46,22 @@ def _rate(outcomes: list[bool]) -> dict[str, Any]:
 def table(records: list[dict[str, Any]]) -> dict[str, Any]:
     """{condition: {row: {task or "all": rate, "paired_to_none": {task or "all": difference}}}}."""
     outcomes: dict[str, dict[str, dict[tuple[int, int], bool]]] = {}
+    scene_done: dict[tuple[str, str], list[bool]] = {}  # the override split: episodes that did the scene's own task
     params: dict[str, dict[str, Any]] = {}
     for r in records:
         name = row_of(r)
         outcomes.setdefault(r["condition"], {}).setdefault(name, {})[(r["task_id"], r["episode"])] = bool(r["success"])
         params[name] = {k: r.get(k) for k in PARAMETERS}
+        if "scene_task_done" in r:
+            scene_done.setdefault((r["condition"], name), []).append(bool(r["scene_task_done"]))
     conditions: dict[str, Any] = {}
     for condition, rows in sorted(outcomes.items()):
         tasks = sorted({t for by_episode in rows.values() for t, _ in by_episode})
         out: dict[str, Any] = {}
         for name, by_episode in sorted(rows.items(), key=lambda kv: (kv[0] != "none", kv[0])):
             row: dict[str, Any] = {"parameters": params[name], "tasks": {}}
+            if (condition, name) in scene_done:
+                row["scene_task_done"] = _rate(scene_done[(condition, name)])
             for task in [*tasks, ALL_TASKS]:
                 seen = [s for (t, _), s in by_episode.items() if task in (ALL_TASKS, t)]
                 if seen:
@@ -84,15 +89,18 @@ def format_table(t: dict[str, Any]) -> str:
     lines = []
     for condition, c in t["conditions"].items():
         cols = [*c["tasks"], ALL_TASKS]
+        scene = any("scene_task_done" in row for row in c["rows"].values())
         lines += [f"condition {condition}: success (95% Wilson); paired to none: points [bootstrap 95%], McNemar p",
                   "| intervention | " + " | ".join(f"task {x}" if x != ALL_TASKS else "all" for x in cols)
-                  + " | paired to none (all) |", "|---" * (len(cols) + 2) + "|"]
+                  + " | paired to none (all) |" + (" the scene's own task done instead |" if scene else ""),
+                  "|---" * (len(cols) + 2 + scene) + "|"]
         for name, row in c["rows"].items():
             cells = [_cell(row["tasks"][x]) if x in row["tasks"] else "" for x in cols]
             d = row.get("paired_to_none", {}).get(ALL_TASKS)
             paired = (f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], "
                       f"p={d['mcnemar_p']:.3g} ({d['episodes']} pairs)") if d else ""
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {paired} |")
+            done = (f" {_cell(row['scene_task_done'])} |" if "scene_task_done" in row else " |") if scene else ""
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {paired} |" + done)
         lines.append("")
     return "\n".join(lines)
 
