@@ -101,4 +101,4 @@ def goal_predicates(bddl_file: Path) -> tuple[tuple[str, ...], ...]:
 
 def goal_holds(env, goal: tuple[tuple[str, ...], ...]) -> bool:
     """Whether every predicate of `goal` holds in the scene now (LIBERO's own predicate check)."""
-    return all(env.env._eval_predicate(list(p)) for p in goal)
+    return all(env.env._eval_predicate(list(p)) for p in goal)  # noqa: SLF001  (what _check_success calls)
