@@ -139,7 +139,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dataset", type=Path, required=True, help="the LeRobotDataset (RECORDING/lerobot)")
     p.add_argument("--out", type=Path, required=True, help="run directory; an existing one is resumed")
     p.add_argument("--init-from", type=Path, default=None, metavar="SAVE",
-                   help="start from this save's weights (a pretrained_model directory) instead of from scratch")
+                   help="start from this save's weights (a pretrained_model directory, or a bundled checkpoint's name "
+                        "such as libero-object) instead of from scratch")
     p.add_argument("--steps", type=int, default=6000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to lr/20)")
@@ -160,6 +161,10 @@ def main(argv: list[str] | None = None) -> None:
     if not (args.dataset / "meta" / "info.json").is_file():
         sys.exit(f"cofact-train-libero: {args.dataset} is not a LeRobotDataset (no meta/info.json)")
     if args.init_from is not None:
+        from cofact_server.model.checkpoints.loading import BUNDLED
+
+        if not args.init_from.exists() and str(args.init_from) in BUNDLED:  # a bundled checkpoint by its name
+            args.init_from = BUNDLED[str(args.init_from)]
         config = args.init_from / "config.json"
         if not config.is_file():
             sys.exit(f"cofact-train-libero: --init-from {args.init_from} is not a save (no config.json)")
