@@ -64,7 +64,7 @@ $(STAMP): pyproject.toml client/pyproject.toml sim_clients/pyproject.toml Makefi
 	$(BIN)/python -m pip install --quiet --no-deps $(addprefix -e ,$(PIPER_PLUGINS))
 	@touch $(STAMP)
 
-# cofact-serve on the bundled tiny checkpoint + one short LIBERO-goal episode through cofact-client.
+# cofact-serve on the bundled libero-object checkpoint (trained here) + one LIBERO-object episode through cofact-client.
 demo: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m cofact_lab.demo
 

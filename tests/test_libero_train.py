@@ -93,3 +93,14 @@ def test_a_run_started_from_a_save_starts_from_its_weights(dataset, tmp_path):
     wrong = subprocess.run([*cmd[:6], str(tmp_path / "c"), *cmd[7:]], capture_output=True, text=True, timeout=300)
     assert wrong.returncode != 0 and "sees 64 px images, the dataset holds 32 px" in wrong.stderr
     assert "Traceback" not in wrong.stderr
+
+
+def test_a_bundled_checkpoint_is_named_as_a_start_and_its_resolution_checked(dataset, tmp_path):
+    cmd = [sys.executable, "-m", "cofact_lab.libero_train", "--dataset", str(dataset), "--out", str(tmp_path / "b"),
+           "--steps", "1", "--init-from", "libero-object"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    # found by its name (the bundled directory), refused for its 96 px images before lerobot-train starts
+    assert done.returncode != 0 and "libero-object sees 96 px images, the dataset holds 32 px" in done.stderr
+    assert "Traceback" not in done.stderr and not (tmp_path / "b").exists()
+    missing = subprocess.run([*cmd[:-1], "no-such-save"], capture_output=True, text=True, timeout=300)
+    assert missing.returncode != 0 and "no-such-save is not a save (no config.json)" in missing.stderr

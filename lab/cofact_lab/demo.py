@@ -1,5 +1,6 @@
-"""`make demo`: start cofact-serve on the bundled tiny checkpoint and run one short LIBERO-goal episode
-through `cofact-client libero`; then the vision-override benchmark's calibrated comparison in one screen, on the
+"""`make demo`: start cofact-serve on the bundled `libero-object` checkpoint (a small pi0.5 trained here on the
+scripted expert's LIBERO-object demonstrations) and run one LIBERO-object episode through `cofact-client libero`,
+with its video; then the vision-override benchmark's calibrated comparison in one screen, on the
 benchmark's own paired conflict episodes (evaluation seed 7) through `cofact-client reach`: the control
 (`reach-control`, trained without the confounder), the plain pi0.5 fine-tune none vs opg (`reach-plain`) and the
 CofactVLA fine-tune none vs opg+ccr (`reach`), each success with its Wilson interval and each intervention's paired
@@ -31,14 +32,19 @@ SCALE_ARMS = {f"{m}@{SCALE_GAMMA:g}": ["--mode", m, "--gamma", f"{SCALE_GAMMA:g}
 INTERVENTIONS.update(SCALE_ARMS)
 
 
+LIBERO_CKPT = "libero-object"  # docs/libero.md, "A policy trained here"
+
+
 def libero_episode(args) -> int:
-    server = start_server("--threads", "1", "--device", "cpu", grpc=False)
+    server = start_server("--ckpt", LIBERO_CKPT, "--threads", "1", "--device", "cpu", grpc=False)
     try:
         server.wait_ready(120)
-        print(f"cofact-serve (tiny checkpoint) is up on port {server.port}; running one LIBERO-goal episode",
+        print(f"cofact-serve ({LIBERO_CKPT}) is up on port {server.port}; running one LIBERO-object episode "
+              f"(task {args.libero_task}, the benchmark's initial state 0, none of its training placements)",
               flush=True)
-        return subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "goal", "--tasks",
-                               "0", "--episodes", "1", "--max-steps", str(args.max_steps), "--port",
+        steps = ["--max-steps", str(args.max_steps)] if args.max_steps else []
+        return subprocess.run([sys.executable, "-m", "cofact_client.cli", "libero", "--suite", "object", "--tasks",
+                               str(args.libero_task), "--episodes", "1", *steps, "--mode", "none", "--port",
                                str(server.port), "--out", f"{args.out}/libero",
                                "--video-dir", f"{args.out}/libero/videos"]).returncode
     finally:
@@ -140,7 +146,8 @@ def reach_comparison(args) -> int:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--max-steps", type=int, default=40)
+    p.add_argument("--max-steps", type=int, default=None, help="the LIBERO episode's step limit (default: the suite's)")
+    p.add_argument("--libero-task", type=int, default=0, help="the LIBERO-object task of the episode (0 or 1: trained)")
     p.add_argument("--reach-episodes", type=int, default=200, help="paired conflict episodes per fine-tune cell")
     p.add_argument("--control-episodes", type=int, default=100, help="conflict episodes of the control")
     p.add_argument("--out", default="out/demo", help="emptied first: every demo starts afresh")
