@@ -178,7 +178,8 @@ class ServeConfig:
         None, f"(default: ${CKPT_ENV}) pi0.5 checkpoint: a directory, a hub repo id org/name[@revision] (from the hub "
               "cache or downloaded; HF_HUB_OFFLINE, HF_HOME/HF_HUB_CACHE and HF_TOKEN apply), or a bundled one: "
               "tiny (default, random weights), libero-object (trained here on LIBERO-object's tasks 0-1), or reach, "
-              "reach-plain and reach-control (the reaching world's CofactVLA fine-tune, plain fine-tune and control)", env=CKPT_ENV)
+              "reach-plain and reach-control (the reaching world's CofactVLA fine-tune, plain fine-tune and control)",
+        env=CKPT_ENV)
     require_ckpt: bool = setting(
         False, f"refuse to start without --ckpt or ${CKPT_ENV} (instead of serving the bundled tiny model)")
     tokenizer: str | None = setting(

@@ -16,8 +16,9 @@ class CheckpointError(RuntimeError):
 # the bundled checkpoints are data in the checkpoints package
 BUNDLED_TINY = Path(__file__).parents[1] / "checkpoints" / "tiny"
 # Checkpoints shipped in the package, by name: "tiny" (random weights, every code path at CPU speed),
-# "libero-object" (a small pi0.5 trained here on LIBERO-object's tasks 0-1), "reach" (CofactVLA fine-tuned on the confounded reaching world), "reach-plain" (plain pi0.5 fine-tuned the same
-# way from the same save) and "reach-control" (plain pi0.5 trained without the confounder: the benchmark's calibration).
+# "libero-object" (a small pi0.5 trained here on LIBERO-object's tasks 0-1), "reach" (CofactVLA fine-tuned on the
+# confounded reaching world), "reach-plain" (plain pi0.5 fine-tuned the same way from the same save) and
+# "reach-control" (plain pi0.5 trained without the confounder: the benchmark's calibration).
 BUNDLED = {"tiny": BUNDLED_TINY, "libero-object": BUNDLED_TINY.parent / "libero-object",
            "reach": BUNDLED_TINY.parent / "reach",
            "reach-plain": BUNDLED_TINY.parent / "reach-plain", "reach-control": BUNDLED_TINY.parent / "reach-control"}
