@@ -171,6 +171,25 @@ def test_cli_runs_an_episode_and_writes_log_summary_plot_video(server, tmp_path)
     assert "s3cret" not in run_json and json.loads(run_json)["config"]["mode"] == "cfg"
 
 
+def test_an_episode_reruns_the_same_because_each_request_carries_its_noise_seed(server, tmp_path):
+    from cofact_sim.libero_environment import request_seed
+
+    figures = []
+    for run, workers in (("a", "1"), ("b", "1"), ("c", "2")):
+        done = subprocess.run(libero_cmd(server, tmp_path / run, "--episodes", "2", "--workers", workers,
+                                         "--mode", "none"), capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+        records = [json.loads(x) for x in (tmp_path / run / "episodes.jsonl").read_text().splitlines()]
+        figures.append({r["episode"]: (r["step_mean"], r["jerk_mean"], r["seam_mean"]) for r in records})
+    # the same actions, step by step: one episode at a time, exactly
+    assert figures[0] == figures[1] and figures[0][0] != figures[0][1]
+    # two at once share the server's batches, whose sums round differently: the same noise, to rounding
+    for episode in (0, 1):
+        assert figures[2][episode] == pytest.approx(figures[0][episode], rel=1e-3)
+    assert request_seed(7, 0, 1, 5) == request_seed(7, 0, 1, 5)
+    assert len({request_seed(7, t, e, s) for t in (0, 1) for e in (0, 1) for s in (0, 5)}) == 8
+
+
 def test_rerun_resumes_after_a_kill_without_repeating_or_losing(server, tmp_path):
     out = tmp_path / "resume"
     log = out / "episodes.jsonl"

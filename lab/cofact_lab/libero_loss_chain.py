@@ -52,8 +52,9 @@ def plot(stages: list[dict], names: list[str], path: Path) -> None:
     for stage, name in zip(stages, names):
         off = stage["step_offset_in_chain"]
         ax.plot([off + s for s, _ in stage["curve"]], [v for _, v in stage["curve"]], label=name, lw=0.9)
-    ax.set(xlabel="step, over the chain", ylabel="flow-matching loss (one batch)", yscale="log",
-           title="LIBERO-object: each stage from the last one's save")
+    chained = len(stages) > 1
+    ax.set(xlabel="step, over the chain" if chained else "step", ylabel="flow-matching loss (one batch)", yscale="log",
+           title="LIBERO-object: each stage from the last one's save" if chained else "LIBERO-object: training loss")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

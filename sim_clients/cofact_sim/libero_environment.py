@@ -145,7 +145,7 @@ class LiberoEnvironment(SimulatorEnvironment):
     pool = "processes"
     workers_help = "parallel environment processes, each its own connection"
     episodes_help = "episodes per task (the benchmark has 50 initial states)"
-    seed_help = "environment, global NumPy and perturbation seed (openpi: 7)"
+    seed_help = "environment, global NumPy, perturbation and per-request noise seed (openpi: 7)"
     smoothness_dims = 7  # the end-effector delta (6) and the gripper: LIBERO's action, velocity-like
     jerk_order = 2
     Options = LiberoOptions
@@ -292,6 +292,9 @@ class LiberoEnvironment(SimulatorEnvironment):
         obs[self.setup.prompt_key] = str(self._prompt)
         return obs
 
+    def request_kwargs(self, step: int) -> dict[str, Any]:
+        return {"seed": request_seed(self.seed, self.spec.task_id, self.episode, step)}
+
     def apply_action(self, action: np.ndarray | None) -> None:
         self._obs, _, self._done, _ = self.env.step(np.asarray(action).tolist())
 
@@ -328,6 +331,13 @@ class LiberoEnvironment(SimulatorEnvironment):
 
         Image.fromarray(self.frames[0][0]).save(first, optimize=True)
         record["first_image"] = str(first)
+
+
+def request_seed(seed: int, task_id: int, episode: int, step: int) -> int:
+    """The flow-matching noise seed of one request, from the task, episode and step alone: every intervention and
+    condition run on an episode meets the same noise at the same step (their differences are paired on the noise as
+    well as the initial state), and an episode reruns the same whichever worker runs it."""
+    return int(np.random.SeedSequence([seed, task_id, episode, step]).generate_state(1)[0])
 
 
 def add_subcommand(subparsers) -> argparse.ArgumentParser:
