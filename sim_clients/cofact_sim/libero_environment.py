@@ -336,7 +336,8 @@ class LiberoEnvironment(SimulatorEnvironment):
 def request_seed(seed: int, task_id: int, episode: int, step: int) -> int:
     """The flow-matching noise seed of one request, from the task, episode and step alone: every intervention and
     condition run on an episode meets the same noise at the same step (their differences are paired on the noise as
-    well as the initial state), and an episode reruns the same whichever worker runs it."""
+    well as the initial state), and an episode reruns the same whichever worker runs it (to the sums' rounding
+    when the server batches it with others)."""
     return int(np.random.SeedSequence([seed, task_id, episode, step]).generate_state(1)[0])
 
 
