@@ -120,6 +120,14 @@ def open_dataset(root: Path, args: argparse.Namespace):
     none yet."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    check_settings(root, args)
+    if (root / "lerobot" / "meta" / "info.json").is_file():
+        return LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
+    return None
+
+
+def check_settings(root: Path, args: argparse.Namespace) -> None:
+    """A ValueError unless ROOT is empty, absent, or a recording made with this command's settings."""
     meta = root / "cofact_libero.json"
     if meta.is_file():
         saved = json.loads(meta.read_text())
@@ -127,11 +135,8 @@ def open_dataset(root: Path, args: argparse.Namespace):
         if differ:
             raise ValueError(f"{root} was recorded with other settings ({', '.join(differ)} differ: {differ}); "
                              "use another --out or the same flags")
-        if (root / "lerobot" / "meta" / "info.json").is_file():
-            return LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
     elif root.exists() and any(root.iterdir()):
         raise ValueError(f"{root} exists and is not a recording of this command; use another --out")
-    return None
 
 
 def write_global_stats(dataset_root: Path) -> None:
@@ -222,19 +227,11 @@ def record_in_workers(root: Path, args: argparse.Namespace, episodes: list[tuple
     from lerobot.datasets.dataset_tools import merge_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    meta = root / "cofact_libero.json"
     if (root / "lerobot").is_dir() and not (root / "shards").is_dir():
         raise ValueError(f"{root} was recorded in one process; extend it without --workers, or use another --out")
-    if meta.is_file():
-        saved = json.loads(meta.read_text())
-        differ = {k: saved.get(k) for k, v in settings(args).items() if saved.get(k) != v}
-        if differ:
-            raise ValueError(f"{root} was recorded with other settings ({', '.join(differ)} differ: {differ}); "
-                             "use another --out or the same flags")
-    elif root.exists() and any(root.iterdir()):
-        raise ValueError(f"{root} exists and is not a recording of this command; use another --out")
+    check_settings(root, args)
     root.mkdir(parents=True, exist_ok=True)
-    meta.write_text(json.dumps(settings(args), indent=2) + "\n")
+    (root / "cofact_libero.json").write_text(json.dumps(settings(args), indent=2) + "\n")
     done = {(a["task_id"], a["episode"]) for sh in shard_roots(root) for a in load_attempts(sh / "attempts.jsonl")}
     todo = [ep for ep in episodes if ep not in done]
     # shard K takes every WORKERS-th episode still to do (appended to it where a shard K is already on disk)
