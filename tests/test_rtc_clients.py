@@ -196,7 +196,10 @@ def test_piper_rtc_on_the_fake_arm_reports_seams_and_clamps(server, tmp_path):
     for rtc, r in reports.items():
         assert r["rtc"] is rtc and r["seams"] >= 3 and r["seam_max"] >= r["seam_mean"] > 0
         assert r["jerk_mean"] > 0 and 0 <= r["limited_commands"] <= r["policy_commands"] <= 40
-        assert r["latency_ms_mean"] > 0 and r["delay_steps_mean"] >= 1
+        # each take-over index is its reply's round trip in whole 100 ms steps, rounded down: the mean sits within
+        # one step below the mean latency (how many steps that is depends on how loaded the machine is)
+        steps_of_latency = r["latency_ms_mean"] / 100.0
+        assert r["latency_ms_mean"] > 0 and steps_of_latency - 1 - 1e-6 <= r["delay_steps_mean"] <= steps_of_latency + 1e-6
 
 
 def test_the_rtc_horizon_defaults_to_the_replan_steps_for_guided_requests():
