@@ -98,6 +98,23 @@ def test_plus_flags_refuse_bad_input_in_one_line(tmp_path, monkeypatch):
     assert picked != planned_plus("--plus", "camera,noise", "--plus-sample", "3", "--seed", "8", suite="goal")
 
 
+def test_a_missing_magickwand_library_is_one_line_naming_the_package_and_the_make_target(monkeypatch):
+    class NoMagickWand:  # Wand's ImportError when the C library is absent: several lines and a URL
+        def find_spec(self, name, path=None, target=None):
+            if name == "wand.api":
+                raise ImportError("MagickWand shared library not found.\nYou probably had not installed ImageMagick "
+                                  "library.\nTry to install:\n  https://docs.wand-py.org/en/latest/guide/install.html")
+            return None
+
+    for name in [m for m in sys.modules if m == "wand" or m.startswith("wand.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setattr(sys, "meta_path", [NoMagickWand(), *sys.meta_path])
+    problem = lp.installation_problem()
+    assert problem is not None and "\n" not in problem
+    assert "MagickWand shared library not found." in problem and "You probably" not in problem
+    assert "libmagickwand-6.q16-6" in problem and "make install-system" in problem
+
+
 def test_tasks_with_plus_keeps_only_the_perturbations_of_those_tasks():
     everything = planned_plus("--plus", "language,camera", suite="object")
     picked = planned_plus("--plus", "language,camera", "--tasks", "0,1", suite="object")
