@@ -8,11 +8,13 @@ from cofact_client.paired_stats import mcnemar_exact
 from cofact_sim import libero_paired_report as rep
 
 
-def _run(path, mode, gamma, beta, outcomes, condition="none", scene_done=None):
+def _run(path, mode, gamma, beta, outcomes, condition="none", scene_done=None, seams=None):
     path.mkdir(parents=True)
     with (path / "episodes.jsonl").open("w") as f:
         for (task, episode), success in outcomes.items():
             extra = {"scene_task_done": scene_done[(task, episode)]} if scene_done else {}
+            if seams:
+                extra |= {"seam_mean": seams[(task, episode)], "jerk_mean": 2 * seams[(task, episode)]}
             f.write(json.dumps({"suite": "object", "condition": condition, "task_id": task, "episode": episode,
                                 "success": success, "mode": mode, "gamma": gamma, "beta": beta, **extra}) + "\n")
     return path
@@ -58,3 +60,18 @@ def test_a_folder_without_episodes_is_one_line(tmp_path, capsys):
     assert rep.main([str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
     assert "no episodes.jsonl" in err and err.count("\n") == 1
+
+
+def test_each_row_carries_the_mean_seam_and_jerk_of_its_episodes(tmp_path, capsys):
+    outcomes = {(0, e): e == 0 for e in range(4)}
+    none = _run(tmp_path / "none", "none", 0.0, 0.0, outcomes, seams={(0, e): 0.5 for e in range(4)})
+    cfg = _run(tmp_path / "cfg", "cfg", 5.0, 0.0, outcomes, seams={(0, e): 1.0 + e for e in range(4)})  # mean 2.5
+    quiet = _run(tmp_path / "opg", "opg", 2.0, 0.0, outcomes)  # a run without the figures: an empty cell
+    assert rep.main([str(none), str(cfg), str(quiet), "--out", str(tmp_path / "report")]) == 0
+    rows = json.loads((tmp_path / "report" / "paired.json").read_text())["conditions"]["none"]["rows"]
+    assert rows["none"]["smoothness"]["seam_mean"] == {"mean": 0.5, "episodes": 4}
+    assert rows["cfg (gamma 5, beta 0)"]["smoothness"]["seam_mean"]["mean"] == pytest.approx(2.5)
+    assert rows["cfg (gamma 5, beta 0)"]["smoothness"]["jerk_mean"]["mean"] == pytest.approx(5.0)
+    assert "smoothness" not in rows["opg"]
+    out = capsys.readouterr().out
+    assert "seam (mean) | jerk (mean) |" in out and "| 2.500 | 5.000 |" in out and "| opg | " in out

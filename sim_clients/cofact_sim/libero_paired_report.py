@@ -1,8 +1,10 @@
 """LIBERO runs side by side: per condition (the suite itself, a LIBERO-Pro family such as `pro:task`, a --perturb
 category) and task, each intervention's success rate with its 95% Wilson interval, and each intervention but none
 paired against none on the episodes both ran (the same task, initial state and seed: bootstrap interval,
-McNemar's exact p). The rows are the parameters the server applied (as in libero_plus_report). Reads any number
-of `cofact-client libero` output folders, writes paired.json and paired.png, and prints a markdown table:
+McNemar's exact p), and how smooth the executed actions were (the mean over episodes of each episode's mean seam
+between chunks and mean jerk, as the client records them). The rows are the parameters the server applied (as in
+libero_plus_report). Reads any number of `cofact-client libero` output folders, writes paired.json and
+paired.png, and prints a markdown table:
 
     python -m cofact_sim.libero_paired_report out/none out/opg out/cfg --out out/report
 """
@@ -20,6 +22,7 @@ from cofact_client.vocabulary import PARAMETERS
 from cofact_sim.libero_plus_report import row_of, with_rows
 
 ALL_TASKS = "all"
+SMOOTHNESS = ("seam_mean", "jerk_mean")  # per-episode means the client records (cofact_client.runtime.smoothness)
 
 
 def load_records(runs: list[Path]) -> list[dict[str, Any]]:
@@ -47,6 +50,7 @@ def table(records: list[dict[str, Any]]) -> dict[str, Any]:
     """{condition: {row: {task or "all": rate, "paired_to_none": {task or "all": difference}}}}."""
     outcomes: dict[str, dict[str, dict[tuple[int, int], bool]]] = {}
     scene_done: dict[tuple[str, str], list[bool]] = {}  # the override split: episodes that did the scene's own task
+    smoothness: dict[tuple[str, str], dict[str, list[float]]] = {}
     params: dict[str, dict[str, Any]] = {}
     for r in records:
         name = row_of(r)
@@ -54,6 +58,9 @@ def table(records: list[dict[str, Any]]) -> dict[str, Any]:
         params[name] = {k: r.get(k) for k in PARAMETERS}
         if "scene_task_done" in r:
             scene_done.setdefault((r["condition"], name), []).append(bool(r["scene_task_done"]))
+        for key in SMOOTHNESS:
+            if r.get(key) is not None:
+                smoothness.setdefault((r["condition"], name), {}).setdefault(key, []).append(float(r[key]))
     conditions: dict[str, Any] = {}
     for condition, rows in sorted(outcomes.items()):
         tasks = sorted({t for by_episode in rows.values() for t, _ in by_episode})
@@ -62,6 +69,9 @@ def table(records: list[dict[str, Any]]) -> dict[str, Any]:
             row: dict[str, Any] = {"parameters": params[name], "tasks": {}}
             if (condition, name) in scene_done:
                 row["scene_task_done"] = _rate(scene_done[(condition, name)])
+            if (condition, name) in smoothness:
+                row["smoothness"] = {key: {"mean": sum(v) / len(v), "episodes": len(v)}
+                                     for key, v in smoothness[(condition, name)].items()}
             for task in [*tasks, ALL_TASKS]:
                 seen = [s for (t, _), s in by_episode.items() if task in (ALL_TASKS, t)]
                 if seen:
@@ -90,17 +100,21 @@ def format_table(t: dict[str, Any]) -> str:
     for condition, c in t["conditions"].items():
         cols = [*c["tasks"], ALL_TASKS]
         scene = any("scene_task_done" in row for row in c["rows"].values())
+        smooth = any("smoothness" in row for row in c["rows"].values())
         lines += [f"condition {condition}: success (95% Wilson); paired to none: points [bootstrap 95%], McNemar p",
                   "| intervention | " + " | ".join(f"task {x}" if x != ALL_TASKS else "all" for x in cols)
-                  + " | paired to none (all) |" + (" the scene's own task done instead |" if scene else ""),
-                  "|---" * (len(cols) + 2 + scene) + "|"]
+                  + " | paired to none (all) |" + (" the scene's own task done instead |" if scene else "")
+                  + (" seam (mean) | jerk (mean) |" if smooth else ""),
+                  "|---" * (len(cols) + 2 + scene + 2 * smooth) + "|"]
         for name, row in c["rows"].items():
             cells = [_cell(row["tasks"][x]) if x in row["tasks"] else "" for x in cols]
             d = row.get("paired_to_none", {}).get(ALL_TASKS)
             paired = (f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], "
                       f"p={d['mcnemar_p']:.3g} ({d['episodes']} pairs)") if d else ""
             done = (f" {_cell(row['scene_task_done'])} |" if "scene_task_done" in row else " |") if scene else ""
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {paired} |" + done)
+            means = row.get("smoothness", {})
+            motion = "".join(f" {means[k]['mean']:.3f} |" if k in means else " |" for k in SMOOTHNESS) if smooth else ""
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {paired} |" + done + motion)
         lines.append("")
     return "\n".join(lines)
 
