@@ -22,7 +22,7 @@ from cofact_sim import libero_conventions as le
 from cofact_sim.evaluation_settings import Evaluation
 from cofact_sim.libero_cli import LiberoOptions
 from cofact_sim.perturbations import PerturbationSpec, apply_to_image, apply_to_prompt, apply_to_scene, episode_rng
-from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
+from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment, noise_seed
 
 UNPERTURBED = "none"
 PRO_CONDITION_PREFIX = "pro:"
@@ -338,7 +338,7 @@ def request_seed(seed: int, task_id: int, episode: int, step: int) -> int:
     condition run on an episode meets the same noise at the same step (their differences are paired on the noise as
     well as the initial state), and an episode reruns the same whichever worker runs it (to the sums' rounding
     when the server batches it with others)."""
-    return int(np.random.SeedSequence([seed, task_id, episode, step]).generate_state(1)[0])
+    return noise_seed(seed, task_id, episode, step)
 
 
 def add_subcommand(subparsers) -> argparse.ArgumentParser:

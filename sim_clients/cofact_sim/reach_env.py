@@ -16,7 +16,7 @@ from cofact_client.metadata import ServerMetadata
 from cofact_sim import evaluation
 from cofact_sim import reach_world as rw
 from cofact_sim.evaluation_settings import Evaluation
-from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment
+from cofact_sim.simulator import EpisodeSpec, SimulatorEnvironment, noise_seed
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ def request_seed(seed: int, split: str, episode: int, step: int) -> int:
     # + 1: the noise seeds were first numbered by the split's place among all splits (train first); kept so every
     # recorded figure reruns with the same noise
     number = rw.eval_split_number(split) + 1
-    return int(np.random.SeedSequence([seed, number, episode, step]).generate_state(1)[0])
+    return noise_seed(seed, number, episode, step)
 
 
 class ReachEnvironment(SimulatorEnvironment):

@@ -14,9 +14,17 @@ import argparse
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import numpy as np
+
 from cofact_client.metadata import ServerMetadata
 from cofact_client.runtime import Environment
 from cofact_sim.evaluation_settings import Evaluation
+
+
+def noise_seed(*entropy: int) -> int:
+    """One request's flow-matching noise seed from the numbers that name it (the run's seed, the episode's own
+    numbers, the step): the same numbers give the same noise in every run, intervention and worker."""
+    return int(np.random.SeedSequence(list(entropy)).generate_state(1)[0])
 
 
 @dataclass(frozen=True)
