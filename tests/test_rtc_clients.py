@@ -192,13 +192,14 @@ def test_piper_rtc_on_the_fake_arm_reports_seams_and_clamps(server, tmp_path):
                              f"vcan-{uuid.uuid4().hex[:8]}", "--max-steps", "40", "--record", str(out),
                              *(["--rtc"] if rtc else [])])
         assert piper_cli.run(args) == 0
+        period_ms = 1000.0 / args.hz
         reports[rtc] = json.loads((out / "report.json").read_text())
     for rtc, r in reports.items():
         assert r["rtc"] is rtc and r["seams"] >= 3 and r["seam_max"] >= r["seam_mean"] > 0
         assert r["jerk_mean"] > 0 and 0 <= r["limited_commands"] <= r["policy_commands"] <= 40
-        # each take-over index is its reply's round trip in whole 100 ms steps, rounded down: the mean sits within
+        # each take-over index is its reply's round trip in whole control steps, rounded down: the mean sits within
         # one step below the mean latency (how many steps that is depends on how loaded the machine is)
-        steps_of_latency = r["latency_ms_mean"] / 100.0
+        steps_of_latency = r["latency_ms_mean"] / period_ms
         assert r["latency_ms_mean"] > 0 and steps_of_latency - 1 - 1e-6 <= r["delay_steps_mean"] <= steps_of_latency + 1e-6
 
 
