@@ -75,3 +75,37 @@ def test_each_row_carries_the_mean_seam_and_jerk_of_its_episodes(tmp_path, capsy
     assert "smoothness" not in rows["opg"]
     out = capsys.readouterr().out
     assert "seam (mean) | jerk (mean) |" in out and "| 2.500 | 5.000 |" in out and "| opg | " in out
+
+
+def _served(run, checkpoint):
+    (run / "run.json").write_text(json.dumps({"server": {"checkpoint": checkpoint}}))
+    return run
+
+
+def test_runs_of_two_checkpoints_pair_within_each_and_across_on_the_same_intervention(tmp_path, capsys):
+    plain_none = {(0, e): e < 2 for e in range(6)}  # 2/6
+    recipe_none = {(0, e): e < 5 for e in range(6)}  # 5/6: 3 gained against the plain checkpoint
+    recipe_opg = {(0, e): e < 4 for e in range(6)}  # 4/6: 1 lost against its own none
+    save = "/x/runs/libero/train_cofact/train/checkpoints/004000/pretrained_model"
+    runs = [_served(_run(tmp_path / "plain", "none", 0.0, 0.0, plain_none), "/x/checkpoints/libero-object"),
+            _served(_run(tmp_path / "rnone", "none", 0.0, 0.0, recipe_none), save),
+            _served(_run(tmp_path / "ropg", "opg", 2.0, 0.0, recipe_opg), save)]
+    assert rep.main([str(r) for r in runs] + ["--out", str(tmp_path / "report")]) == 0
+    rows = json.loads((tmp_path / "report" / "paired.json").read_text())["conditions"]["none"]["rows"]
+    assert list(rows) == ["libero-object: none", "train_cofact@004000: none", "train_cofact@004000: opg"]
+    across = rows["train_cofact@004000: none"]["paired_to_policy"]
+    assert across["against"] == "libero-object" and across["tasks"]["all"]["difference"] == pytest.approx(0.5)
+    assert across["tasks"]["all"]["mcnemar_p"] == pytest.approx(mcnemar_exact(0, 3))
+    own = rows["train_cofact@004000: opg"]["paired_to_none"]["all"]  # against its own checkpoint's none
+    assert own["difference"] == pytest.approx(-1 / 6) and own["episodes"] == 6
+    assert "paired_to_policy" not in rows["train_cofact@004000: opg"]  # the first checkpoint ran no opg
+    assert "paired_to_none" not in rows["train_cofact@004000: none"]
+    out = capsys.readouterr().out
+    assert "paired to libero-object (all) |" in out and "+50.0" in out
+
+
+def test_runs_of_one_checkpoint_keep_rows_named_by_intervention_alone(tmp_path):
+    runs = [_served(_run(tmp_path / n, m, g, 0.0, {(0, 0): True}), "/x/libero-object")
+            for n, m, g in (("none", "none", 0.0), ("opg", "opg", 2.0))]
+    records = rep.load_records(runs)
+    assert sorted(r["row"] for r in records) == ["none", "opg"] and {r["policy"] for r in records} == {"libero-object"}
