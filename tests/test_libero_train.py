@@ -104,3 +104,24 @@ def test_a_bundled_checkpoint_is_named_as_a_start_and_its_resolution_checked(dat
     assert "Traceback" not in done.stderr and not (tmp_path / "b").exists()
     missing = subprocess.run([*cmd[:-1], "no-such-save"], capture_output=True, text=True, timeout=300)
     assert missing.returncode != 0 and "no-such-save is not a save (no config.json)" in missing.stderr
+
+
+@pytest.mark.timeout(1500)
+def test_the_cofactvla_recipe_trains_through_ccr_and_language_dropout_on_the_libero_features(dataset, tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    plain, recipe = (_train(dataset, tmp_path / name, 2, *extra) for name, extra in (("plain", ()),
+                                                                                       ("recipe", ("--cofact",))))
+    for run in (plain, recipe):
+        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    saves = {name: tmp_path / name / "train" / "checkpoints" / "000002" / "pretrained_model"
+             for name in ("plain", "recipe")}
+    config = json.loads((saves["recipe"] / "config.json").read_text())
+    assert config["train_ccr"] and config["language_dropout"] == 0.1 and config["cofact_beta"] == 0.15
+    assert not json.loads((saves["plain"] / "config.json").read_text())["language_dropout"]
+    curve = json.loads((tmp_path / "recipe" / "loss.json").read_text())["curve"]
+    assert len(curve) == 2 and all(np.isfinite(loss) for _, loss in curve)
+    # the same seed, data order and start: the recipe's forward (language dropout, CCR) moves the weights apart
+    a, b = (load_file(s / "model.safetensors") for s in saves.values())
+    assert any(not torch.allclose(a[k], b[k]) for k in a)
