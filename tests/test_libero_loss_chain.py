@@ -44,3 +44,20 @@ def test_a_folder_that_is_not_a_run_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cofact_lab.libero_loss_chain", str(a), "--names", "x", "y",
                         "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "1 runs but 2 --names" in r.stderr
+
+
+def test_runs_side_by_side_each_start_at_step_0_and_a_written_curve_counts_as_a_run(tmp_path):
+    plain = run_dir(tmp_path, "plain", [[10, 1.9], [4000, 0.03]], steps=4000, cofact=False, patch=16)
+    out = tmp_path / "docs"
+    assert lc.main([str(plain), "--names", "plain", "--out", str(out)]) == 0
+    recipe = run_dir(tmp_path, "recipe", [[10, 1.8], [2000, 0.05], [4000, 0.04]], steps=4000, cofact=True, patch=16)
+    # the plain run's directory gone: its curve as this tool wrote it stands in for it
+    stages = lc.chain([out / "loss_plain.json", recipe], side_by_side=True)
+    assert [s["step_offset_in_chain"] for s in stages] == [0, 0]
+    assert stages[0]["run"] == "plain" and stages[0]["curve"][-1] == [4000, 0.03]
+    assert stages[1]["curve"][-1] == [4000, 0.04] and stages[1]["settings"]["cofact"] is True
+    assert [s["step_offset_in_chain"] for s in lc.chain([out / "loss_plain.json", recipe])] == [0, 4000]  # chained
+    assert lc.main([str(out / "loss_plain.json"), str(recipe), "--names", "plain", "recipe", "--side-by-side",
+                    "--out", str(tmp_path / "both")]) == 0
+    assert (tmp_path / "both" / "loss_runs.png").stat().st_size > 1000
+    assert not (tmp_path / "both" / "loss_chain.png").exists()
