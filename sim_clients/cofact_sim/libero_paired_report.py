@@ -58,7 +58,7 @@ def load_records(runs: list[Path]) -> list[dict[str, Any]]:
     latest: dict[tuple, dict] = {}
     for r in loaded:
         if several:
-            r["row"] = f"{r['policy']}: {r['intervention']}"
+            r["row"] = f"{r['policy'] or 'unknown checkpoint'}: {r['intervention']}"
         latest[(r["row"], r["condition"], r["task_id"], r["episode"])] = r
     if not latest:
         raise ValueError(f"no LIBERO episodes in {', '.join(map(str, runs))}")
