@@ -42,6 +42,15 @@ def _train(dataset, out, steps, *extra):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
+@pytest.fixture(scope="module")
+def plain_run(dataset, tmp_path_factory):
+    """A plain 2-step run (its step-2 save), shared by the tests that start from it or compare with it."""
+    out = tmp_path_factory.mktemp("plain") / "run"
+    done = _train(dataset, out, 2)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    return out
+
+
 @pytest.mark.timeout(1500)  # two lerobot-train starts and a server check; minutes each on a loaded machine
 def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, tmp_path):
     out = tmp_path / "run"
@@ -70,13 +79,14 @@ def test_every_save_is_servable_and_a_rerun_goes_on_from_the_last_save(dataset, 
 
 
 @pytest.mark.timeout(1500)
-def test_a_run_started_from_a_save_starts_from_its_weights(dataset, tmp_path):
+def test_a_run_started_from_a_save_starts_from_its_weights(dataset, plain_run, tmp_path):
+    import shutil
+
     import torch
     from safetensors.torch import load_file
 
-    first = _train(dataset, tmp_path / "a", 2)
-    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
-    save = tmp_path / "a" / "train" / "checkpoints" / "000002" / "pretrained_model"
+    save = tmp_path / "a"  # a copy: its config is edited below, and the module's plain run is shared
+    shutil.copytree(plain_run / "train" / "checkpoints" / "000002" / "pretrained_model", save)
     # a learning rate of 1e-12 (lerobot's schedule divides by it): the first save holds the starting weights
     cmd = [sys.executable, "-m", "cofact_lab.libero_train", "--dataset", str(dataset), "--out", str(tmp_path / "b"),
            "--steps", "1", "--save-every", "1", "--log-freq", "1", "--batch-size", "4", "--lr", "1e-12",
@@ -107,16 +117,15 @@ def test_a_bundled_checkpoint_is_named_as_a_start_and_its_resolution_checked(dat
 
 
 @pytest.mark.timeout(1500)
-def test_the_cofactvla_recipe_trains_through_ccr_and_language_dropout_on_the_libero_features(dataset, tmp_path):
+def test_the_cofactvla_recipe_trains_through_ccr_and_language_dropout_on_the_libero_features(dataset, plain_run,
+                                                                                           tmp_path):
     import torch
     from safetensors.torch import load_file
 
-    plain, recipe = (_train(dataset, tmp_path / name, 2, *extra) for name, extra in (("plain", ()),
-                                                                                       ("recipe", ("--cofact",))))
-    for run in (plain, recipe):
-        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    saves = {name: tmp_path / name / "train" / "checkpoints" / "000002" / "pretrained_model"
-             for name in ("plain", "recipe")}
+    recipe = _train(dataset, tmp_path / "recipe", 2, "--cofact")
+    assert recipe.returncode == 0, recipe.stdout[-2000:] + recipe.stderr[-2000:]
+    saves = {name: run / "train" / "checkpoints" / "000002" / "pretrained_model"
+             for name, run in (("plain", plain_run), ("recipe", tmp_path / "recipe"))}
     config = json.loads((saves["recipe"] / "config.json").read_text())
     assert config["train_ccr"] and config["language_dropout"] == 0.1 and config["cofact_beta"] == 0.15
     assert not json.loads((saves["plain"] / "config.json").read_text())["language_dropout"]
