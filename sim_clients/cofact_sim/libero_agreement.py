@@ -50,9 +50,9 @@ def agreement(wins: np.ndarray, tasks: np.ndarray, permutations: int = 10000, se
     observed = wins.sum(axis=0)
     null_var, null_hist = np.empty(permutations), np.zeros(n_rows + 1)
     shuffled = wins.copy()
+    task_columns = [np.flatnonzero(tasks == task) for task in np.unique(tasks)]
     for i in range(permutations):
-        for task in np.unique(tasks):
-            cols = np.flatnonzero(tasks == task)
+        for cols in task_columns:
             for row in range(n_rows):
                 shuffled[row, cols] = wins[row, rng.permutation(cols)]
         counts = shuffled.sum(axis=0)
