@@ -31,6 +31,20 @@ LIBERO_WIRE_KEYS = {"observation/image": IMAGE_KEY, "observation/wrist_image": W
 CHUNK = 10
 
 
+def model_dimensions(patch: int, width: int) -> dict:
+    """LIBERO_DIMENSIONS with its patch size and, for width != 128, every width scaled with the VLM's: the expert
+    and SigLIP at half of it, MLPs at twice their part's width, head_dim with it (8 heads; the expert shares the
+    VLM's head_dim, as it attends to the VLM's cache)."""
+    base = LIBERO_DIMENSIONS
+    k = width / base["vlm"]["width"]
+    scaled = {part: {**base[part], "width": int(base[part]["width"] * k), "mlp_dim": int(base[part]["mlp_dim"] * k),
+                     "head_dim": int(base[part]["head_dim"] * k)}
+              for part in ("vlm", "expert")}
+    vision = {**base["vision"], "patch_size": patch, "hidden_size": int(base["vision"]["hidden_size"] * k),
+              "intermediate_size": int(base["vision"]["intermediate_size"] * k)}
+    return {**base, **scaled, "vision": vision}
+
+
 def dataset_size(dataset: Path) -> int:
     return json.loads((dataset / "meta" / "info.json").read_text())["features"][IMAGE_KEY]["shape"][0]
 
@@ -40,7 +54,7 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
     if args.init_from is not None:  # the save's own model (dimensions, resolution, keys); statistics from DATASET
         model = [f"--policy.path={args.init_from.resolve()}"]
     else:
-        dims = dict(LIBERO_DIMENSIONS, vision=dict(LIBERO_DIMENSIONS["vision"], patch_size=args.patch))
+        dims = model_dimensions(args.patch, args.width)
         model = [
             "--policy.type=cofact_pi05", f"--policy.model_dimensions={json.dumps(dims)}",
             f"--policy.image_resolution=[{s},{s}]", f"--policy.chunk_size={CHUNK}", f"--policy.n_action_steps={CHUNK}",
@@ -145,6 +159,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to lr/20)")
     p.add_argument("--patch", type=int, default=LIBERO_DIMENSIONS["vision"]["patch_size"], help="SigLIP patch size")
+    p.add_argument("--width", type=int, default=LIBERO_DIMENSIONS["vlm"]["width"],
+                   help="the VLM's width; the expert's and SigLIP's scale with it (half of it each)")
     p.add_argument("--save-every", type=int, default=250)
     p.add_argument("--log-freq", type=int, default=25)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
