@@ -109,3 +109,20 @@ def test_runs_of_one_checkpoint_keep_rows_named_by_intervention_alone(tmp_path):
             for n, m, g in (("none", "none", 0.0), ("opg", "opg", 2.0))]
     records = rep.load_records(runs)
     assert sorted(r["row"] for r in records) == ["none", "opg"] and {r["policy"] for r in records} == {"libero-object"}
+
+
+def test_one_checkpoint_run_with_other_replan_steps_is_another_row_paired_against_the_first(tmp_path):
+    every5 = {(0, e): e < 2 for e in range(6)}  # 2/6
+    every2 = {(0, e): e < 4 for e in range(6)}  # 4/6: 2 gained on the same episodes
+    runs = []
+    for name, replan, outcomes in (("r5", 5, every5), ("r2", 2, every2)):
+        run = _served(_run(tmp_path / name, "none", 0.0, 0.0, outcomes), "/x/checkpoints/libero-object")
+        (run / "settings.json").write_text(json.dumps({"mode": "none", "gamma": 0.0, "beta": 0.0, "max_steps": 280,
+                                                       "replan_steps": replan, "seed": 7}))
+        runs.append(run)
+    rows = rep.table(rep.load_records(runs))["conditions"]["none"]["rows"]
+    assert list(rows) == ["libero-object (replan_steps 5): none", "libero-object (replan_steps 2): none"]
+    across = rows["libero-object (replan_steps 2): none"]["paired_to_policy"]
+    assert across["against"] == "libero-object (replan_steps 5)"
+    assert across["tasks"]["all"]["difference"] == pytest.approx(2 / 6)
+    assert rows["libero-object (replan_steps 5): none"]["tasks"]["all"]["successes"] == 2  # neither run overwrote

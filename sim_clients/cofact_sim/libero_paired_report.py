@@ -25,6 +25,8 @@ from cofact_client.vocabulary import PARAMETERS
 from cofact_sim.libero_plus_report import row_of, with_rows
 
 ALL_TASKS = "all"
+# the client's settings that change the closed loop without being an intervention (cofact_sim.evaluation.run_settings)
+EXECUTION = ("replan_steps", "simulated_delay_steps", "rtc", "rtc_horizon", "max_steps")
 SMOOTHNESS = ("seam_mean", "jerk_mean")  # per-episode means the client records (cofact_client.runtime.smoothness)
 
 
@@ -41,10 +43,20 @@ def policy_name(run: Path) -> str | None:
     return path.name
 
 
+def execution(run: Path) -> dict[str, Any]:
+    """How the run's client executed the chunks (settings.json's EXECUTION keys that it holds)."""
+    settings_file = run / "settings.json"
+    settings = json.loads(settings_file.read_text()) if settings_file.is_file() else {}
+    return {k: settings[k] for k in EXECUTION if k in settings}
+
+
 def load_records(runs: list[Path]) -> list[dict[str, Any]]:
     """The episodes of the runs (LIBERO-Plus's excepted: libero_plus_report reads those), each with its `row`
-    (`POLICY: intervention` when the runs served more than one checkpoint), `intervention` and `policy`; the last
+    (`POLICY: intervention` when the runs served more than one checkpoint, or executed its chunks in more than one
+    way: then POLICY names that too, e.g. `libero-object (replan_steps 2)`), `intervention` and `policy`; the last
     record of each (row, condition, task, episode) across the runs is kept."""
+    executions = {run: execution(run) for run in runs}
+    differing = [k for k in EXECUTION if len({json.dumps(e.get(k)) for e in executions.values()}) > 1]
     loaded = []
     for run in runs:
         log = run / "episodes.jsonl"
@@ -52,6 +64,9 @@ def load_records(runs: list[Path]) -> list[dict[str, Any]]:
             raise ValueError(f"{run}: no episodes.jsonl (not a cofact-client libero output folder)")
         records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         policy = policy_name(run)
+        if differing:  # the same checkpoint run another way is another closed-loop policy
+            how = ", ".join(f"{k} {executions[run].get(k)}" for k in differing)
+            policy = f"{policy or 'unknown checkpoint'} ({how})"
         loaded += [{**r, "intervention": r["row"], "policy": policy}
                    for r in with_rows([r for r in records if not r.get("plus") and "task_id" in r], run)]
     several = len({r["policy"] for r in loaded}) > 1
