@@ -189,7 +189,7 @@ def plot(t: dict[str, Any], path: Path) -> None:
     import numpy as np
 
     conditions = list(t["conditions"])
-    names = sorted({n for c in t["conditions"].values() for n in c["rows"]}, key=lambda n: (n != "none", n))
+    names = list(dict.fromkeys(n for c in t["conditions"].values() for n in c["rows"]))  # the table's row order
     fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(conditions), 3.6))
     width = 0.8 / max(1, len(names))
     for i, name in enumerate(names):
