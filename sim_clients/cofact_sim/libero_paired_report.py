@@ -5,8 +5,9 @@ McNemar's exact p), and how smooth the executed actions were (the mean over epis
 between chunks and mean jerk, as the client records them). The rows are the parameters the server applied (as in
 libero_plus_report). Runs of more than one checkpoint (the server's, from each run.json) get a row per checkpoint
 and intervention, each paired against none of its own checkpoint and against the same intervention of the first
-checkpoint given. Reads any number of `cofact-client libero` output folders, writes paired.json and paired.png,
-and prints a markdown table:
+checkpoint given; so do runs of one checkpoint whose client executed the chunks another way (EXECUTION: replan
+steps, simulated delay, RTC, step limit). Reads any number of `cofact-client libero` output folders, writes
+paired.json and paired.png, and prints a markdown table:
 
     python -m cofact_sim.libero_paired_report out/none out/opg out/cfg --out out/report
     python -m cofact_sim.libero_paired_report plain/none recipe/none recipe/opg --out out/recipe
