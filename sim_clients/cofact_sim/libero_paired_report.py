@@ -23,7 +23,7 @@ from typing import Any
 
 from cofact_client.paired_stats import paired_difference, wilson
 from cofact_client.vocabulary import PARAMETERS
-from cofact_sim.libero_plus_report import row_of, with_rows
+from cofact_sim.libero_plus_report import row_of, run_settings, with_rows
 
 ALL_TASKS = "all"
 # the client's settings that change the closed loop without being an intervention (cofact_sim.evaluation.run_settings)
@@ -46,8 +46,7 @@ def policy_name(run: Path) -> str | None:
 
 def execution(run: Path) -> dict[str, Any]:
     """How the run's client executed the chunks (settings.json's EXECUTION keys that it holds)."""
-    settings_file = run / "settings.json"
-    settings = json.loads(settings_file.read_text()) if settings_file.is_file() else {}
+    settings = run_settings(run)
     return {k: settings[k] for k in EXECUTION if k in settings}
 
 

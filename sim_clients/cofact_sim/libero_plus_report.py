@@ -18,6 +18,7 @@ from typing import Any
 
 from cofact_client.paired_stats import paired_difference, wilson
 from cofact_client.vocabulary import PARAMETERS, intervention_label
+from cofact_sim.episode_log import SETTINGS_FILE
 from cofact_sim.libero_plus import DIMENSIONS, PUBLISHED
 
 COLUMNS = (*DIMENSIONS, "total")
@@ -47,13 +48,18 @@ def load_records(runs: list[Path]) -> list[dict[str, Any]]:
 
 def with_rows(records: list[dict[str, Any]], run: Path) -> list[dict[str, Any]]:
     """The records, each with its parameters (the applied ones, else its run's settings.json) and its `row`."""
-    settings_file = Path(run) / "settings.json"
-    settings = json.loads(settings_file.read_text()) if settings_file.is_file() else {}
+    settings = run_settings(run)
     out = []
     for r in records:
         params = {k: r[k] if r.get(k) is not None else settings.get(k) for k in PARAMETERS}
         out.append({**r, **params, "row": intervention_label(params["mode"], params["gamma"], params["beta"])})
     return out
+
+
+def run_settings(run: Path) -> dict[str, Any]:
+    """The run's settings.json (what the client recorded as deciding its results); {} for a run without one."""
+    settings_file = Path(run) / SETTINGS_FILE
+    return json.loads(settings_file.read_text()) if settings_file.is_file() else {}
 
 
 def row_of(record: dict[str, Any]) -> str:
