@@ -22,6 +22,7 @@ from pathlib import Path
 
 from cofact_lab.libero_dataset import IMAGE_KEY, REPO_ID, WRIST_KEY
 from cofact_lab.reach_train import LOSS_LINE, REACH_DIMENSIONS, plot_curve
+from cofact_server.model.lerobot_type.state_tokens import STATE_TOKEN_INITS
 
 # The reach model's widths (VLM 128 x 4, expert 64 x 4, SigLIP 64 x 3); 12 px patches on 96 px images give
 # 64 tokens per camera.
@@ -61,6 +62,7 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
             # the loss ignores padded action dims, and the state is written into the prompt: no padding
             "--policy.max_action_dim=7", "--policy.max_state_dim=8", "--policy.tokenizer_max_length=40",
             f"--policy.wire_keys={json.dumps(LIBERO_WIRE_KEYS)}",
+            f"--policy.state_token_init={args.state_tokens}",
         ]
     return [
         f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}", *model,
@@ -171,11 +173,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--cofact", action="store_true", help="the CofactVLA recipe: CCR and language dropout in training")
     p.add_argument("--language-dropout", type=float, default=0.1)
     p.add_argument("--beta", type=float, default=0.15, help="CCR strength in the training forward")
+    p.add_argument("--state-tokens", choices=STATE_TOKEN_INITS, default="random",
+                   help="how a model from scratch starts the state's bin-number tokens: ordered (ordinal) or random")
     p.add_argument("--augment", action="store_true",
                    help="lerobot's image transforms on every training frame (kept by a resumed run)")
     args = p.parse_args(argv)
     if not (args.dataset / "meta" / "info.json").is_file():
         sys.exit(f"cofact-train-libero: {args.dataset} is not a LeRobotDataset (no meta/info.json)")
+    if args.init_from is not None and args.state_tokens != "random":
+        sys.exit("cofact-train-libero: --state-tokens starts a model from scratch; --init-from takes the save's tokens")
     if args.init_from is not None:
         from cofact_server.model.checkpoints.loading import BUNDLED
 

@@ -16,6 +16,7 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from cofact_client.vocabulary import DEFAULT_BETA, INTERVENTIONS, UnknownIntervention, intervention_params
+from cofact_server.model.lerobot_type.state_tokens import STATE_TOKEN_INITS
 from cofact_server.model.method.ccr import CCRSettings, default_ccr_layers, default_ccr_top_k
 from cofact_server.model.params import CofactParams
 
@@ -90,11 +91,21 @@ class CofactPI05Config(PI05Config):
     # Training: P(a sample's task tokens are masked out of attention), so the counterfactual (task-masked)
     # branch is trained in distribution rather than extrapolated.
     language_dropout: float = 0.1
+    # A model built from scratch: "ordinal" starts the state's bin-number tokens ordered (state_tokens.py), "random"
+    # as every other token. Only the offline word-level tokenizer's (model_dimensions set); a save's weights
+    # replace either when it is loaded.
+    state_token_init: str = "random"
 
     def __post_init__(self):
         super().__post_init__()
         if not 0.0 <= self.language_dropout <= 1.0:
             raise ValueError(f"language_dropout must be in [0, 1], got {self.language_dropout}")
+        if self.state_token_init not in STATE_TOKEN_INITS:
+            raise ValueError(f"state_token_init must be one of {', '.join(STATE_TOKEN_INITS)}, "
+                             f"got {self.state_token_init!r}")
+        if self.state_token_init != "random" and (self.model_dimensions is None or self.tokenizer_path):
+            raise ValueError("state_token_init 'ordinal' is for a small model with the word-level tokenizer "
+                             "(model_dimensions set, no tokenizer_path)")
         try:  # names a bad mode, gamma or beta when the config is made (a strength the mode does not use too)
             self.cofact_params()
             CofactParams("opg", 0.0 if self.cofact_gamma is None else self.cofact_gamma, self.ccr_strength)

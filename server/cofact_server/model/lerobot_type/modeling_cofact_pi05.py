@@ -37,6 +37,7 @@ from cofact_server.model.engine.prefix_layout import compact_prefix_inputs
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config, ModelDimensions
 from cofact_server.model.lerobot_type.locate import CheckpointError, resolve_checkpoint
 from cofact_server.model.lerobot_type.processor_cofact_pi05 import load_tokenizer, make_processors
+from cofact_server.model.lerobot_type.state_tokens import init_state_tokens, number_token_ids
 from cofact_server.model.method.ccr import CCRSettings
 from cofact_server.model.method.prompt_mask import task_token_mask
 
@@ -111,6 +112,9 @@ class CofactPI05Policy(PI05Policy):
         with pi05_dimensions(config.dimensions()):
             super().__init__(config, **kwargs)
         self._tokenizer = None
+        if config.state_token_init == "ordinal":  # a from-scratch start; a save's weights overwrite it on loading
+            init_state_tokens(self.model.paligemma_with_expert.paligemma.model.language_model.embed_tokens,
+                              number_token_ids(self.tokenizer))
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
