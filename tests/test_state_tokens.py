@@ -8,7 +8,7 @@ import torch
 
 from cofact_lab.libero_train import main as train_main
 from cofact_lab.libero_train import model_dimensions
-from cofact_server.model.checkpoints.loading import save_checkpoint
+from cofact_server.model.checkpoints.loading import load_policy, save_checkpoint
 from cofact_server.model.checkpoints.make_tiny import identity_quantile_stats, tiny_config
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
@@ -75,9 +75,11 @@ def test_a_saved_model_loads_its_own_state_tokens_not_the_start(tmp_path):
     tokenizer = build_tokenizer(trained.config.dimensions().vocab_size)
     pre, post = make_processors(trained.config, identity_quantile_stats(), tokenizer)
     save_checkpoint(trained, pre, post, tokenizer, tmp_path)
-    loaded = CofactPI05Policy.from_pretrained(tmp_path)
+    loaded = CofactPI05Policy.from_pretrained(tmp_path)  # lerobot's loader (lerobot-train --policy.path)
     assert loaded.config.state_token_init == "ordinal"
     assert torch.equal(_bin_rows(loaded), _bin_rows(trained))
+    served = load_policy(tmp_path, device="cpu")  # cofact-serve's, which builds the model on the meta device
+    assert torch.equal(_bin_rows(served.policy), _bin_rows(trained))
 
 
 def test_the_option_is_refused_where_it_cannot_apply(tmp_path):

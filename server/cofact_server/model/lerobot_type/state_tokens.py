@@ -44,7 +44,10 @@ def number_token_ids(tokenizer, n_bins: int = N_BINS) -> list[int]:
 @torch.no_grad()
 def init_state_tokens(embedding: torch.nn.Embedding, ids: list[int]) -> None:
     """Write the ordinal code into the rows `ids` of `embedding`, at the table's mean row norm (so the state's
-    tokens start at the scale of every other token)."""
+    tokens start at the scale of every other token). A table on the meta device (a model built to be loaded into)
+    holds no values to start from and is left as it is."""
     table = embedding.weight
+    if table.is_meta:
+        return
     norm = table.norm(dim=1).mean().item()
     table[torch.tensor(ids)] = ordinal_code(len(ids), table.shape[1], norm).to(table.dtype)
