@@ -69,6 +69,7 @@ def fresh_args(dataset: Path, train_dir: Path, args: argparse.Namespace) -> list
         f"--policy.train_ccr={str(args.cofact).lower()}",
         f"--policy.language_dropout={args.language_dropout if args.cofact else 0.0}",
         f"--policy.cofact_beta={args.beta}",
+        f"--policy.camera_dropout={args.camera_dropout}",
         f"--policy.device={args.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
         f"--num_workers={args.loader_workers}", f"--batch_size={args.batch_size}", f"--steps={args.steps}",
         f"--log_freq={args.log_freq}", f"--save_freq={args.save_every}", f"--output_dir={train_dir}",
@@ -173,6 +174,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--cofact", action="store_true", help="the CofactVLA recipe: CCR and language dropout in training")
     p.add_argument("--language-dropout", type=float, default=0.1)
     p.add_argument("--beta", type=float, default=0.15, help="CCR strength in the training forward")
+    p.add_argument("--camera-dropout", type=float, default=0.0, metavar="P",
+                   help="share of training samples whose cameras are masked out (the policy then acts from its "
+                        "state and instruction)")
     p.add_argument("--state-tokens", choices=STATE_TOKEN_INITS, default="random",
                    help="how a model from scratch starts the state's bin-number tokens: ordered (ordinal) or random")
     p.add_argument("--augment", action="store_true",

@@ -91,6 +91,9 @@ class CofactPI05Config(PI05Config):
     # Training: P(a sample's task tokens are masked out of attention), so the counterfactual (task-masked)
     # branch is trained in distribution rather than extrapolated.
     language_dropout: float = 0.1
+    # Training: P(a sample's cameras are all masked out of attention), so the policy learns to act from its state
+    # and instruction too rather than from the images alone (0: every sample sees its cameras, as lerobot's pi0.5).
+    camera_dropout: float = 0.0
     # A model built from scratch: "ordinal" starts the state's bin-number tokens ordered (state_tokens.py), "random"
     # as every other token. Only the offline word-level tokenizer's (model_dimensions set); a save's weights
     # replace either when it is loaded.
@@ -100,6 +103,8 @@ class CofactPI05Config(PI05Config):
         super().__post_init__()
         if not 0.0 <= self.language_dropout <= 1.0:
             raise ValueError(f"language_dropout must be in [0, 1], got {self.language_dropout}")
+        if not 0.0 <= self.camera_dropout < 1.0:
+            raise ValueError(f"camera_dropout must be in [0, 1), got {self.camera_dropout}")
         if self.state_token_init not in STATE_TOKEN_INITS:
             raise ValueError(f"state_token_init must be one of {', '.join(STATE_TOKEN_INITS)}, "
                              f"got {self.state_token_init!r}")

@@ -168,10 +168,10 @@ class CofactPI05Policy(PI05Policy):
         return self._tokenizer
 
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[torch.Tensor, dict]:
-        """lerobot's pi0.5 flow-matching loss, with language dropout and CCR when training."""
+        """lerobot's pi0.5 flow-matching loss, with language dropout, camera dropout and CCR when training."""
         c = self.config
         ccr_on = c.train_ccr and c.ccr_strength > 0
-        if not self.training or (not ccr_on and c.language_dropout == 0):
+        if not self.training or (not ccr_on and c.language_dropout == 0 and c.camera_dropout == 0):
             return super().forward(batch, reduction)
         images, img_masks = self._preprocess_images(batch)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
@@ -183,6 +183,8 @@ class CofactPI05Policy(PI05Policy):
         b = tokens.shape[0]
         dropped = torch.rand(b, device=tokens.device) < c.language_dropout
         masks = masks & ~(task_masks & dropped[:, None])  # exactly the counterfactual branch's input
+        blind = torch.rand(b, device=tokens.device) < c.camera_dropout  # after compaction: every camera stays laid out
+        img_masks = [m & ~blind for m in img_masks]
         actions = self.prepare_action(batch)
         noise = self.model.sample_noise(actions.shape, actions.device)
         time = self.model.sample_time(b, actions.device)
@@ -192,7 +194,7 @@ class CofactPI05Policy(PI05Policy):
             losses = self._ccr_loss(images, img_masks, tokens, masks, task_masks, actions, noise, time)
         losses = losses[:, :, : c.output_features[ACTION].shape[0]]
         loss_dict = {"loss_per_dim": losses.mean(dim=[0, 1]).detach().cpu().numpy().tolist(),
-                     "language_dropped": float(dropped.float().mean())}
+                     "language_dropped": float(dropped.float().mean()), "cameras_dropped": float(blind.float().mean())}
         if reduction == "none":
             per_sample = losses.mean(dim=(1, 2))
             loss_dict["loss"] = per_sample.mean().item()
