@@ -183,7 +183,9 @@ class CofactPI05Policy(PI05Policy):
         b = tokens.shape[0]
         dropped = torch.rand(b, device=tokens.device) < c.language_dropout
         masks = masks & ~(task_masks & dropped[:, None])  # exactly the counterfactual branch's input
-        blind = torch.rand(b, device=tokens.device) < c.camera_dropout  # after compaction: every camera stays laid out
+        # after compaction, so every camera stays laid out; drawn only when on, so a run without it keeps its draws
+        blind = (torch.rand(b, device=tokens.device) < c.camera_dropout if c.camera_dropout > 0
+                 else torch.zeros(b, dtype=torch.bool, device=tokens.device))
         img_masks = [m & ~blind for m in img_masks]
         actions = self.prepare_action(batch)
         noise = self.model.sample_noise(actions.shape, actions.device)
