@@ -167,6 +167,24 @@ def server(tmp_path_factory):
     s.stop()
 
 
+def libero_training_batch(config, n: int, image_size: int = 32):
+    """A LIBERO-shaped training batch of `n` random samples (two cameras, 8-dim state, 10 x 7 actions) through the
+    small cofact_pi05 config's own processor, with the word-level tokenizer."""
+    import torch
+
+    from cofact_server.model.checkpoints.make_tiny import identity_quantile_stats
+    from cofact_server.model.lerobot_type.processor_cofact_pi05 import make_processors
+    from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
+
+    pre, _ = make_processors(config, identity_quantile_stats(), build_tokenizer(config.dimensions().vocab_size))
+    g = torch.Generator().manual_seed(0)
+    return pre({"observation.images.image": torch.rand(n, 3, image_size, image_size, generator=g),
+                "observation.images.wrist_image": torch.rand(n, 3, image_size, image_size, generator=g),
+                "observation.state": torch.rand(n, 8, generator=g) * 2 - 1,
+                "action": torch.rand(n, 10, 7, generator=g) * 2 - 1,
+                "task": ["pick up the butter and place it in the basket"] * n})
+
+
 def libero_observation(seed=0, prompt="put the red cube on the plate"):
     rng = np.random.default_rng(seed)
     return {"observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),

@@ -5,11 +5,10 @@ import pytest
 import torch
 
 from cofact_lab.libero_train import model_dimensions
-from cofact_server.model.checkpoints.make_tiny import identity_quantile_stats, tiny_config
+from cofact_server.model.checkpoints.make_tiny import tiny_config
 from cofact_server.model.lerobot_type.configuration_cofact_pi05 import CofactPI05Config
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
-from cofact_server.model.lerobot_type.processor_cofact_pi05 import make_processors
-from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
+from conftest import libero_training_batch
 
 torch.set_num_threads(1)
 
@@ -21,13 +20,7 @@ def _vision_grad_after_a_step(camera_dropout: float) -> tuple[float, dict]:
     config.train_ccr, config.language_dropout, config.camera_dropout = False, 0.0, camera_dropout
     torch.manual_seed(0)
     policy = CofactPI05Policy(config)
-    pre, _ = make_processors(config, identity_quantile_stats(), build_tokenizer(config.dimensions().vocab_size))
-    g = torch.Generator().manual_seed(0)
-    batch = pre({"observation.images.image": torch.rand(4, 3, 32, 32, generator=g),
-                 "observation.images.wrist_image": torch.rand(4, 3, 32, 32, generator=g),
-                 "observation.state": torch.rand(4, 8, generator=g) * 2 - 1,
-                 "action": torch.rand(4, 10, 7, generator=g) * 2 - 1,
-                 "task": ["pick up the butter and place it in the basket"] * 4})
+    batch = libero_training_batch(config, 4)
     policy.train()
     loss, info = policy.forward(batch)
     loss.backward()

@@ -7,10 +7,9 @@ import torch
 
 from cofact_lab.libero_train import model_dimensions
 from cofact_server.model.checkpoints.loading import BUNDLED
-from cofact_server.model.checkpoints.make_tiny import identity_quantile_stats, tiny_config
+from cofact_server.model.checkpoints.make_tiny import tiny_config
 from cofact_server.model.lerobot_type.modeling_cofact_pi05 import CofactPI05Policy
-from cofact_server.model.lerobot_type.processor_cofact_pi05 import make_processors
-from cofact_server.model.lerobot_type.word_tokenizer import build_tokenizer
+from conftest import libero_training_batch
 
 torch.set_num_threads(1)
 PARTS = ("vision_tower", "language_model", "gemma_expert")
@@ -42,13 +41,7 @@ def test_a_wider_model_is_a_valid_cofact_pi05_whose_every_part_grows_and_trains(
     narrow, wide = _policy(128), _policy(256)
     for part in PARTS:
         assert _size(wide, part) > 2 * _size(narrow, part), part
-    pre, _ = make_processors(wide.config, identity_quantile_stats(), build_tokenizer(dims["vocab_size"]))
-    g = torch.Generator().manual_seed(0)
-    batch = pre({"observation.images.image": torch.rand(2, 3, 32, 32, generator=g),
-                 "observation.images.wrist_image": torch.rand(2, 3, 32, 32, generator=g),
-                 "observation.state": torch.rand(2, 8, generator=g) * 2 - 1,
-                 "action": torch.rand(2, 10, 7, generator=g) * 2 - 1,
-                 "task": ["pick up the butter and place it in the basket"] * 2})
+    batch = libero_training_batch(wide.config, 2)
     wide.train()
     loss, _ = wide.forward(batch)
     loss.backward()
