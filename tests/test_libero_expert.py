@@ -182,3 +182,11 @@ def test_init_states_outside_the_benchmark_are_refused_in_one_line(tmp_path):
         ld.main(["--out", str(tmp_path / "x"), "--init-states", "48-52"])
     assert "0-49" in str(exc.value)
     assert not (tmp_path / "x").exists()
+
+
+def test_sampled_placements_can_start_past_those_another_recording_holds():
+    assert ld.episode_ids("20-21", 2) == [20, 21, 50, 51]
+    assert ld.episode_ids("none", 3, sampled_from=40) == [90, 91, 92]  # a recording of --sampled 40 holds 50-89
+    for args, named in [(("none", 0), "no episodes"), (("none", 2, -1), "--sampled-from"), (("3", -1), "--sampled")]:
+        with pytest.raises(ValueError, match=named):
+            ld.episode_ids(*args)

@@ -64,8 +64,10 @@ def frame(obs: dict, action: np.ndarray, size: int, task: str) -> dict:
 
 
 def parse_range(text: str) -> list[int]:
-    """"20-49" or "0,3,5" -> ids."""
+    """"20-49" or "0,3,5" -> ids; "none" -> no ids."""
     ids: list[int] = []
+    if text.strip() == "none":
+        return ids
     for part in text.split(","):
         lo, _, hi = part.partition("-")
         ids += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
@@ -157,6 +159,23 @@ def episode_list(task_ids: list[int], init_states: list[int]) -> list[tuple[int,
     """(task, episode) in recording order: initial state by initial state, the tasks in turn, so a recording
     stopped early holds every task."""
     return [(t, e) for e in init_states for t in task_ids]
+
+
+def episode_ids(init_states: str, sampled: int, sampled_from: int = 0) -> list[int]:
+    """The episode ids a task records: the benchmark's initial states INIT_STATES ("20-49", "0,3" or "none"),
+    then SAMPLED placements from the SAMPLED_FROM-th on (episode ids 50 + SAMPLED_FROM, ...)."""
+    ids = parse_range(init_states)
+    if any(not 0 <= e < BENCHMARK_STATES for e in ids):
+        raise ValueError(f"--init-states {init_states!r}: the benchmark has initial states 0-{BENCHMARK_STATES - 1}")
+    if sampled < 0:
+        raise ValueError(f"--sampled {sampled}: a number of episodes, 0 or more")
+    if sampled_from < 0:
+        raise ValueError(f"--sampled-from {sampled_from}: a placement number, 0 or more")
+    first = BENCHMARK_STATES + sampled_from
+    ids += list(range(first, first + sampled))
+    if not ids:
+        raise ValueError(f"no episodes to record: --init-states {init_states} and --sampled 0")
+    return ids
 
 
 def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]], position: int = 0,
@@ -276,9 +295,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True, type=Path, help="run directory: lerobot/ (the dataset), attempts.jsonl")
     p.add_argument("--tasks", default="0,1", help="LIBERO-object task ids: 0,3,5 or 0-4 or all")
     p.add_argument("--init-states", default="20-49",
-                   help="the benchmark's initial states to record from (evaluation uses 0.. --episodes-1)")
+                   help="the benchmark's initial states to record from (evaluation uses 0.. --episodes-1), "
+                        "or none")
     p.add_argument("--sampled", type=int, default=0, metavar="N",
                    help="N more episodes per task from placements the scene samples (episodes 50..49+N)")
+    p.add_argument("--sampled-from", type=int, default=0, metavar="K",
+                   help="start the sampled placements at the K-th (episodes 50+K..49+K+N): a recording of "
+                        "placements another one does not hold")
     p.add_argument("--size", type=int, default=96, help="image side the model sees (the checkpoint declares it)")
     p.add_argument("--noise", type=float, default=0.1, help="std of the noise on the executed position delta")
     p.add_argument("--seed", type=int, default=le.DEFAULT_SEED)
@@ -288,15 +311,9 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     try:
         task_ids = parse_tasks(args.tasks, 10)
-        init_states = parse_range(args.init_states)
-        if any(not 0 <= e < 50 for e in init_states):
-            raise ValueError(f"--init-states {args.init_states!r}: the benchmark has initial states 0-49")
-        if args.sampled < 0:
-            raise ValueError(f"--sampled {args.sampled}: a number of episodes, 0 or more")
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: a number of processes, 1 or more")
-        init_states += list(range(BENCHMARK_STATES, BENCHMARK_STATES + args.sampled))
-        episodes = episode_list(task_ids, init_states)
+        episodes = episode_list(task_ids, episode_ids(args.init_states, args.sampled, args.sampled_from))
         t0 = time.perf_counter()
         if args.workers > 1 or (args.out / "shards").is_dir():
             out = record_in_workers(args.out, args, episodes, args.workers)
