@@ -167,6 +167,42 @@ def server(tmp_path_factory):
     s.stop()
 
 
+LIBERO_OBJECT_TASKS = ("pick up the alphabet soup and place it in the basket",
+                       "pick up the cream cheese and place it in the basket")
+
+
+def write_libero_recording(root, episodes, size: int, seed: int = 0, settings: dict | None = None):
+    """A recording in cofact-make-libero-dataset's layout, ROOT/lerobot written by lerobot's own writer, with the
+    frames made up (a real one needs LIBERO scenes and minutes): EPISODES is [(task_id, episode, frames), ...];
+    ROOT/attempts.jsonl lists them as kept and ROOT/cofact_libero.json holds SETTINGS (the recorder's by default).
+    Returns ROOT/lerobot."""
+    import json
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from cofact_lab import libero_dataset as ld
+
+    ds = LeRobotDataset.create(repo_id=ld.REPO_ID, root=root / "lerobot", fps=ld.FPS, features=ld.features(size, False),
+                               use_videos=False)
+    rng = np.random.default_rng(seed)
+    for task_id, _episode, frames in episodes:
+        for _ in range(frames):
+            ds.add_frame({ld.IMAGE_KEY: rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+                          ld.WRIST_KEY: rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+                          "observation.state": rng.normal(size=8).astype(np.float32),
+                          "action": rng.uniform(-1, 1, 7).astype(np.float32), "task": LIBERO_OBJECT_TASKS[task_id]})
+        ds.save_episode()
+    ds.finalize()
+    ld.write_global_stats(root / "lerobot")
+    settings = settings or {"format": ld.FORMAT, "suite": "object", "size": size, "noise": 0.1, "seed": 7,
+                            "videos": False, "fps": ld.FPS}
+    (root / "cofact_libero.json").write_text(json.dumps(settings))
+    (root / "attempts.jsonl").write_text("".join(
+        json.dumps({"task_id": t, "episode": e, "success": True, "steps": n, "attempts": 1, "phases": [],
+                    "seconds": 1.0, "frames": n}) + "\n" for t, e, n in episodes))
+    return root / "lerobot"
+
+
 def libero_training_batch(config, n: int, image_size: int = 32):
     """A LIBERO-shaped training batch of `n` random samples (two cameras, 8-dim state, 10 x 7 actions) through the
     small cofact_pi05 config's own processor, with the word-level tokenizer."""

@@ -7,32 +7,14 @@ import shutil
 import numpy as np
 import pytest
 
-from cofact_lab import libero_dataset as ld
 from cofact_lab import libero_heldout_loss as hl
-
-TASKS = ["pick up the alphabet soup and place it in the basket", "pick up the cream cheese and place it in the basket"]
+from conftest import write_libero_recording
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    """Two short episodes (one a task) at the bundled save's 96 px, written by lerobot's own writer (frames made
-    up: a real recording needs LIBERO scenes and minutes)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = tmp_path_factory.mktemp("heldout") / "lerobot"
-    ds = LeRobotDataset.create(repo_id=ld.REPO_ID, root=root, fps=ld.FPS, features=ld.features(96, False),
-                               use_videos=False)
-    rng = np.random.default_rng(0)
-    for task, frames in zip(TASKS, (9, 7)):
-        for _ in range(frames):
-            ds.add_frame({ld.IMAGE_KEY: rng.integers(0, 256, (96, 96, 3), dtype=np.uint8),
-                          ld.WRIST_KEY: rng.integers(0, 256, (96, 96, 3), dtype=np.uint8),
-                          "observation.state": rng.normal(size=8).astype(np.float32),
-                          "action": rng.uniform(-1, 1, 7).astype(np.float32), "task": task})
-        ds.save_episode()
-    ds.finalize()
-    ld.write_global_stats(root)
-    return root
+    """Two short episodes, one a task, at the bundled save's 96 px, in the recording's format."""
+    return write_libero_recording(tmp_path_factory.mktemp("heldout"), [(0, 90, 9), (1, 90, 7)], size=96)
 
 
 @pytest.fixture(scope="module")

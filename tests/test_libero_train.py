@@ -9,31 +9,15 @@ import numpy as np
 import pytest
 
 from cofact_lab import libero_dataset as ld
+from conftest import write_libero_recording
 
 pytestmark = pytest.mark.train
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    """Two short episodes written by lerobot's own writer with the recording's features (frames made up: the
-    recording itself needs LIBERO scenes and minutes, tests/test_libero_expert.py runs it)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = tmp_path_factory.mktemp("libero_ds") / "lerobot"
-    ds = LeRobotDataset.create(repo_id=ld.REPO_ID, root=root, fps=ld.FPS, features=ld.features(32, False),
-                               use_videos=False)
-    rng = np.random.default_rng(0)
-    for _episode in range(2):
-        for _ in range(12):
-            ds.add_frame({ld.IMAGE_KEY: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-                          ld.WRIST_KEY: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-                          "observation.state": rng.normal(size=8).astype(np.float32),
-                          "action": rng.uniform(-1, 1, 7).astype(np.float32),
-                          "task": "pick up the butter and place it in the basket"})
-        ds.save_episode()
-    ds.finalize()
-    ld.write_global_stats(root)
-    return root
+    """Two short episodes of task 0 in the recording's format (tests/test_libero_expert.py records real ones)."""
+    return write_libero_recording(tmp_path_factory.mktemp("libero_ds"), [(0, 20, 12), (0, 21, 12)], size=32)
 
 
 def _train(dataset, out, steps, *extra):
