@@ -171,10 +171,12 @@ LIBERO_OBJECT_TASKS = ("pick up the alphabet soup and place it in the basket",
                        "pick up the cream cheese and place it in the basket")
 
 
-def write_libero_recording(root, episodes, size: int, seed: int = 0, settings: dict | None = None):
+def write_libero_recording(root, episodes, size: int, seed: int = 0, settings: dict | None = None,
+                           finalize_each: bool = False):
     """A recording in cofact-make-libero-dataset's layout, ROOT/lerobot written by lerobot's own writer, with the
     frames made up (a real one needs LIBERO scenes and minutes): EPISODES is [(task_id, episode, frames), ...];
     ROOT/attempts.jsonl lists them as kept and ROOT/cofact_libero.json holds SETTINGS (the recorder's by default).
+    FINALIZE_EACH: finalised and resumed after every episode, as the recorder does (a metadata file an episode).
     Returns ROOT/lerobot."""
     import json
 
@@ -192,6 +194,9 @@ def write_libero_recording(root, episodes, size: int, seed: int = 0, settings: d
                           "observation.state": rng.normal(size=8).astype(np.float32),
                           "action": rng.uniform(-1, 1, 7).astype(np.float32), "task": LIBERO_OBJECT_TASKS[task_id]})
         ds.save_episode()
+        if finalize_each:
+            ds.finalize()
+            ds = LeRobotDataset.resume(ld.REPO_ID, root=root / "lerobot")
     ds.finalize()
     ld.write_global_stats(root / "lerobot")
     settings = settings or {"format": ld.FORMAT, "suite": "object", "size": size, "noise": 0.1, "seed": 7,

@@ -44,3 +44,21 @@ def test_recordings_that_cannot_merge_are_refused_in_one_line(tmp_path):
             lm.main(["--out", str(tmp_path / "out"), *map(str, roots)])
         assert named in str(exc.value) and "\n" not in str(exc.value)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_recording_made_in_processes_merges_from_its_shards(tmp_path):
+    """A merge of a merge fails in lerobot 0.6.1 (FileNotFoundError on meta/episodes); the shards merge."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from cofact_lab.libero_dataset import REPO_ID
+
+    two = tmp_path / "two"
+    for k, episodes in enumerate([[(0, 20, 3), (0, 22, 3)], [(1, 20, 4), (1, 22, 2)]]):
+        write_libero_recording(two / "shards" / str(k), episodes, size=16, seed=k, finalize_each=True)
+    lm.merge(two, [two / "shards" / "0", two / "shards" / "1"])  # what the recorder's --workers does
+    assert lm.source_datasets(two) == [two / "shards" / "0" / "lerobot", two / "shards" / "1" / "lerobot"]
+    more = write_libero_recording(tmp_path / "more", [(0, 90, 5)], size=16, seed=3, finalize_each=True).parent
+    out = lm.merge(tmp_path / "all", [two, more])
+    merged = LeRobotDataset(REPO_ID, root=tmp_path / "all" / "lerobot")
+    assert (merged.meta.total_episodes, merged.num_frames) == (5, 17) == (out["episodes"], out["frames"])
+    assert len({int(x) for x in merged.hf_dataset["episode_index"]}) == 5

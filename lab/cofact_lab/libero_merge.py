@@ -3,7 +3,8 @@
     python -m cofact_lab.libero_merge --out runs/libero/object01_s90 runs/libero/object01 runs/libero/object_s90
 
 The recordings must share their settings (cofact_libero.json: resolution, noise, seed, ...) and hold different
-episodes (no (task, episode) twice); OUT/lerobot is lerobot's merge_datasets of their datasets, with state and
+episodes (no (task, episode) twice); OUT/lerobot is lerobot's merge_datasets of their datasets (of their shards, for a
+recording made in processes), with state and
 action statistics over all frames as a recording's own, and OUT/attempts.jsonl every attempt of each.
 """
 
@@ -15,7 +16,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from cofact_lab.libero_dataset import REPO_ID, load_attempts, summary, write_global_stats
+from cofact_lab.libero_dataset import REPO_ID, load_attempts, shard_roots, summary, write_global_stats
 
 
 def check_recordings(roots: list[Path]) -> list[dict]:
@@ -44,6 +45,17 @@ def check_recordings(roots: list[Path]) -> list[dict]:
     return attempts
 
 
+def source_datasets(root: Path) -> list[Path]:
+    """The datasets a recording was built from: its shards' where it was recorded in processes, else its own.
+    lerobot 0.6.1's merge offsets a source's meta/episodes file indices although it packs them into one file, so a
+    merged dataset cannot be merged again (FileNotFoundError; lerobot #2861); its shards can."""
+    if (root / "shards").is_dir():
+        shards = [sh / "lerobot" for sh in shard_roots(root) if (sh / "lerobot" / "meta" / "info.json").is_file()]
+        if shards:
+            return shards
+    return [root / "lerobot"]
+
+
 def merge(out: Path, roots: list[Path]) -> dict:
     from lerobot.datasets.dataset_tools import merge_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -54,7 +66,8 @@ def merge(out: Path, roots: list[Path]) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     if (out / "lerobot").exists():
         shutil.rmtree(out / "lerobot")  # rebuilt from the recordings, which stay as they are
-    merge_datasets([LeRobotDataset(REPO_ID, root=r / "lerobot") for r in roots], REPO_ID, out / "lerobot")
+    sources = [d for r in roots for d in source_datasets(r)]
+    merge_datasets([LeRobotDataset(REPO_ID, root=d) for d in sources], REPO_ID, out / "lerobot")
     write_global_stats(out / "lerobot")
     shutil.copy(roots[0] / "cofact_libero.json", out / "cofact_libero.json")
     (out / "attempts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in attempts))
