@@ -50,6 +50,7 @@ def test_the_same_save_twice_pairs_to_zero_and_a_damaged_one_loses_more(recordin
     worse = result["paired"]["damaged - a on rec"]
     assert worse["mean"] > 3 * worse["se"] > 0
     assert sum(t["frames"] for t in a["per_task"].values()) == 12 and set(a["per_task"]) == {"0", "1"}
+    assert (tmp_path / "heldout_loss.png").stat().st_size > 0
 
 
 def test_frames_are_spread_over_the_recording_and_capped_by_it():

@@ -9,7 +9,7 @@ frame by frame and a fit tells itself from the data's spread.
 Each save is loaded as cofact-serve loads it (its own processor and statistics) and asked for lerobot's pi0.5 loss
 in eval mode (plain pi0.5: no CCR, no dropout, whatever the save was trained with), on FRAMES frames spread evenly
 over each recording, DRAWS noise and time draws a frame. DIR/heldout_loss.json holds the means with their standard
-errors over frames, per task and the saves' paired differences on the same frames.
+errors over frames, per task and the saves' paired differences on the same frames; heldout_loss.png the means.
 """
 
 from __future__ import annotations
@@ -73,6 +73,30 @@ def summarise(losses: np.ndarray) -> dict:
             "frames": len(per_frame)}
 
 
+def plot(result: dict, path: Path) -> None:
+    """Each save's mean loss on each recording, with two standard errors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    saves, recordings = list(result["ckpts"]), list(result["datasets"])
+    width = 0.8 / len(recordings)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(saves), 3.4))
+    for k, d in enumerate(recordings):
+        means = [result["loss"][c][d]["mean"] for c in saves]
+        errs = [2 * result["loss"][c][d]["se"] for c in saves]
+        ax.bar(np.arange(len(saves)) + (k - (len(recordings) - 1) / 2) * width, means, width, yerr=errs, capsize=3,
+               label=d)
+    ax.set_xticks(np.arange(len(saves)), saves, rotation=20, ha="right")
+    ax.set_ylabel("flow-matching loss (mean, 2 s.e.)")
+    ax.set_title(f"{result['frames']} frames a recording, {result['draws']} draws a frame", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", action="append", required=True, metavar="NAME=DIR",
@@ -134,6 +158,7 @@ def main(argv: list[str] | None = None) -> None:
                     "mean": float(diff.mean()), "se": float(diff.std(ddof=1) / np.sqrt(len(diff)))}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "heldout_loss.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot(result, args.out / "heldout_loss.png")
     for key, d in result["paired"].items():
         print(f"paired {key}: {d['mean']:+.4f} +- {d['se']:.4f}")
 
