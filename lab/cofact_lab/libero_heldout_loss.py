@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     losses: dict[str, dict[str, np.ndarray]] = {}
     tasks: dict[str, np.ndarray] = {}
+    opened: dict[tuple, object] = {}  # a recording is opened once for every save of the same chunk
     result: dict = {"frames": args.frames, "draws": args.draws, "seed": args.seed, "threads": args.threads,
                     "datasets": datasets, "ckpts": ckpts, "loss": {}, "paired": {}}
     for cname, ckpt in ckpts.items():
@@ -138,7 +139,10 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(f"libero_heldout_loss: --ckpt {cname}={ckpt}: {exc}")
         losses[cname] = {}
         for dname, root in datasets.items():
-            dataset = open_recording(Path(root), loaded.policy.config)
+            key = (dname, tuple(loaded.policy.config.action_delta_indices))
+            if key not in opened:
+                opened[key] = open_recording(Path(root), loaded.policy.config)
+            dataset = opened[key]
             indices = frame_indices(len(dataset), args.frames)
             if dname not in tasks:
                 tasks[dname] = np.asarray(dataset.hf_dataset.select(indices)["task_index"]).reshape(-1)
