@@ -41,7 +41,8 @@ def test_recordings_that_cannot_merge_are_refused_in_one_line(tmp_path):
     for roots, flags, named in [([a, twice], [], "episode 20 (seed 7) is in both"),
                                 ([a, noisier], [], "other settings than"), ([a], [], "two recordings"),
                                 ([a, tmp_path / "none"], [], "not a recording"),
-                                ([a], ["--episodes", "50-99"], "no kept episode is numbered 50")]:
+                                ([a], ["--episodes", "50-99"], "no kept episode is numbered 50 to 99"),
+                                ([a], ["--episodes", "twenty"], "--episodes 'twenty': episode numbers")]:
         with pytest.raises(SystemExit) as exc:
             lm.main(["--out", str(tmp_path / "out"), *flags, *map(str, roots)])
         assert named in str(exc.value) and "\n" not in str(exc.value)

@@ -105,7 +105,7 @@ def merge(out: Path, roots: list[Path], episodes: list[int] | None = None) -> di
     if keep is not None:
         attempts = [a for a in attempts if a["episode"] in keep]
         if not any(a["success"] for a in attempts):
-            raise ValueError(f"no kept episode is numbered {', '.join(map(str, sorted(keep)))}")
+            raise ValueError(f"no kept episode is numbered {min(keep)} to {max(keep)} as --episodes asks")
     if out.resolve() in {r.resolve() for r in roots}:
         raise ValueError(f"--out {out} is one of the recordings")
     out.mkdir(parents=True, exist_ok=True)
@@ -130,7 +130,10 @@ def main(argv: list[str] | None = None) -> None:
                    help="keep only the episodes of these numbers (20-49: the benchmark's initial states 20-49)")
     args = p.parse_args(argv)
     try:
-        episodes = None if args.episodes is None else parse_range(args.episodes)
+        try:
+            episodes = None if args.episodes is None else parse_range(args.episodes)
+        except ValueError:
+            raise ValueError(f"--episodes {args.episodes!r}: episode numbers like 20-49 or 0,3,5") from None
         out = merge(args.out, args.recordings, episodes)
     except ValueError as exc:
         sys.exit(f"libero_merge: {exc}")
