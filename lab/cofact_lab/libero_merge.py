@@ -46,12 +46,12 @@ def recording_attempts(root: Path) -> list[dict]:
     return [{**a, "seed": a.get("seed", seed)} for a in load_attempts(root / "attempts.jsonl")]
 
 
-def check_recordings(roots: list[Path]) -> list[dict]:
-    """The recordings' attempts, after checking they can be merged."""
+def check_recordings(roots: list[Path]) -> tuple[dict, list[dict]]:
+    """The recordings' common settings and their attempts, after checking they can be merged."""
     for root in roots:
         if not (root / "lerobot" / "meta" / "info.json").is_file() or not (root / "cofact_libero.json").is_file():
             raise ValueError(f"{root}: not a recording of cofact-make-libero-dataset (lerobot/, cofact_libero.json)")
-    merged_settings(roots)
+    settings = merged_settings(roots)
     attempts, seen = [], {}
     for root in roots:
         for a in recording_attempts(root):
@@ -60,7 +60,7 @@ def check_recordings(roots: list[Path]) -> list[dict]:
                 raise ValueError(f"task {key[1]} episode {key[2]} (seed {key[0]}) is in both {seen[key]} and {root}")
             seen[key] = root
             attempts.append(a)
-    return attempts
+    return settings, attempts
 
 
 def source_datasets(root: Path) -> list[Path]:
@@ -100,7 +100,7 @@ def merge(out: Path, roots: list[Path], episodes: list[int] | None = None) -> di
 
     if len(roots) < 2 and episodes is None:
         raise ValueError("name two recordings or more (or one with --episodes)")
-    attempts = check_recordings(roots)
+    settings, attempts = check_recordings(roots)
     keep = None if episodes is None else set(episodes)
     if keep is not None:
         attempts = [a for a in attempts if a["episode"] in keep]
@@ -117,7 +117,7 @@ def merge(out: Path, roots: list[Path], episodes: list[int] | None = None) -> di
     merge_datasets([d for d in datasets if d is not None], REPO_ID, out / "lerobot")
     shutil.rmtree(out / "kept", ignore_errors=True)  # the episodes kept were copied into the merge
     write_global_stats(out / "lerobot")
-    (out / "cofact_libero.json").write_text(json.dumps(merged_settings(roots), indent=2) + "\n")
+    (out / "cofact_libero.json").write_text(json.dumps(settings, indent=2) + "\n")
     (out / "attempts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in attempts))
     return {**summary(out), "recordings": [str(r) for r in roots]}
 
