@@ -92,9 +92,10 @@ class NoisyExecution:
         return out
 
 
-def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: float, seed: int):
+def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: float, seed: int, takeover=None):
     """One expert episode; (result, frames). The frames are the observations after the wait steps, each
-    with the expert's action from it."""
+    with the expert's action from it. TAKEOVER, (policy, (first, last)): the served policy leads a seeded
+    number of steps first, and only the expert's frames from where it took over are recorded."""
     from cofact_lab.libero_expert import run_episode
 
     s = episode_seed(seed, task.task_id, episode)
@@ -102,9 +103,15 @@ def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: flo
     env.seed(s % 2**31)
     frames: list[dict] = []
     execute = NoisyExecution(noise, s)
+    lead = None
+    if takeover is not None:
+        from cofact_lab.libero_takeover import PolicyLead, lead_steps
+
+        policy, after = takeover
+        lead = PolicyLead(policy, task, episode, seed, lead_steps(s, after))
     result = run_episode(env, task, episode, on_step=lambda obs, a: frames.append(frame(obs, a, size,
                                                                                         task.instruction)),
-                         execute=execute)
+                         execute=execute, lead=lead)
     return result, frames
 
 
@@ -113,8 +120,24 @@ def load_attempts(path: Path) -> list[dict]:
 
 
 def settings(args: argparse.Namespace) -> dict:
-    return {"format": FORMAT, "suite": "object", "size": args.size, "noise": args.noise, "seed": args.seed,
-            "videos": args.videos, "fps": FPS}
+    out = {"format": FORMAT, "suite": "object", "size": args.size, "noise": args.noise, "seed": args.seed,
+           "videos": args.videos, "fps": FPS}
+    if getattr(args, "takeover_port", None) is not None:  # the policy that led, as its server names it
+        out["takeover"] = {"checkpoint": args.takeover_checkpoint, "after": list(args.takeover_after)}
+    return out
+
+
+def takeover_for(args: argparse.Namespace):
+    """(policy, range) for record_episode when the recording is the expert taking over from a served policy."""
+    if getattr(args, "takeover_port", None) is None:
+        return None
+    from cofact_lab.libero_takeover import connect
+
+    policy, checkpoint = connect(args.takeover_host, args.takeover_port)
+    if checkpoint != args.takeover_checkpoint:
+        raise ValueError(f"--takeover-port {args.takeover_port} now serves {checkpoint}, not "
+                         f"{args.takeover_checkpoint}")
+    return policy, tuple(args.takeover_after)
 
 
 def open_dataset(root: Path, args: argparse.Namespace):
@@ -195,13 +218,14 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
     done = {(a["task_id"], a["episode"]) for a in attempts}
     todo = [ep for ep in episodes if ep not in done]
     tasks = le.load_suite("object")
+    takeover = takeover_for(args) if todo else None
     bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo), desc=f"episodes ({root.name})", unit="ep",
                position=position)
     envs: dict[int, object] = {}  # one scene per task, kept (building one takes seconds)
     for t, e in todo:
         if t not in envs:
             envs[t] = le.make_env(tasks[t], args.seed)
-        result, frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed)
+        result, frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed, takeover)
         if result.success:
             if dataset is None:
                 dataset = LeRobotDataset.create(repo_id=REPO_ID, root=root / "lerobot", fps=FPS,
@@ -275,13 +299,21 @@ def summary(root: Path) -> dict:
 
     attempts = load_attempts(root / "attempts.jsonl")
     per_task: dict[int, list[int]] = {}
+    led: dict[int, int] = {}  # episodes a leading policy finished itself: no attempt of the expert's
     for a in attempts:
-        per_task.setdefault(a["task_id"], []).append(bool(a["success"]))
+        if a.get("lead_success"):
+            led[a["task_id"]] = led.get(a["task_id"], 0) + 1
+        else:
+            per_task.setdefault(a["task_id"], []).append(bool(a["success"]))
     out = {"episodes": sum(sum(v) for v in per_task.values()),
            "frames": sum(a["frames"] for a in attempts if a["success"]), "per_task": {}}
-    for t, v in sorted(per_task.items()):
-        lo, hi = wilson(sum(v), len(v))
+    took_over = any(a.get("lead_steps") for a in attempts)
+    for t in sorted(per_task.keys() | led.keys()):
+        v = per_task.get(t, [])
+        lo, hi = wilson(sum(v), len(v)) if v else (0.0, 1.0)
         out["per_task"][t] = {"success": sum(v), "n": len(v), "wilson95": [round(lo, 3), round(hi, 3)]}
+        if took_over:
+            out["per_task"][t]["policy_finished"] = led.get(t, 0)
     size = sum(p.stat().st_size for p in (root / "lerobot").rglob("*") if p.is_file()) if (root / "lerobot").is_dir() \
         else 0
     out["bytes"] = size
@@ -308,11 +340,22 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--videos", action="store_true", help="store the cameras as AV1 videos instead of PNG images")
     p.add_argument("--workers", type=int, default=1,
                    help="record in this many processes (one scene each), into OUT/shards/K, merged into OUT/lerobot")
+    p.add_argument("--takeover-port", type=int, default=None, metavar="PORT",
+                   help="the cofact-serve whose policy leads each episode before the expert takes over; only the "
+                        "expert's frames from there are recorded")
+    p.add_argument("--takeover-host", default="127.0.0.1")
+    p.add_argument("--takeover-after", default="30-200", metavar="FIRST-LAST",
+                   help="the policy's number of steps, drawn per episode (seeded) from this range")
     args = p.parse_args(argv)
     try:
         task_ids = parse_tasks(args.tasks, 10)
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: a number of processes, 1 or more")
+        if args.takeover_port is not None:
+            from cofact_lab.libero_takeover import connect, parse_after
+
+            args.takeover_after = parse_after(args.takeover_after)
+            args.takeover_checkpoint = connect(args.takeover_host, args.takeover_port)[1]
         episodes = episode_list(task_ids, episode_ids(args.init_states, args.sampled, args.sampled_from))
         t0 = time.perf_counter()
         if args.workers > 1 or (args.out / "shards").is_dir():

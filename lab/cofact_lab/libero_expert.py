@@ -33,6 +33,7 @@ MAX_ATTEMPTS = 3
 GRASP_DEPTH = 0.035  # how far below the object's top the fingertips go (the fingers' pads are ~2 cm long)
 CLEARANCE = 0.006  # the fingertips stay this far above the table
 TOLERANCE = 0.008  # reached a waypoint (m)
+HELD_RADIUS = 0.04  # an object lifted within this of the hand's axis is in the hand (m)
 
 
 @dataclass
@@ -153,6 +154,19 @@ class PickPlaceExpert:
         # retreat (or failed): up and away, gripper open, until the episode ends
         return self._goto(eef, np.array([*eef[:2], basket.hi[2] + 0.25]), OPEN)
 
+    def take_over(self, obs: dict, rest_bottom: float) -> str:
+        """Go on from a scene another controller left: carry the object to the basket where it hangs in the hand
+        (its bottom 2 cm above where it rested, under the hand), else open, rise and pick it from above.
+        `rest_bottom`: the object's bottom at the episode's start."""
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
+        obj = object_extent(self.env, self.obj)
+        held = obj.lo[2] > rest_bottom + 0.02 and np.linalg.norm(obj.centre[:2] - eef[:2]) < HELD_RADIUS
+        if held:
+            self.grip_offset = eef[2] - obj.lo[2]
+        self.history.append("takeover")
+        self._set("carry" if held else "release")
+        return self.phase
+
 
 @dataclass
 class EpisodeResult:
@@ -163,6 +177,8 @@ class EpisodeResult:
     attempts: int
     phases: list[str]
     seconds: float
+    lead_steps: int = 0  # steps another controller (a served policy) drove before the expert took over
+    lead_success: bool = False  # that controller finished the task itself: the expert had nothing to do
 
 
 def reset_episode(env, task: le.LiberoTask, episode: int) -> dict:
@@ -178,14 +194,23 @@ def reset_episode(env, task: le.LiberoTask, episode: int) -> dict:
 
 
 def run_episode(env, task: le.LiberoTask, episode: int, max_steps: int | None = None,
-                on_step=None, execute=None) -> EpisodeResult:
+                on_step=None, execute=None, lead=None) -> EpisodeResult:
     """One expert episode from the benchmark's initial state `episode`. `on_step(obs, action)` sees each
     observation (after the wait steps) with the expert's action from it; `execute(action)`, when given, is
-    the action the environment gets instead (a perturbed one)."""
+    the action the environment gets instead (a perturbed one). `lead(env, obs) -> (obs, steps, done)`, when
+    given, drives the scene first (a served policy) and the expert takes over where it stops, with MAX_STEPS
+    of its own; where the lead finishes the task, the expert does nothing and the result says so."""
     t0 = time.perf_counter()
     max_steps = max_steps or le.MAX_STEPS[task.suite]
     obs = reset_episode(env, task, episode)
     expert = PickPlaceExpert(env)
+    lead_steps = 0
+    if lead is not None:
+        rest_bottom = object_extent(env, expert.obj).lo[2]
+        obs, lead_steps, lead_done = lead(env, obs)
+        if lead_done:
+            return EpisodeResult(task.task_id, episode, False, 0, 0, [], time.perf_counter() - t0, lead_steps, True)
+        expert.take_over(obs, rest_bottom)
     done, steps = False, 0
     while steps < max_steps and not done and expert.phase != "failed":
         action = expert.act(obs)
@@ -194,7 +219,7 @@ def run_episode(env, task: le.LiberoTask, episode: int, max_steps: int | None = 
         obs, _, done, _ = env.step((execute(action) if execute else action).tolist())
         steps += 1
     return EpisodeResult(task.task_id, episode, bool(done), steps, expert.attempts, expert.history,
-                         time.perf_counter() - t0)
+                         time.perf_counter() - t0, lead_steps)
 
 
 def measure(task_ids: list[int], episodes: int, first_episode: int = 0, log: Path | None = None,

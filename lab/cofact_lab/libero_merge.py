@@ -21,19 +21,25 @@ from pathlib import Path
 
 from cofact_lab.libero_dataset import REPO_ID, load_attempts, parse_range, shard_roots, summary, write_global_stats
 
+MAY_DIFFER = ("seed", "takeover")  # another seed, or a policy the expert took over from, is other demonstrations
+
 
 def merged_settings(roots: list[Path]) -> dict:
-    """The recordings' common settings, after checking they agree on all but the seed; "seed" is the one seed, or
-    the sorted list of them where the recordings' differ."""
+    """The recordings' common settings, after checking they agree on all but the seed and the takeover; "seed" is
+    the one seed, or the sorted list of them where the recordings' differ; "takeover", where any recording has one,
+    is each recording's (null for the expert's own episodes)."""
     settings = {root: json.loads((root / "cofact_libero.json").read_text()) for root in roots}
     first = roots[0]
     for root in roots[1:]:
         differ = sorted(k for k in settings[first].keys() | settings[root].keys()
-                        if k != "seed" and settings[first].get(k) != settings[root].get(k))
+                        if k not in MAY_DIFFER and settings[first].get(k) != settings[root].get(k))
         if differ:
             raise ValueError(f"{root} was recorded with other settings than {first}: {', '.join(differ)}")
     seeds = sorted({s for r in roots for s in seeds_of(settings[r])})
-    return {**settings[first], "seed": seeds[0] if len(seeds) == 1 else seeds}
+    out = {**settings[first], "seed": seeds[0] if len(seeds) == 1 else seeds}
+    if any("takeover" in settings[r] for r in roots):
+        out["takeover"] = [settings[r].get("takeover") for r in roots]
+    return out
 
 
 def seeds_of(settings: dict) -> list[int]:
