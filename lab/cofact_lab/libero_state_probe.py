@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from cofact_lab.libero_served import REPLAN_STEPS, chunk
 from cofact_sim import libero_conventions as le
 from cofact_sim.libero_environment import request_seed
 
-REPLAN_STEPS = 5  # openpi's LIBERO example, as cofact-client libero
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -36,13 +36,6 @@ def asked(name: str, agent: np.ndarray, wrist: np.ndarray, state: np.ndarray, sh
     moved = state.copy()
     moved[AXES[name[0]]] += shift if name[1] == "+" else -shift
     return agent, wrist, moved
-
-
-def chunk(policy, prompt: str, agent: np.ndarray, wrist: np.ndarray, state: np.ndarray, noise: int) -> np.ndarray:
-    """Plain pi0.5's chunk for one observation, with the request's noise seed."""
-    reply = policy.infer({"observation/image": agent, "observation/wrist_image": wrist, "observation/state": state,
-                          "prompt": prompt}, mode="none", gamma=0.0, beta=0.0, seed=noise)
-    return np.asarray(reply["actions"], dtype=float)
 
 
 def probe_episode(policy, env, task, episode: int, seed: int, shift: float, max_steps: int) -> dict:

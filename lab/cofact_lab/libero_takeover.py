@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from cofact_lab.libero_served import REPLAN_STEPS, chunk
 from cofact_sim import libero_conventions as le
 from cofact_sim.libero_environment import request_seed
 
-REPLAN_STEPS = 5  # openpi's LIBERO example, as cofact-client libero
 CONNECT_TIMEOUT_S = 10.0  # the server is started before the recording, so a short wait tells a wrong port
 
 
@@ -60,11 +60,8 @@ class PolicyLead:
         while step < self.steps and not done:
             if not plan:
                 agent, wrist = le.camera_images(obs)
-                reply = self.policy.infer({"observation/image": agent, "observation/wrist_image": wrist,
-                                           "observation/state": le.robot_state(obs),
-                                           "prompt": self.task.instruction}, mode="none", gamma=0.0, beta=0.0,
-                                          seed=request_seed(self.seed, self.task.task_id, self.episode, step))
-                plan = list(np.asarray(reply["actions"], dtype=float)[:REPLAN_STEPS])
+                plan = list(chunk(self.policy, self.task.instruction, agent, wrist, le.robot_state(obs),
+                                  request_seed(self.seed, self.task.task_id, self.episode, step))[:REPLAN_STEPS])
             obs, _, done, _ = env.step(np.asarray(plan.pop(0)).tolist())
             step += 1
         return obs, step, bool(done)
