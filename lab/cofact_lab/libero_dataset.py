@@ -246,6 +246,8 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
     bar.close()
     for env in envs.values():
         env.close()
+    if takeover is not None:
+        takeover[0].close()
     if dataset is not None and write_stats:
         write_global_stats(root / "lerobot")
     return summary(root)
@@ -355,7 +357,8 @@ def main(argv: list[str] | None = None) -> None:
             from cofact_lab.libero_takeover import connect, parse_after
 
             args.takeover_after = parse_after(args.takeover_after)
-            args.takeover_checkpoint = connect(args.takeover_host, args.takeover_port)[1]
+            policy, args.takeover_checkpoint = connect(args.takeover_host, args.takeover_port)
+            policy.close()  # asked for its checkpoint only: each recording process connects for itself
         episodes = episode_list(task_ids, episode_ids(args.init_states, args.sampled, args.sampled_from))
         t0 = time.perf_counter()
         if args.workers > 1 or (args.out / "shards").is_dir():
