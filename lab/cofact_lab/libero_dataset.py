@@ -85,24 +85,64 @@ class NoisyExecution:
     def __init__(self, std: float, seed: int):
         self.std, self.rng = std, np.random.default_rng(seed)
 
-    def __call__(self, action: np.ndarray) -> np.ndarray:
+    def __call__(self, action: np.ndarray, phase: str | None = None) -> np.ndarray:
         out = np.array(action, dtype=float)
         if self.std > 0:
             out[:3] = np.clip(out[:3] + self.rng.normal(0.0, self.std, 3), -1.0, 1.0)
         return out
 
 
-def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: float, seed: int, takeover=None):
-    """One expert episode; (result, frames). The frames are the observations after the wait steps, each
+PUSH_STEPS = (5, 12)  # a push lasts this many steps, drawn per push
+PUSH_SPEED = (0.5, 1.0)  # the norm of its executed position delta (1: the expert's full speed, ~1.3 cm a step)
+PUSH_PHASES = ("hover", "carry", "lower")  # the hand travelling clear of the table: never while grasping or opening
+PUSH_VERTICAL = 0.3  # a push's vertical part is scaled down: mostly off the path sideways, not into the table
+
+
+class PushedExecution:
+    """Pushes: with probability RATE at each step of the expert's travel phases, the executed position delta is
+    replaced for a few steps by a seeded push in a random direction, carrying the hand off the expert's path by
+    centimetres (as far as a drifting policy strays, where NoisyExecution's noise, which the expert's gain cancels
+    at once, strays millimetres); the recorded action stays the expert's own, so its frames show the way back.
+    A push ends early when the expert leaves its travel phases. `pushes` counts them."""
+
+    def __init__(self, rate: float, seed: int):
+        self.rate, self.rng = rate, np.random.default_rng([seed, 1])  # a stream apart from the noise's
+        self.left, self.push, self.pushes = 0, np.zeros(3), 0
+
+    def __call__(self, action: np.ndarray, phase: str | None = None) -> np.ndarray:
+        out = np.array(action, dtype=float)
+        if phase not in PUSH_PHASES:
+            self.left = 0
+            return out
+        if self.left == 0 and self.rate > 0 and self.rng.random() < self.rate:
+            direction = self.rng.normal(size=3) * np.array([1.0, 1.0, PUSH_VERTICAL])
+            speed = self.rng.uniform(*PUSH_SPEED)
+            self.push = direction / np.linalg.norm(direction) * speed
+            self.left = int(self.rng.integers(PUSH_STEPS[0], PUSH_STEPS[1] + 1))
+            self.pushes += 1
+        if self.left > 0:
+            self.left -= 1
+            out[:3] = self.push
+        return out
+
+
+def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: float, seed: int, takeover=None,
+                   push_rate: float = 0.0):
+    """One expert episode; (result, frames, pushes). The frames are the observations after the wait steps, each
     with the expert's action from it. TAKEOVER, (policy, (first, last)): the served policy leads a seeded
-    number of steps first, and only the expert's frames from where it took over are recorded."""
+    number of steps first, and only the expert's frames from where it took over are recorded. PUSH_RATE: the
+    executed action is pushed off the path (PushedExecution) at this rate a step."""
     from cofact_lab.libero_expert import run_episode
 
     s = episode_seed(seed, task.task_id, episode)
     np.random.seed(s % 2**32)
     env.seed(s % 2**31)
     frames: list[dict] = []
-    execute = NoisyExecution(noise, s)
+    noisy, pushed = NoisyExecution(noise, s), PushedExecution(push_rate, s)
+
+    def execute(action, phase):
+        return pushed(noisy(action), phase)
+
     lead = None
     if takeover is not None:
         from cofact_lab.libero_takeover import PolicyLead, lead_steps
@@ -112,7 +152,7 @@ def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: flo
     result = run_episode(env, task, episode, on_step=lambda obs, a: frames.append(frame(obs, a, size,
                                                                                         task.instruction)),
                          execute=execute, lead=lead)
-    return result, frames
+    return result, frames, pushed.pushes
 
 
 def load_attempts(path: Path) -> list[dict]:
@@ -122,6 +162,8 @@ def load_attempts(path: Path) -> list[dict]:
 def settings(args: argparse.Namespace) -> dict:
     out = {"format": FORMAT, "suite": "object", "size": args.size, "noise": args.noise, "seed": args.seed,
            "videos": args.videos, "fps": FPS}
+    if getattr(args, "pushes", 0):  # absent when off, so recordings made before pushes existed still resume
+        out["pushes"] = {"rate": args.pushes, "steps": list(PUSH_STEPS), "speed": list(PUSH_SPEED)}
     if getattr(args, "takeover_port", None) is not None:  # the policy that led, as its server names it
         out["takeover"] = {"checkpoint": args.takeover_checkpoint, "after": list(args.takeover_after)}
     return out
@@ -156,7 +198,8 @@ def check_settings(root: Path, args: argparse.Namespace) -> None:
     meta = root / "cofact_libero.json"
     if meta.is_file():
         saved = json.loads(meta.read_text())
-        differ = {k: saved.get(k) for k, v in settings(args).items() if saved.get(k) != v}
+        wanted = settings(args)  # both ways: a key the recording has and this command lacks differs too
+        differ = {k: saved.get(k) for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k)}
         if differ:
             raise ValueError(f"{root} was recorded with other settings ({', '.join(differ)} differ: {differ}); "
                              "use another --out or the same flags")
@@ -225,7 +268,8 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
     for t, e in todo:
         if t not in envs:
             envs[t] = le.make_env(tasks[t], args.seed)
-        result, frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed, takeover)
+        result, frames, pushes = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed, takeover,
+                                                getattr(args, "pushes", 0.0))
         if result.success:
             if dataset is None:
                 dataset = LeRobotDataset.create(repo_id=REPO_ID, root=root / "lerobot", fps=FPS,
@@ -239,7 +283,7 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
             dataset.finalize()  # what is on disk is a whole dataset after every episode
             dataset = LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
         with attempts_log.open("a") as f:
-            f.write(json.dumps({**vars(result), "frames": len(frames)}) + "\n")
+            f.write(json.dumps({**vars(result), "frames": len(frames), "pushes": pushes}) + "\n")
         kept += result.success
         bar.update(1)
         bar.set_postfix(task=t, kept=kept)
@@ -338,6 +382,10 @@ def main(argv: list[str] | None = None) -> None:
                         "placements another one does not hold")
     p.add_argument("--size", type=int, default=96, help="image side the model sees (the checkpoint declares it)")
     p.add_argument("--noise", type=float, default=0.1, help="std of the noise on the executed position delta")
+    p.add_argument("--pushes", type=float, default=0.0, metavar="RATE",
+                   help="push the executed action off the expert's path for 5-12 steps, with this probability at "
+                        "each step of its travel (0.03: about one push in 33 steps); the recorded action stays the "
+                        "expert's")
     p.add_argument("--seed", type=int, default=le.DEFAULT_SEED)
     p.add_argument("--videos", action="store_true", help="store the cameras as AV1 videos instead of PNG images")
     p.add_argument("--workers", type=int, default=1,
@@ -353,6 +401,8 @@ def main(argv: list[str] | None = None) -> None:
         task_ids = parse_tasks(args.tasks, 10)
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: a number of processes, 1 or more")
+        if not 0.0 <= args.pushes <= 1.0:
+            raise ValueError(f"--pushes {args.pushes}: a probability a step, 0 to 1")
         if args.takeover_port is not None:
             from cofact_lab.libero_takeover import connect, parse_after
 

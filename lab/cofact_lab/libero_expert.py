@@ -196,10 +196,11 @@ def reset_episode(env, task: le.LiberoTask, episode: int) -> dict:
 def run_episode(env, task: le.LiberoTask, episode: int, max_steps: int | None = None,
                 on_step=None, execute=None, lead=None) -> EpisodeResult:
     """One expert episode from the benchmark's initial state `episode`. `on_step(obs, action)` sees each
-    observation (after the wait steps) with the expert's action from it; `execute(action)`, when given, is
-    the action the environment gets instead (a perturbed one). `lead(env, obs) -> (obs, steps, done)`, when
-    given, drives the scene first (a served policy) and the expert takes over where it stops, with MAX_STEPS
-    of its own; where the lead finishes the task, the expert does nothing and the result says so."""
+    observation (after the wait steps) with the expert's action from it; `execute(action, phase)`, when given,
+    is the action the environment gets instead (a perturbed one; `phase` the expert's). `lead(env, obs) ->
+    (obs, steps, done)`, when given, drives the scene first (a served policy) and the expert takes over where it
+    stops, with MAX_STEPS of its own; where the lead finishes the task, the expert does nothing and the result
+    says so."""
     t0 = time.perf_counter()
     max_steps = max_steps or le.MAX_STEPS[task.suite]
     obs = reset_episode(env, task, episode)
@@ -216,7 +217,7 @@ def run_episode(env, task: le.LiberoTask, episode: int, max_steps: int | None = 
         action = expert.act(obs)
         if on_step is not None:
             on_step(obs, action)
-        obs, _, done, _ = env.step((execute(action) if execute else action).tolist())
+        obs, _, done, _ = env.step((execute(action, expert.phase) if execute else action).tolist())
         steps += 1
     return EpisodeResult(task.task_id, episode, bool(done), steps, expert.attempts, expert.history,
                          time.perf_counter() - t0, lead_steps)

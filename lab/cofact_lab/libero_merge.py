@@ -21,13 +21,14 @@ from pathlib import Path
 
 from cofact_lab.libero_dataset import REPO_ID, load_attempts, parse_range, shard_roots, summary, write_global_stats
 
-MAY_DIFFER = ("seed", "takeover")  # another seed, or a policy the expert took over from, is other demonstrations
+# another seed, a policy the expert took over from, or pushes off its path: other demonstrations of the same expert
+MAY_DIFFER = ("seed", "takeover", "pushes")
 
 
 def merged_settings(roots: list[Path]) -> dict:
-    """The recordings' common settings, after checking they agree on all but the seed and the takeover; "seed" is
-    the one seed, or the sorted list of them where the recordings' differ; "takeover", where any recording has one,
-    is each recording's (null for the expert's own episodes)."""
+    """The recordings' common settings, after checking they agree on all but MAY_DIFFER; "seed" is the one seed, or
+    the sorted list of them where the recordings' differ; "takeover" and "pushes", where any recording has one, are
+    each recording's (null for a recording without)."""
     settings = {root: json.loads((root / "cofact_libero.json").read_text()) for root in roots}
     first = roots[0]
     for root in roots[1:]:
@@ -37,8 +38,9 @@ def merged_settings(roots: list[Path]) -> dict:
             raise ValueError(f"{root} was recorded with other settings than {first}: {', '.join(differ)}")
     seeds = sorted({s for r in roots for s in seeds_of(settings[r])})
     out = {**settings[first], "seed": seeds[0] if len(seeds) == 1 else seeds}
-    if any("takeover" in settings[r] for r in roots):
-        out["takeover"] = [settings[r].get("takeover") for r in roots]
+    for key in MAY_DIFFER[1:]:
+        if any(key in settings[r] for r in roots):
+            out[key] = [settings[r].get(key) for r in roots]
     return out
 
 
