@@ -31,6 +31,7 @@ def test_rates_per_task_and_the_pairing_against_none(tmp_path, capsys):
     assert base["tasks"] == ["0", "1"] and list(base["rows"]) == ["none", "opg"]
     assert base["rows"]["none"]["tasks"]["0"]["successes"] == 2 and base["rows"]["none"]["tasks"]["1"]["successes"] == 3
     assert base["rows"]["none"]["tasks"]["all"]["episodes"] == 10
+    assert {(t, e): bool(k) for t, e, k in base["rows"]["none"]["outcomes"]} == none  # each episode, to pair later
     paired = base["rows"]["opg"]["paired_to_none"]["all"]
     assert paired["difference"] == pytest.approx(0.3) and paired["episodes"] == 10
     assert paired["mcnemar_p"] == pytest.approx(mcnemar_exact(0, 3))

@@ -123,7 +123,10 @@ def table(records: list[dict[str, Any]]) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for name, by_episode in sorted(rows.items(), key=lambda kv: (order[key_of[kv[0]][0]],
                                                                      key_of[kv[0]][1] != "none", kv[0])):
-            row: dict[str, Any] = {"parameters": params[name], "tasks": {}}
+            row: dict[str, Any] = {"parameters": params[name], "tasks": {},
+                                   # each episode's outcome, [task, episode, success]: a later run pairs against
+                                   # this row from the report alone, without the run's folder
+                                   "outcomes": [[t, e, int(s)] for (t, e), s in sorted(by_episode.items())]}
             if (condition, name) in scene_done:
                 row["scene_task_done"] = _rate(scene_done[(condition, name)])
             if (condition, name) in smoothness:
