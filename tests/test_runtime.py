@@ -470,6 +470,10 @@ def test_a_server_gone_before_a_workers_first_connection_makes_error_records_not
 def test_every_simulator_writes_run_json_and_records_what_was_asked_and_the_policy_time(server, tmp_path):
     import json
 
+    import numpy
+
+    from cofact_sim.evaluation import RECORDED_PACKAGES
+
     out = tmp_path / "asked"
     assert grey_room(["--port", str(server.port), "--episodes", "1", "--mode", "none", "--api-key", "k3y",
                       "--out", str(out)]) == 0
@@ -477,6 +481,7 @@ def test_every_simulator_writes_run_json_and_records_what_was_asked_and_the_poli
     assert record["requested"] == {"mode": "none", "gamma": 0.0, "beta": 0.0} and record["policy_s"] > 0
     run = json.loads((out / "run.json").read_text())
     assert run["config"]["mode"] == "none" and run["server"]["checkpoint"] and "k3y" not in json.dumps(run)
+    assert run["packages"]["numpy"] == numpy.__version__ and set(run["packages"]) <= set(RECORDED_PACKAGES)
 
 
 def test_the_rtc_inputs_reach_a_real_server_and_it_answers(server, make_libero_observation):
