@@ -383,9 +383,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--size", type=int, default=96, help="image side the model sees (the checkpoint declares it)")
     p.add_argument("--noise", type=float, default=0.1, help="std of the noise on the executed position delta")
     p.add_argument("--pushes", type=float, default=0.0, metavar="RATE",
-                   help="push the executed action off the expert's path for 5-12 steps, with this probability at "
-                        "each step of its travel (0.03: about one push in 33 steps); the recorded action stays the "
-                        "expert's")
+                   help=f"push the executed action off the expert's path for {PUSH_STEPS[0]}-{PUSH_STEPS[1]} "
+                        "steps, with this probability at each step of its travel (0.03: about one push in 33 steps); "
+                        "the recorded action stays the expert's")
     p.add_argument("--seed", type=int, default=le.DEFAULT_SEED)
     p.add_argument("--videos", action="store_true", help="store the cameras as AV1 videos instead of PNG images")
     p.add_argument("--workers", type=int, default=1,

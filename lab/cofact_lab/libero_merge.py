@@ -38,7 +38,7 @@ def merged_settings(roots: list[Path]) -> dict:
             raise ValueError(f"{root} was recorded with other settings than {first}: {', '.join(differ)}")
     seeds = sorted({s for r in roots for s in seeds_of(settings[r])})
     out = {**settings[first], "seed": seeds[0] if len(seeds) == 1 else seeds}
-    for key in ("takeover", "pushes"):
+    for key in (k for k in MAY_DIFFER if k != "seed"):  # the seed is merged into one list above
         if any(key in settings[r] for r in roots):
             out[key] = [settings[r].get(key) for r in roots]
     return out
