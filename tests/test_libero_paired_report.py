@@ -112,6 +112,19 @@ def test_runs_of_one_checkpoint_keep_rows_named_by_intervention_alone(tmp_path):
     assert sorted(r["row"] for r in records) == ["none", "opg"] and {r["policy"] for r in records} == {"libero-object"}
 
 
+def test_one_checkpoint_served_with_another_noise_scale_is_another_row(tmp_path):
+    sampled = {(0, e): e < 2 for e in range(6)}  # 2/6, a server that published no noise scale (pi0.5's own)
+    zero = {(0, e): e < 5 for e in range(6)}  # 5/6 from the same checkpoint sampled from zero noise
+    first = _served(_run(tmp_path / "t1", "none", 0.0, 0.0, sampled), "/x/checkpoints/libero-object")
+    second = _run(tmp_path / "t0", "none", 0.0, 0.0, zero)
+    (second / "run.json").write_text(json.dumps({"server": {"checkpoint": "/x/checkpoints/libero-object",
+                                                            "noise_scale": 0.0}}))
+    rows = rep.table(rep.load_records([first, second]))["conditions"]["none"]["rows"]
+    assert list(rows) == ["libero-object (noise_scale 1.0): none", "libero-object (noise_scale 0.0): none"]
+    across = rows["libero-object (noise_scale 0.0): none"]["paired_to_policy"]
+    assert across["tasks"]["all"]["difference"] == pytest.approx(3 / 6)
+
+
 def test_one_checkpoint_run_with_other_replan_steps_is_another_row_paired_against_the_first(tmp_path):
     every5 = {(0, e): e < 2 for e in range(6)}  # 2/6
     every2 = {(0, e): e < 4 for e in range(6)}  # 4/6: 2 gained on the same episodes

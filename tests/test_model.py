@@ -160,6 +160,36 @@ def test_seeded_noise_is_per_request(tiny_engine, make_observations):
     assert np.abs(a[0] - c[0]).max() > 1e-3
 
 
+def test_noise_scale_scales_each_requests_noise_and_zero_makes_sampling_deterministic(tiny_engine, make_observations):
+    params = [p("none", 0.0, 0.0, seed=9), p("none", 0.0, 0.0, seed=10)]
+    half = CofactPI05(tiny_engine.loaded, EngineOptions(noise_scale=0.5))
+    torch.testing.assert_close(half.noise_for(params), 0.5 * tiny_engine.noise_for(params))
+    zero = CofactPI05(tiny_engine.loaded, EngineOptions(noise_scale=0.0))
+    obs = make_observations(tiny_engine, 1, seed=4) * 2  # the same observation twice, under two seeds
+    chunks = zero.predict(obs, params)
+    np.testing.assert_array_equal(chunks[0], chunks[1])  # no noise left for the seeds to differ by
+    sampled = tiny_engine.predict(obs, params)
+    assert np.abs(sampled[0] - sampled[1]).max() > 1e-3
+
+
+@pytest.mark.parametrize("scale", [-0.1, 4.5, float("nan"), True])
+def test_noise_scale_out_of_range_is_refused_naming_the_flag(scale):
+    from cofact_server.model.engine.options import EngineOptionError
+
+    with pytest.raises(EngineOptionError, match="--noise-scale"):
+        EngineOptions(noise_scale=scale)
+
+
+def test_noise_scale_out_of_range_is_refused_at_the_command_line(capsys):
+    from cofact_server.serving import cli
+
+    with pytest.raises(SystemExit) as exited:
+        cli.main(["--noise-scale", "5", "--device", "cpu"])
+    err = capsys.readouterr().err.strip()
+    assert exited.value.code == 2 and "\n" not in err
+    assert err.startswith("cofact-serve: argument --noise-scale: must be in [0, 4], got 5")
+
+
 def test_predict_returns_unnormalised_chunks_of_the_real_action_dim(tiny_engine, make_observations):
     out = tiny_engine.predict(make_observations(tiny_engine, 3), [p()] * 3)
     assert out.shape == (3, tiny_engine.config.chunk_size, 7) and out.dtype == np.float32

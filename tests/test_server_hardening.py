@@ -302,6 +302,7 @@ def test_the_server_publishes_the_parameter_ranges_it_checks_against(server):
         meta = ServerMetadata.from_wire(client.get_server_metadata())
     assert {k: tuple(v) for k, v in meta.parameter_ranges.items()} == dict(PARAMETER_RANGES)
     assert meta.max_message_bytes == 1 << 20
+    assert meta.noise_scale == 1.0  # pi0.5's own sampling unless --noise-scale says otherwise
     for name, (_lo, hi) in meta.parameter_ranges.items():
         assert check_params_against_metadata({name: hi}, meta) is None
         assert "outside this server's range" in check_params_against_metadata({name: hi + 0.5}, meta)

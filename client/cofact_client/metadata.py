@@ -51,6 +51,7 @@ class ServerMetadata:
     trained_on: Mapping[str, Any] | None = None
     max_message_bytes: int = 0  # the largest request this server reads (0: not published)
     parameter_ranges: Mapping[str, Any] = field(default_factory=dict)  # {"gamma": [lo, hi], ...} it checks against
+    noise_scale: float = 1.0  # std of the flow-matching noise each chunk starts from (1: pi0.5's own)
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def to_wire(self) -> dict[str, Any]:
@@ -86,6 +87,8 @@ class ServerMetadata:
                     values[name] = tuple(values[name])
             for name in ("action_dim", "chunk_size", "state_dim"):
                 values[name] = int(values[name])
+            if "noise_scale" in values:
+                values["noise_scale"] = float(values["noise_scale"])
         except (KeyError, TypeError, ValueError) as exc:
             raise MetadataError(f"server metadata: malformed field ({exc})") from exc
         extra = {k: v for k, v in doc.items() if k not in known and k != "observation_keys"}

@@ -6,8 +6,8 @@ between chunks and mean jerk, as the client records them). The rows are the para
 libero_plus_report). Runs of more than one checkpoint (the server's, from each run.json) get a row per checkpoint
 and intervention, each paired against none of its own checkpoint and against the same intervention of the first
 checkpoint given; so do runs of one checkpoint whose client executed the chunks another way (EXECUTION: replan
-steps, simulated delay, RTC, step limit). Reads any number of `cofact-client libero` output folders, writes
-paired.json and paired.png, and prints a markdown table:
+steps, simulated delay, RTC, step limit) or whose server sampled them with another noise scale (SAMPLING). Reads
+any number of `cofact-client libero` output folders, writes paired.json and paired.png, and prints a markdown table:
 
     python -m cofact_sim.libero_paired_report out/none out/opg out/cfg --out out/report
     python -m cofact_sim.libero_paired_report plain/none recipe/none recipe/opg --out out/recipe
@@ -28,6 +28,8 @@ from cofact_sim.libero_plus_report import row_of, run_settings, with_rows
 ALL_TASKS = "all"
 # the client's settings that change the closed loop without being an intervention (cofact_sim.evaluation.run_settings)
 EXECUTION = ("replan_steps", "simulated_delay_steps", "rtc", "rtc_horizon", "max_steps")
+# the server's settings that change the chunks it samples (from run.json's server metadata; absent: pi0.5's own)
+SAMPLING = {"noise_scale": 1.0}
 SMOOTHNESS = ("seam_mean", "jerk_mean")  # per-episode means the client records (cofact_client.runtime.smoothness)
 
 
@@ -45,9 +47,13 @@ def policy_name(run: Path) -> str | None:
 
 
 def execution(run: Path) -> dict[str, Any]:
-    """How the run's client executed the chunks (settings.json's EXECUTION keys that it holds)."""
+    """How the run's client executed the chunks (settings.json's EXECUTION keys that it holds) and how its server
+    sampled them (SAMPLING, from run.json)."""
     settings = run_settings(run)
-    return {k: settings[k] for k in EXECUTION if k in settings}
+    info = run / "run.json"
+    server = json.loads(info.read_text()).get("server", {}) if info.is_file() else {}
+    return {**{k: settings[k] for k in EXECUTION if k in settings},
+            **{k: server.get(k, default) for k, default in SAMPLING.items()}}
 
 
 def load_records(runs: list[Path]) -> list[dict[str, Any]]:
@@ -56,7 +62,7 @@ def load_records(runs: list[Path]) -> list[dict[str, Any]]:
     way: then POLICY names that too, e.g. `libero-object (replan_steps 2)`), `intervention` and `policy`; the last
     record of each (row, condition, task, episode) across the runs is kept."""
     executions = {run: execution(run) for run in runs}
-    differing = [k for k in EXECUTION if len({json.dumps(e.get(k)) for e in executions.values()}) > 1]
+    differing = [k for k in (*EXECUTION, *SAMPLING) if len({json.dumps(e.get(k)) for e in executions.values()}) > 1]
     loaded = []
     for run in runs:
         log = run / "episodes.jsonl"

@@ -145,6 +145,7 @@ class PolicyWorker(BatchWorker):
             dtype=str(next(self.engine.policy.parameters()).dtype),
             trained_on=training_record(self.engine.loaded.path),
             parameter_ranges=PARAMETER_RANGES,
+            noise_scale=self.engine.options.noise_scale,
         )
 
 

@@ -140,13 +140,17 @@ class CofactPI05:
                                  rtc=self.rtc.plan([p.rtc for p in params]), ready=ready)
 
     def noise_for(self, params: Sequence[CofactParams]) -> torch.Tensor:
-        """Each request's own noise: from its seed when given, so batch-mates cannot change it."""
+        """Each request's own noise: from its seed when given, so batch-mates cannot change it; scaled by the
+        engine's noise_scale (its sampling temperature)."""
         shape = (self.config.chunk_size, self.config.max_action_dim)
         rows = []
         for p in params:
             gen = torch.Generator(device="cpu").manual_seed(p.seed) if p.seed is not None else self._fresh_noise
             rows.append(torch.randn(shape, generator=gen, dtype=torch.float32))
-        return self.preparer.transfer(torch.stack(rows))
+        noise = torch.stack(rows)
+        if self.options.noise_scale != 1.0:
+            noise = noise * self.options.noise_scale
+        return self.preparer.transfer(noise)
 
     # ---------------------------------------------------------------- the model
     @torch.no_grad()

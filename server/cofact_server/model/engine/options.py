@@ -53,6 +53,20 @@ def row_bucket_list(text: str) -> tuple[int, ...]:
     return buckets
 
 
+MAX_NOISE_SCALE = 4.0
+
+
+def noise_scale(text: str) -> float:
+    """--noise-scale: a finite number in [0, MAX_NOISE_SCALE]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= MAX_NOISE_SCALE:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be in [0, {MAX_NOISE_SCALE:g}], got {text}")
+    return value
+
+
 @dataclass(frozen=True)
 class EngineOptions:
     attention: str = field(default="sdpa", metadata={
@@ -76,6 +90,10 @@ class EngineOptions:
         "help": "row counts (factual + counterfactual rows) the Euler loop pads a batch to, so its shapes "
                 "repeat (one static cache, CUDA graph and compiled step each); the largest must hold "
                 "2 x --max-batch rows (default: powers of two up to that)", "parse": row_bucket_list})
+    noise_scale: float = field(default=1.0, metadata={
+        "help": "standard deviation of the flow-matching noise every chunk starts from (1: pi0.5's N(0, I); "
+                "0: each chunk integrated from zero noise, the same chunk for the same observation; the "
+                "temperature of sampling, as the server publishes it)", "parse": noise_scale})
 
     def __post_init__(self) -> None:
         if self.attention not in ATTENTION_KINDS:
@@ -84,6 +102,10 @@ class EngineOptions:
             raise EngineOptionError(f"--rtc-order: {self.rtc_order!r} is not one of {', '.join(RTC_ORDERS)}")
         if self.vision_dtype is not None and self.vision_dtype not in VISION_DTYPES:
             raise EngineOptionError(f"--vision-dtype: {self.vision_dtype!r} is not one of {', '.join(VISION_DTYPES)}")
+        scale = self.noise_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 <= scale <= MAX_NOISE_SCALE:
+            raise EngineOptionError(f"--noise-scale: expected a number in [0, {MAX_NOISE_SCALE:g}], got {scale!r}")
+        object.__setattr__(self, "noise_scale", float(scale))
         if self.row_buckets is None:
             return
         buckets = tuple(self.row_buckets)
