@@ -38,6 +38,9 @@ def test_pushes_are_seeded_bounded_and_leave_the_gripper_and_rotation():
         np.testing.assert_array_equal(o[3:], EXPERT[3:])
     runs = runs_of_pushes(steps[0])
     assert len(runs) == outputs[0].pushes and all(ld.PUSH_STEPS[0] <= n <= ld.PUSH_STEPS[1] for n in runs)
+    began = [i for i, o in enumerate(steps[0]) if not np.allclose(o[:3], EXPERT[:3])
+             and (i == 0 or not np.allclose(o[:3], steps[0][i - 1][:3]))]
+    assert outputs[0].starts == began  # the step each push began at, as the recording logs it (push_frames)
     vertical = np.mean([abs(o[2]) / np.linalg.norm(o[:3]) for o in pushed])
     assert vertical < 0.4  # mostly sideways: a uniform direction's mean is 0.5
     np.testing.assert_array_equal(ld.PushedExecution(0.0, 5)(EXPERT, "carry"), EXPERT)

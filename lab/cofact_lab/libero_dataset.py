@@ -103,14 +103,17 @@ class PushedExecution:
     replaced for a few steps by a seeded push in a random direction, carrying the hand off the expert's path by
     centimetres (as far as a drifting policy strays, where NoisyExecution's noise, which the expert's gain cancels
     at once, strays millimetres); the recorded action stays the expert's own, so its frames show the way back.
-    A push ends early when the expert leaves its travel phases. `pushes` counts them."""
+    A push ends early when the expert leaves its travel phases. `pushes` counts them; `starts` holds the step (the
+    frame, one call a frame) at which each began, so a chunk label that reaches past one can be told apart."""
 
     def __init__(self, rate: float, seed: int):
         self.rate, self.rng = rate, np.random.default_rng([seed, 1])  # a stream apart from the noise's
         self.left, self.push, self.pushes = 0, np.zeros(3), 0
+        self.calls, self.starts = 0, []
 
     def __call__(self, action: np.ndarray, phase: str | None = None) -> np.ndarray:
         out = np.array(action, dtype=float)
+        self.calls += 1
         if phase not in PUSH_PHASES:
             self.left = 0
             return out
@@ -120,6 +123,7 @@ class PushedExecution:
             self.push = direction / np.linalg.norm(direction) * speed
             self.left = int(self.rng.integers(PUSH_STEPS[0], PUSH_STEPS[1] + 1))
             self.pushes += 1
+            self.starts.append(self.calls - 1)
         if self.left > 0:
             self.left -= 1
             out[:3] = self.push
@@ -128,10 +132,10 @@ class PushedExecution:
 
 def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: float, seed: int, takeover=None,
                    push_rate: float = 0.0):
-    """One expert episode; (result, frames, pushes). The frames are the observations after the wait steps, each
-    with the expert's action from it. TAKEOVER, (policy, (first, last)): the served policy leads a seeded
-    number of steps first, and only the expert's frames from where it took over are recorded. PUSH_RATE: the
-    executed action is pushed off the path (PushedExecution) at this rate a step."""
+    """One expert episode; (result, frames, push_frames: the frames at which a push began). The frames are the
+    observations after the wait steps, each with the expert's action from it. TAKEOVER, (policy, (first, last)):
+    the served policy leads a seeded number of steps first, and only the expert's frames from where it took over
+    are recorded. PUSH_RATE: the executed action is pushed off the path (PushedExecution) at this rate a step."""
     from cofact_lab.libero_expert import run_episode
 
     s = episode_seed(seed, task.task_id, episode)
@@ -152,7 +156,7 @@ def record_episode(env, task: le.LiberoTask, episode: int, size: int, noise: flo
     result = run_episode(env, task, episode, on_step=lambda obs, a: frames.append(frame(obs, a, size,
                                                                                         task.instruction)),
                          execute=execute, lead=lead)
-    return result, frames, pushed.pushes
+    return result, frames, pushed.starts
 
 
 def load_attempts(path: Path) -> list[dict]:
@@ -268,7 +272,7 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
     for t, e in todo:
         if t not in envs:
             envs[t] = le.make_env(tasks[t], args.seed)
-        result, frames, pushes = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed, takeover,
+        result, frames, push_frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed, takeover,
                                                 getattr(args, "pushes", 0.0))
         if result.success:
             if dataset is None:
@@ -283,7 +287,8 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
             dataset.finalize()  # what is on disk is a whole dataset after every episode
             dataset = LeRobotDataset.resume(REPO_ID, root=root / "lerobot")
         with attempts_log.open("a") as f:
-            f.write(json.dumps({**vars(result), "frames": len(frames), "pushes": pushes}) + "\n")
+            f.write(json.dumps({**vars(result), "frames": len(frames), "pushes": len(push_frames),
+                                "push_frames": push_frames}) + "\n")
         kept += result.success
         bar.update(1)
         bar.set_postfix(task=t, kept=kept)
