@@ -117,6 +117,7 @@ def test_recording_keeps_successes_in_openpi_conventions_and_resumes(tmp_path, c
     ld.main(["--out", str(out), "--tasks", "1", "--init-states", "3", "--size", "64"])
     attempts = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
     assert [(a["task_id"], a["episode"], a["success"]) for a in attempts] == [(1, 3, True)]
+    assert attempts[0]["pushes"] == 0 and attempts[0]["push_frames"] == []  # no --pushes, none logged
     ds = LeRobotDataset(ld.REPO_ID, root=out / "lerobot")
     assert ds.num_episodes == 1 and ds.num_frames == attempts[0]["frames"] == attempts[0]["steps"]
     item = ds[0]
