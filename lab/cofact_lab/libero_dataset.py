@@ -272,8 +272,8 @@ def record(root: Path, args: argparse.Namespace, episodes: list[tuple[int, int]]
     for t, e in todo:
         if t not in envs:
             envs[t] = le.make_env(tasks[t], args.seed)
-        result, frames, push_frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed, takeover,
-                                                getattr(args, "pushes", 0.0))
+        result, frames, push_frames = record_episode(envs[t], tasks[t], e, args.size, args.noise, args.seed,
+                                                     takeover, getattr(args, "pushes", 0.0))
         if result.success:
             if dataset is None:
                 dataset = LeRobotDataset.create(repo_id=REPO_ID, root=root / "lerobot", fps=FPS,

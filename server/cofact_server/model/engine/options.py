@@ -56,7 +56,7 @@ def row_bucket_list(text: str) -> tuple[int, ...]:
 MAX_NOISE_SCALE = 4.0
 
 
-def noise_scale(text: str) -> float:
+def noise_scale_value(text: str) -> float:
     """--noise-scale: a finite number in [0, MAX_NOISE_SCALE]."""
     try:
         value = float(text)
@@ -93,7 +93,7 @@ class EngineOptions:
     noise_scale: float = field(default=1.0, metadata={
         "help": "standard deviation of the flow-matching noise every chunk starts from (1: pi0.5's N(0, I); "
                 "0: each chunk integrated from zero noise, the same chunk for the same observation; the "
-                "temperature of sampling, as the server publishes it)", "parse": noise_scale})
+                "temperature of sampling, as the server publishes it)", "parse": noise_scale_value})
 
     def __post_init__(self) -> None:
         if self.attention not in ATTENTION_KINDS:
