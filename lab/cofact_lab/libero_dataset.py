@@ -108,8 +108,12 @@ class PushedExecution:
 
     def __init__(self, rate: float, seed: int):
         self.rate, self.rng = rate, np.random.default_rng([seed, 1])  # a stream apart from the noise's
-        self.left, self.push, self.pushes = 0, np.zeros(3), 0
+        self.left, self.push = 0, np.zeros(3)
         self.calls, self.starts = 0, []
+
+    @property
+    def pushes(self) -> int:
+        return len(self.starts)
 
     def __call__(self, action: np.ndarray, phase: str | None = None) -> np.ndarray:
         out = np.array(action, dtype=float)
@@ -122,7 +126,6 @@ class PushedExecution:
             speed = self.rng.uniform(*PUSH_SPEED)
             self.push = direction / np.linalg.norm(direction) * speed
             self.left = int(self.rng.integers(PUSH_STEPS[0], PUSH_STEPS[1] + 1))
-            self.pushes += 1
             self.starts.append(self.calls - 1)
         if self.left > 0:
             self.left -= 1

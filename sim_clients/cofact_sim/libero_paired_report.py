@@ -33,11 +33,16 @@ SAMPLING = {"noise_scale": 1.0}
 SMOOTHNESS = ("seam_mean", "jerk_mean")  # per-episode means the client records (cofact_client.runtime.smoothness)
 
 
+def served_by(run: Path) -> dict[str, Any]:
+    """The server metadata the run's client recorded (run.json's "server"; {} without run.json)."""
+    info = run / "run.json"
+    return json.loads(info.read_text()).get("server", {}) if info.is_file() else {}
+
+
 def policy_name(run: Path) -> str | None:
     """The checkpoint the run's server served, by a short name: a bundled one's directory name, a lerobot-train
     save's run directory and step (RUN/train/checkpoints/STEP/pretrained_model: `RUN@STEP`); None without run.json."""
-    info = run / "run.json"
-    checkpoint = json.loads(info.read_text()).get("server", {}).get("checkpoint") if info.is_file() else None
+    checkpoint = served_by(run).get("checkpoint")
     if not checkpoint:
         return None
     path = Path(checkpoint)
@@ -49,9 +54,7 @@ def policy_name(run: Path) -> str | None:
 def execution(run: Path) -> dict[str, Any]:
     """How the run's client executed the chunks (settings.json's EXECUTION keys that it holds) and how its server
     sampled them (SAMPLING, from run.json)."""
-    settings = run_settings(run)
-    info = run / "run.json"
-    server = json.loads(info.read_text()).get("server", {}) if info.is_file() else {}
+    settings, server = run_settings(run), served_by(run)
     return {**{k: settings[k] for k in EXECUTION if k in settings},
             **{k: server.get(k, default) for k, default in SAMPLING.items()}}
 
